@@ -1,0 +1,276 @@
+"""Kernel expansions ``K(x, y) ~ zeta(x)^T K_r zeta(y)`` (paper eq. kernel_expansion_framework).
+
+A :class:`FeatureMap` is ``zeta: R^dim -> R^r`` for ONE position; a :class:`KernelExpansion` pairs it with
+an SPD ``K_r`` (identity by default, as in the paper) and, optionally, a reference path ``m_k`` on which the
+features are centred, ``zeta_k(x) = zeta(x - m_k)``. For a translation-invariant kernel the centred
+expansion approximates the same kernel, ``K(x, y) = K(x - m_k, y - m_k)``, while the features only need to
+be accurate near the swarm rather than over the whole workspace.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import _io
+from . import _validate as v
+
+FEATURES_FORMAT = "mfcx.neural-features"
+ACTIVATIONS: dict[str, Callable[[Array], Array]] = {"tanh": jnp.tanh, "softplus": jax.nn.softplus, "gelu": jax.nn.gelu}
+
+
+class FeatureMap(eqx.Module):
+    """Abstract feature map ``zeta`` of one position (shape (dim,)) to r features (shape (r,))."""
+
+    @property
+    @abc.abstractmethod
+    def r(self) -> int:
+        """Number of features."""
+
+    @property
+    @abc.abstractmethod
+    def dim(self) -> int:
+        """Dimension of the positions it maps."""
+
+    @abc.abstractmethod
+    def __call__(self, x: Array) -> Array:
+        """``zeta(x)``."""
+
+    def describe(self) -> dict:
+        return {"type": type(self).__name__, "r": self.r, "dim": self.dim}
+
+
+class NeuralFeatures(FeatureMap):
+    """One-hidden-layer network ``zeta(x) = scale * (W2 act(W1 x + b1) + b2)`` (paper §V-A: 3 -> 100 -> 50).
+
+    ``scale = sqrt(alpha1)`` turns features fitted to the normalised kernel into features of ``alpha1 K``.
+    ``lower``/``upper`` record the box the network was fitted on (its domain of validity).
+    """
+
+    w1: Array
+    b1: Array
+    w2: Array
+    b2: Array
+    scale: float = eqx.field(default=1.0, static=True)
+    activation: str = eqx.field(default="tanh", static=True)
+    lower: tuple[float, ...] = eqx.field(default=(), static=True)
+    upper: tuple[float, ...] = eqx.field(default=(), static=True)
+
+    def __check_init__(self) -> None:
+        v.nonnegative("features.scale", self.scale)
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"features.activation: expected one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        hidden, dim = self.w1.shape
+        if self.b1.shape != (hidden,) or self.w2.shape[1:] != (hidden,) or self.b2.shape != self.w2.shape[:1]:
+            raise ValueError(
+                f"features: inconsistent weight shapes w1={self.w1.shape} b1={self.b1.shape} w2={self.w2.shape} b2={self.b2.shape}"
+            )
+
+    @property
+    def r(self) -> int:
+        return int(self.w2.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.w1.shape[1])
+
+    @property
+    def hidden(self) -> int:
+        return int(self.w1.shape[0])
+
+    def __call__(self, x: Array) -> Array:
+        act = ACTIVATIONS[self.activation]
+        return self.scale * (self.w2 @ act(self.w1 @ x + self.b1) + self.b2)
+
+    def with_scale(self, scale: float) -> NeuralFeatures:
+        """The same network with another output scale (e.g. ``sqrt(alpha1)``)."""
+        return NeuralFeatures(
+            self.w1, self.b1, self.w2, self.b2, scale=float(scale), activation=self.activation, lower=self.lower, upper=self.upper
+        )
+
+    @staticmethod
+    def init(key: Array, dim: int = 3, hidden: int = 100, r: int = 50, activation: str = "tanh") -> NeuralFeatures:
+        """Glorot-style random initialisation."""
+        k1, k2 = jax.random.split(key)
+        w1 = jax.random.normal(k1, (hidden, dim)) * jnp.sqrt(1.0 / dim)
+        w2 = jax.random.normal(k2, (r, hidden)) * jnp.sqrt(1.0 / hidden)
+        return NeuralFeatures(w1, jnp.zeros(hidden), w2, jnp.zeros(r), activation=activation)
+
+    def describe(self) -> dict:
+        digest = _array_digest(self.w1, self.b1, self.w2, self.b2)
+        return super().describe() | {
+            "hidden": self.hidden,
+            "activation": self.activation,
+            "scale": self.scale,
+            "lower": list(self.lower),
+            "upper": list(self.upper),
+            "weights_sha256": digest,
+        }
+
+    def save(self, path: str | Path, report: dict | None = None) -> None:
+        """Write the network (normalised: without ``scale``) to a pickle-free ``.npz``."""
+        arrays = {k: np.asarray(getattr(self, k)) for k in ("w1", "b1", "w2", "b2")}
+        meta = {
+            "format": FEATURES_FORMAT,
+            "version": 1,
+            "activation": self.activation,
+            "lower": list(self.lower),
+            "upper": list(self.upper),
+            "report": report or {},
+        }
+        _io.write_npz(path, arrays, meta)
+
+    @staticmethod
+    def load(path: str | Path, scale: float = 1.0) -> NeuralFeatures:
+        """Read a network written by :meth:`save`, checking its schema."""
+        schema = {"w1": (("hidden", "dim"), "f"), "b1": (("hidden",), "f"), "w2": (("r", "hidden"), "f"), "b2": (("r",), "f")}
+        arrays, meta = _io.read_npz(path, FEATURES_FORMAT, schema)
+        act = meta.get("activation")
+        if act not in ACTIVATIONS:
+            raise ValueError(f"{path}: activation: expected one of {', '.join(ACTIVATIONS)}, got {act!r}")
+        lower, upper = tuple(meta.get("lower", ())), tuple(meta.get("upper", ()))
+        return NeuralFeatures(
+            *(jnp.asarray(arrays[k]) for k in ("w1", "b1", "w2", "b2")),
+            scale=scale,
+            activation=act,
+            lower=tuple(float(x) for x in lower),
+            upper=tuple(float(x) for x in upper),
+        )
+
+
+class RandomFourierFeatures(FeatureMap):
+    """Random Fourier features of the Gaussian kernel ``alpha exp(-||x - y||^2 / (2 sigma^2))`` (Rahimi & Recht).
+
+    ``zeta(x) = sqrt(alpha / m) [cos(W x), sin(W x)]`` with the m = r/2 rows of ``W`` drawn from
+    ``N(0, sigma^-2 I)``, so that ``zeta(x)^T zeta(y) = (alpha / m) sum_j cos(w_j^T (x - y))``, an unbiased
+    estimate of the kernel whose error falls like ``1 / sqrt(r)``.
+    """
+
+    omega: Array
+    alpha: float = eqx.field(default=1.0, static=True)
+
+    @staticmethod
+    def sample(key: Array, r: int, alpha: float = 1.0, sigma: float = 1.0, dim: int = 3) -> RandomFourierFeatures:
+        r = v.positive_int("features.r", r, minimum=2)
+        if r % 2:
+            raise ValueError(f"features.r: expected an even number of random Fourier features (cos/sin pairs), got {r}")
+        v.nonnegative("kernel.alpha1", alpha)
+        v.positive("kernel.sigma", sigma)
+        omega = jax.random.normal(key, (r // 2, dim)) / sigma
+        return RandomFourierFeatures(omega=omega, alpha=float(alpha))
+
+    @property
+    def r(self) -> int:
+        return 2 * int(self.omega.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.omega.shape[1])
+
+    def __call__(self, x: Array) -> Array:
+        proj = self.omega @ x
+        m = self.omega.shape[0]
+        return jnp.sqrt(self.alpha / m) * jnp.concatenate([jnp.cos(proj), jnp.sin(proj)])
+
+    def describe(self) -> dict:
+        return super().describe() | {"alpha": self.alpha, "omega_sha256": _array_digest(self.omega)}
+
+
+class CustomFeatures(FeatureMap):
+    """User feature map: a JAX-traceable ``fn(x) -> (r,)`` with declared ``r`` and ``dim`` (checked once)."""
+
+    fn: Callable[[Array], Array] = eqx.field(static=True, kw_only=True)
+    n_features: int = eqx.field(static=True, kw_only=True)
+    position_dim: int = eqx.field(default=3, static=True, kw_only=True)
+
+    def __check_init__(self) -> None:
+        if not callable(self.fn):
+            raise ValueError(f"features.fn: expected a callable zeta(x), got {self.fn!r}")
+        v.positive_int("features.r", self.n_features)
+        v.positive_int("features.dim", self.position_dim)
+        try:
+            out = jax.eval_shape(self.fn, jax.ShapeDtypeStruct((self.position_dim,), jnp.result_type(float)))
+        except Exception as exc:
+            raise ValueError(f"features.fn: calling it with x of shape ({self.position_dim},) failed: {exc}") from None
+        if getattr(out, "shape", None) != (self.n_features,):
+            raise ValueError(f"features.fn: expected an output of shape ({self.n_features},) (r), got {getattr(out, 'shape', out)}")
+
+    @property
+    def r(self) -> int:
+        return self.n_features
+
+    @property
+    def dim(self) -> int:
+        return self.position_dim
+
+    def __call__(self, x: Array) -> Array:
+        return self.fn(x)
+
+    def describe(self) -> dict:
+        from ._dynamics import _callable_id
+
+        return super().describe() | {"fn": _callable_id(self.fn)}
+
+
+class KernelExpansion(eqx.Module):
+    """``K_r(x, y) = zeta(x)^T K_r zeta(y)``, optionally centred on a reference path.
+
+    Attributes:
+        features: the feature map ``zeta``.
+        K_r: (r, r) symmetric positive-definite matrix (the paper uses the identity).
+        centers: None, or an (n, dim) array ``m_1 .. m_n``: at time step k the features are
+            ``zeta(x - m_k)``. Only valid for translation-invariant kernels.
+    """
+
+    features: FeatureMap
+    K_r: Array
+    centers: Array | None = None
+
+    def __init__(self, features: FeatureMap, K_r: object = None, centers: object = None):
+        self.features = features
+        r = features.r
+        self.K_r = jnp.eye(r) if K_r is None else jnp.asarray(v.spd_matrix("expansion.K_r", K_r, r))
+        self.centers = None if centers is None else jnp.asarray(v.finite_array("expansion.centers", centers, (None, features.dim)))
+
+    @property
+    def r(self) -> int:
+        return self.features.r
+
+    @property
+    def dim(self) -> int:
+        return self.features.dim
+
+    def zeta(self, x: Array, k: Array | int | None = None) -> Array:
+        """Features of position ``x`` at time step ``k`` (1-based, 1..n; ignored when not centred)."""
+        if self.centers is None or k is None:
+            return self.features(x)
+        return self.features(x - self.centers[k - 1])
+
+    def kernel(self, x: Array, y: Array, k: Array | int | None = None) -> Array:
+        """``zeta_k(x)^T K_r zeta_k(y)``."""
+        return self.zeta(x, k) @ (self.K_r @ self.zeta(y, k))
+
+    def describe(self) -> dict:
+        return {
+            "features": self.features.describe(),
+            "K_r_sha256": _array_digest(self.K_r),
+            "centers_sha256": None if self.centers is None else _array_digest(self.centers),
+        }
+
+
+def _array_digest(*arrays: Array) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in arrays:
+        arr = np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+        h.update(str(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()[:16]

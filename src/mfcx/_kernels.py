@@ -1,0 +1,139 @@
+"""Interaction kernels ``K(x, y)`` on positions (paper eq. mean_field_interaction and eq. exp_kernel).
+
+A kernel is symmetric, ``K(x, y) = K(y, x)``; the exact interaction and its gradient rely on that.
+``translation_invariant`` kernels satisfy ``K(x, y) = K(x - m, y - m)`` for every shift ``m``, which is what
+lets a kernel expansion be centred on a reference path.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+
+from . import _validate as v
+
+
+class Kernel(eqx.Module):
+    """Abstract symmetric kernel on ``dim``-dimensional positions."""
+
+    # Concrete kernels define a static field ``dim`` (the position dimension).
+
+    @property
+    def translation_invariant(self) -> bool:
+        """Whether ``K(x, y) = K(x - m, y - m)`` for every shift ``m``."""
+        return False
+
+    @abc.abstractmethod
+    def __call__(self, x: Array, y: Array) -> Array:
+        """``K(x, y)`` for two positions of shape (dim,)."""
+
+    def normalised(self) -> Kernel:
+        """The kernel divided by its weight (the shape that features are fitted to)."""
+        return self
+
+    @property
+    def weight(self) -> float:
+        """The overall weight (alpha1) of the kernel; 1 for kernels without one."""
+        return 1.0
+
+    def describe(self) -> dict:
+        return {"type": type(self).__name__, "dim": self.dim}
+
+
+class GaussianKernel(Kernel):
+    """``K(x, y) = alpha * exp(-||x - y||^2 / (2 sigma^2))`` (paper eq. exp_kernel: sigma = 1)."""
+
+    alpha: float = eqx.field(default=1.0, static=True)
+    sigma: float = eqx.field(default=1.0, static=True)
+    dim: int = eqx.field(default=3, static=True)
+
+    @property
+    def translation_invariant(self) -> bool:
+        return True
+
+    def __check_init__(self) -> None:
+        v.nonnegative("kernel.alpha1", self.alpha)
+        v.positive("kernel.sigma", self.sigma)
+        v.positive_int("kernel.dim", self.dim)
+
+    def __call__(self, x: Array, y: Array) -> Array:
+        d = x - y
+        return self.alpha * jnp.exp(-jnp.sum(d * d) / (2.0 * self.sigma**2))
+
+    def normalised(self) -> GaussianKernel:
+        return GaussianKernel(alpha=1.0, sigma=self.sigma, dim=self.dim)
+
+    @property
+    def weight(self) -> float:
+        return self.alpha
+
+    def describe(self) -> dict:
+        return super().describe() | {"alpha": self.alpha, "sigma": self.sigma}
+
+
+class InverseMultiquadricKernel(Kernel):
+    """``K(x, y) = alpha * (1 + ||x - y||^2 / c^2)^(-beta)``, positive definite for ``beta > 0``.
+
+    With ``beta = 1/2`` it is a regularised inverse distance: ``alpha c / sqrt(c^2 + ||x - y||^2)``.
+    """
+
+    alpha: float = eqx.field(default=1.0, static=True)
+    c: float = eqx.field(default=1.0, static=True)
+    beta: float = eqx.field(default=0.5, static=True)
+    dim: int = eqx.field(default=3, static=True)
+
+    @property
+    def translation_invariant(self) -> bool:
+        return True
+
+    def __check_init__(self) -> None:
+        v.nonnegative("kernel.alpha1", self.alpha)
+        v.positive("kernel.c", self.c)
+        v.positive("kernel.beta", self.beta)
+        v.positive_int("kernel.dim", self.dim)
+
+    def __call__(self, x: Array, y: Array) -> Array:
+        d = x - y
+        return self.alpha * (1.0 + jnp.sum(d * d) / self.c**2) ** (-self.beta)
+
+    def normalised(self) -> InverseMultiquadricKernel:
+        return InverseMultiquadricKernel(alpha=1.0, c=self.c, beta=self.beta, dim=self.dim)
+
+    @property
+    def weight(self) -> float:
+        return self.alpha
+
+    def describe(self) -> dict:
+        return super().describe() | {"alpha": self.alpha, "c": self.c, "beta": self.beta}
+
+
+class CustomKernel(Kernel):
+    """User kernel: a JAX-traceable symmetric ``fn(x, y) -> scalar`` on ``dim``-dimensional positions."""
+
+    fn: Callable[[Array, Array], Array] = eqx.field(static=True, kw_only=True)
+    dim: int = eqx.field(default=3, static=True)
+    invariant: bool = eqx.field(default=False, static=True)
+
+    def __check_init__(self) -> None:
+        if not callable(self.fn):
+            raise ValueError(f"kernel.fn: expected a callable K(x, y), got {self.fn!r}")
+        v.positive_int("kernel.dim", self.dim)
+
+    @property
+    def translation_invariant(self) -> bool:
+        return self.invariant
+
+    def __call__(self, x: Array, y: Array) -> Array:
+        return self.fn(x, y)
+
+    def describe(self) -> dict:
+        from ._dynamics import _callable_id
+
+        return super().describe() | {"fn": _callable_id(self.fn)}
+
+
+KERNELS: dict[str, type[Kernel]] = {"gaussian": GaussianKernel, "imq": InverseMultiquadricKernel}
