@@ -11,7 +11,7 @@ Discretised per-agent cost (minimised; the paper's saddle form maximises its neg
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Literal
 
 import equinox as eqx

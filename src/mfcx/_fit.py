@@ -3,9 +3,25 @@
 ``zeta~`` is fitted so that ``zeta~(x)^T zeta~(y) ~ K~(x, y)``, ``K~`` the kernel divided by its weight, by
 Adam on the mean squared error of kernel values plus a penalty on the mismatch of ``grad_x`` (paper: lr 1e-3,
 x0.1 every 1e4 iterations, 5e4 iterations, 1e5 samples uniform in the fit box). Each iteration draws a
-mini-batch from the fixed sample pool. Pairs are half independent-uniform (the paper's sampling, dominated by
-far-apart pairs where K ~ 0) and half "local" (``y = x + sigma * N(0, I)``), so that the near-diagonal region
-where the interaction acts is fitted too. Validation is on held-out pairs drawn the same two ways.
+mini-batch from the fixed sample pool. Pairs are partly independent-uniform (the paper's sampling, dominated
+by far-apart pairs where K ~ 0) and partly "local" (``y = x + sigma * N(0, I)``), so that the near-diagonal
+region where the interaction acts is fitted too. Validation is on held-out pairs drawn both ways, and each
+MSE is also reported relative to the mean squared kernel value over the same pairs (the MSE of predicting
+zero), so that a relative MSE well below 1 means the fit carries information.
+
+What makes the fit work (measured on the benchmark workspace box, see the module's git history):
+
+* Box-aware initialisation (:func:`init_network`). A generic Glorot start is poor here: the inputs are
+  not centred (z reaches 8.5) so most ``tanh`` units start saturated, and with ``r = 50`` outputs of unit
+  size ``zeta.zeta ~ 25`` where the kernel is at most 1, so the first thousands of Adam steps only shrink
+  the output. Instead each hidden unit is a ridge ``act(w.(x - c))`` with a random direction, slope
+  ``|w| ~ 1 / sigma`` (the kernel's length scale) and a centre ``c`` uniform in the fit box, so that the
+  units' transitions tile the box at the kernel's resolution; the output weights are scaled so that
+  ``zeta(x).zeta(x) ~ 1 = K(x, x)`` at the start.
+* A moderate gradient penalty: ``|grad K|`` is of the same order as ``K`` for a unit-width Gaussian, so a
+  weight of order 1 balances the two terms; the penalty mostly regularises the features between samples.
+* The paper's schedule (lr 1e-3, x0.1 every 1e4 iterations, 5e4 iterations) with mini-batches of 1024
+  pairs; float32, ``jit`` and ``lax.scan`` over chunks of iterations keep a full fit to a few CPU minutes.
 """
 
 from __future__ import annotations
@@ -21,7 +37,7 @@ import optax
 from jax import Array
 
 from . import _validate as v
-from ._features import NeuralFeatures
+from ._features import ACTIVATIONS, NeuralFeatures
 from ._kernels import Kernel
 
 
@@ -39,7 +55,9 @@ class FitConfig:
         grad_weight: weight of the gradient-mismatch penalty.
         local_fraction: share of pairs drawn near the diagonal, ``y = x + local_scale * sigma * N(0, I)``.
         local_scale: spread of the local pairs in units of the kernel width.
-        validation_pairs: held-out pairs of each kind for the report.
+        init_slope: slope of the hidden units at the start, in units of ``1 / sigma`` (see :func:`init_network`).
+        init_gain: initial ``zeta(x).zeta(x)`` (the kernel's diagonal is 1).
+        validation_pairs: held-out pairs of each kind (uniform, local) for the report.
         seed: PRNG seed.
     """
 
@@ -57,6 +75,8 @@ class FitConfig:
     grad_weight: float = 1.0
     local_fraction: float = 0.5
     local_scale: float = 1.0
+    init_slope: float = 1.0
+    init_gain: float = 1.0
     validation_pairs: int = 20_000
     seed: int = 0
 
@@ -66,10 +86,14 @@ class FitConfig:
         object.__setattr__(self, "upper", tuple(float(x) for x in hi))
         for name in ("hidden", "r", "samples", "iterations", "batch", "decay_every", "validation_pairs"):
             v.positive_int(f"fit.{name}", getattr(self, name))
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"fit.activation: expected one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         v.positive("fit.learning_rate", self.learning_rate)
         v.positive("fit.decay", self.decay)
         v.nonnegative("fit.grad_weight", self.grad_weight)
         v.positive("fit.local_scale", self.local_scale)
+        v.positive("fit.init_slope", self.init_slope)
+        v.positive("fit.init_gain", self.init_gain)
         frac = v.nonnegative("fit.local_fraction", self.local_fraction)
         if frac > 1:
             raise ValueError(f"fit.local_fraction: expected a number in [0, 1], got {self.local_fraction!r}")
@@ -79,7 +103,19 @@ class FitConfig:
 
 @dataclass(frozen=True)
 class FitReport:
-    """What a fit achieved, on held-out pairs of the normalised kernel."""
+    """What a fit achieved, on held-out pairs of the normalised kernel.
+
+    Attributes:
+        validation_mse: MSE of kernel values on independent-uniform pairs of the fit box (the paper's).
+        validation_mse_local: MSE on local pairs ``y = x + local_scale * sigma * N(0, I)``.
+        validation_rel_mse, validation_rel_mse_local: those MSEs divided by the mean squared kernel value
+            over the same pairs, i.e. relative to predicting zero (1 = no better than zero).
+        validation_max_abs_error: largest kernel error over all validation pairs.
+        gradient_rel_error: ``||grad_x K_r - grad_x K|| / ||grad_x K||`` over all validation pairs.
+        train_loss: mean training loss over the last chunk of iterations.
+        fit_time_s: wall time of the optimisation (without compilation of the evaluation).
+        config: the :class:`FitConfig` as a dict.
+    """
 
     validation_mse: float
     validation_mse_local: float
@@ -87,6 +123,8 @@ class FitReport:
     gradient_rel_error: float
     train_loss: float
     fit_time_s: float
+    validation_rel_mse: float = float("nan")
+    validation_rel_mse_local: float = float("nan")
     config: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -104,6 +142,25 @@ def sample_pairs(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.
     return x, y
 
 
+def init_network(key: Array, config: FitConfig, dim: int, sigma: float = 1.0) -> NeuralFeatures:
+    """A start adapted to the fit box and the kernel's length scale ``sigma`` (float32).
+
+    Hidden unit ``j`` is ``act(w_j . (x - c_j))``: ``w_j`` a Gaussian direction of norm about
+    ``init_slope / sigma``, ``c_j`` uniform in the box (so ``b_j = -w_j . c_j``). The output weights are
+    Gaussian, scaled so that the mean of ``zeta(x).zeta(x)`` over the box is ``init_gain``.
+    """
+    k1, k2, k3 = jax.random.split(key, 3)
+    lower, upper = jnp.asarray(config.lower, jnp.float32), jnp.asarray(config.upper, jnp.float32)
+    w1 = jax.random.normal(k1, (config.hidden, dim), jnp.float32) * (config.init_slope / (sigma * np.sqrt(dim)))
+    centres = jax.random.uniform(k2, (config.hidden, dim), jnp.float32, lower, upper)
+    b1 = -jnp.sum(w1 * centres, axis=1)
+    w2 = jax.random.normal(k3, (config.r, config.hidden), jnp.float32)
+    net = NeuralFeatures(w1, b1, w2, jnp.zeros(config.r, jnp.float32), activation=config.activation)
+    probe = jax.random.uniform(jax.random.fold_in(key, 1), (4096, dim), jnp.float32, lower, upper)
+    gain = jnp.mean(jnp.sum(jax.vmap(net)(probe) ** 2, axis=1))
+    return NeuralFeatures(w1, b1, w2 * jnp.sqrt(config.init_gain / gain), net.b2, activation=config.activation)
+
+
 def _pair_losses(net: NeuralFeatures, kernel: Callable[[Array, Array], Array], x: Array, y: Array) -> tuple[Array, Array]:
     """Per-pair squared kernel error and squared gradient mismatch (with respect to x)."""
 
@@ -113,16 +170,16 @@ def _pair_losses(net: NeuralFeatures, kernel: Callable[[Array, Array], Array], x
     def one(xx, yy):
         a, ga = jax.value_and_grad(approx)(xx, yy)
         k, gk = jax.value_and_grad(kernel)(xx, yy)
-        return (a - k) ** 2, jnp.sum((ga - gk) ** 2), jnp.sum(gk**2)
+        return (a - k) ** 2, jnp.sum((ga - gk) ** 2)
 
-    e, g, _ = jax.vmap(one)(x, y)
-    return e, g
+    return jax.vmap(one)(x, y)
 
 
 def evaluate_fit(net: NeuralFeatures, kernel: Kernel, x: np.ndarray, y: np.ndarray, n_local: int) -> dict:
     """Validation metrics of ``net`` against the normalised ``kernel`` on the pairs ``(x, y)``.
 
     The first ``n_local`` pairs are local ones; the rest are independent-uniform (the paper's validation).
+    Returns the fields of :class:`FitReport` that describe accuracy.
     """
     kn = kernel.normalised()
     net = net.with_scale(1.0)
@@ -132,19 +189,43 @@ def evaluate_fit(net: NeuralFeatures, kernel: Kernel, x: np.ndarray, y: np.ndarr
         def one(xx, yy):
             a, ga = jax.value_and_grad(lambda p, q: net(p) @ net(q))(xx, yy)
             k, gk = jax.value_and_grad(kn)(xx, yy)
-            return a - k, jnp.sum((ga - gk) ** 2), jnp.sum(gk**2)
+            return a - k, k, jnp.sum((ga - gk) ** 2), jnp.sum(gk**2)
 
         return jax.vmap(one)(xb, yb)
 
-    err, gerr, gnorm = (np.asarray(t) for t in metrics(jnp.asarray(x), jnp.asarray(y)))
-    uni = slice(n_local, None)
-    loc = slice(0, n_local)
+    err, k, gerr, gnorm = (np.asarray(t, dtype=np.float64) for t in metrics(jnp.asarray(x), jnp.asarray(y)))
+
+    def mse(part: slice) -> tuple[float, float]:
+        if not err[part].size:
+            return float("nan"), float("nan")
+        m = float(np.mean(err[part] ** 2))
+        return m, m / max(float(np.mean(k[part] ** 2)), 1e-300)
+
+    uni, uni_rel = mse(slice(n_local, None))
+    loc, loc_rel = mse(slice(0, n_local))
     return {
-        "validation_mse": float(np.mean(err[uni] ** 2)) if err[uni].size else float("nan"),
-        "validation_mse_local": float(np.mean(err[loc] ** 2)) if n_local else float("nan"),
+        "validation_mse": uni,
+        "validation_mse_local": loc,
+        "validation_rel_mse": uni_rel,
+        "validation_rel_mse_local": loc_rel,
         "validation_max_abs_error": float(np.max(np.abs(err))),
         "gradient_rel_error": float(np.sqrt(np.sum(gerr) / max(np.sum(gnorm), 1e-300))),
     }
+
+
+def validation_pairs(kernel: Kernel, config: FitConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """The held-out pairs of a fit: ``(x, y, n_local)``, local pairs first (reproducible from the config)."""
+    lower, upper = np.asarray(config.lower), np.asarray(config.upper)
+    sigma = _length_scale(kernel)
+    rng = np.random.default_rng([config.seed, 1])
+    n = config.validation_pairs
+    x_loc, y_loc = sample_pairs(rng, n, lower, upper, 1.0, config.local_scale * sigma)
+    x_uni, y_uni = sample_pairs(rng, n, lower, upper, 0.0, 1.0)
+    return np.concatenate([x_loc, x_uni]), np.concatenate([y_loc, y_uni]), n
+
+
+def _length_scale(kernel: Kernel) -> float:
+    return float(getattr(kernel, "sigma", getattr(kernel, "c", 1.0)))
 
 
 def fit_features(
@@ -156,30 +237,29 @@ def fit_features(
 ) -> tuple[NeuralFeatures, FitReport]:
     """Fit neural features to ``kernel`` (normalised by its weight); return them scaled by ``sqrt(weight)``.
 
+    Training runs in float32 whatever the global JAX precision.
+
     Args:
         kernel: the interaction kernel; features are fitted to ``kernel.normalised()``.
         config: fit settings.
         progress: called as ``progress(iteration, loss)`` every ``report_every`` iterations.
+        report_every: iterations per compiled chunk (``lax.scan``); the last chunk is shortened to end
+            at ``config.iterations``.
     Returns:
         (features with ``scale = sqrt(kernel.weight)``, report on held-out pairs).
     """
     lower, upper = np.asarray(config.lower), np.asarray(config.upper)
     if lower.shape[0] != kernel.dim:
         raise ValueError(f"fit.box: expected {kernel.dim}-D corners (the kernel's dimension), got {lower.shape[0]}-D")
-    sigma = float(getattr(kernel, "sigma", getattr(kernel, "c", 1.0)))
+    report_every = v.positive_int("report_every", report_every)
+    sigma = _length_scale(kernel)
     rng = np.random.default_rng(config.seed)
     px, py = sample_pairs(rng, config.samples, lower, upper, config.local_fraction, config.local_scale * sigma)
-    n_val_local = int(round(config.local_fraction * config.validation_pairs))
-    vx_loc, vy_loc = sample_pairs(rng, n_val_local, lower, upper, 1.0, config.local_scale * sigma)
-    vx_uni, vy_uni = sample_pairs(rng, config.validation_pairs, lower, upper, 0.0, 1.0)
-    vx, vy = np.concatenate([vx_loc, vx_uni]), np.concatenate([vy_loc, vy_uni])
-
-    dtype = jnp.result_type(float)
-    px, py = jnp.asarray(px, dtype), jnp.asarray(py, dtype)
+    px, py = jnp.asarray(px, jnp.float32), jnp.asarray(py, jnp.float32)
     kn = kernel.normalised()
     key = jax.random.PRNGKey(config.seed)
     key, init_key = jax.random.split(key)
-    net = NeuralFeatures.init(init_key, dim=kernel.dim, hidden=config.hidden, r=config.r, activation=config.activation)
+    net = init_network(init_key, config, kernel.dim, sigma)
     schedule = optax.exponential_decay(config.learning_rate, config.decay_every, config.decay, staircase=True)
     opt = optax.adam(schedule)
     state = opt.init(net)
@@ -196,22 +276,23 @@ def fit_features(
         return (optax.apply_updates(model, updates), st), loss
 
     @jax.jit
-    def run_chunk(model, st, k):
-        keys = jax.random.split(k, report_every)
+    def run_chunk(model, st, keys):
         (model, st), losses = jax.lax.scan(step, (model, st), keys)
         return model, st, jnp.mean(losses)
 
     t0 = time.perf_counter()
     done, loss = 0, float("nan")
     while done < config.iterations:
+        n = min(report_every, config.iterations - done)
         key, sub = jax.random.split(key)
-        net, state, chunk_loss = run_chunk(net, state, sub)
-        done += report_every
+        net, state, chunk_loss = run_chunk(net, state, jax.random.split(sub, n))
+        done += n
         loss = float(chunk_loss)
         if progress is not None:
-            progress(min(done, config.iterations), loss)
+            progress(done, loss)
     fit_time = time.perf_counter() - t0
     net = NeuralFeatures(net.w1, net.b1, net.w2, net.b2, scale=1.0, activation=config.activation, lower=config.lower, upper=config.upper)
+    vx, vy, n_val_local = validation_pairs(kernel, config)
     metrics = evaluate_fit(net, kernel, vx, vy, n_val_local)
     report = FitReport(train_loss=loss, fit_time_s=fit_time, config=asdict(config), **metrics)
     return net.with_scale(float(np.sqrt(kernel.weight))), report

@@ -1,0 +1,127 @@
+"""The benchmark problems of PROBLEMS.md as named presets, and building a :class:`Problem` from a config."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ._config import FeaturesConfig, KernelConfig, ProblemConfig, RunConfig, SolverConfig
+from ._costs import ControlEnergy, Obstacles, QuadraticTerminal, ZeroStateCost, paper_obstacles
+from ._dynamics import DoubleIntegrator, Quadrotor
+from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourierFeatures
+from ._grid import TimeGrid
+from ._initial import GaussianInitial
+from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
+from ._primal import LBFGS
+from ._primal_dual import PrimalDual
+from ._problem import Problem
+
+SHIPPED_WEIGHTS = "gaussian-workspace.npz"
+
+PRESETS: dict[str, RunConfig] = {
+    "quadrotor": RunConfig(
+        name="quadrotor",
+        problem=ProblemConfig(),
+        kernel=KernelConfig(alpha1=5e4),
+        features=FeaturesConfig(),
+        solver=SolverConfig(iterations=20),
+    ),
+    "double-integrator": RunConfig(
+        name="double-integrator",
+        problem=ProblemConfig(
+            dynamics="double-integrator",
+            alpha2=1e7,
+            alpha3=1e4,
+            obstacles="paper",
+            x_mean=(0.0, -0.5, 0.0, 0.0, 0.0, 0.0),
+            target=(0.0, 0.0, 7.0, 0.0, 0.0, 0.0),
+        ),
+        kernel=KernelConfig(alpha1=2e5),
+        features=FeaturesConfig(),
+        solver=SolverConfig(iterations=250, gd_iterations=750),
+    ),
+}
+
+PRESET_NOTES = {
+    "quadrotor": "quadrotor (d=12, q=4, m=1, g=9.81), alpha1=5e4, alpha2=0, alpha3=2e3, 20 L-BFGS its per dual step",
+    "double-integrator": "double integrator (d=6, q=3), alpha1=2e5, alpha2=1e7 (two box-gated Gaussian obstacles), alpha3=1e4, 250 L-BFGS + 750 GD its",
+}
+
+
+def preset(name: str) -> RunConfig:
+    """The named preset's config (``ValueError`` naming the presets when unknown)."""
+    if name not in PRESETS:
+        raise ValueError(f"preset: unknown preset {name!r} (expected one of {', '.join(PRESETS)})")
+    return PRESETS[name]
+
+
+def shipped_weights_path() -> Path:
+    return Path(str(resources.files("mfcx") / "weights" / SHIPPED_WEIGHTS))
+
+
+def build_kernel(cfg: KernelConfig) -> Kernel:
+    if cfg.type == "gaussian":
+        return GaussianKernel(alpha=cfg.alpha1, sigma=cfg.sigma)
+    return InverseMultiquadricKernel(alpha=cfg.alpha1, c=cfg.c, beta=cfg.beta)
+
+
+def build_features(cfg: FeaturesConfig, kernel: Kernel) -> FeatureMap:
+    scale = float(np.sqrt(kernel.weight))
+    if cfg.type == "rff":
+        if not isinstance(kernel, GaussianKernel):
+            raise ValueError("features.type: random Fourier features are implemented for the Gaussian kernel only (use \"neural\")")
+        return RandomFourierFeatures.sample(jax.random.PRNGKey(cfg.seed), cfg.r, alpha=kernel.alpha, sigma=kernel.sigma, dim=kernel.dim)
+    if cfg.file:
+        return NeuralFeatures.load(cfg.file, scale=scale)
+    if not (isinstance(kernel, GaussianKernel) and kernel.sigma == 1.0):
+        raise ValueError(
+            "features.file: the shipped weights fit the Gaussian kernel with sigma = 1; fit features for this kernel with "
+            "`mfcx fit-kernel` and pass the file, or use features.type = \"rff\""
+        )
+    return NeuralFeatures.load(shipped_weights_path(), scale=scale)
+
+
+def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: object = None) -> Problem:
+    """The :class:`Problem` a config describes (``features``/``K_r``: stored ones, when reusing a run)."""
+    p = cfg.problem
+    dynamics = DoubleIntegrator() if p.dynamics == "double-integrator" else Quadrotor(mass=p.mass, gravity=p.gravity)
+    kernel = build_kernel(cfg.kernel)
+    if features is None:
+        features = build_features(cfg.features, kernel)
+    state_cost = (
+        ZeroStateCost()
+        if p.obstacles == "none" or p.alpha2 == 0
+        else Obstacles(alpha2=p.alpha2, obstacles=paper_obstacles(), variant=p.obstacles, sharpness=p.sharpness)
+    )
+    hover = None
+    if p.dynamics == "quadrotor":
+        hover = (p.mass * p.gravity, 0.0, 0.0, 0.0)
+    return Problem(
+        dynamics=dynamics,
+        kernel=kernel,
+        expansion=KernelExpansion(features, K_r),
+        terminal_cost=QuadraticTerminal(alpha3=p.alpha3, target=tuple(p.target)),
+        initial=GaussianInitial(p.x_mean, p.cov),
+        grid=TimeGrid(T=p.T, n=p.n, scheme=p.scheme),
+        running_cost=ControlEnergy(),
+        state_cost=state_cost,
+        initial_control=hover,
+        name=cfg.name,
+    )
+
+
+def build_solver(cfg: SolverConfig) -> PrimalDual:
+    """The :class:`PrimalDual` solver a config describes."""
+    primal = LBFGS(
+        iterations=cfg.iterations, memory=cfg.memory, gd_iterations=cfg.gd_iterations, gd_learning_rate=cfg.gd_learning_rate
+    )
+    return PrimalDual(solver=primal, gamma=cfg.gamma, tol=cfg.tol, max_outer=cfg.max_outer, chunk=cfg.chunk)
+
+
+def with_agents(cfg: RunConfig, agents: int | None = None, seed: int | None = None) -> RunConfig:
+    p = cfg.problem
+    return replace(cfg, problem=replace(p, agents=p.agents if agents is None else agents, seed=p.seed if seed is None else seed))

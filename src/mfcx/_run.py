@@ -1,0 +1,143 @@
+"""End-to-end runs: config -> problem -> solve -> run directory, and reuse of a saved ``a``.
+
+These are the functions the CLI calls; they are importable and return their results, so experiments and
+tests use them directly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from . import _rundir as rd
+from ._config import RunConfig, load_toml
+from ._coupled import Coupled
+from ._metrics import swarm_metrics
+from ._presets import PRESETS, build_problem, build_solver
+from ._primal_dual import Solution
+from ._problem import Problem
+
+SUMMARY_KEYS = (
+    "converged",
+    "outer_iterations",
+    "primal_grad_norm",
+    "dual_residual",
+    "mfc_grad_norm",
+    "worst_agent_grad_norm",
+    "objective_Jr",
+    "objective_J_exact",
+    "wall_time_s",
+    "compile_time_s",
+    "agents",
+    "mean_final_distance",
+    "max_final_distance",
+    "fraction_within_0_5",
+    "min_pair_distance",
+    "kernel_rel_error",
+)
+
+
+def resolve_config(spec: str) -> RunConfig:
+    """A preset name or the path of a TOML config."""
+    if spec in PRESETS:
+        return PRESETS[spec]
+    if spec.endswith(".toml") or Path(spec).exists():
+        return load_toml(spec, PRESETS)
+    raise ValueError(f"preset: unknown preset or config file {spec!r} (presets: {', '.join(PRESETS)})")
+
+
+def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int = 0) -> dict:
+    """``summary.json`` of a primal-dual solution."""
+    last = sol.final
+    out = {
+        "converged": bool(sol.converged),
+        "stop_reason": sol.stop_reason,
+        "outer_iterations": sol.outer_iterations,
+        "primal_grad_norm": last.get("primal_grad_norm"),
+        "dual_residual": last.get("dual_residual"),
+        "mfc_grad_norm": last.get("mfc_grad_norm"),
+        "worst_agent_grad_norm": last.get("worst_agent_grad_norm"),
+        "objective_Jr": last.get("objective_Jr"),
+        "wall_time_s": sol.wall_time_s,
+        "compile_time_s": sol.compile_time_s,
+    }
+    out |= swarm_metrics(problem, sol.x0, sol.theta, sol.states, exact=exact, seed=seed)
+    return out
+
+
+def write_run(out: Path, cfg: RunConfig, problem: Problem, sol: Solution, summary: dict, *, force: bool, command: list[str] | None, extra: dict | None = None) -> Path:
+    """Write a complete run directory atomically."""
+    with rd.RunWriter(out, force) as w:
+        w.text("config.toml", cfg.to_toml())
+        w.json("meta.json", rd.run_meta(problem, cfg.problem.seed, command) | (extra or {}))
+        w.json("summary.json", _jsonable(summary))
+        w.text("history.csv", rd.history_csv(sol.history))
+        rd.save_solution(w.path("solution.npz"), problem, sol.x0, sol.theta, sol.states, sol.a)
+        rd.save_dual(w.path("dual.npz"), problem, sol.a)
+        return w.commit()
+
+
+def solve_config(cfg: RunConfig, *, progress: Callable[[dict], None] | None = None, exact: bool = True) -> tuple[Problem, Solution, dict]:
+    """Solve the problem a config describes with its own agents and seed."""
+    problem = build_problem(cfg)
+    x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
+    sol = build_solver(cfg.solver).solve(problem, x0, callback=progress)
+    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed)
+
+
+def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]:
+    """Read a run directory for reuse: (config, problem rebuilt with the stored features, a, dual metadata).
+
+    Refuses a missing or corrupted directory, and a stored ``a`` whose problem fingerprint differs from the
+    problem that the stored config and features describe.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"{run_dir}: no such run directory")
+    for name in ("config.toml", "dual.npz"):
+        if not (run_dir / name).is_file():
+            raise ValueError(f"{run_dir}: not a run directory (no {name})")
+    cfg = load_toml(run_dir / "config.toml", PRESETS)
+    a, features, K_r, meta = rd.load_dual(run_dir / "dual.npz")
+    problem = build_problem(cfg, features=features, K_r=K_r)
+    if problem.fingerprint() != meta["fingerprint"]:
+        raise ValueError(
+            f"{run_dir / 'dual.npz'}: a was computed for another problem (fingerprint {meta['fingerprint'][:12]}, "
+            f"this config gives {problem.fingerprint()[:12]})"
+        )
+    if a.shape != (problem.n, problem.r):
+        raise ValueError(f"{run_dir / 'dual.npz'}: a: expected shape ({problem.n}, {problem.r}), got {a.shape}")
+    return cfg, problem, a, meta
+
+
+def reuse(problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progress: Callable[[dict], None] | None = None) -> Solution:
+    """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E)."""
+    solver = build_solver(cfg.solver)
+    if a.shape != (problem.n, problem.r):
+        raise ValueError(f"a: expected shape ({problem.n}, {problem.r}) (time steps x features), got {a.shape}")
+    return solver.solve(problem, x0, a0=a, fixed_dual=True, callback=progress)
+
+
+def coupled_solve(cfg: RunConfig, form: str, *, tol: float | None = None, max_iterations: int = 5000, progress=None) -> tuple[Problem, Solution]:
+    problem = build_problem(cfg)
+    x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
+    solver = Coupled(form=form, tol=cfg.solver.tol if tol is None else tol, max_iterations=max_iterations)  # type: ignore[arg-type]
+    return problem, solver.solve(problem, x0, callback=progress)
+
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(x) for k, x in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(x) for x in obj]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if np.isfinite(f) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
