@@ -1,0 +1,10 @@
+"""Test set-up: float64 everywhere accuracy is asserted, and two CPU devices so the sharded agent axis runs."""
+
+import os
+
+os.environ.setdefault("MFCX_COMPILATION_CACHE", "off")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", 2)
