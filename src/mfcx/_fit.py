@@ -9,19 +9,24 @@ region where the interaction acts is fitted too. Validation is on held-out pairs
 MSE is also reported relative to the mean squared kernel value over the same pairs (the MSE of predicting
 zero), so that a relative MSE well below 1 means the fit carries information.
 
-What makes the fit work (measured on the benchmark workspace box, see the module's git history):
+What makes the fit work (measured, see ``weights/*.json`` for the shipped fits):
 
-* Box-aware initialisation (:func:`init_network`). A generic Glorot start is poor here: the inputs are
-  not centred (z reaches 8.5) so most ``tanh`` units start saturated, and with ``r = 50`` outputs of unit
-  size ``zeta.zeta ~ 25`` where the kernel is at most 1, so the first thousands of Adam steps only shrink
-  the output. Instead each hidden unit is a ridge ``act(w.(x - c))`` with a random direction, slope
-  ``|w| ~ 1 / sigma`` (the kernel's length scale) and a centre ``c`` uniform in the fit box, so that the
-  units' transitions tile the box at the kernel's resolution; the output weights are scaled so that
-  ``zeta(x).zeta(x) ~ 1 = K(x, x)`` at the start.
-* A moderate gradient penalty: ``|grad K|`` is of the same order as ``K`` for a unit-width Gaussian, so a
-  weight of order 1 balances the two terms; the penalty mostly regularises the features between samples.
+* Box-aware initialisation (:func:`init_network`). The former generic start was poor: the inputs are not
+  centred (z reaches 8.5) so most ``tanh`` units started saturated, and with ``r = 50`` outputs of unit
+  size ``zeta.zeta ~ 25`` where the kernel is at most 1, so Adam spent its large-learning-rate phase
+  shrinking the output and the fit ended worse than predicting zero. Now each hidden unit is a ridge
+  ``act(w.(x - c))`` with a random direction, slope ``|w| ~ 1 / sigma`` (the kernel's length scale) and a
+  centre ``c`` uniform in the fit box, so the units' transitions tile the box at the kernel's resolution,
+  and the output weights are scaled so that ``zeta(x).zeta(x) ~ 1 = K(x, x)`` at the start.
+* Local pairs (default 20%) and the gradient penalty (weight 1) trade accuracy on far pairs, where
+  ``K ~ 0``, for accuracy near the diagonal. With 50 features the box's volume is the real limit: the
+  best rank-50 approximation (Mercer truncation) has relative MSE 0.26 on uniform pairs of the benchmark
+  workspace box but 0.07 on ``[-3.5, 3.5]^3``; on the workspace box the defaults fit local pairs well but
+  far pairs no better than zero, so a workspace fit needs fewer local pairs and a weaker penalty
+  (e.g. ``local_fraction=0.1, grad_weight=0.1``), at the cost of the near-diagonal and gradient accuracy.
+  Features centred on a reference path (``KernelExpansion(centers=...)``) only need the smaller box.
 * The paper's schedule (lr 1e-3, x0.1 every 1e4 iterations, 5e4 iterations) with mini-batches of 1024
-  pairs; float32, ``jit`` and ``lax.scan`` over chunks of iterations keep a full fit to a few CPU minutes.
+  pairs; float32, ``jit`` and ``lax.scan`` over chunks of iterations keep a full fit to about 4 CPU minutes.
 """
 
 from __future__ import annotations
@@ -73,7 +78,7 @@ class FitConfig:
     decay_every: int = 10_000
     decay: float = 0.1
     grad_weight: float = 1.0
-    local_fraction: float = 0.5
+    local_fraction: float = 0.2
     local_scale: float = 1.0
     init_slope: float = 1.0
     init_gain: float = 1.0
@@ -131,12 +136,14 @@ class FitReport:
         return asdict(self)
 
 
-def sample_pairs(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.ndarray, local_fraction: float, local_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+def sample_pairs(
+    rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.ndarray, local_fraction: float, local_sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``n`` pairs in the box: a share independent-uniform, the rest ``y = x + local_sigma N(0, I)`` (clipped)."""
     dim = lower.shape[0]
     x = rng.uniform(lower, upper, size=(n, dim))
     y = rng.uniform(lower, upper, size=(n, dim))
-    n_local = int(round(local_fraction * n))
+    n_local = round(local_fraction * n)
     if n_local:
         y[:n_local] = np.clip(x[:n_local] + local_sigma * rng.standard_normal((n_local, dim)), lower, upper)
     return x, y
@@ -161,7 +168,9 @@ def init_network(key: Array, config: FitConfig, dim: int, sigma: float = 1.0) ->
     return NeuralFeatures(w1, b1, w2 * jnp.sqrt(config.init_gain / gain), net.b2, activation=config.activation)
 
 
-def _pair_losses(net: NeuralFeatures, kernel: Callable[[Array, Array], Array], x: Array, y: Array) -> tuple[Array, Array]:
+def _pair_losses(
+    net: NeuralFeatures, kernel: Callable[[Array, Array], Array], x: Array, y: Array
+) -> tuple[Array, Array]:
     """Per-pair squared kernel error and squared gradient mismatch (with respect to x)."""
 
     def approx(xx, yy):
@@ -291,7 +300,9 @@ def fit_features(
         if progress is not None:
             progress(done, loss)
     fit_time = time.perf_counter() - t0
-    net = NeuralFeatures(net.w1, net.b1, net.w2, net.b2, scale=1.0, activation=config.activation, lower=config.lower, upper=config.upper)
+    net = NeuralFeatures(
+        net.w1, net.b1, net.w2, net.b2, scale=1.0, activation=config.activation, lower=config.lower, upper=config.upper
+    )
     vx, vy, n_val_local = validation_pairs(kernel, config)
     metrics = evaluate_fit(net, kernel, vx, vy, n_val_local)
     report = FitReport(train_loss=loss, fit_time_s=fit_time, config=asdict(config), **metrics)

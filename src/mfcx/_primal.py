@@ -114,7 +114,10 @@ def _candidate_descent(
         trial = jax.vmap(lambda s: f(x + s * d))(alphas)
         trial = jnp.where(jnp.isfinite(trial), trial, jnp.inf)
         best = jnp.argmin(trial)
-        ok = (trial[best] <= val + 1e-4 * alphas[best] * slope) & (trial[best] < val) & (gnorm > tol)
+        # Armijo with a round-off allowance (as in Hager & Zhang's approximate Wolfe test), so that the search
+        # keeps making progress when the decrease is below the resolution of the objective's value
+        slack = 16 * jnp.finfo(dtype).eps * jnp.abs(val)
+        ok = (trial[best] <= val + 1e-4 * alphas[best] * slope + slack) & (trial[best] < val + slack) & (gnorm > tol)
         x_new = jnp.where(ok, x + alphas[best] * d, x)
         val_new, g_new = vg(x_new)
         s_vec, y_vec = x_new - x, g_new - g

@@ -1,0 +1,145 @@
+"""The primal solver, the dual step and the primal-dual loop against independent computations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+
+import mfcx
+from mfcx._agent import agent_cost
+from mfcx._dual import dual_matrix
+from mfcx._swarm import AgentLayout, per_agent
+
+
+def _rosenbrock(x):
+    return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2)
+
+
+@pytest.mark.parametrize("solver", [mfcx.LBFGS(iterations=200), mfcx.ZoomLBFGS(iterations=200)], ids=["candidate", "zoom"])
+def test_lbfgs_finds_scipy_minimum(solver):
+    x0 = jnp.array([-1.2, 1.0, -0.5, 0.3])
+    ours = np.asarray(solver.minimise(_rosenbrock, x0))
+    ref = scipy.optimize.minimize(lambda x: float(_rosenbrock(jnp.asarray(x))), np.asarray(x0), jac=lambda x: np.asarray(jax.grad(_rosenbrock)(jnp.asarray(x))), method="L-BFGS-B", options={"gtol": 1e-12, "ftol": 1e-15})
+    np.testing.assert_allclose(ours, ref.x, atol=1e-5)
+
+
+def test_lbfgs_solves_a_quadratic_exactly():
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(12, 12))
+    A = jnp.asarray(M @ M.T + 12 * np.eye(12))
+    b = jnp.asarray(rng.normal(size=12))
+    x = mfcx.LBFGS(iterations=60).minimise(lambda x: 0.5 * x @ A @ x - b @ x, jnp.zeros(12))
+    np.testing.assert_allclose(np.asarray(x), np.linalg.solve(np.asarray(A), np.asarray(b)), rtol=1e-8)
+
+
+def test_gradient_descent_phase_decreases_cost():
+    x0 = jnp.array([-1.2, 1.0])
+    x = mfcx.LBFGS(iterations=0, gd_iterations=500, gd_learning_rate=1e-3).minimise(_rosenbrock, x0)
+    assert float(_rosenbrock(x)) < 0.05 * float(_rosenbrock(x0))
+
+
+@pytest.mark.parametrize("h_a", [0.05, 0.7, 3.0])
+def test_dual_step_is_the_argmin_of_its_quadratic(h_a):
+    """a_new = argmin_a (h/2) a^T K^-1 a - h a^T c + ||a - a_k||^2 / (2 gamma), h_a = h gamma (paper eq. dual_update)."""
+    rng = np.random.default_rng(1)
+    r, h = 5, 0.02
+    gamma = h_a / h
+    M = rng.normal(size=(r, r))
+    K = M @ M.T + 0.5 * np.eye(r)
+    a_k, c = rng.normal(size=r), rng.normal(size=r)
+    Kinv = np.linalg.inv(K)
+
+    def obj(a):
+        return 0.5 * h * a @ Kinv @ a - h * a @ c + (a - a_k) @ (a - a_k) / (2 * gamma)
+
+    ref = scipy.optimize.minimize(obj, np.zeros(r), method="BFGS", options={"gtol": 1e-13}).x
+    ours = np.asarray(mfcx.dual_update(jnp.asarray(a_k)[None], jnp.asarray(c)[None], jnp.asarray(K), h_a))[0]
+    np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-8)
+    # and the fixed point of the update is K c
+    fixed = jnp.asarray(K @ c)[None]
+    np.testing.assert_allclose(np.asarray(mfcx.dual_update(fixed, jnp.asarray(c)[None], jnp.asarray(K), h_a)), np.asarray(fixed), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(dual_matrix(jnp.asarray(K), h_a)), np.linalg.inv(np.eye(r) + h_a * Kinv), rtol=1e-10)
+
+
+def test_dual_residual_uses_K_r():
+    K = jnp.diag(jnp.array([2.0, 3.0]))
+    c = jnp.array([[1.0, 1.0]])
+    assert float(mfcx.dual_residual(jnp.array([[2.0, 3.0]]), c, K)) == 0.0
+    assert float(mfcx.dual_residual(c, c, K)) == pytest.approx(np.hypot(1.0, 2.0))
+
+
+def _small_quadrotor(n_steps=10, r=16):
+    cfg = mfcx.preset("quadrotor")
+    from dataclasses import replace
+
+    cfg = replace(cfg, problem=replace(cfg.problem, n=n_steps), kernel=replace(cfg.kernel, alpha1=2e3), features=replace(cfg.features, type="rff", r=r))
+    return mfcx.build_problem(cfg)
+
+
+def test_batched_primal_equals_each_agent_alone():
+    """The vmapped, chunked, sharded primal step gives each agent what solving it alone gives."""
+    problem = _small_quadrotor()
+    n_agents = 7
+    x0 = problem.initial.sample(n_agents, seed=4)
+    a = jnp.asarray(np.random.default_rng(5).normal(size=(problem.n, problem.r)))
+    theta0 = np.broadcast_to(np.array([9.81, 0, 0, 0]), (n_agents, problem.n, 4)).copy()
+    solver = mfcx.LBFGS(iterations=15)
+    layout = AgentLayout.plan(n_agents, chunk=2)
+    xs, ths = layout.pack(x0), layout.pack(theta0)
+    batched = layout.unpack(
+        jax.jit(lambda xs, ths, a: per_agent(lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), xs, ths, shared=(a,)))(xs, ths, a)
+    )
+    for i in range(n_agents):
+        alone = solver.minimise(lambda t, i=i: agent_cost(problem, jnp.asarray(x0[i]), t, a), jnp.asarray(theta0[i]))
+        np.testing.assert_allclose(batched[i], np.asarray(alone), rtol=1e-8, atol=1e-8)
+
+
+def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):
+    from dataclasses import replace
+
+    cfg = mfcx.preset("double-integrator")
+    cfg = replace(
+        cfg,
+        problem=replace(cfg.problem, n=n_steps, obstacles="none", alpha2=0.0, alpha3=1e3),
+        kernel=replace(cfg.kernel, alpha1=alpha1),
+        features=replace(cfg.features, type="rff", r=r),
+    )
+    return mfcx.build_problem(cfg)
+
+
+def test_primal_dual_and_coupled_agree_at_small_N():
+    """Same stationary point from both methods (the double integrator: convex private costs, mild interaction)."""
+    problem = _small_double_integrator()
+    x0 = problem.initial.sample(5, seed=6)
+    pd = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=40), gamma=10.0, tol=1e-4, max_outer=300).solve(problem, x0)
+    co = mfcx.Coupled(form="expanded", tol=1e-5, max_iterations=3000).solve(problem, x0)
+    assert pd.converged and co.converged
+    j_pd, j_co = pd.final["objective_Jr"], co.final["objective"]
+    assert abs(j_pd - j_co) <= 1e-3 * abs(j_co), (j_pd, j_co)
+    # the coupled objective evaluated independently at the primal-dual controls
+    j_check = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(pd.theta), "expanded"))
+    assert j_check == pytest.approx(j_pd, rel=1e-9)
+
+
+def test_mfc_criterion_is_the_gradient_of_J_r():
+    """The reported MFC norm equals ||grad J_r|| from autodiff of the coupled objective."""
+    problem = _small_quadrotor()
+    x0 = problem.initial.sample(6, seed=7)
+    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0)
+    # history[-1] was measured at the returned controls only if it did not stop early: recompute at theta_1
+    sol1 = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=1).solve(problem, x0)
+    g = jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded"))(jnp.asarray(sol1.theta))
+    assert sol1.history[0]["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=1e-8)
+    assert len(sol.history) == 2
+
+
+def test_fixed_dual_reproduces_controls_of_a_converged_solve():
+    problem = _small_quadrotor()
+    x0 = problem.initial.sample(5, seed=8)
+    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=40), tol=1e-3, max_outer=300)
+    sol = solver.solve(problem, x0)
+    assert sol.converged
+    again = solver.solve(problem, x0, a0=sol.a, fixed_dual=True)
+    rel = np.linalg.norm(again.theta - sol.theta) / np.linalg.norm(sol.theta)
+    assert rel < 1e-4, rel
