@@ -183,9 +183,13 @@ def test_control_energy(weight):
     u = rng.normal(size=4)
     z = rng.normal(size=12)
     cost = ControlEnergy(weight=weight)
-    assert float(cost(0.0, jnp.asarray(z), jnp.asarray(u))) == pytest.approx(weight * sum(x * x for x in u), rel=1e-14, abs=0)
+    assert float(cost(0.0, jnp.asarray(z), jnp.asarray(u))) == pytest.approx(
+        weight * sum(x * x for x in u), rel=1e-14, abs=0
+    )
     g = np.asarray(jax.grad(lambda uu: cost(0.0, jnp.asarray(z), uu))(jnp.asarray(u)))
-    np.testing.assert_allclose(g, _fd_grad(lambda uu: float(cost(0.0, jnp.asarray(z), jnp.asarray(uu))), u), rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(
+        g, _fd_grad(lambda uu: float(cost(0.0, jnp.asarray(z), jnp.asarray(uu))), u), rtol=1e-7, atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("alpha3,d", [(1e4, 6), (2e3, 12), (0.0, 3)])
@@ -194,7 +198,7 @@ def test_quadratic_terminal(alpha3, d):
     target = tuple(float(x) for x in rng.normal(size=d))
     z = rng.normal(size=d)
     cost = QuadraticTerminal(alpha3=alpha3, target=target)
-    want = 0.5 * alpha3 * sum((zi - ti) ** 2 for zi, ti in zip(z, target))
+    want = 0.5 * alpha3 * sum((zi - ti) ** 2 for zi, ti in zip(z, target, strict=True))
     assert float(cost(jnp.asarray(z))) == pytest.approx(want, rel=1e-13, abs=1e-300)
     g = np.asarray(jax.grad(cost)(jnp.asarray(z)))
     np.testing.assert_allclose(g, alpha3 * (z - np.array(target)), rtol=1e-13, atol=1e-12)

@@ -76,7 +76,7 @@ def test_double_integrator_formula():
 
 def _quadrotor_numpy(z, u, m, g):
     """The paper's quadrotor equations (§V-B2), transcribed line by line."""
-    x, y, zz, psi, theta, phi, vx, vy, vz, vpsi, vtheta, vphi = z
+    _x, _y, _z, psi, theta, phi, vx, vy, vz, vpsi, vtheta, vphi = z
     uu, tpsi, ttheta, tphi = u
     return np.array(
         [
@@ -144,7 +144,9 @@ def test_custom_dynamics_wraps_fn():
     us = rng.normal(size=(5, 2))
     batched = jax.vmap(model, in_axes=(None, 0, 0))(jnp.asarray(t), jnp.asarray(zs), jnp.asarray(us))
     for i in range(5):
-        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(model(t, jnp.asarray(zs[i]), jnp.asarray(us[i]))), rtol=1e-14)
+        np.testing.assert_allclose(
+            np.asarray(batched[i]), np.asarray(model(t, jnp.asarray(zs[i]), jnp.asarray(us[i]))), rtol=1e-14
+        )
 
 
 # ---------------------------------------------------------------- TimeGrid

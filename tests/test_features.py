@@ -7,6 +7,8 @@ weights) fresh held-out samples that the fit never saw.
 
 from __future__ import annotations
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -91,7 +93,7 @@ def test_rff_alpha_sigma_scaling(alpha, sigma):
 
 @pytest.mark.parametrize("r", [3, 0, 1])
 def test_rff_rejects_bad_r(r):
-    with pytest.raises(ValueError, match="features.r"):
+    with pytest.raises(ValueError, match=re.escape("features.r")):
         RandomFourierFeatures.sample(jax.random.PRNGKey(0), r)
 
 
@@ -173,7 +175,9 @@ def test_neural_features_formula():
     x = np.array([0.2, -0.4, 1.0])
     w1, b1, w2, b2 = (np.asarray(a) for a in (nf.w1, nf.b1, nf.w2, nf.b2))
     np.testing.assert_allclose(np.asarray(nf(jnp.asarray(x))), w2 @ np.tanh(w1 @ x + b1) + b2, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(nf.with_scale(3.0)(jnp.asarray(x))), 3.0 * (w2 @ np.tanh(w1 @ x + b1) + b2), rtol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(nf.with_scale(3.0)(jnp.asarray(x))), 3.0 * (w2 @ np.tanh(w1 @ x + b1) + b2), rtol=1e-13
+    )
 
 
 @pytest.mark.parametrize("activation", ["tanh", "softplus"])
@@ -182,8 +186,13 @@ def test_neural_features_save_load_round_trip(tmp_path, activation):
     nf = NeuralFeatures.init(k1, dim=3, hidden=11, r=6, activation=activation)
     # non-zero biases so that they are exercised
     nf = NeuralFeatures(
-        nf.w1, jax.random.normal(k2, (11,)), nf.w2, jnp.linspace(-1, 1, 6), activation=activation,
-        lower=(-8.0, -8.0, -3.0), upper=(8.0, 8.0, 10.0),
+        nf.w1,
+        jax.random.normal(k2, (11,)),
+        nf.w2,
+        jnp.linspace(-1, 1, 6),
+        activation=activation,
+        lower=(-8.0, -8.0, -3.0),
+        upper=(8.0, 8.0, 10.0),
     )
     path = tmp_path / "feat.npz"
     nf.save(path, report={"val_loss": 1e-3})
@@ -212,7 +221,7 @@ def test_neural_features_load_refuses_other_format(tmp_path):
 def test_neural_features_bad_shapes():
     with pytest.raises(ValueError, match="features"):
         NeuralFeatures(jnp.zeros((4, 3)), jnp.zeros(5), jnp.zeros((2, 4)), jnp.zeros(2))
-    with pytest.raises(ValueError, match="features.activation"):
+    with pytest.raises(ValueError, match=re.escape("features.activation")):
         NeuralFeatures(jnp.zeros((4, 3)), jnp.zeros(4), jnp.zeros((2, 4)), jnp.zeros(2), activation="relu6")
 
 
@@ -237,7 +246,7 @@ def test_custom_features():
     ],
 )
 def test_custom_features_shape_check(fn, r, pdim):
-    with pytest.raises(ValueError, match="features.fn"):
+    with pytest.raises(ValueError, match=re.escape("features.fn")):
         CustomFeatures(fn=fn, n_features=r, position_dim=pdim)
 
 

@@ -105,7 +105,9 @@ def test_blocked_equals_unblocked(include_self, block):
 def test_grad_vs_dense_autodiff_and_finite_differences(name, kernel, ref, include_self, block):
     n = 7
     p = _points(n, seed=3)
-    g = np.asarray(jax.grad(lambda q: exact_interaction(kernel, q, block=block, include_self=include_self))(jnp.asarray(p)))
+    g = np.asarray(
+        jax.grad(lambda q: exact_interaction(kernel, q, block=block, include_self=include_self))(jnp.asarray(p))
+    )
     g_dense = np.asarray(jax.grad(lambda q: _dense(kernel, q, include_self))(jnp.asarray(p)))
     np.testing.assert_allclose(g, g_dense, rtol=1e-12, atol=1e-15)
     eps = 1e-6
@@ -215,7 +217,12 @@ def test_kernel_relative_error_zero_for_exact_expansion():
     exp = KernelExpansion(feats, K_r)
     pos = np.random.default_rng(9).normal(size=(12, 4, 3))
     out = kernel_relative_error(kernel, exp, jnp.asarray(pos), pairs=500)
-    assert set(out) == {"pair_rel_error", "pair_max_abs_error", "interaction_rel_error_mean", "interaction_rel_error_max"}
+    assert set(out) == {
+        "pair_rel_error",
+        "pair_max_abs_error",
+        "interaction_rel_error_mean",
+        "interaction_rel_error_max",
+    }
     for key, val in out.items():
         assert 0.0 <= val < 1e-12, (key, val)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import zipfile
 
 import numpy as np
@@ -32,7 +33,9 @@ def _arrays(seed=0):
 
 
 def _write(path, arrays=None, meta=None):
-    _io.write_npz(path, _arrays() if arrays is None else arrays, {"format": FMT, "version": 1} if meta is None else meta)
+    _io.write_npz(
+        path, _arrays() if arrays is None else arrays, {"format": FMT, "version": 1} if meta is None else meta
+    )
     return path
 
 
@@ -123,7 +126,7 @@ def test_truncated_file(tmp_path, fraction):
     path = _write(tmp_path / "f.npz")
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * fraction)])
-    with pytest.raises(ValueError, match=str(path)):
+    with pytest.raises(ValueError, match=re.escape(str(path))):
         _read(path)
 
 
@@ -144,7 +147,7 @@ def test_bit_flipped_file(tmp_path, entry):
     else:
         needle = np.ascontiguousarray(arrays[entry]).tobytes()
     _flip_bit_in(path, needle)
-    with pytest.raises(ValueError, match=str(path)):
+    with pytest.raises(ValueError, match=re.escape(str(path))):
         _read(path)
 
 
@@ -154,7 +157,7 @@ def test_bit_flip_in_zip_directory(tmp_path):
     pos = data.rfind(b"PK\x05\x06")  # end-of-central-directory record
     data[pos + 1] ^= 0x10
     path.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match=str(path)):
+    with pytest.raises(ValueError, match=re.escape(str(path))):
         _read(path)
 
 
@@ -162,7 +165,7 @@ def test_pickled_object_array_in_npz(tmp_path):
     path = tmp_path / "evil.npz"
     meta = np.array(json.dumps({"format": FMT, "version": 1}))
     np.savez(path, __meta__=meta, w=np.array([{"a": 1}, None], dtype=object), allow_pickle=True)
-    with pytest.raises(ValueError, match="unsafe|pickle|object"):
+    with pytest.raises(ValueError, match=r"unsafe|pickle|object"):
         _read(path)
 
 
@@ -171,14 +174,14 @@ def test_pickled_object_array_npy_renamed(tmp_path):
     np.save(path, np.array([{"a": 1}], dtype=object), allow_pickle=True)
     renamed = tmp_path / "evil.npz"
     path.rename(renamed)
-    with pytest.raises(ValueError, match=str(renamed)):
+    with pytest.raises(ValueError, match=re.escape(str(renamed))):
         _read(renamed)
 
 
 def test_raw_pickle_file(tmp_path):
     path = tmp_path / "evil.npz"
     path.write_bytes(pickle.dumps({"w": np.zeros((5, 3))}))
-    with pytest.raises(ValueError, match=str(path)):
+    with pytest.raises(ValueError, match=re.escape(str(path))):
         _read(path)
 
 
@@ -186,7 +189,7 @@ def test_raw_pickle_file(tmp_path):
 def test_non_npz_bytes(tmp_path, content):
     path = tmp_path / "f.npz"
     path.write_bytes(content)
-    with pytest.raises(ValueError, match=str(path)):
+    with pytest.raises(ValueError, match=re.escape(str(path))):
         _read(path)
 
 
@@ -196,7 +199,7 @@ def test_plain_npy_file_is_refused_with_valueerror(tmp_path):
     np.save(path, np.zeros((5, 3)))
     renamed = tmp_path / "plain.npz"
     path.rename(renamed)
-    with pytest.raises(ValueError, match=str(renamed)):
+    with pytest.raises(ValueError, match=re.escape(str(renamed))):
         _read(renamed)
 
 
@@ -211,7 +214,7 @@ def test_npz_without_metadata(tmp_path):
 def test_bad_metadata_json(tmp_path, meta):
     path = tmp_path / "f.npz"
     np.savez(path, __meta__=np.array(meta), **_arrays())
-    with pytest.raises(ValueError, match=str(path)):
+    with pytest.raises(ValueError, match=re.escape(str(path))):
         _read(path)
 
 
@@ -231,14 +234,14 @@ def test_wrong_version(tmp_path, version):
 def test_missing_entry(tmp_path):
     arr = _arrays()
     del arr["b"]
-    with pytest.raises(ValueError, match="missing entries.*'b'"):
+    with pytest.raises(ValueError, match=r"missing entries.*'b'"):
         _read(_write(tmp_path / "f.npz", arr))
 
 
 def test_extra_entry(tmp_path):
     arr = _arrays()
     arr["extra"] = np.zeros(2)
-    with pytest.raises(ValueError, match="unexpected entries.*'extra'"):
+    with pytest.raises(ValueError, match=r"unexpected entries.*'extra'"):
         _read(_write(tmp_path / "f.npz", arr))
 
 

@@ -74,10 +74,20 @@ def test_primal_dual_matches_linear_solve():
 
 @pytest.mark.parametrize("chunk", [1, 3, 16])
 def test_agent_layout_does_not_change_the_solution(chunk):
-    """Chunking and sharding the agent axis give the same iterates (agents are independent given a)."""
+    """Chunking and sharding the agent axis change nothing but reduction order (agents are independent given a).
+
+    One outer iteration agrees to round-off. Later iterates may drift apart by more, because a line search
+    that fails at the round-off level resets that agent's curvature memory, but both layouts reach the same
+    optimum.
+    """
     problem = _lq_problem()
     x0 = problem.initial.sample(N, seed=2)
-    ref = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=10), max_outer=3, chunk=N).solve(problem, x0)
-    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=10), max_outer=3, chunk=chunk).solve(problem, x0)
-    np.testing.assert_allclose(sol.theta, ref.theta, rtol=1e-8, atol=1e-9)  # reduction order only
+    ref = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=10), max_outer=1, chunk=N).solve(problem, x0)
+    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=10), max_outer=1, chunk=chunk).solve(problem, x0)
+    np.testing.assert_allclose(sol.theta, ref.theta, rtol=1e-8, atol=1e-9)
     np.testing.assert_allclose(sol.a, ref.a, rtol=1e-8, atol=1e-9)
+    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=30), gamma=50.0, tol=1e-6, max_outer=400, chunk=chunk)
+    full = solver.solve(problem, x0)
+    theta_star = _exact_optimum(problem, x0)
+    assert full.converged
+    assert np.linalg.norm(full.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)

@@ -7,6 +7,7 @@ then the broken variants.
 from __future__ import annotations
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -77,12 +78,18 @@ def test_valid_scalars_accepted():
         (lambda: Quadrotor(gravity=-9.81), "gravity"),
         (lambda: BoxGaussian(lower=(0, 0, 0), upper=(1, 1, 0), mean=(0, 0, 0), variance=(1, 1, 1)), "obstacle.box"),
         (lambda: BoxGaussian(lower=(0, 0, 0), upper=(1, 1, 1), mean=(0, 0), variance=(1, 1, 1)), "obstacle.mean"),
-        (lambda: BoxGaussian(lower=(0, 0, 0), upper=(1, 1, 1), mean=(0, 0, 0), variance=(1, 0, 1)), "obstacle.variance"),
-        (lambda: BoxGaussian(lower=(0, 0, 0), upper=(1, 1, math.inf), mean=(0, 0, 0), variance=(1, 1, 1)), "obstacle.box"),
+        (
+            lambda: BoxGaussian(lower=(0, 0, 0), upper=(1, 1, 1), mean=(0, 0, 0), variance=(1, 0, 1)),
+            "obstacle.variance",
+        ),
+        (
+            lambda: BoxGaussian(lower=(0, 0, 0), upper=(1, 1, math.inf), mean=(0, 0, 0), variance=(1, 1, 1)),
+            "obstacle.box",
+        ),
     ],
 )
 def test_bad_scalars_rejected(make, field):
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(ValueError, match=re.escape(field)):
         make()
 
 
@@ -109,19 +116,19 @@ def test_non_spd_K_r_rejected(K_r):
 
 def test_custom_features_bad():
     CustomFeatures(fn=lambda x: x, n_features=3)
-    with pytest.raises(ValueError, match="features.fn"):
+    with pytest.raises(ValueError, match=re.escape("features.fn")):
         CustomFeatures(fn=lambda x: x, n_features=4)
-    with pytest.raises(ValueError, match="features.fn"):
+    with pytest.raises(ValueError, match=re.escape("features.fn")):
         CustomFeatures(fn="not callable", n_features=3)
-    with pytest.raises(ValueError, match="features.r"):
+    with pytest.raises(ValueError, match=re.escape("features.r")):
         CustomFeatures(fn=lambda x: x, n_features=0)
 
 
 def test_custom_kernel_bad():
     CustomKernel(fn=lambda x, y: x @ y)
-    with pytest.raises(ValueError, match="kernel.fn"):
+    with pytest.raises(ValueError, match=re.escape("kernel.fn")):
         CustomKernel(fn=3.0)
-    with pytest.raises(ValueError, match="kernel.dim"):
+    with pytest.raises(ValueError, match=re.escape("kernel.dim")):
         CustomKernel(fn=lambda x, y: x @ y, dim=0)
 
 
@@ -134,13 +141,13 @@ def _fn4(t, z, u):
 
 def test_custom_dynamics_bad():
     CustomDynamics(fn=_fn4, d=4, q=2, position_dim=2)  # valid
-    with pytest.raises(ValueError, match="dynamics.fn"):
+    with pytest.raises(ValueError, match=re.escape("dynamics.fn")):
         CustomDynamics(fn=lambda t, z, u: z[:3], d=4, q=2, position_dim=2)  # wrong output shape
-    with pytest.raises(ValueError, match="dynamics.fn"):
+    with pytest.raises(ValueError, match=re.escape("dynamics.fn")):
         CustomDynamics(fn=lambda t, z, u: jnp.concatenate([z, u]), d=4, q=2, position_dim=2)  # (6,) not (4,)
-    with pytest.raises(ValueError, match="dynamics.fn"):
+    with pytest.raises(ValueError, match=re.escape("dynamics.fn")):
         CustomDynamics(fn=lambda t, z, u: z @ jnp.ones((3, 4)), d=4, q=2, position_dim=2)  # fails to trace
-    with pytest.raises(ValueError, match="dynamics.fn"):
+    with pytest.raises(ValueError, match=re.escape("dynamics.fn")):
         CustomDynamics(fn=None, d=4, q=2)
     with pytest.raises(ValueError, match="position_dim"):
         CustomDynamics(fn=_fn4, d=4, q=2, position_dim=5)
@@ -168,14 +175,14 @@ def test_custom_dynamics_bad():
 )
 def test_bad_grid(kwargs, field):
     TimeGrid(T=1.0, n=1, scheme="rk4")  # valid
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(ValueError, match=re.escape(field)):
         TimeGrid(**kwargs)
 
 
 def test_unknown_preset():
     for name in PRESETS:
         assert preset(name) is PRESETS[name]
-    with pytest.raises(ValueError, match="preset.*nope"):
+    with pytest.raises(ValueError, match=r"preset.*nope"):
         preset("nope")
 
 
@@ -185,17 +192,17 @@ def test_unknown_preset():
 def test_bad_initial():
     GaussianInitial(np.zeros(3), 0.8)
     GivenStates(np.zeros((4, 3)))
-    with pytest.raises(ValueError, match="initial.cov"):
+    with pytest.raises(ValueError, match=re.escape("initial.cov")):
         GaussianInitial(np.zeros(3), -0.8)
-    with pytest.raises(ValueError, match="initial.cov"):
+    with pytest.raises(ValueError, match=re.escape("initial.cov")):
         GaussianInitial(np.zeros(3), [1.0, 0.0, 1.0])
-    with pytest.raises(ValueError, match="initial.cov"):
+    with pytest.raises(ValueError, match=re.escape("initial.cov")):
         GaussianInitial(np.zeros(2), [[1.0, 2.0], [2.0, 1.0]])
-    with pytest.raises(ValueError, match="initial.mean"):
+    with pytest.raises(ValueError, match=re.escape("initial.mean")):
         GaussianInitial([0.0, np.nan], 1.0)
-    with pytest.raises(ValueError, match="initial.states"):
+    with pytest.raises(ValueError, match=re.escape("initial.states")):
         GivenStates(np.zeros(5))
-    with pytest.raises(ValueError, match="initial.states"):
+    with pytest.raises(ValueError, match=re.escape("initial.states")):
         GivenStates(np.full((2, 3), np.nan))
     with pytest.raises(ValueError, match="agents"):
         GivenStates(np.zeros((4, 3))).sample(5, 0)
@@ -222,7 +229,9 @@ def test_valid_problem():
     prob = _problem()
     assert prob.n == 4 and prob.r == 8
     _problem(initial=GivenStates(np.zeros((3, 6))))
-    _problem(expansion=KernelExpansion(RandomFourierFeatures.sample(jax.random.PRNGKey(0), 8), centers=np.zeros((4, 3))))
+    _problem(
+        expansion=KernelExpansion(RandomFourierFeatures.sample(jax.random.PRNGKey(0), 8), centers=np.zeros((4, 3)))
+    )
     _problem(initial_control=(0.0, 0.0, 1.0))
 
 
@@ -235,28 +244,32 @@ def test_problem_kernel_dim_vs_position_dim():
         initial=GaussianInitial(np.zeros(4), 0.8),
     )
     _problem(kernel=GaussianKernel(dim=2), expansion=KernelExpansion(feat2), **common)  # valid
-    with pytest.raises(ValueError, match="kernel.dim"):
+    with pytest.raises(ValueError, match=re.escape("kernel.dim")):
         _problem(kernel=GaussianKernel(dim=3), expansion=KernelExpansion(feat2), **common)
-    with pytest.raises(ValueError, match="features.dim"):
-        _problem(kernel=GaussianKernel(dim=2), expansion=KernelExpansion(RandomFourierFeatures.sample(jax.random.PRNGKey(0), 8)), **common)
+    with pytest.raises(ValueError, match=re.escape("features.dim")):
+        _problem(
+            kernel=GaussianKernel(dim=2),
+            expansion=KernelExpansion(RandomFourierFeatures.sample(jax.random.PRNGKey(0), 8)),
+            **common,
+        )
 
 
 def test_problem_given_states_wrong_width():
-    with pytest.raises(ValueError, match="initial.states"):
+    with pytest.raises(ValueError, match=re.escape("initial.states")):
         _problem(initial=GivenStates(np.zeros((3, 12))))
     with pytest.raises(ValueError, match="initial"):
         _problem(initial=GaussianInitial(np.zeros(5), 0.8))
 
 
 def test_problem_other_mismatches():
-    with pytest.raises(ValueError, match="terminal_cost.target"):
+    with pytest.raises(ValueError, match=re.escape("terminal_cost.target")):
         _problem(terminal_cost=QuadraticTerminal(alpha3=1.0, target=(0.0,) * 12))
-    with pytest.raises(ValueError, match="state_cost.position_dim"):
+    with pytest.raises(ValueError, match=re.escape("state_cost.position_dim")):
         _problem(state_cost=Obstacles(alpha2=1.0, obstacles=(), position_dim=2))
     feat = RandomFourierFeatures.sample(jax.random.PRNGKey(0), 8)
-    with pytest.raises(ValueError, match="expansion.centers"):
+    with pytest.raises(ValueError, match=re.escape("expansion.centers")):
         _problem(expansion=KernelExpansion(feat, centers=np.zeros((5, 3))))  # n = 4 steps
-    with pytest.raises(ValueError, match="expansion.centers"):
+    with pytest.raises(ValueError, match=re.escape("expansion.centers")):
         _problem(
             kernel=CustomKernel(fn=lambda x, y: (1 + x @ y) ** 2),  # not translation invariant
             expansion=KernelExpansion(feat, centers=np.zeros((4, 3))),

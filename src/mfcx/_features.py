@@ -156,6 +156,13 @@ class RandomFourierFeatures(FeatureMap):
     omega: Array
     alpha: float = eqx.field(default=1.0, static=True)
 
+    def __check_init__(self) -> None:
+        v.nonnegative("features.alpha", self.alpha)
+        if getattr(self.omega, "ndim", 0) != 2:
+            raise ValueError(f"features.omega: expected a (r/2, dim) array, got shape {getattr(self.omega, 'shape', None)}")
+        if not isinstance(self.omega, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(self.omega))):
+            raise ValueError("features.omega: expected finite frequencies")
+
     @staticmethod
     def sample(key: Array, r: int, alpha: float = 1.0, sigma: float = 1.0, dim: int = 3) -> RandomFourierFeatures:
         r = v.positive_int("features.r", r, minimum=2)

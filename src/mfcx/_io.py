@@ -68,7 +68,10 @@ def read_npz(
     if path.stat().st_size > MAX_FILE_BYTES:
         raise ValueError(f"{path}: file is larger than {MAX_FILE_BYTES} bytes, refused")
     try:
-        with np.load(path, allow_pickle=False) as data:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not an mfcx file (a plain array, not an .npz archive)")
+        with loaded as data:
             names = set(data.files)
             if META_KEY not in names:
                 raise ValueError(f"{path}: not an mfcx file (no metadata entry)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -27,6 +28,14 @@ class PrimalSolver(eqx.Module):
     @abc.abstractmethod
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """Approximately minimise ``fun`` from ``theta0``; return the new controls."""
+
+    def init_state(self, theta: Array) -> object:
+        """Optimiser state carried from one dual iteration to the next (None: nothing carried)."""
+        return None
+
+    def minimise_with_state(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, object]:
+        """:meth:`minimise` that also takes and returns the carried state (default: carries nothing)."""
+        return self.minimise(fun, theta0), state
 
     def describe(self) -> dict:
         return {"type": type(self).__name__}
@@ -78,9 +87,31 @@ def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Ar
     return r
 
 
+class CurvatureMemory(NamedTuple):
+    """One agent's L-BFGS memory: ``m`` pairs ``(s, y)`` in a circular buffer, and the initial scaling."""
+
+    S: Array  # (m, dim)
+    Y: Array  # (m, dim)
+    rho: Array  # (m,) 1 / (s^T y)
+    valid: Array  # (m,) which slots hold a pair
+    k: Array  # number of pairs stored so far
+    gamma: Array  # H_0 = gamma I
+
+    @staticmethod
+    def empty(m: int, dim: int, dtype) -> CurvatureMemory:
+        return CurvatureMemory(jnp.zeros((m, dim), dtype), jnp.zeros((m, dim), dtype), jnp.zeros(m, dtype), jnp.zeros(m, bool), jnp.asarray(0), jnp.asarray(1.0, dtype))
+
+
 def _candidate_descent(
-    fun: Callable[[Array], Array], x0: Array, iterations: int, memory: int, steps: tuple[float, ...], tol: float, lr: float
-) -> Array:
+    fun: Callable[[Array], Array],
+    x0: Array,
+    iterations: int,
+    memory: int,
+    steps: tuple[float, ...],
+    tol: float,
+    lr: float,
+    mem: CurvatureMemory | None = None,
+) -> tuple[Array, CurvatureMemory]:
     """Quasi-Newton (``memory > 0``) or gradient (``memory == 0``) descent with a parallel candidate line search.
 
     Each iteration evaluates the objective (values only) at ``x + s d`` for every step ``s`` in ``steps`` at
@@ -97,7 +128,8 @@ def _candidate_descent(
     dtype = x.dtype
     alphas = jnp.asarray(steps, dtype)
     val, g = vg(x)
-    carry = (x, val, g, jnp.zeros((m, dim), dtype), jnp.zeros((m, dim), dtype), jnp.zeros(m, dtype), jnp.zeros(m, bool), jnp.asarray(0), jnp.asarray(1.0, dtype))
+    mem = CurvatureMemory.empty(m, dim, dtype) if mem is None else mem
+    carry = (x, val, g, *mem)
 
     def body(_, carry):
         x, val, g, S, Y, rho, valid, k, gamma = carry
@@ -133,7 +165,7 @@ def _candidate_descent(
         return x_new, jnp.where(ok, val_new, val), jnp.where(ok, g_new, g), S, Y, rho, valid, k, gamma
 
     out = jax.lax.fori_loop(0, iterations, body, carry)
-    return out[0].reshape(shape)
+    return out[0].reshape(shape), CurvatureMemory(*out[3:])
 
 
 class LBFGS(PrimalSolver):
@@ -170,12 +202,24 @@ class LBFGS(PrimalSolver):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
-        theta = theta0
+        return self.minimise_with_state(fun, theta0, None)[0]
+
+    def init_state(self, theta: Array) -> CurvatureMemory:
+        return CurvatureMemory.empty(self.memory, theta.size, theta.dtype)
+
+    def minimise_with_state(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, object]:
+        """Minimise from ``theta0`` starting with the curvature pairs ``state`` of the previous dual iteration.
+
+        The objective changes with ``a`` between calls, but only through the interaction term, so the stored
+        pairs remain a good model of the curvature: keeping them is what makes a few iterations per dual
+        update enough.
+        """
+        theta, mem = theta0, state
         if self.iterations:
-            theta = _candidate_descent(fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0)
+            theta, mem = _candidate_descent(fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem)
         if self.gd_iterations:
-            theta = _candidate_descent(fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate)
-        return theta
+            theta, _ = _candidate_descent(fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate)
+        return theta, mem
 
     def describe(self) -> dict:
         return super().describe() | {

@@ -170,14 +170,17 @@ class PrimalDual:
         K_r = problem.expansion.K_r.astype(dtype)
         solver = self.solver
 
-        def primal(xs, theta, a):
-            return per_agent(lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), xs, theta, shared=(a,))
+        def primal(xs, theta, memory, a):
+            def one(x, th, mem, aa):
+                return solver.minimise_with_state(lambda t: agent_cost(problem, x, t, aa), th, mem)
 
-        def step(xs, theta, a, mask):
-            theta = primal(xs, theta, a)
+            return per_agent(one, xs, theta, memory, shared=(a,))
+
+        def step(xs, theta, memory, a, mask):
+            theta, memory = primal(xs, theta, memory, a)
             ev = _evaluate(problem, layout, xs, theta, a, mask)
             a_next = a if fixed_dual else dual_update(a, ev.c, K_r, h_a)
-            return theta, a_next, ev
+            return theta, memory, a_next, ev
 
         evaluate = jax.jit(lambda xs, theta, a, mask: _evaluate(problem, layout, xs, theta, a, mask))
         t_compile = time.perf_counter()
@@ -186,14 +189,15 @@ class PrimalDual:
             a = evaluate(xs, theta, zero, mask).c @ K_r
         else:
             a = jnp.asarray(v.finite_array("a", a0, (problem.n, problem.r)), dtype)
-        step_c = jax.jit(step).lower(xs, theta, a, mask).compile()
+        memory = jax.jit(lambda th: per_agent(solver.init_state, th))(theta)
+        step_c = jax.jit(step, donate_argnums=(2,)).lower(xs, theta, memory, a, mask).compile()
         compile_time = time.perf_counter() - t_compile
 
         history: list[dict] = []
         converged, reason = False, "max_outer"
         t0 = time.perf_counter()
         for it in range(1, self.max_outer + 1):
-            new_theta, a_next, ev = step_c(xs, theta, a, mask)
+            new_theta, memory, a_next, ev = step_c(xs, theta, memory, a, mask)
             rec = {
                 "iteration": it,
                 "primal_grad_norm": float(ev.primal),
