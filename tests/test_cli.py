@@ -10,11 +10,22 @@ import numpy as np
 import pytest
 
 ENV = {**os.environ, "MFCX_COMPILATION_CACHE": "off", "JAX_PLATFORMS": "cpu"}
-TOY = ["--set", "solver.max_outer=2", "--set", "solver.iterations=3", "--set", "solver.gd_iterations=2", "--set", "problem.n=8"]
+TOY = [
+    "--set",
+    "solver.max_outer=2",
+    "--set",
+    "solver.iterations=3",
+    "--set",
+    "solver.gd_iterations=2",
+    "--set",
+    "problem.n=8",
+]
 
 
 def mfcx(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=ENV, cwd=cwd, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=ENV, cwd=cwd, timeout=600
+    )
 
 
 def assert_usage_error(res: subprocess.CompletedProcess, *fragments: str) -> None:
@@ -48,9 +59,24 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset):
     for name in ("config.toml", "meta.json", "summary.json", "history.csv", "solution.npz", "dual.npz"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("converged", "outer_iterations", "primal_grad_norm", "dual_residual", "mfc_grad_norm", "worst_agent_grad_norm", "objective_Jr",
-                "objective_J_exact", "wall_time_s", "compile_time_s", "agents", "mean_final_distance", "max_final_distance",
-                "fraction_within_0_5", "min_pair_distance", "kernel_rel_error"):
+    for key in (
+        "converged",
+        "outer_iterations",
+        "primal_grad_norm",
+        "dual_residual",
+        "mfc_grad_norm",
+        "worst_agent_grad_norm",
+        "objective_Jr",
+        "objective_J_exact",
+        "wall_time_s",
+        "compile_time_s",
+        "agents",
+        "mean_final_distance",
+        "max_final_distance",
+        "fraction_within_0_5",
+        "min_pair_distance",
+        "kernel_rel_error",
+    ):
         assert key in summary, key
     assert summary["agents"] == 5 and summary["outer_iterations"] == 2
     meta = json.loads((out / "meta.json").read_text())
@@ -64,7 +90,10 @@ def test_reuse_solves_fresh_agents(tmp_path, quad_run):
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"] == 9
-    with np.load(out / "dual.npz", allow_pickle=False) as new, np.load(quad_run / "dual.npz", allow_pickle=False) as old:
+    with (
+        np.load(out / "dual.npz", allow_pickle=False) as new,
+        np.load(quad_run / "dual.npz", allow_pickle=False) as old,
+    ):
         np.testing.assert_array_equal(new["a"], old["a"])  # a is reused, not re-estimated
 
 
@@ -122,7 +151,7 @@ def test_reuse_refuses_damaged_dual(tmp_path, quad_run, corrupt):
         (["solve", "quadrotor", "--set", "problem.agents=2.5"], "problem.agents"),
         (["solve", "quadrotor", "--set", "kernel.alpha1=nan"], "kernel.alpha1"),
         (["solve", "quadrotor", "--set", "problem.target=[0, 0, 7]"], "problem.target"),
-        (["solve", "quadrotor", "--set", "features.type=\"splines\""], "features.type"),
+        (["solve", "quadrotor", "--set", 'features.type="splines"'], "features.type"),
         (["solve", "quadrotor", "--agents", "0"], "agents"),
         (["solve", "quadrotor", "--agents", "x"], "--agents"),
         (["reuse", "/nonexistent/run", "--agents", "3"], "/nonexistent/run"),
@@ -148,7 +177,9 @@ def test_out_dir_holding_a_run_is_refused_unless_forced(quad_run, tmp_path):
 
 def test_config_file_with_preset_base(tmp_path):
     cfg = tmp_path / "my.toml"
-    cfg.write_text('preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 4\nn = 8\n[solver]\nmax_outer = 2\niterations = 3\ngd_iterations = 2\n')
+    cfg.write_text(
+        'preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 4\nn = 8\n[solver]\nmax_outer = 2\niterations = 3\ngd_iterations = 2\n'
+    )
     out = tmp_path / "mine"
     res = mfcx("solve", str(cfg), "--out", str(out), "--quiet")
     assert res.returncode == 0, res.stderr
@@ -161,7 +192,9 @@ def test_config_file_with_preset_base(tmp_path):
     assert_usage_error(mfcx("solve", str(broken), "--out", str(tmp_path / "c")), "not valid TOML")
 
 
-@pytest.mark.parametrize("name", ["di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit"])
+@pytest.mark.parametrize(
+    "name", ["di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit"]
+)
 def test_every_experiment_runs_at_toy_size(tmp_path, name):
     out = tmp_path / name
     res = mfcx("experiment", name, "--quick", "--quiet", "--out", str(out))
@@ -178,7 +211,18 @@ def test_fit_kernel_and_interaction_timing_commands(tmp_path):
     assert res.returncode == 0, res.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["validation_mse"] > 0 and report["fit_time_s"] > 0
-    res = mfcx("solve", "quadrotor", "--agents", "3", "--set", f"features.file=\"{out / 'features.npz'}\"", "--out", str(tmp_path / "s"), "--quiet", *TOY)
+    res = mfcx(
+        "solve",
+        "quadrotor",
+        "--agents",
+        "3",
+        "--set",
+        f'features.file="{out / "features.npz"}"',
+        "--out",
+        str(tmp_path / "s"),
+        "--quiet",
+        *TOY,
+    )
     assert res.returncode == 0, res.stderr
     res = mfcx("interaction-timing", "--sizes", "50,200", "--out", str(tmp_path / "t"), "--no-plots")
     assert res.returncode == 0, res.stderr

@@ -253,12 +253,13 @@ def test_custom_features_shape_check(fn, r, pdim):
 # ---------------------------------------------------------------- shipped weights
 
 
-def test_shipped_weights_fit_the_gaussian_kernel():
+@pytest.mark.parametrize("centred", [True, False], ids=["centred", "workspace"])
+def test_shipped_weights_fit_the_gaussian_kernel(centred):
     """The shipped network must fit exp(-|x-y|^2/2) on its fit box to the paper's validation loss (7.70e-3).
 
     Fails (does not skip) when the file is missing: the package must ship it.
     """
-    path = shipped_weights_path()
+    path = shipped_weights_path(centred)
     assert path.is_file(), f"shipped weights missing: {path}"
     nf = NeuralFeatures.load(path)
     assert nf.dim == 3

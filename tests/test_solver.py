@@ -16,11 +16,19 @@ def _rosenbrock(x):
     return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2)
 
 
-@pytest.mark.parametrize("solver", [mfcx.LBFGS(iterations=200), mfcx.ZoomLBFGS(iterations=200)], ids=["candidate", "zoom"])
+@pytest.mark.parametrize(
+    "solver", [mfcx.LBFGS(iterations=200), mfcx.ZoomLBFGS(iterations=200)], ids=["candidate", "zoom"]
+)
 def test_lbfgs_finds_scipy_minimum(solver):
     x0 = jnp.array([-1.2, 1.0, -0.5, 0.3])
     ours = np.asarray(solver.minimise(_rosenbrock, x0))
-    ref = scipy.optimize.minimize(lambda x: float(_rosenbrock(jnp.asarray(x))), np.asarray(x0), jac=lambda x: np.asarray(jax.grad(_rosenbrock)(jnp.asarray(x))), method="L-BFGS-B", options={"gtol": 1e-12, "ftol": 1e-15})
+    ref = scipy.optimize.minimize(
+        lambda x: float(_rosenbrock(jnp.asarray(x))),
+        np.asarray(x0),
+        jac=lambda x: np.asarray(jax.grad(_rosenbrock)(jnp.asarray(x))),
+        method="L-BFGS-B",
+        options={"gtol": 1e-12, "ftol": 1e-15},
+    )
     np.testing.assert_allclose(ours, ref.x, atol=1e-5)
 
 
@@ -58,8 +66,12 @@ def test_dual_step_is_the_argmin_of_its_quadratic(h_a):
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-8)
     # and the fixed point of the update is K c
     fixed = jnp.asarray(K @ c)[None]
-    np.testing.assert_allclose(np.asarray(mfcx.dual_update(fixed, jnp.asarray(c)[None], jnp.asarray(K), h_a)), np.asarray(fixed), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(dual_matrix(jnp.asarray(K), h_a)), np.linalg.inv(np.eye(r) + h_a * Kinv), rtol=1e-10)
+    np.testing.assert_allclose(
+        np.asarray(mfcx.dual_update(fixed, jnp.asarray(c)[None], jnp.asarray(K), h_a)), np.asarray(fixed), rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        np.asarray(dual_matrix(jnp.asarray(K), h_a)), np.linalg.inv(np.eye(r) + h_a * Kinv), rtol=1e-10
+    )
 
 
 def test_dual_residual_uses_K_r():
@@ -73,7 +85,12 @@ def _small_quadrotor(n_steps=10, r=16):
     cfg = mfcx.preset("quadrotor")
     from dataclasses import replace
 
-    cfg = replace(cfg, problem=replace(cfg.problem, n=n_steps), kernel=replace(cfg.kernel, alpha1=2e3), features=replace(cfg.features, type="rff", r=r))
+    cfg = replace(
+        cfg,
+        problem=replace(cfg.problem, n=n_steps),
+        kernel=replace(cfg.kernel, alpha1=2e3),
+        features=replace(cfg.features, type="rff", r=r),
+    )
     return mfcx.build_problem(cfg)
 
 
@@ -88,7 +105,11 @@ def test_batched_primal_equals_each_agent_alone():
     layout = AgentLayout.plan(n_agents, chunk=2)
     xs, ths = layout.pack(x0), layout.pack(theta0)
     batched = layout.unpack(
-        jax.jit(lambda xs, ths, a: per_agent(lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), xs, ths, shared=(a,)))(xs, ths, a)
+        jax.jit(
+            lambda xs, ths, a: per_agent(
+                lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), xs, ths, shared=(a,)
+            )
+        )(xs, ths, a)
     )
     for i in range(n_agents):
         alone = solver.minimise(lambda t, i=i: agent_cost(problem, jnp.asarray(x0[i]), t, a), jnp.asarray(theta0[i]))

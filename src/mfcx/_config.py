@@ -92,6 +92,7 @@ class FeaturesConfig:
     type: str = "neural"  # "neural" (fitted network) or "rff" (random Fourier features, Gaussian kernel only)
     file: str = ""  # weights file of neural features; "" = the shipped weights for the Gaussian kernel
     r: int = 50  # number of random Fourier features
+    centred: bool = True  # centre the features on the straight path from the start mean to the target
     seed: int = 0  # seed of the random Fourier features
 
     def __post_init__(self) -> None:
@@ -106,6 +107,17 @@ class FeaturesConfig:
 class SolverConfig:
     iterations: int = 20  # L-BFGS iterations per dual update
     memory: int = 10  # L-BFGS memory
+    steps: tuple[float, ...] = (
+        2.0,
+        1.0,
+        0.5,
+        0.25,
+        0.1,
+        0.03,
+        0.01,
+        1e-3,
+        1e-4,
+    )  # candidate step lengths tried at once by the line search
     gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
     gd_learning_rate: float = 1e-2  # initial step of the gradient-descent line search
     gamma: float = 10.0  # dual proximal parameter (h_a = h gamma; 10 gives h_a = 0.2 at h = 0.02)
@@ -117,6 +129,10 @@ class SolverConfig:
     def __post_init__(self) -> None:
         v.positive_int("solver.iterations", self.iterations, minimum=0)
         v.positive_int("solver.memory", self.memory)
+        if not self.steps or any(x <= 0 for x in v.finite_vector("solver.steps", self.steps)):
+            raise ValueError(
+                f"solver.steps: expected a non-empty list of positive step lengths, got {list(self.steps)}"
+            )
         v.positive_int("solver.gd_iterations", self.gd_iterations, minimum=0)
         v.positive("solver.gd_learning_rate", self.gd_learning_rate)
         v.positive("solver.gamma", self.gamma)
@@ -125,7 +141,9 @@ class SolverConfig:
         v.positive_int("solver.chunk", self.chunk)
         _choice("solver.precision", self.precision, PRECISIONS)
         if self.iterations + self.gd_iterations == 0:
-            raise ValueError("solver.iterations: expected at least one primal iteration (iterations + gd_iterations >= 1)")
+            raise ValueError(
+                "solver.iterations: expected at least one primal iteration (iterations + gd_iterations >= 1)"
+            )
 
 
 @dataclass(frozen=True)
@@ -171,7 +189,9 @@ def _coerce(key: str, typ: Any, value: object) -> object:
             raise ValueError(f"{key}: expected true or false, got {value!r}")
         return value
     if get_origin(typ) is tuple or (isinstance(typ, str) and typ.startswith("tuple")):
-        if not isinstance(value, (list, tuple)) or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in value):
+        if not isinstance(value, (list, tuple)) or any(
+            isinstance(x, bool) or not isinstance(x, (int, float)) for x in value
+        ):
             raise ValueError(f"{key}: expected a list of numbers, got {value!r}")
         return tuple(float(x) for x in value)
     raise ValueError(f"{key}: unsupported type {typ!r}")
@@ -243,7 +263,9 @@ def apply_overrides(cfg: RunConfig, items: list[str]) -> RunConfig:
         key = key.strip()
         parts = key.split(".")
         if len(parts) != 2 or parts[0] not in SECTIONS:
-            raise ValueError(f"--set {key}: unknown key (expected section.key with section one of {', '.join(SECTIONS)})")
+            raise ValueError(
+                f"--set {key}: unknown key (expected section.key with section one of {', '.join(SECTIONS)})"
+            )
         cfg = from_dict({parts[0]: {parts[1]: parse_value(text.strip())}}, cfg)
     return cfg
 
@@ -260,5 +282,3 @@ def field_help(cls: type) -> dict[str, str]:
             name = s.split(":", 1)[0].strip()
             out[name] = s.split("#", 1)[1].strip()
     return out
-
-

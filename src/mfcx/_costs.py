@@ -109,7 +109,12 @@ class BoxGaussian(eqx.Module):
         return jnp.prod(jax.nn.sigmoid(sharpness * (p - lo)) * jax.nn.sigmoid(sharpness * (hi - p)))
 
     def describe(self) -> dict:
-        return {"lower": list(self.lower), "upper": list(self.upper), "mean": list(self.mean), "variance": list(self.variance)}
+        return {
+            "lower": list(self.lower),
+            "upper": list(self.upper),
+            "mean": list(self.mean),
+            "variance": list(self.variance),
+        }
 
 
 class Obstacles(StateCost):
@@ -132,7 +137,9 @@ class Obstacles(StateCost):
         v.nonnegative("state_cost.alpha2", self.alpha2)
         v.positive("state_cost.sharpness", self.sharpness)
         if self.variant not in OBSTACLE_VARIANTS:
-            raise ValueError(f"state_cost.variant: expected one of {', '.join(OBSTACLE_VARIANTS)}, got {self.variant!r}")
+            raise ValueError(
+                f"state_cost.variant: expected one of {', '.join(OBSTACLE_VARIANTS)}, got {self.variant!r}"
+            )
         for i, ob in enumerate(self.obstacles):
             if len(ob.mean) != self.position_dim:
                 raise ValueError(

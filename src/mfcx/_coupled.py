@@ -76,7 +76,12 @@ class Coupled:
         v.positive_int("coupled.memory", self.memory)
 
     def solve(
-        self, problem: Problem, x0: np.ndarray, *, theta0: np.ndarray | None = None, callback: Callable[[dict], None] | None = None
+        self,
+        problem: Problem,
+        x0: np.ndarray,
+        *,
+        theta0: np.ndarray | None = None,
+        callback: Callable[[dict], None] | None = None,
     ) -> Solution:
         dtype = jnp.result_type(float)
         x = jnp.asarray(x0, dtype)
@@ -104,7 +109,12 @@ class Coupled:
             new_theta, new_state, value, gnorm = step_c(theta, state)
             gnorm = float(gnorm)
             # the norm is measured at theta (before the step): record it, then stop or take the step
-            rec = {"iteration": it, "objective": float(value), "grad_norm": gnorm, "wall_time_s": time.perf_counter() - t0}
+            rec = {
+                "iteration": it,
+                "objective": float(value),
+                "grad_norm": gnorm,
+                "wall_time_s": time.perf_counter() - t0,
+            }
             history.append(rec)
             if callback is not None:
                 callback(rec)

@@ -120,9 +120,7 @@ class CustomDynamics(Dynamics):
         v.positive_int("dynamics.control_dim", self.q)
         v.positive_int("dynamics.position_dim", self.position_dim)
         if self.position_dim > self.d:
-            raise ValueError(
-                f"dynamics.position_dim: expected at most state_dim={self.d}, got {self.position_dim}"
-            )
+            raise ValueError(f"dynamics.position_dim: expected at most state_dim={self.d}, got {self.position_dim}")
         try:
             out = jax.eval_shape(
                 self.fn,
@@ -131,7 +129,9 @@ class CustomDynamics(Dynamics):
                 jax.ShapeDtypeStruct((self.q,), jnp.result_type(float)),
             )
         except Exception as exc:  # the user's function failed to trace: report it as a config error
-            raise ValueError(f"dynamics.fn: calling it with z of shape ({self.d},) and u of shape ({self.q},) failed: {exc}") from None
+            raise ValueError(
+                f"dynamics.fn: calling it with z of shape ({self.d},) and u of shape ({self.q},) failed: {exc}"
+            ) from None
         if getattr(out, "shape", None) != (self.d,):
             raise ValueError(
                 f"dynamics.fn: expected an output of shape ({self.d},) (state_dim), got {getattr(out, 'shape', out)}"

@@ -32,7 +32,13 @@ def _log(quiet: bool, msg: str) -> None:
 
 def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
     s = cfg.solver
-    return with_agents(replace(cfg, solver=replace(s, max_outer=outer, iterations=min(s.iterations, 5), gd_iterations=min(s.gd_iterations, 5))), agents)
+    return with_agents(
+        replace(
+            cfg,
+            solver=replace(s, max_outer=outer, iterations=min(s.iterations, 5), gd_iterations=min(s.gd_iterations, 5)),
+        ),
+        agents,
+    )
 
 
 def _figures(out: Path, problem, sol, cfg: RunConfig) -> list[str]:
@@ -43,13 +49,20 @@ def _figures(out: Path, problem, sol, cfg: RunConfig) -> list[str]:
     if isinstance(problem.state_cost, Obstacles):
         boxes = [(ob.lower, ob.upper) for ob in problem.state_cost.obstacles]
     files = [
-        plots.save(plots.trajectories(sol.states, cfg.problem.target[:3], boxes, title=f"{cfg.name}, N = {sol.states.shape[0]}"), out / "trajectories.png"),
+        plots.save(
+            plots.trajectories(
+                sol.states, cfg.problem.target[:3], boxes, title=f"{cfg.name}, N = {sol.states.shape[0]}"
+            ),
+            out / "trajectories.png",
+        ),
         plots.save(plots.criteria(sol.history, cfg.solver.tol, title=cfg.name), out / "criteria.png"),
     ]
     return [str(f.name) for f in files]
 
 
-def run_solve_case(name: str, preset_name: str, agents: int, out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool) -> dict:
+def run_solve_case(
+    name: str, preset_name: str, agents: int, out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool
+) -> dict:
     cfg = with_agents(PRESETS[preset_name], agents)
     if quick:
         cfg = _quick(cfg, min(agents, 16))
@@ -62,20 +75,52 @@ def run_solve_case(name: str, preset_name: str, agents: int, out: Path, *, quick
     return summary
 
 
-def run_kernel_fit(out: Path, *, kernel: str = "gaussian", sigma: float = 1.0, c: float = 1.0, beta: float = 0.5, lower=None, upper=None,
-                   iterations: int = 50_000, seed: int = 0, force: bool = False, quiet: bool = True, plots: bool = True) -> dict:
+def run_kernel_fit(
+    out: Path,
+    *,
+    kernel: str = "gaussian",
+    sigma: float = 1.0,
+    c: float = 1.0,
+    beta: float = 0.5,
+    lower=None,
+    upper=None,
+    iterations: int = 50_000,
+    seed: int = 0,
+    force: bool = False,
+    quiet: bool = True,
+    plots: bool = True,
+) -> dict:
     """Fit neural features, write ``features.npz`` + ``report.json`` (+ ``kernel.png``) into ``out``."""
     k = GaussianKernel(sigma=sigma) if kernel == "gaussian" else InverseMultiquadricKernel(c=c, beta=beta)
     base = FitConfig()
-    decay_every = max(1, min(base.decay_every, iterations // 5 if iterations < 5 * base.decay_every else base.decay_every))
-    cfg = replace(base, lower=lower or base.lower, upper=upper or base.upper, iterations=iterations, decay_every=decay_every, seed=seed)
+    decay_every = max(
+        1, min(base.decay_every, iterations // 5 if iterations < 5 * base.decay_every else base.decay_every)
+    )
+    cfg = replace(
+        base,
+        lower=lower or base.lower,
+        upper=upper or base.upper,
+        iterations=iterations,
+        decay_every=decay_every,
+        seed=seed,
+    )
     every = max(1, min(1000, iterations))
     cfg = replace(cfg, iterations=-(-iterations // every) * every)
     with rd.RunWriter(out, force) as w:
         t0 = time.perf_counter()
         net, report = fit_features(
-            k, cfg, report_every=every,
-            progress=None if quiet else (lambda i, loss: print(f"  fit iteration {i:6d}  loss {loss:.4e}  {time.perf_counter() - t0:6.1f} s", file=sys.stderr, flush=True)),
+            k,
+            cfg,
+            report_every=every,
+            progress=None
+            if quiet
+            else (
+                lambda i, loss: print(
+                    f"  fit iteration {i:6d}  loss {loss:.4e}  {time.perf_counter() - t0:6.1f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            ),
         )
         rep = report.to_dict() | {"kernel": k.describe()}
         net.save(w.path("features.npz"), report=rep)
@@ -89,12 +134,24 @@ def run_kernel_fit(out: Path, *, kernel: str = "gaussian", sigma: float = 1.0, c
     return rep
 
 
-def run_interaction_timing(out: Path, *, sizes=(100, 1_000, 10_000, 100_000), force: bool = False, plots: bool = True, quiet: bool = True) -> list[dict]:
+def run_interaction_timing(
+    out: Path, *, sizes=(100, 1_000, 10_000, 100_000), force: bool = False, plots: bool = True, quiet: bool = True
+) -> list[dict]:
     cfg = PRESETS["quadrotor"]
     problem = build_problem(cfg)
     with rd.RunWriter(out, force) as w:
-        rows = interaction_timing(problem.kernel, problem.expansion, tuple(sizes), progress=None if quiet else (lambda r: _log(False, str(r))))
-        w.json("timing.json", {"rows": rows, "exponents_exact": growth_exponents(rows, "exact_s"), "exponents_expanded": growth_exponents(rows, "expanded_s"), "device": rd.device_info()})
+        rows = interaction_timing(
+            problem.kernel, problem.expansion, tuple(sizes), progress=None if quiet else (lambda r: _log(False, str(r)))
+        )
+        w.json(
+            "timing.json",
+            {
+                "rows": rows,
+                "exponents_exact": growth_exponents(rows, "exact_s"),
+                "exponents_expanded": growth_exponents(rows, "expanded_s"),
+                "device": rd.device_info(),
+            },
+        )
         if plots:
             from . import plots as pl
 
@@ -103,7 +160,9 @@ def run_interaction_timing(out: Path, *, sizes=(100, 1_000, 10_000, 100_000), fo
     return rows
 
 
-def run_coupled_vs_pd(out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool, sizes=(20, 50), repeats: int = 3) -> dict:
+def run_coupled_vs_pd(
+    out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool, sizes=(20, 50), repeats: int = 3
+) -> dict:
     """Time to ||grad J_r|| < tol: primal-dual vs coupled (expansion and exact), best of ``repeats``."""
     if quick:
         sizes, repeats = (4, 6), 1
@@ -124,7 +183,12 @@ def run_coupled_vs_pd(out: Path, *, quick: bool, force: bool, quiet: bool, plots
                         _, sol = coupled_solve(cfg, method.split("-")[1], max_iterations=20 if quick else 20_000)
                     if best is None or sol.wall_time_s < best.wall_time_s:
                         best = sol
-                row[method] = {"converged": best.converged, "wall_time_s": best.wall_time_s, "compile_time_s": best.compile_time_s, "iterations": len(best.history)}
+                row[method] = {
+                    "converged": best.converged,
+                    "wall_time_s": best.wall_time_s,
+                    "compile_time_s": best.compile_time_s,
+                    "iterations": len(best.history),
+                }
                 curves[method] = best.history
                 _log(quiet, f"coupled-vs-pd N={n} {method}: {row[method]}")
             results["cases"].append(row)
@@ -132,13 +196,25 @@ def run_coupled_vs_pd(out: Path, *, quick: bool, force: bool, quiet: bool, plots
             if plots:
                 from . import plots as pl
 
-                pl.save(pl.gradient_vs_time(curves, cfg.solver.tol, title=f"quadrotor, N = {n}"), w.path(f"gradnorm-N{n}.png"))
+                pl.save(
+                    pl.gradient_vs_time(curves, cfg.solver.tol, title=f"quadrotor, N = {n}"),
+                    w.path(f"gradnorm-N{n}.png"),
+                )
         w.json("metrics.json", _clean(results))
         w.commit()
     return results
 
 
-def run_reuse(out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool, sizes=(100, 400, 800, 1000), test_agents: int = 1000) -> dict:
+def run_reuse(
+    out: Path,
+    *,
+    quick: bool,
+    force: bool,
+    quiet: bool,
+    plots: bool,
+    sizes=(100, 400, 800, 1000),
+    test_agents: int = 1000,
+) -> dict:
     """Estimate a with N agents, re-solve the primal for the same fresh agents with each a (paper Fig. 6, 8)."""
     base = PRESETS["quadrotor"]
     if quick:
@@ -163,19 +239,31 @@ def run_reuse(out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool, 
         ref_z, ref_a = trajs[ref_n], a_star[ref_n]
         rel_traj = [float(np.linalg.norm(trajs[n] - ref_z) / np.linalg.norm(ref_z)) for n in sizes]
         rel_a = [float(np.linalg.norm(a_star[n] - ref_a) / np.linalg.norm(ref_a)) for n in sizes]
-        results = {"sizes": list(sizes), "test_agents": test_agents, "rel_trajectory_difference": rel_traj, "rel_a_difference": rel_a}
-        _io.write_npz(w.path("a_star.npz"), {f"a_{n}": a_star[n] for n in sizes}, {"format": "mfcx.reuse-a", "version": 1})
+        results = {
+            "sizes": list(sizes),
+            "test_agents": test_agents,
+            "rel_trajectory_difference": rel_traj,
+            "rel_a_difference": rel_a,
+        }
+        _io.write_npz(
+            w.path("a_star.npz"), {f"a_{n}": a_star[n] for n in sizes}, {"format": "mfcx.reuse-a", "version": 1}
+        )
         w.json("metrics.json", results)
         if plots:
             from . import plots as pl
 
             pl.save(pl.reuse_summary(list(sizes), rel_traj, rel_a), w.path("reuse.png"))
-            pl.save(pl.trajectories(trajs[sizes[0]], test_cfg.problem.target[:3], title=f"a* from N = {sizes[0]}"), w.path(f"trajectories-a{sizes[0]}.png"))
+            pl.save(
+                pl.trajectories(trajs[sizes[0]], test_cfg.problem.target[:3], title=f"a* from N = {sizes[0]}"),
+                w.path(f"trajectories-a{sizes[0]}.png"),
+            )
         w.commit()
     return results
 
 
-def run_experiment(name: str, out: Path, *, quick: bool = False, force: bool = False, quiet: bool = False, plots: bool = True) -> dict:
+def run_experiment(
+    name: str, out: Path, *, quick: bool = False, force: bool = False, quiet: bool = False, plots: bool = True
+) -> dict:
     if name == "di-1k":
         return run_solve_case(name, "double-integrator", 1000, out, quick=quick, force=force, quiet=quiet, plots=plots)
     if name == "quad-1k":
@@ -187,7 +275,9 @@ def run_experiment(name: str, out: Path, *, quick: bool = False, force: bool = F
     if name == "reuse":
         return run_reuse(out, quick=quick, force=force, quiet=quiet, plots=plots)
     if name == "interaction-timing":
-        rows = run_interaction_timing(out, sizes=(100, 300) if quick else (100, 1_000, 10_000, 100_000), force=force, plots=plots, quiet=quiet)
+        rows = run_interaction_timing(
+            out, sizes=(100, 300) if quick else (100, 1_000, 10_000, 100_000), force=force, plots=plots, quiet=quiet
+        )
         return {"rows": rows}
     if name == "kernel-fit":
         return run_kernel_fit(out, iterations=200 if quick else 50_000, force=force, quiet=quiet, plots=plots)

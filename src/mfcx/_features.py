@@ -67,7 +67,7 @@ class NeuralFeatures(FeatureMap):
         v.nonnegative("features.scale", self.scale)
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"features.activation: expected one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        hidden, dim = self.w1.shape
+        hidden, _dim = self.w1.shape
         if self.b1.shape != (hidden,) or self.w2.shape[1:] != (hidden,) or self.b2.shape != self.w2.shape[:1]:
             raise ValueError(
                 f"features: inconsistent weight shapes w1={self.w1.shape} b1={self.b1.shape} w2={self.w2.shape} b2={self.b2.shape}"
@@ -92,7 +92,14 @@ class NeuralFeatures(FeatureMap):
     def with_scale(self, scale: float) -> NeuralFeatures:
         """The same network with another output scale (e.g. ``sqrt(alpha1)``)."""
         return NeuralFeatures(
-            self.w1, self.b1, self.w2, self.b2, scale=float(scale), activation=self.activation, lower=self.lower, upper=self.upper
+            self.w1,
+            self.b1,
+            self.w2,
+            self.b2,
+            scale=float(scale),
+            activation=self.activation,
+            lower=self.lower,
+            upper=self.upper,
         )
 
     @staticmethod
@@ -130,7 +137,12 @@ class NeuralFeatures(FeatureMap):
     @staticmethod
     def load(path: str | Path, scale: float = 1.0) -> NeuralFeatures:
         """Read a network written by :meth:`save`, checking its schema."""
-        schema = {"w1": (("hidden", "dim"), "f"), "b1": (("hidden",), "f"), "w2": (("r", "hidden"), "f"), "b2": (("r",), "f")}
+        schema = {
+            "w1": (("hidden", "dim"), "f"),
+            "b1": (("hidden",), "f"),
+            "w2": (("r", "hidden"), "f"),
+            "b2": (("r",), "f"),
+        }
         arrays, meta = _io.read_npz(path, FEATURES_FORMAT, schema)
         act = meta.get("activation")
         if act not in ACTIVATIONS:
@@ -159,7 +171,9 @@ class RandomFourierFeatures(FeatureMap):
     def __check_init__(self) -> None:
         v.nonnegative("features.alpha", self.alpha)
         if getattr(self.omega, "ndim", 0) != 2:
-            raise ValueError(f"features.omega: expected a (r/2, dim) array, got shape {getattr(self.omega, 'shape', None)}")
+            raise ValueError(
+                f"features.omega: expected a (r/2, dim) array, got shape {getattr(self.omega, 'shape', None)}"
+            )
         if not isinstance(self.omega, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(self.omega))):
             raise ValueError("features.omega: expected finite frequencies")
 
@@ -207,7 +221,9 @@ class CustomFeatures(FeatureMap):
         except Exception as exc:
             raise ValueError(f"features.fn: calling it with x of shape ({self.position_dim},) failed: {exc}") from None
         if getattr(out, "shape", None) != (self.n_features,):
-            raise ValueError(f"features.fn: expected an output of shape ({self.n_features},) (r), got {getattr(out, 'shape', out)}")
+            raise ValueError(
+                f"features.fn: expected an output of shape ({self.n_features},) (r), got {getattr(out, 'shape', out)}"
+            )
 
     @property
     def r(self) -> int:
@@ -244,7 +260,9 @@ class KernelExpansion(eqx.Module):
         self.features = features
         r = features.r
         self.K_r = jnp.eye(r) if K_r is None else jnp.asarray(v.spd_matrix("expansion.K_r", K_r, r))
-        self.centers = None if centers is None else jnp.asarray(v.finite_array("expansion.centers", centers, (None, features.dim)))
+        self.centers = (
+            None if centers is None else jnp.asarray(v.finite_array("expansion.centers", centers, (None, features.dim)))
+        )
 
     @property
     def r(self) -> int:

@@ -71,10 +71,16 @@ class GivenStates(InitialDistribution):
     def sample(self, n_agents: int, seed: int) -> np.ndarray:
         n_agents = v.positive_int("agents", n_agents)
         if n_agents > self.states.shape[0]:
-            raise ValueError(f"agents: expected at most {self.states.shape[0]} (the number of given initial states), got {n_agents}")
+            raise ValueError(
+                f"agents: expected at most {self.states.shape[0]} (the number of given initial states), got {n_agents}"
+            )
         return self.states[:n_agents].copy()
 
     def describe(self) -> dict:
         import hashlib
 
-        return {"type": "given", "n": int(self.states.shape[0]), "sha256": hashlib.sha256(self.states.tobytes()).hexdigest()[:16]}
+        return {
+            "type": "given",
+            "n": int(self.states.shape[0]),
+            "sha256": hashlib.sha256(self.states.tobytes()).hexdigest()[:16],
+        }

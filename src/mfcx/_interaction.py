@@ -27,7 +27,9 @@ from ._kernels import Kernel
 DEFAULT_BLOCK = 1024
 
 
-def _pair_sums(kernel: Callable[[Array, Array], Array], p: Array, block: int, include_self: bool) -> tuple[Array, Array]:
+def _pair_sums(
+    kernel: Callable[[Array, Array], Array], p: Array, block: int, include_self: bool
+) -> tuple[Array, Array]:
     """Row sums ``s_i = sum_j K(p_i, p_j)`` and ``g_i = sum_j grad_1 K(p_i, p_j)``, tiled.
 
     Pairs with ``i == j`` are skipped when ``include_self`` is False.
@@ -78,7 +80,9 @@ def exact_interaction_value_and_grad(
     return 0.5 * c * jnp.sum(s), c * g
 
 
-def exact_interaction(kernel: Kernel, positions: Array, *, block: int = DEFAULT_BLOCK, include_self: bool = True) -> Array:
+def exact_interaction(
+    kernel: Kernel, positions: Array, *, block: int = DEFAULT_BLOCK, include_self: bool = True
+) -> Array:
     """The exact interaction ``F`` at one time step for positions of shape (N, dim); differentiable.
 
     ``jax.grad`` through it uses the tiled gradient (custom VJP), so memory stays O(N * dim + block^2).
@@ -143,7 +147,11 @@ def kernel_relative_error(
     exact = jax.vmap(kernel)(x, y)
     approx = jax.vmap(expansion.kernel)(x, y, jnp.asarray(k) + 1)
     diff = approx - exact
-    sub = positions if n_agents <= max_agents_exact else positions[np.sort(rng.choice(n_agents, max_agents_exact, replace=False))]
+    sub = (
+        positions
+        if n_agents <= max_agents_exact
+        else positions[np.sort(rng.choice(n_agents, max_agents_exact, replace=False))]
+    )
 
     def per_step(step):
         p = sub[:, step]

@@ -84,7 +84,9 @@ def read_npz(
     except (OSError, zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: corrupted or truncated file ({type(exc).__name__}: {exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != fmt:
-        raise ValueError(f"{path}: expected format {fmt!r}, got {meta.get('format') if isinstance(meta, dict) else meta!r}")
+        raise ValueError(
+            f"{path}: expected format {fmt!r}, got {meta.get('format') if isinstance(meta, dict) else meta!r}"
+        )
     if meta.get("version") not in versions:
         raise ValueError(f"{path}: expected format version in {list(versions)}, got {meta.get('version')!r}")
     missing = set(schema) - set(arrays)

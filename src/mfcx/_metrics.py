@@ -37,7 +37,9 @@ def min_pair_distances(pos: np.ndarray, block: int = 256) -> np.ndarray:
     return np.asarray(jax.jit(lambda q: jax.lax.map(per_step, jnp.swapaxes(q, 0, 1)))(p))
 
 
-def swarm_metrics(problem: Problem, x0: np.ndarray, theta: np.ndarray, states: np.ndarray, *, exact: bool = True, seed: int = 0) -> dict:
+def swarm_metrics(
+    problem: Problem, x0: np.ndarray, theta: np.ndarray, states: np.ndarray, *, exact: bool = True, seed: int = 0
+) -> dict:
     """Metrics of a swarm solution (PROBLEMS.md, "Useful metrics for every solve").
 
     Pairwise quantities (minimum distance, exact objective, kernel error) use at most

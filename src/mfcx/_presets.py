@@ -20,7 +20,7 @@ from ._primal import LBFGS
 from ._primal_dual import PrimalDual
 from ._problem import Problem
 
-SHIPPED_WEIGHTS = "gaussian-workspace.npz"
+SHIPPED_WEIGHTS = {True: "gaussian-centred.npz", False: "gaussian-workspace.npz"}
 
 PRESETS: dict[str, RunConfig] = {
     "quadrotor": RunConfig(
@@ -59,8 +59,17 @@ def preset(name: str) -> RunConfig:
     return PRESETS[name]
 
 
-def shipped_weights_path() -> Path:
-    return Path(str(resources.files("mfcx") / "weights" / SHIPPED_WEIGHTS))
+def shipped_weights_path(centred: bool = False) -> Path:
+    """The shipped Gaussian (sigma = 1) weights: fitted on [-3.5, 3.5]^3 for centred features, else on the workspace."""
+    return Path(str(resources.files("mfcx") / "weights" / SHIPPED_WEIGHTS[centred]))
+
+
+def reference_path(cfg: RunConfig) -> np.ndarray:
+    """Centres ``m_1 .. m_n``: the straight line from the start mean's position to the target's, uniform in time."""
+    p0 = np.asarray(cfg.problem.x_mean[:3])
+    p1 = np.asarray(cfg.problem.target[:3])
+    s = np.arange(1, cfg.problem.n + 1) / cfg.problem.n
+    return p0 + s[:, None] * (p1 - p0)
 
 
 def build_kernel(cfg: KernelConfig) -> Kernel:
@@ -73,16 +82,20 @@ def build_features(cfg: FeaturesConfig, kernel: Kernel) -> FeatureMap:
     scale = float(np.sqrt(kernel.weight))
     if cfg.type == "rff":
         if not isinstance(kernel, GaussianKernel):
-            raise ValueError("features.type: random Fourier features are implemented for the Gaussian kernel only (use \"neural\")")
-        return RandomFourierFeatures.sample(jax.random.PRNGKey(cfg.seed), cfg.r, alpha=kernel.alpha, sigma=kernel.sigma, dim=kernel.dim)
+            raise ValueError(
+                'features.type: random Fourier features are implemented for the Gaussian kernel only (use "neural")'
+            )
+        return RandomFourierFeatures.sample(
+            jax.random.PRNGKey(cfg.seed), cfg.r, alpha=kernel.alpha, sigma=kernel.sigma, dim=kernel.dim
+        )
     if cfg.file:
         return NeuralFeatures.load(cfg.file, scale=scale)
     if not (isinstance(kernel, GaussianKernel) and kernel.sigma == 1.0):
         raise ValueError(
             "features.file: the shipped weights fit the Gaussian kernel with sigma = 1; fit features for this kernel with "
-            "`mfcx fit-kernel` and pass the file, or use features.type = \"rff\""
+            '`mfcx fit-kernel` and pass the file, or use features.type = "rff"'
         )
-    return NeuralFeatures.load(shipped_weights_path(), scale=scale)
+    return NeuralFeatures.load(shipped_weights_path(cfg.centred), scale=scale)
 
 
 def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: object = None) -> Problem:
@@ -103,7 +116,7 @@ def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: ob
     return Problem(
         dynamics=dynamics,
         kernel=kernel,
-        expansion=KernelExpansion(features, K_r),
+        expansion=KernelExpansion(features, K_r, reference_path(cfg) if cfg.features.centred else None),
         terminal_cost=QuadraticTerminal(alpha3=p.alpha3, target=tuple(p.target)),
         initial=GaussianInitial(p.x_mean, p.cov),
         grid=TimeGrid(T=p.T, n=p.n, scheme=p.scheme),
@@ -117,11 +130,17 @@ def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: ob
 def build_solver(cfg: SolverConfig) -> PrimalDual:
     """The :class:`PrimalDual` solver a config describes."""
     primal = LBFGS(
-        iterations=cfg.iterations, memory=cfg.memory, gd_iterations=cfg.gd_iterations, gd_learning_rate=cfg.gd_learning_rate
+        iterations=cfg.iterations,
+        memory=cfg.memory,
+        steps=tuple(cfg.steps),
+        gd_iterations=cfg.gd_iterations,
+        gd_learning_rate=cfg.gd_learning_rate,
     )
     return PrimalDual(solver=primal, gamma=cfg.gamma, tol=cfg.tol, max_outer=cfg.max_outer, chunk=cfg.chunk)
 
 
 def with_agents(cfg: RunConfig, agents: int | None = None, seed: int | None = None) -> RunConfig:
     p = cfg.problem
-    return replace(cfg, problem=replace(p, agents=p.agents if agents is None else agents, seed=p.seed if seed is None else seed))
+    return replace(
+        cfg, problem=replace(p, agents=p.agents if agents is None else agents, seed=p.seed if seed is None else seed)
+    )

@@ -41,7 +41,13 @@ class PrimalSolver(eqx.Module):
         return {"type": type(self).__name__}
 
 
-def _guarded_loop(opt: optax.GradientTransformationExtraArgs, fun: Callable[[Array], Array], theta0: Array, iterations: int, tol: float) -> Array:
+def _guarded_loop(
+    opt: optax.GradientTransformationExtraArgs,
+    fun: Callable[[Array], Array],
+    theta0: Array,
+    iterations: int,
+    tol: float,
+) -> Array:
     """Run ``iterations`` steps of an optax line-search optimiser on ``fun``.
 
     Steps that would produce a non-finite value are rejected (the agent keeps its controls), and an agent
@@ -99,7 +105,14 @@ class CurvatureMemory(NamedTuple):
 
     @staticmethod
     def empty(m: int, dim: int, dtype) -> CurvatureMemory:
-        return CurvatureMemory(jnp.zeros((m, dim), dtype), jnp.zeros((m, dim), dtype), jnp.zeros(m, dtype), jnp.zeros(m, bool), jnp.asarray(0), jnp.asarray(1.0, dtype))
+        return CurvatureMemory(
+            jnp.zeros((m, dim), dtype),
+            jnp.zeros((m, dim), dtype),
+            jnp.zeros(m, dtype),
+            jnp.zeros(m, bool),
+            jnp.asarray(0),
+            jnp.asarray(1.0, dtype),
+        )
 
 
 def _candidate_descent(
@@ -218,7 +231,9 @@ class LBFGS(PrimalSolver):
         if self.iterations:
             theta, mem = _candidate_descent(fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem)
         if self.gd_iterations:
-            theta, _ = _candidate_descent(fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate)
+            theta, _ = _candidate_descent(
+                fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate
+            )
         return theta, mem
 
     def describe(self) -> dict:

@@ -212,7 +212,9 @@ class PrimalDual:
             history.append(rec)
             if callback is not None:
                 callback(rec)
-            if rec["nonfinite_agents"] or not all(np.isfinite(rec[k]) for k in ("primal_grad_norm", "dual_residual", "mfc_grad_norm")):
+            if rec["nonfinite_agents"] or not all(
+                np.isfinite(rec[k]) for k in ("primal_grad_norm", "dual_residual", "mfc_grad_norm")
+            ):
                 reason = "nonfinite"
                 break
             theta = new_theta

@@ -54,11 +54,15 @@ class Problem:
         if self.kernel.dim != pdim:
             raise ValueError(f"kernel.dim: expected {pdim} (the dynamics' position dimension), got {self.kernel.dim}")
         if self.expansion.dim != pdim:
-            raise ValueError(f"features.dim: expected {pdim} (the dynamics' position dimension), got {self.expansion.dim}")
+            raise ValueError(
+                f"features.dim: expected {pdim} (the dynamics' position dimension), got {self.expansion.dim}"
+            )
         if self.initial.state_dim != d:
             raise ValueError(f"initial.states: expected width {d} (the state dimension), got {self.initial.state_dim}")
         if isinstance(self.terminal_cost, QuadraticTerminal) and len(self.terminal_cost.target) != d:
-            raise ValueError(f"terminal_cost.target: expected length {d} (the state dimension), got {len(self.terminal_cost.target)}")
+            raise ValueError(
+                f"terminal_cost.target: expected length {d} (the state dimension), got {len(self.terminal_cost.target)}"
+            )
         pos_dim = getattr(self.state_cost, "position_dim", None)
         if pos_dim is not None and pos_dim != pdim:
             raise ValueError(f"state_cost.position_dim: expected {pdim}, got {pos_dim}")
@@ -72,7 +76,9 @@ class Problem:
         if self.initial_control is not None:
             u0 = np.asarray(self.initial_control, dtype=np.float64)
             if u0.shape != (q,) or not np.all(np.isfinite(u0)):
-                raise ValueError(f"initial_control: expected {q} finite numbers (the control dimension), got {self.initial_control!r}")
+                raise ValueError(
+                    f"initial_control: expected {q} finite numbers (the control dimension), got {self.initial_control!r}"
+                )
 
     @property
     def n(self) -> int:

@@ -67,7 +67,17 @@ def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int 
     return out
 
 
-def write_run(out: Path, cfg: RunConfig, problem: Problem, sol: Solution, summary: dict, *, force: bool, command: list[str] | None, extra: dict | None = None) -> Path:
+def write_run(
+    out: Path,
+    cfg: RunConfig,
+    problem: Problem,
+    sol: Solution,
+    summary: dict,
+    *,
+    force: bool,
+    command: list[str] | None,
+    extra: dict | None = None,
+) -> Path:
     """Write a complete run directory atomically."""
     with rd.RunWriter(out, force) as w:
         w.text("config.toml", cfg.to_toml())
@@ -79,7 +89,9 @@ def write_run(out: Path, cfg: RunConfig, problem: Problem, sol: Solution, summar
         return w.commit()
 
 
-def solve_config(cfg: RunConfig, *, progress: Callable[[dict], None] | None = None, exact: bool = True) -> tuple[Problem, Solution, dict]:
+def solve_config(
+    cfg: RunConfig, *, progress: Callable[[dict], None] | None = None, exact: bool = True
+) -> tuple[Problem, Solution, dict]:
     """Solve the problem a config describes with its own agents and seed."""
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
@@ -112,7 +124,9 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]
     return cfg, problem, a, meta
 
 
-def reuse(problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progress: Callable[[dict], None] | None = None) -> Solution:
+def reuse(
+    problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progress: Callable[[dict], None] | None = None
+) -> Solution:
     """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E)."""
     solver = build_solver(cfg.solver)
     if a.shape != (problem.n, problem.r):
@@ -120,12 +134,13 @@ def reuse(problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progr
     return solver.solve(problem, x0, a0=a, fixed_dual=True, callback=progress)
 
 
-def coupled_solve(cfg: RunConfig, form: str, *, tol: float | None = None, max_iterations: int = 5000, progress=None) -> tuple[Problem, Solution]:
+def coupled_solve(
+    cfg: RunConfig, form: str, *, tol: float | None = None, max_iterations: int = 5000, progress=None
+) -> tuple[Problem, Solution]:
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = Coupled(form=form, tol=cfg.solver.tol if tol is None else tol, max_iterations=max_iterations)  # type: ignore[arg-type]
     return problem, solver.solve(problem, x0, callback=progress)
-
 
 
 def _jsonable(obj):

@@ -111,7 +111,13 @@ def feature_arrays(features: FeatureMap) -> tuple[dict[str, np.ndarray], dict]:
     """The arrays and metadata that rebuild a feature map (neural or random Fourier)."""
     if isinstance(features, NeuralFeatures):
         arrays = {k: np.asarray(getattr(features, k), dtype=np.float64) for k in ("w1", "b1", "w2", "b2")}
-        meta = {"type": "neural", "scale": features.scale, "activation": features.activation, "lower": list(features.lower), "upper": list(features.upper)}
+        meta = {
+            "type": "neural",
+            "scale": features.scale,
+            "activation": features.activation,
+            "lower": list(features.lower),
+            "upper": list(features.upper),
+        }
         return arrays, meta
     if isinstance(features, RandomFourierFeatures):
         return {"omega": np.asarray(features.omega, dtype=np.float64)}, {"type": "rff", "alpha": features.alpha}
@@ -124,7 +130,14 @@ def save_dual(path: Path, problem: Problem, a: np.ndarray) -> None:
     arrays = {f"features.{k}": v for k, v in arrays.items()}
     arrays["a"] = np.asarray(a, dtype=np.float64)
     arrays["K_r"] = np.asarray(problem.expansion.K_r, dtype=np.float64)
-    meta = {"format": DUAL_FORMAT, "version": 1, "fingerprint": problem.fingerprint(), "n": problem.n, "r": problem.r, "features": fmeta}
+    meta = {
+        "format": DUAL_FORMAT,
+        "version": 1,
+        "fingerprint": problem.fingerprint(),
+        "n": problem.n,
+        "r": problem.r,
+        "features": fmeta,
+    }
     _io.write_npz(path, arrays, meta)
 
 
@@ -167,23 +180,37 @@ def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: features: invalid metadata ({exc})") from None
     if features.r != arrays["a"].shape[1]:
-        raise ValueError(f"{path}: a: expected {features.r} columns (the number of features), got {arrays['a'].shape[1]}")
+        raise ValueError(
+            f"{path}: a: expected {features.r} columns (the number of features), got {arrays['a'].shape[1]}"
+        )
     if meta.get("n") != arrays["a"].shape[0] or meta.get("r") != arrays["a"].shape[1]:
-        raise ValueError(f"{path}: a: shape {arrays['a'].shape} disagrees with the recorded n={meta.get('n')}, r={meta.get('r')}")
+        raise ValueError(
+            f"{path}: a: shape {arrays['a'].shape} disagrees with the recorded n={meta.get('n')}, r={meta.get('r')}"
+        )
     if not isinstance(meta.get("fingerprint"), str):
         raise ValueError(f"{path}: no problem fingerprint")
     return arrays["a"], features, arrays["K_r"], meta
 
 
-def save_solution(path: Path, problem: Problem, x0: np.ndarray, theta: np.ndarray, states: np.ndarray, a: np.ndarray) -> None:
+def save_solution(
+    path: Path, problem: Problem, x0: np.ndarray, theta: np.ndarray, states: np.ndarray, a: np.ndarray
+) -> None:
     arrays = {"x0": x0, "theta": theta, "states": states, "a": a}
-    _io.write_npz(path, {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()}, {"format": SOLUTION_FORMAT, "version": 1, "fingerprint": problem.fingerprint()})
+    _io.write_npz(
+        path,
+        {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()},
+        {"format": SOLUTION_FORMAT, "version": 1, "fingerprint": problem.fingerprint()},
+    )
 
 
 def load_solution(path: Path) -> tuple[dict[str, np.ndarray], dict]:
-    schema = {"x0": (("N", "d"), "f"), "theta": (("N", "n", "q"), "f"), "states": (("N", "n1", "d"), "f"), "a": (("n", "r"), "f")}
+    schema = {
+        "x0": (("N", "d"), "f"),
+        "theta": (("N", "n", "q"), "f"),
+        "states": (("N", "n1", "d"), "f"),
+        "a": (("n", "r"), "f"),
+    }
     return _io.read_npz(path, SOLUTION_FORMAT, schema)
-
 
 
 def run_meta(problem: Problem, seed: int, command: list[str] | None) -> dict:

@@ -49,7 +49,12 @@ class AgentLayout:
     def sharding(self) -> NamedSharding | None:
         if self.devices == 1:
             return None
-        mesh = jax.make_mesh((self.devices,), ("agents",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[: self.devices])
+        mesh = jax.make_mesh(
+            (self.devices,),
+            ("agents",),
+            axis_types=(jax.sharding.AxisType.Auto,),
+            devices=jax.devices()[: self.devices],
+        )
         return NamedSharding(mesh, PartitionSpec(None, "agents"))
 
     def pack(self, arr: np.ndarray | Array, dtype=None) -> Array:

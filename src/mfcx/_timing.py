@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import statistics
 import time
 
@@ -74,6 +75,6 @@ def interaction_timing(
 def growth_exponents(rows: list[dict], key: str) -> list[float]:
     """log(t2/t1) / log(N2/N1) between consecutive sizes (1 = linear, 2 = quadratic)."""
     out = []
-    for a, b in zip(rows, rows[1:], strict=False):
+    for a, b in itertools.pairwise(rows):
         out.append(float(np.log(b[key] / a[key]) / np.log(b["N"] / a["N"])))
     return out

@@ -80,7 +80,9 @@ def spd_matrix(name: str, value: object, size: int | None = None) -> np.ndarray:
     try:
         np.linalg.cholesky(arr)
     except np.linalg.LinAlgError:
-        raise ValueError(f"{name}: expected a symmetric positive-definite matrix, got one that is not positive definite") from None
+        raise ValueError(
+            f"{name}: expected a symmetric positive-definite matrix, got one that is not positive definite"
+        ) from None
     return arr
 
 
@@ -88,5 +90,7 @@ def box(name: str, lower: object, upper: object, dim: int | None = None) -> tupl
     lo = finite_vector(f"{name}.lower", lower, dim)
     hi = finite_vector(f"{name}.upper", upper, lo.shape[0])
     if np.any(hi <= lo):
-        raise ValueError(f"{name}: expected upper > lower in every coordinate, got lower={lo.tolist()} upper={hi.tolist()}")
+        raise ValueError(
+            f"{name}: expected upper > lower in every coordinate, got lower={lo.tolist()} upper={hi.tolist()}"
+        )
     return lo, hi

@@ -79,20 +79,39 @@ def _progress(quiet: bool):
                 flush=True,
             )
         else:
-            print(f"  iter {rec['iteration']:5d}  grad {rec['grad_norm']:.3e}  J {rec['objective']:.6g}  {time.perf_counter() - t0:7.1f} s", file=sys.stderr, flush=True)
+            print(
+                f"  iter {rec['iteration']:5d}  grad {rec['grad_norm']:.3e}  J {rec['objective']:.6g}  {time.perf_counter() - t0:7.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
 
     return show
 
 
 def _print_summary(summary: dict, path: Path) -> None:
-    keys = ("converged", "outer_iterations", "primal_grad_norm", "dual_residual", "mfc_grad_norm", "worst_agent_grad_norm",
-            "objective_Jr", "objective_J_exact", "wall_time_s", "compile_time_s", "mean_final_distance", "fraction_within_0_5", "min_pair_distance")
+    keys = (
+        "converged",
+        "outer_iterations",
+        "primal_grad_norm",
+        "dual_residual",
+        "mfc_grad_norm",
+        "worst_agent_grad_norm",
+        "objective_Jr",
+        "objective_J_exact",
+        "wall_time_s",
+        "compile_time_s",
+        "mean_final_distance",
+        "fraction_within_0_5",
+        "min_pair_distance",
+    )
     for k in keys:
         if k in summary:
             val = summary[k]
             print(f"{k:24s} {val:.6g}" if isinstance(val, float) else f"{k:24s} {val}")
     if isinstance(summary.get("kernel_rel_error"), dict):
-        print(f"{'kernel_rel_error':24s} pairs {summary['kernel_rel_error']['pair_rel_error']:.3g}, interaction (mean over steps) {summary['kernel_rel_error']['interaction_rel_error_mean']:.3g}")
+        print(
+            f"{'kernel_rel_error':24s} pairs {summary['kernel_rel_error']['pair_rel_error']:.3g}, interaction (mean over steps) {summary['kernel_rel_error']['interaction_rel_error_mean']:.3g}"
+        )
     print(f"run directory            {path}")
 
 
@@ -127,7 +146,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from ._run import solve_config, write_run
 
     if not args.quiet:
-        print(f"mfcx solve {cfg.name}: {cfg.problem.agents} agents, seed {cfg.problem.seed}, {cfg.solver.precision}", file=sys.stderr)
+        print(
+            f"mfcx solve {cfg.name}: {cfg.problem.agents} agents, seed {cfg.problem.seed}, {cfg.solver.precision}",
+            file=sys.stderr,
+        )
     problem, sol, summary = solve_config(cfg, progress=_progress(args.quiet), exact=not args.no_exact)
     path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
     _print_summary(summary, path)
@@ -153,10 +175,24 @@ def cmd_reuse(args: argparse.Namespace) -> int:
     cfg = with_agents(cfg, args.agents, args.seed)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     if not args.quiet:
-        print(f"mfcx reuse {run}: {cfg.problem.agents} fresh agents, seed {cfg.problem.seed}, primal only", file=sys.stderr)
+        print(
+            f"mfcx reuse {run}: {cfg.problem.agents} fresh agents, seed {cfg.problem.seed}, primal only",
+            file=sys.stderr,
+        )
     sol = reuse(problem, a, x0, cfg, progress=_progress(args.quiet))
-    summary = summarise(problem, sol, exact=not args.no_exact and cfg.problem.agents <= 20_000, seed=cfg.problem.seed) | {"reused_from": str(run)}
-    path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]], extra={"reused_from": str(run)})
+    summary = summarise(
+        problem, sol, exact=not args.no_exact and cfg.problem.agents <= 20_000, seed=cfg.problem.seed
+    ) | {"reused_from": str(run)}
+    path = write_run(
+        out,
+        cfg,
+        problem,
+        sol,
+        summary,
+        force=args.force,
+        command=["mfcx", *sys.argv[1:]],
+        extra={"reused_from": str(run)},
+    )
     _print_summary(summary, path)
     return 0
 
@@ -174,7 +210,11 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     from ._run import coupled_solve, summarise, write_run
 
     problem, sol = coupled_solve(cfg, args.form, max_iterations=args.max_iterations, progress=_progress(args.quiet))
-    summary = summarise(problem, sol) | {"form": args.form, "objective": sol.final["objective"], "grad_norm": sol.final["grad_norm"]}
+    summary = summarise(problem, sol) | {
+        "form": args.form,
+        "objective": sol.final["objective"],
+        "grad_norm": sol.final["grad_norm"],
+    }
     path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
     _print_summary(summary, path)
     return 0
@@ -202,7 +242,14 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         plots=not args.no_plots,
     )
-    for k in ("validation_mse", "validation_rel_mse", "validation_mse_local", "validation_rel_mse_local", "gradient_rel_error", "fit_time_s"):
+    for k in (
+        "validation_mse",
+        "validation_rel_mse",
+        "validation_mse_local",
+        "validation_rel_mse_local",
+        "gradient_rel_error",
+        "fit_time_s",
+    ):
         if k in report:
             print(f"{k:28s} {report[k]:.4g}")
     print(f"weights                      {out / 'features.npz'}")
@@ -235,7 +282,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     check_out_dir(out, args.force)
     configure_jax("float32")
-    result = run_experiment(args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=not args.no_plots)
+    result = run_experiment(
+        args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=not args.no_plots
+    )
     for k, val in result.items():
         if isinstance(val, (int, float, str, bool)):
             print(f"{k:32s} {val}")

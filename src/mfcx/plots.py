@@ -24,12 +24,16 @@ def _subsample(n: int, limit: int, seed: int = 0) -> np.ndarray:
 def _box_faces(lo, hi):
     x0, y0, z0 = lo
     x1, y1, z1 = hi
-    v = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0], [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]])
+    v = np.array(
+        [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0], [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]]
+    )
     idx = [[0, 1, 2, 3], [4, 5, 6, 7], [0, 1, 5, 4], [2, 3, 7, 6], [1, 2, 6, 5], [0, 3, 7, 4]]
     return [v[i] for i in idx]
 
 
-def trajectories(states: np.ndarray, target=None, boxes=(), *, max_agents: int = MAX_TRAJECTORIES, title: str = "") -> Figure:
+def trajectories(
+    states: np.ndarray, target=None, boxes=(), *, max_agents: int = MAX_TRAJECTORIES, title: str = ""
+) -> Figure:
     """3-D trajectories (start cloud, final positions, target X, translucent obstacle boxes) and two views."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -44,7 +48,9 @@ def trajectories(states: np.ndarray, target=None, boxes=(), *, max_agents: int =
     if target is not None:
         ax.scatter([target[0]], [target[1]], [target[2]], marker="x", s=80, color="black", label="target")
     for lo, hi in boxes:
-        ax.add_collection3d(Poly3DCollection(_box_faces(lo, hi), alpha=0.15, facecolor="gray", edgecolor="k", linewidths=0.3))
+        ax.add_collection3d(
+            Poly3DCollection(_box_faces(lo, hi), alpha=0.15, facecolor="gray", edgecolor="k", linewidths=0.3)
+        )
     ax.set_xlabel("x")
     ax.set_ylabel("y")
     ax.set_zlabel("z")

@@ -1,0 +1,122 @@
+"""Time to tolerance of the paper's solves (compile time apart), median/best of repeats, as a table + JSON.
+
+Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance), and coupled-vs-pd (quadrotor, time to
+||grad J_r|| < 0.5 for primal-dual, coupled with the expansion and coupled with the exact kernel, at N in
+--coupled-sizes). Targets on the 2-core CPU: quad-1k < 60 s, quad-5k < 5 min.
+
+    python benchmarks/solve.py [--cases quad-1k,di-1k,quad-5k,coupled-vs-pd] [--repeats 3] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default="quad-1k,di-1k,quad-5k,coupled-vs-pd")
+    ap.add_argument("--repeats", type=int, default=3, help="repeats of cheap cases (quad-1k, coupled-vs-pd)")
+    ap.add_argument("--coupled-sizes", default="20,50,100,200,500,1000")
+    ap.add_argument("--exact-max", type=int, default=1000, help="largest N for the exact coupled form")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "solve.json"))
+    args = ap.parse_args()
+    from mfcx.cli import configure_jax
+
+    configure_jax("float32")
+    from mfcx._presets import PRESETS, with_agents
+    from mfcx._run import coupled_solve, solve_config
+    from mfcx._rundir import device_info
+
+    results: dict = {"device": device_info(), "cases": {}}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def save():
+        out.write_text(json.dumps(results, indent=2, default=float))
+
+    def pd_case(name, preset, n, repeats):
+        runs = []
+        for _ in range(repeats):
+            _, sol, summary = solve_config(with_agents(PRESETS[preset], n), exact=False)
+            runs.append(
+                {
+                    "converged": sol.converged,
+                    "wall_time_s": sol.wall_time_s,
+                    "compile_time_s": sol.compile_time_s,
+                    "outer_iterations": len(sol.history),
+                    "primal": summary["primal_grad_norm"],
+                    "dual": summary["dual_residual"],
+                    "mfc": summary["mfc_grad_norm"],
+                }
+            )
+            print(f"  {name}: {runs[-1]}", file=sys.stderr, flush=True)
+        results["cases"][name] = {
+            "runs": runs,
+            "median_wall_time_s": statistics.median(r["wall_time_s"] for r in runs),
+            "best_wall_time_s": min(r["wall_time_s"] for r in runs),
+        }
+        save()
+
+    cases = args.cases.split(",")
+    if "quad-1k" in cases:
+        pd_case("quad-1k", "quadrotor", 1000, args.repeats)
+    if "di-1k" in cases:
+        pd_case("di-1k", "double-integrator", 1000, 1)
+    if "quad-5k" in cases:
+        pd_case("quad-5k", "quadrotor", 5000, 1)
+    if "coupled-vs-pd" in cases:
+        rows = []
+        for n in (int(s) for s in args.coupled_sizes.split(",")):
+            cfg = with_agents(PRESETS["quadrotor"], n)
+            row = {"N": n}
+            for method in ("primal-dual", "coupled-expanded", "coupled-exact"):
+                if method == "coupled-exact" and n > args.exact_max:
+                    continue
+                reps = args.repeats if n <= 50 else 1
+                times, conv = [], []
+                for _ in range(reps):
+                    if method == "primal-dual":
+                        _, sol, _ = solve_config(replace(cfg), exact=False)
+                    else:
+                        _, sol = coupled_solve(cfg, method.split("-")[1], max_iterations=20_000)
+                    times.append(sol.wall_time_s)
+                    conv.append(sol.converged)
+                row[method] = {
+                    "best_s": min(times),
+                    "median_s": statistics.median(times),
+                    "converged": all(conv),
+                    "repeats": reps,
+                }
+                print(f"  coupled-vs-pd N={n} {method}: {row[method]}", file=sys.stderr, flush=True)
+            rows.append(row)
+            results["cases"]["coupled-vs-pd"] = rows
+            save()
+    print(f"device: {results['device']}")
+    for name, case in results["cases"].items():
+        if name == "coupled-vs-pd":
+            print("\ncoupled-vs-pd (time to ||grad J_r|| < 0.5, best of repeats, seconds; compile time excluded)")
+            print(f"{'N':>6s} {'primal-dual':>12s} {'coupled J_r':>12s} {'coupled exact':>14s}")
+            for row in case:
+                cell = lambda m, row=row: (
+                    (f"{row[m]['best_s']:.1f}" + ("" if row[m]["converged"] else "*")) if m in row else "-"
+                )  # noqa: E731
+                print(
+                    f"{row['N']:6d} {cell('primal-dual'):>12s} {cell('coupled-expanded'):>12s} {cell('coupled-exact'):>14s}"
+                )
+            print("(* = did not reach the tolerance)")
+        else:
+            r0 = case["runs"]
+            print(
+                f"{name}: median {case['median_wall_time_s']:.1f} s, best {case['best_wall_time_s']:.1f} s over {len(r0)} run(s); converged {[r['converged'] for r in r0]}; "
+                f"outer iterations {[r['outer_iterations'] for r in r0]}; compile {r0[0]['compile_time_s']:.1f} s"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
