@@ -23,6 +23,7 @@ OBSTACLES = ("none", "paper", "offset", "smooth")
 KERNEL_TYPES = ("gaussian", "imq")
 FEATURE_TYPES = ("neural", "rff")
 PRECISIONS = ("float32", "float64")
+LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 
 
 def _choice(key: str, value: object, options: tuple[str, ...]) -> None:
@@ -107,17 +108,7 @@ class FeaturesConfig:
 class SolverConfig:
     iterations: int = 20  # L-BFGS iterations per dual update
     memory: int = 10  # L-BFGS memory
-    steps: tuple[float, ...] = (
-        2.0,
-        1.0,
-        0.5,
-        0.25,
-        0.1,
-        0.03,
-        0.01,
-        1e-3,
-        1e-4,
-    )  # candidate step lengths tried at once by the line search
+    steps: tuple[float, ...] = LINE_SEARCH_STEPS  # candidate step lengths tried at once by the line search
     gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
     gd_learning_rate: float = 1e-2  # initial step of the gradient-descent line search
     gamma: float = 10.0  # dual proximal parameter (h_a = h gamma; 10 gives h_a = 0.2 at h = 0.02)

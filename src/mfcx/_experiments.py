@@ -93,9 +93,8 @@ def run_kernel_fit(
     """Fit neural features, write ``features.npz`` + ``report.json`` (+ ``kernel.png``) into ``out``."""
     k = GaussianKernel(sigma=sigma) if kernel == "gaussian" else InverseMultiquadricKernel(c=c, beta=beta)
     base = FitConfig()
-    decay_every = max(
-        1, min(base.decay_every, iterations // 5 if iterations < 5 * base.decay_every else base.decay_every)
-    )
+    # the paper's schedule decays 5 times over 5e4 iterations: a shorter fit keeps the same shape
+    decay_every = base.decay_every if iterations >= 5 * base.decay_every else max(1, iterations // 5)
     cfg = replace(
         base,
         lower=lower or base.lower,

@@ -51,7 +51,8 @@ class FitConfig:
     """Settings of :func:`fit_features` (defaults: the paper's, except the fit box and the local pairs).
 
     Attributes:
-        lower, upper: corners of the fit box (default: the benchmark workspace, see presets).
+        lower, upper: corners of the fit box (default [-3.5, 3.5]^3: the shipped centred fit; the shipped
+            workspace fit used (-4, -4.5, -4) to (5, 3.5, 8.5)).
         hidden, r, activation: network shape (paper: 100 hidden units, r = 50).
         samples: size of the training pool of pairs (paper: 1e5).
         iterations: Adam iterations (paper: 5e4).
@@ -66,8 +67,8 @@ class FitConfig:
         seed: PRNG seed.
     """
 
-    lower: tuple[float, ...] = (-4.0, -4.5, -4.0)
-    upper: tuple[float, ...] = (5.0, 3.5, 8.5)
+    lower: tuple[float, ...] = (-3.5, -3.5, -3.5)
+    upper: tuple[float, ...] = (3.5, 3.5, 3.5)
     hidden: int = 100
     r: int = 50
     activation: str = "tanh"

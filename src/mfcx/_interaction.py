@@ -41,7 +41,6 @@ def _pair_sums(
     pp = jnp.concatenate([p, jnp.zeros((pad, dim), p.dtype)]).reshape(nb, block, dim)
     valid = (jnp.arange(nb * block) < n).reshape(nb, block)
     index = jnp.arange(nb * block).reshape(nb, block)
-    vg = jax.vmap(jax.vmap(jax.value_and_grad(kernel), in_axes=(None, 0)), in_axes=(0, None))
 
     def row_block(args):
         rows, row_idx = args
@@ -49,13 +48,11 @@ def _pair_sums(
         def col_block(carry, cols):
             s, g = carry
             cp, cvalid, cidx = cols
-            val, grad = vg(rows, cp)  # (block, block), (block, block, dim)
-            mask = cvalid[None, :]
+            mask = jnp.broadcast_to(cvalid[None, :], (block, block))
             if not include_self:
                 mask = mask & (row_idx[:, None] != cidx[None, :])
-            val = jnp.where(mask, val, 0.0)
-            grad = jnp.where(mask[..., None], grad, 0.0)
-            return (s + val.sum(1), g + grad.sum(1)), None
+            ds, dg = kernel.block_sums(rows, cp, mask)
+            return (s + ds, g + dg), None
 
         init = (jnp.zeros(block, p.dtype), jnp.zeros((block, dim), p.dtype))
         (s, g), _ = jax.lax.scan(col_block, init, (pp, valid, index))

@@ -62,27 +62,7 @@ def read_npz(
     Returns:
         (arrays, metadata).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    if path.stat().st_size > MAX_FILE_BYTES:
-        raise ValueError(f"{path}: file is larger than {MAX_FILE_BYTES} bytes, refused")
-    try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise ValueError(f"{path}: not an mfcx file (a plain array, not an .npz archive)")
-        with loaded as data:
-            names = set(data.files)
-            if META_KEY not in names:
-                raise ValueError(f"{path}: not an mfcx file (no metadata entry)")
-            meta = json.loads(str(data[META_KEY][()]))
-            arrays = {k: data[k] for k in names - {META_KEY}}
-    except ValueError as exc:
-        if str(exc).startswith(str(path)):
-            raise
-        raise ValueError(f"{path}: unreadable or unsafe array file ({exc})") from None
-    except (OSError, zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: corrupted or truncated file ({type(exc).__name__}: {exc})") from None
+    arrays, meta = _open(path)
     if not isinstance(meta, dict) or meta.get("format") != fmt:
         raise ValueError(
             f"{path}: expected format {fmt!r}, got {meta.get('format') if isinstance(meta, dict) else meta!r}"
@@ -113,6 +93,37 @@ def read_npz(
         if require_finite and kind == "f" and not np.all(np.isfinite(arr)):
             raise ValueError(f"{path}: entry {name!r}: non-finite values")
     meta["sizes"] = sizes
+    return arrays, meta
+
+
+def entry_names(path: str | os.PathLike) -> set[str]:
+    """The array entries of an mfcx file (opened safely, nothing checked beyond readability)."""
+    return set(_open(path)[0])
+
+
+def _open(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
+    """Open an ``.npz`` without pickle: (arrays, metadata), refusing unreadable or non-mfcx files."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise ValueError(f"{path}: file is larger than {MAX_FILE_BYTES} bytes, refused")
+    try:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not an mfcx file (a plain array, not an .npz archive)")
+        with loaded as data:
+            names = set(data.files)
+            if META_KEY not in names:
+                raise ValueError(f"{path}: not an mfcx file (no metadata entry)")
+            meta = json.loads(str(data[META_KEY][()]))
+            arrays = {k: data[k] for k in names - {META_KEY}}
+    except ValueError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        raise ValueError(f"{path}: unreadable or unsafe array file ({exc})") from None
+    except (OSError, zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: corrupted or truncated file ({type(exc).__name__}: {exc})") from None
     return arrays, meta
 
 

@@ -11,6 +11,7 @@ import abc
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -35,6 +36,18 @@ class Kernel(eqx.Module):
         """The kernel divided by its weight (the shape that features are fitted to)."""
         return self
 
+    def block_sums(self, x: Array, y: Array, mask: Array) -> tuple[Array, Array]:
+        """Row sums over a tile: ``s_i = sum_j m_ij K(x_i, y_j)`` and ``g_i = sum_j m_ij grad_1 K(x_i, y_j)``.
+
+        ``x`` (B, dim), ``y`` (C, dim), ``mask`` (B, C). The default differentiates the kernel pair by pair;
+        radial kernels override it with matrix products.
+        """
+        vg = jax.vmap(jax.vmap(jax.value_and_grad(self), in_axes=(None, 0)), in_axes=(0, None))
+        val, grad = vg(x, y)
+        val = jnp.where(mask, val, 0.0)
+        grad = jnp.where(mask[..., None], grad, 0.0)
+        return val.sum(1), grad.sum(1)
+
     @property
     def weight(self) -> float:
         """The overall weight (alpha1) of the kernel; 1 for kernels without one."""
@@ -44,25 +57,45 @@ class Kernel(eqx.Module):
         return {"type": type(self).__name__, "dim": self.dim}
 
 
-class GaussianKernel(Kernel):
+class RadialKernel(Kernel):
+    """Abstract kernel ``K(x, y) = phi(||x - y||^2)``: tiles are evaluated with matrix products."""
+
+    @abc.abstractmethod
+    def profile(self, d2: Array) -> Array:
+        """``phi(d2)``, elementwise."""
+
+    def __call__(self, x: Array, y: Array) -> Array:
+        d = x - y
+        return self.profile(jnp.sum(d * d))
+
+    @property
+    def translation_invariant(self) -> bool:
+        return True
+
+    def block_sums(self, x: Array, y: Array, mask: Array) -> tuple[Array, Array]:
+        # ||x - y||^2 = |x|^2 + |y|^2 - 2 x.y (clamped at 0 against round-off); grad_1 K = 2 phi'(d2) (x - y)
+        d2 = jnp.maximum(jnp.sum(x * x, 1)[:, None] + jnp.sum(y * y, 1)[None, :] - 2.0 * x @ y.T, 0.0)
+        phi, dphi = jax.jvp(self.profile, (d2,), (jnp.ones_like(d2),))
+        phi = jnp.where(mask, phi, 0.0)
+        dphi = jnp.where(mask, dphi, 0.0)
+        g = 2.0 * (jnp.sum(dphi, 1)[:, None] * x - dphi @ y)
+        return jnp.sum(phi, 1), g
+
+
+class GaussianKernel(RadialKernel):
     """``K(x, y) = alpha * exp(-||x - y||^2 / (2 sigma^2))`` (paper eq. exp_kernel: sigma = 1)."""
 
     alpha: float = eqx.field(default=1.0, static=True)
     sigma: float = eqx.field(default=1.0, static=True)
     dim: int = eqx.field(default=3, static=True)
 
-    @property
-    def translation_invariant(self) -> bool:
-        return True
-
     def __check_init__(self) -> None:
         v.nonnegative("kernel.alpha1", self.alpha)
         v.positive("kernel.sigma", self.sigma)
         v.positive_int("kernel.dim", self.dim)
 
-    def __call__(self, x: Array, y: Array) -> Array:
-        d = x - y
-        return self.alpha * jnp.exp(-jnp.sum(d * d) / (2.0 * self.sigma**2))
+    def profile(self, d2: Array) -> Array:
+        return self.alpha * jnp.exp(-d2 / (2.0 * self.sigma**2))
 
     def normalised(self) -> GaussianKernel:
         return GaussianKernel(alpha=1.0, sigma=self.sigma, dim=self.dim)
@@ -75,7 +108,7 @@ class GaussianKernel(Kernel):
         return super().describe() | {"alpha": self.alpha, "sigma": self.sigma}
 
 
-class InverseMultiquadricKernel(Kernel):
+class InverseMultiquadricKernel(RadialKernel):
     """``K(x, y) = alpha * (1 + ||x - y||^2 / c^2)^(-beta)``, positive definite for ``beta > 0``.
 
     With ``beta = 1/2`` it is a regularised inverse distance: ``alpha c / sqrt(c^2 + ||x - y||^2)``.
@@ -86,19 +119,14 @@ class InverseMultiquadricKernel(Kernel):
     beta: float = eqx.field(default=0.5, static=True)
     dim: int = eqx.field(default=3, static=True)
 
-    @property
-    def translation_invariant(self) -> bool:
-        return True
-
     def __check_init__(self) -> None:
         v.nonnegative("kernel.alpha1", self.alpha)
         v.positive("kernel.c", self.c)
         v.positive("kernel.beta", self.beta)
         v.positive_int("kernel.dim", self.dim)
 
-    def __call__(self, x: Array, y: Array) -> Array:
-        d = x - y
-        return self.alpha * (1.0 + jnp.sum(d * d) / self.c**2) ** (-self.beta)
+    def profile(self, d2: Array) -> Array:
+        return self.alpha * (1.0 + d2 / self.c**2) ** (-self.beta)
 
     def normalised(self) -> InverseMultiquadricKernel:
         return InverseMultiquadricKernel(alpha=1.0, c=self.c, beta=self.beta, dim=self.dim)

@@ -20,6 +20,7 @@ import optax
 from jax import Array
 
 from . import _validate as v
+from ._config import LINE_SEARCH_STEPS
 
 
 class PrimalSolver(eqx.Module):
@@ -71,7 +72,7 @@ def _guarded_loop(
     return theta
 
 
-DEFAULT_STEPS: tuple[float, ...] = (2.0, 1.0, 0.5, 0.25, 0.1, 0.03, 1e-2, 1e-3, 1e-4)
+DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
 
 
 def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array) -> Array:

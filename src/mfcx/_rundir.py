@@ -145,23 +145,16 @@ def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
     """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked."""
     import jax.numpy as jnp
 
-    probe_schema = {"a": (("n", "r"), "f"), "K_r": (("r", "r"), "f")}
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            names = set(data.files)
-    except Exception as exc:  # unreadable: let read_npz produce the precise message
-        names = set()
-        del exc
-    ftype_names = {n for n in names if n.startswith("features.")}
-    if {"features.w1", "features.b1", "features.w2", "features.b2"} <= ftype_names:
-        schema = probe_schema | {
+    schema: dict = {"a": (("n", "r"), "f"), "K_r": (("r", "r"), "f")}
+    if "features.w1" in _io.entry_names(path):
+        schema |= {
             "features.w1": (("hidden", "dim"), "f"),
             "features.b1": (("hidden",), "f"),
             "features.w2": (("r", "hidden"), "f"),
             "features.b2": (("r",), "f"),
         }
     else:
-        schema = probe_schema | {"features.omega": (("half_r", "dim"), "f")}
+        schema |= {"features.omega": (("half_r", "dim"), "f")}
     arrays, meta = _io.read_npz(path, DUAL_FORMAT, schema)
     fmeta = meta.get("features", {})
     if not isinstance(fmeta, dict) or fmeta.get("type") not in ("neural", "rff"):
