@@ -89,21 +89,9 @@ def _progress(quiet: bool):
 
 
 def _print_summary(summary: dict, path: Path) -> None:
-    keys = (
-        "converged",
-        "outer_iterations",
-        "primal_grad_norm",
-        "dual_residual",
-        "mfc_grad_norm",
-        "worst_agent_grad_norm",
-        "objective_Jr",
-        "objective_J_exact",
-        "wall_time_s",
-        "compile_time_s",
-        "mean_final_distance",
-        "fraction_within_0_5",
-        "min_pair_distance",
-    )
+    from ._run import SUMMARY_KEYS
+
+    keys = [k for k in SUMMARY_KEYS if k != "kernel_rel_error"]
     for k in keys:
         if k in summary:
             val = summary[k]
