@@ -4,12 +4,16 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": "off", "JAX_PLATFORMS": "cpu"}
+# one persistent compilation cache for this test session: the toy runs share programs, and later
+# subprocesses load them instead of compiling again
+_CACHE = tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
+ENV = {**os.environ, "MFCX_COMPILATION_CACHE": _CACHE, "JAX_PLATFORMS": "cpu"}
 TOY = [
     "--set",
     "solver.max_outer=2",
