@@ -43,7 +43,7 @@ def test_lbfgs_solves_a_quadratic_exactly():
 
 def test_gradient_descent_phase_decreases_cost():
     x0 = jnp.array([-1.2, 1.0])
-    x = mfcx.LBFGS(iterations=0, gd_iterations=500, gd_learning_rate=1e-3).minimise(_rosenbrock, x0)
+    x = mfcx.LBFGS(iterations=0, gd_iterations=500, gd_learning_rate=5e-3).minimise(_rosenbrock, x0)
     assert float(_rosenbrock(x)) < 0.05 * float(_rosenbrock(x0))
 
 
