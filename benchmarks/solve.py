@@ -102,9 +102,10 @@ def main() -> int:
             print("\ncoupled-vs-pd (time to ||grad J_r|| < 0.5, best of repeats, seconds; compile time excluded)")
             print(f"{'N':>6s} {'primal-dual':>12s} {'coupled J_r':>12s} {'coupled exact':>14s}")
             for row in case:
-                cell = lambda m, row=row: (
-                    (f"{row[m]['best_s']:.1f}" + ("" if row[m]["converged"] else "*")) if m in row else "-"
-                )  # noqa: E731
+
+                def cell(m, row=row):
+                    return (f"{row[m]['best_s']:.1f}" + ("" if row[m]["converged"] else "*")) if m in row else "-"
+
                 print(
                     f"{row['N']:6d} {cell('primal-dual'):>12s} {cell('coupled-expanded'):>12s} {cell('coupled-exact'):>14s}"
                 )
