@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import platform
 import shutil
 import sys
@@ -216,7 +215,3 @@ def run_meta(problem: Problem, seed: int, command: list[str] | None) -> dict:
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "x64": bool(jax.config.jax_enable_x64),
     }
-
-
-def dumps(obj: object) -> str:
-    return json.dumps(obj, indent=2, sort_keys=True)
