@@ -75,6 +75,15 @@ def _guarded_loop(
 DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
 
 
+def _check_budget(solver) -> None:
+    """The fields every L-BFGS + gradient-descent solver shares."""
+    v.positive_int("primal.iterations", solver.iterations, minimum=0)
+    v.positive_int("primal.memory", solver.memory)
+    v.positive_int("primal.gd_iterations", solver.gd_iterations, minimum=0)
+    v.positive("primal.gd_learning_rate", solver.gd_learning_rate)
+    v.nonnegative("primal.tol", solver.tol)
+
+
 def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array) -> Array:
     """L-BFGS two-loop recursion: ``H g`` from the (circular) memory ``S, Y`` of shape (m, dim)."""
     m = S.shape[0]
@@ -207,11 +216,7 @@ class LBFGS(PrimalSolver):
     tol: float = eqx.field(default=0.0, static=True)
 
     def __check_init__(self) -> None:
-        v.positive_int("primal.iterations", self.iterations, minimum=0)
-        v.positive_int("primal.memory", self.memory)
-        v.positive_int("primal.gd_iterations", self.gd_iterations, minimum=0)
-        v.positive("primal.gd_learning_rate", self.gd_learning_rate)
-        v.nonnegative("primal.tol", self.tol)
+        _check_budget(self)
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
@@ -272,12 +277,8 @@ class ZoomLBFGS(PrimalSolver):
     tol: float = eqx.field(default=0.0, static=True)
 
     def __check_init__(self) -> None:
-        v.positive_int("primal.iterations", self.iterations, minimum=0)
-        v.positive_int("primal.memory", self.memory)
+        _check_budget(self)
         v.positive_int("primal.linesearch_steps", self.linesearch_steps)
-        v.positive_int("primal.gd_iterations", self.gd_iterations, minimum=0)
-        v.positive("primal.gd_learning_rate", self.gd_learning_rate)
-        v.nonnegative("primal.tol", self.tol)
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         theta = theta0

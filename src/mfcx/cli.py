@@ -60,8 +60,13 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
     return out
 
 
-def _default_out(kind: str) -> Path:
-    return Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+def _out_dir(args: argparse.Namespace, kind: str) -> Path:
+    """``--out``, or ``runs/KIND-TIMESTAMP``; refused (before any work) if it already holds a run."""
+    from ._rundir import check_out_dir
+
+    out = Path(args.out) if args.out else Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+    check_out_dir(out, args.force)
+    return out
 
 
 def _progress(quiet: bool):
@@ -126,10 +131,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from ._presets import with_agents
 
     cfg = with_agents(cfg, args.agents, args.seed)
-    out = Path(args.out) if args.out else _default_out(cfg.name)
-    from ._rundir import check_out_dir
-
-    check_out_dir(out, args.force)
+    out = _out_dir(args, cfg.name)
     configure_jax(cfg.solver.precision)
     from ._run import solve_config, write_run
 
@@ -145,10 +147,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
 
 def cmd_reuse(args: argparse.Namespace) -> int:
-    from ._rundir import check_out_dir
 
-    out = Path(args.out) if args.out else _default_out("reuse")
-    check_out_dir(out, args.force)
+    out = _out_dir(args, "reuse")
     from ._config import load_toml
     from ._presets import PRESETS, with_agents
 
@@ -189,11 +189,9 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     from ._config import apply_overrides
     from ._presets import with_agents
     from ._run import resolve_config
-    from ._rundir import check_out_dir
 
     cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
-    out = Path(args.out) if args.out else _default_out(f"coupled-{cfg.name}")
-    check_out_dir(out, args.force)
+    out = _out_dir(args, f"coupled-{cfg.name}")
     configure_jax(cfg.solver.precision)
     from ._run import coupled_solve, summarise, write_run
 
@@ -209,10 +207,8 @@ def cmd_coupled(args: argparse.Namespace) -> int:
 
 
 def cmd_fit_kernel(args: argparse.Namespace) -> int:
-    from ._rundir import check_out_dir
 
-    out = Path(args.out) if args.out else _default_out("kernel-fit")
-    check_out_dir(out, args.force)
+    out = _out_dir(args, "kernel-fit")
     configure_jax("float32")
     from ._experiments import run_kernel_fit
 
@@ -248,10 +244,7 @@ def cmd_interaction_timing(args: argparse.Namespace) -> int:
     configure_jax("float32")
     from ._experiments import run_interaction_timing
 
-    out = Path(args.out) if args.out else _default_out("interaction-timing")
-    from ._rundir import check_out_dir
-
-    check_out_dir(out, args.force)
+    out = _out_dir(args, "interaction-timing")
     rows = run_interaction_timing(out, sizes=_ints(args.sizes, "--sizes"), force=args.force, plots=not args.no_plots)
     print(f"{'N':>8s} {'exact (s)':>11s} {'expanded (s)':>13s} {'ratio':>9s} {'rel. error':>11s}")
     for r in rows:
@@ -265,10 +258,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     if args.name not in EXPERIMENTS:
         raise ValueError(f"experiment: unknown experiment {args.name!r} (expected one of {', '.join(EXPERIMENTS)})")
-    out = Path(args.out) if args.out else _default_out(args.name)
-    from ._rundir import check_out_dir
-
-    check_out_dir(out, args.force)
+    out = _out_dir(args, args.name)
     configure_jax("float32")
     result = run_experiment(
         args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=not args.no_plots
