@@ -179,8 +179,9 @@ def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
         raise ValueError(
             f"{path}: a: shape {arrays['a'].shape} disagrees with the recorded n={meta.get('n')}, r={meta.get('r')}"
         )
-    if not isinstance(meta.get("fingerprint"), str):
-        raise ValueError(f"{path}: no problem fingerprint")
+    fp = meta.get("fingerprint")
+    if not isinstance(fp, str) or len(fp) != 64 or any(ch not in "0123456789abcdef" for ch in fp):
+        raise ValueError(f"{path}: no problem fingerprint (expected 64 hex digits, got {str(fp)[:70]!r})")
     return arrays["a"], features, arrays["K_r"], meta
 
 
@@ -202,7 +203,16 @@ def load_solution(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         "states": (("N", "n1", "d"), "f"),
         "a": (("n", "r"), "f"),
     }
-    return _io.read_npz(path, SOLUTION_FORMAT, schema)
+    arrays, meta = _io.read_npz(path, SOLUTION_FORMAT, schema)
+    sizes = meta["sizes"]
+    if sizes["n1"] != sizes["n"] + 1 or arrays["a"].shape[0] != sizes["n"]:
+        raise ValueError(
+            f"{path}: states: expected n + 1 = {sizes['n'] + 1} time points for {sizes['n']} steps, got {sizes['n1']}"
+        )
+    fp = meta.get("fingerprint")
+    if not isinstance(fp, str) or len(fp) != 64 or any(ch not in "0123456789abcdef" for ch in fp):
+        raise ValueError(f"{path}: no problem fingerprint (expected 64 hex digits, got {str(fp)[:70]!r})")
+    return arrays, meta
 
 
 def run_meta(problem: Problem, seed: int, command: list[str] | None) -> dict:
