@@ -29,6 +29,7 @@ from jax import Array
 
 from . import _validate as v
 from ._agent import agent_cost, agent_cost_and_features, rollout
+from ._checkpoint import Checkpointer, SolverState
 from ._dual import dual_residual, dual_update
 from ._primal import LBFGS, PrimalSolver
 from ._problem import Problem
@@ -49,6 +50,8 @@ class Solution:
     wall_time_s: float
     compile_time_s: float
     final: dict = field(default_factory=dict)
+    fault: str | None = None  # the numerical-fault report when stop_reason == "nonfinite"
+    checkpoint_iteration: int | None = None  # iteration of the last checkpoint written (None: not checkpointed)
 
     @property
     def outer_iterations(self) -> int:
@@ -72,28 +75,46 @@ class Evaluation(eqx.Module):
     worst_agent: Array
     objective_Jr: Array
     lagrangian: Array
-    nonfinite_agents: Array
+    unconverged_agents: Array  # agents whose own gradient norm exceeds tol
+    nonfinite: Array  # (len(FAULT_QUANTITIES),) agents with non-finite values, per quantity
+    nonfinite_agents: Array  # agents with any non-finite per-agent quantity
 
 
-def _evaluate(problem: Problem, layout: AgentLayout, x0: Array, theta: Array, a: Array, mask: Array) -> Evaluation:
+FAULT_QUANTITIES = ("states", "cost", "gradient", "features")
+
+
+def _evaluate(
+    problem: Problem, layout: AgentLayout, x0: Array, theta: Array, a: Array, mask: Array, tol: float
+) -> Evaluation:
     """All criteria at ``(theta, a)``: two batched value-and-gradient passes over the agents."""
     h, K_r = problem.grid.h, problem.expansion.K_r
 
     def cost_grad_feats(x, th, aa):
-        (cost, feats), g = jax.value_and_grad(lambda t: agent_cost_and_features(problem, x, t, aa), has_aux=True)(th)
-        return cost, g, feats
+        (cost, (feats, states_ok)), g = jax.value_and_grad(
+            lambda t: agent_cost_and_features(problem, x, t, aa), has_aux=True
+        )(th)
+        return cost, g, feats, states_ok
 
-    cost, grad, feats = per_agent(cost_grad_feats, x0, theta, shared=(a,))
+    cost, grad, feats, states_ok = per_agent(cost_grad_feats, x0, theta, shared=(a,))
     c = layout.mean(feats, mask)
     kc = c @ K_r
-    _, grad_mfc, _ = per_agent(cost_grad_feats, x0, theta, shared=(kc,))
+    _, grad_mfc, _, _ = per_agent(cost_grad_feats, x0, theta, shared=(kc,))
     sq = jnp.sum(grad**2, axis=(2, 3))
     sq_mfc = jnp.sum(grad_mfc**2, axis=(2, 3))
     n = layout.n_agents
     private = cost - h * jnp.sum(a * feats, axis=(2, 3))
     objective = layout.mean(private, mask) + h * 0.5 * jnp.sum(c * kc)
     lagr = layout.mean(cost, mask) - 0.5 * h * jnp.sum(a * jnp.linalg.solve(K_r, a.T).T)
-    bad = ~(jnp.isfinite(cost) & jnp.all(jnp.isfinite(grad), axis=(2, 3)))
+    bad = jnp.stack(
+        [
+            ~states_ok,
+            ~jnp.isfinite(cost),
+            ~jnp.all(jnp.isfinite(grad), axis=(2, 3)),
+            ~jnp.all(jnp.isfinite(feats), axis=(2, 3)),
+        ],
+        axis=-1,
+    )
+    count = lambda b: layout.sum(b.astype(jnp.int32), mask)  # noqa: E731
     return Evaluation(
         c=c,
         primal=jnp.sqrt(layout.sum(sq, mask)) / n,
@@ -102,8 +123,32 @@ def _evaluate(problem: Problem, layout: AgentLayout, x0: Array, theta: Array, a:
         worst_agent=jnp.sqrt(layout.max(sq, mask)),
         objective_Jr=objective,
         lagrangian=lagr,
-        nonfinite_agents=layout.sum(bad.astype(jnp.int32), mask),
+        unconverged_agents=count(~(sq <= tol**2)),
+        nonfinite=count(bad),
+        nonfinite_agents=count(jnp.any(bad, axis=-1)),
     )
+
+
+def fault_message(rec: dict) -> str | None:
+    """The numerical-fault report of an iteration record, or None when everything is finite."""
+    counts = rec.get("nonfinite_by_quantity", {})
+    first = next((q for q in FAULT_QUANTITIES if counts.get(q)), None)
+    if first is not None:
+        others = [f"{q} ({counts[q]})" for q in FAULT_QUANTITIES if counts.get(q) and q != first]
+        also = f"; also non-finite: {', '.join(others)}" if others else ""
+        return (
+            f"numerical fault at outer iteration {rec['iteration']}: {rec['nonfinite_agents']} of {rec['agents']} "
+            f"agents have non-finite values, first offending quantity: {first}{also}"
+        )
+    for key, name in (
+        ("dual_residual", "dual residual (mean features or a)"),
+        ("primal_grad_norm", "primal criterion"),
+        ("mfc_grad_norm", "MFC criterion"),
+        ("objective_Jr", "objective J_r"),
+    ):
+        if not np.isfinite(rec[key]):
+            return f"numerical fault at outer iteration {rec['iteration']}: non-finite {name}"
+    return None
 
 
 @dataclass(frozen=True)
@@ -136,6 +181,16 @@ class PrimalDual:
     def h_a(self, problem: Problem) -> float:
         return problem.grid.h * self.gamma
 
+    def settings(self) -> dict:
+        """The settings that determine the iterates (recorded in, and checked against, checkpoints)."""
+        return {"primal": self.solver.describe(), "gamma": self.gamma, "tol": self.tol, "chunk": self.chunk}
+
+    def memory_template(self, problem: Problem) -> tuple[tuple[tuple[int, ...], str], ...]:
+        """Per-agent (shape, dtype kind) of each leaf of the primal solver's carried state."""
+        theta = jax.ShapeDtypeStruct((problem.n, problem.dynamics.control_dim), jnp.result_type(float))
+        leaves = jax.tree.leaves(jax.eval_shape(self.solver.init_state, theta))
+        return tuple((tuple(leaf.shape), np.dtype(leaf.dtype).kind) for leaf in leaves)
+
     def solve(
         self,
         problem: Problem,
@@ -145,6 +200,9 @@ class PrimalDual:
         a0: np.ndarray | None = None,
         fixed_dual: bool = False,
         callback: Callable[[dict], None] | None = None,
+        resume: SolverState | None = None,
+        checkpoint: Checkpointer | None = None,
+        should_stop: Callable[[], bool] | None = None,
     ) -> Solution:
         """Run the primal-dual iterations from initial states ``x0`` (N, d).
 
@@ -153,7 +211,16 @@ class PrimalDual:
             a0: initial dual variables (n, r); default ``K_r c`` of the initial rollout.
             fixed_dual: keep ``a = a0`` (the reuse of a saved ``a``): primal iterations only, stopping on the
                 primal criterion alone.
-            callback: called with each iteration's record (for progress display and checkpoints).
+            callback: called with each iteration's record (for progress display and logs).
+            resume: continue from this checkpointed state (``x0`` must be the state's own initial states);
+                the iterates that follow are those of the uninterrupted run.
+            checkpoint: write the loop state every ``checkpoint.every`` iterations and when stopping early.
+            should_stop: polled after each iteration; True stops the solve there (``stop_reason``
+                ``"interrupted"``) after a final checkpoint.
+
+        A non-finite state, cost, gradient or feature of any agent, or a non-finite criterion, stops the solve
+        in the iteration it appears (``stop_reason`` ``"nonfinite"``, the report in ``Solution.fault``); the
+        returned iterate and the checkpoint are the last good ones.
         """
         x0 = np.asarray(x0, dtype=np.float64)
         n_agents = x0.shape[0]
@@ -161,6 +228,10 @@ class PrimalDual:
             raise ValueError(f"initial.states: expected shape (N, {problem.dynamics.state_dim}), got {x0.shape}")
         if fixed_dual and a0 is None:
             raise ValueError("a: a fixed-dual (reuse) solve needs the dual variables a")
+        if resume is not None:
+            if resume.x0.shape != x0.shape or not np.array_equal(resume.x0, x0):
+                raise ValueError("resume: the checkpoint's initial states differ from x0")
+            theta0, a0 = resume.theta, resume.a if not fixed_dual else a0
         dtype = jnp.result_type(float)
         layout = AgentLayout.plan(n_agents, self.chunk)
         mask = layout.mask()
@@ -169,6 +240,7 @@ class PrimalDual:
         h_a = self.h_a(problem)
         K_r = problem.expansion.K_r.astype(dtype)
         solver = self.solver
+        tol = self.tol
 
         def primal(xs, theta, memory, a):
             def one(x, th, mem, aa):
@@ -178,26 +250,44 @@ class PrimalDual:
 
         def step(xs, theta, memory, a, mask):
             theta, memory = primal(xs, theta, memory, a)
-            ev = _evaluate(problem, layout, xs, theta, a, mask)
+            ev = _evaluate(problem, layout, xs, theta, a, mask, tol)
             a_next = a if fixed_dual else dual_update(a, ev.c, K_r, h_a)
             return theta, memory, a_next, ev
 
-        evaluate = jax.jit(lambda xs, theta, a, mask: _evaluate(problem, layout, xs, theta, a, mask))
+        evaluate = jax.jit(lambda xs, theta, a, mask: _evaluate(problem, layout, xs, theta, a, mask, tol))
         t_compile = time.perf_counter()
         if a0 is None:
             zero = jnp.zeros((problem.n, problem.r), dtype)
             a = evaluate(xs, theta, zero, mask).c @ K_r
         else:
             a = jnp.asarray(v.finite_array("a", a0, (problem.n, problem.r)), dtype)
-        memory = jax.jit(lambda th: per_agent(solver.init_state, th))(theta)
+        if resume is None:
+            memory = jax.jit(lambda th: per_agent(solver.init_state, th))(theta)
+        else:
+            treedef = jax.tree.structure(jax.eval_shape(lambda th: per_agent(solver.init_state, th), theta))
+            memory = jax.tree.unflatten(treedef, [layout.pack(leaf) for leaf in resume.memory])
         step_c = jax.jit(step, donate_argnums=(2,)).lower(xs, theta, memory, a, mask).compile()
         compile_time = time.perf_counter() - t_compile
 
-        history: list[dict] = []
-        converged, reason = False, "max_outer"
+        def state(it, theta, memory, a, history) -> SolverState:
+            return SolverState(
+                iteration=it,
+                theta=layout.unpack(theta),
+                a=np.asarray(a),
+                memory=tuple(layout.unpack(leaf) for leaf in jax.tree.leaves(memory)),
+                x0=x0,
+                history=list(history),
+            )
+
+        history: list[dict] = [] if resume is None else [dict(h) for h in resume.history]
+        start = len(history)
+        t_offset = history[-1]["wall_time_s"] if history else 0.0
+        converged, reason, fault = False, "max_outer", None
+        last_saved = start
         t0 = time.perf_counter()
-        for it in range(1, self.max_outer + 1):
-            new_theta, memory, a_next, ev = step_c(xs, theta, memory, a, mask)
+        for it in range(start + 1, self.max_outer + 1):
+            new_theta, new_memory, a_next, ev = step_c(xs, theta, memory, a, mask)
+            counts = np.asarray(ev.nonfinite)
             rec = {
                 "iteration": it,
                 "primal_grad_norm": float(ev.primal),
@@ -206,18 +296,26 @@ class PrimalDual:
                 "worst_agent_grad_norm": float(ev.worst_agent),
                 "objective_Jr": float(ev.objective_Jr),
                 "lagrangian": float(ev.lagrangian),
+                "unconverged_agents": int(ev.unconverged_agents),
                 "nonfinite_agents": int(ev.nonfinite_agents),
-                "wall_time_s": time.perf_counter() - t0,
+                "wall_time_s": t_offset + time.perf_counter() - t0,
             }
+            fault = fault_message(
+                rec
+                | {
+                    "agents": n_agents,
+                    "nonfinite_by_quantity": dict(zip(FAULT_QUANTITIES, counts.tolist(), strict=True)),
+                }
+            )
             history.append(rec)
             if callback is not None:
                 callback(rec)
-            if rec["nonfinite_agents"] or not all(
-                np.isfinite(rec[k]) for k in ("primal_grad_norm", "dual_residual", "mfc_grad_norm")
-            ):
+            if fault is not None:
+                # the step that produced the fault is dropped; theta, a and the last checkpoint are the last
+                # good ones (the donated memory is not: a resume starts from the checkpoint)
                 reason = "nonfinite"
                 break
-            theta = new_theta
+            theta, memory = new_theta, new_memory
             done = rec["primal_grad_norm"] <= self.tol
             if not fixed_dual:
                 done = done and rec["dual_residual"] < self.tol and rec["mfc_grad_norm"] < self.tol
@@ -225,6 +323,13 @@ class PrimalDual:
                 converged, reason = True, "tolerance"
                 break
             a = a_next
+            stop = should_stop is not None and should_stop()
+            if checkpoint is not None and (stop or checkpoint.due(it) or it == self.max_outer):
+                checkpoint.write(state(it, theta, memory, a, history))
+                last_saved = it
+            if stop:
+                reason = "interrupted"
+                break
         wall = time.perf_counter() - t0
         states = jax.jit(lambda xs, th: per_agent(lambda x, t: rollout(problem, x, t), xs, th))(xs, theta)
         return Solution(
@@ -238,4 +343,6 @@ class PrimalDual:
             wall_time_s=wall,
             compile_time_s=compile_time,
             final=history[-1] if history else {},
+            fault=fault,
+            checkpoint_iteration=last_saved if checkpoint is not None else None,
         )

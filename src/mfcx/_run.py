@@ -6,12 +6,15 @@ tests use them directly.
 
 from __future__ import annotations
 
+import json
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from . import _rundir as rd
+from ._checkpoint import Checkpointer, settings_fingerprint
 from ._config import RunConfig, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
@@ -36,7 +39,17 @@ SUMMARY_KEYS = (
     "fraction_within_0_5",
     "min_pair_distance",
     "kernel_rel_error",
+    "stopped",
+    "unconverged_agents",
 )
+CHECKPOINT_FILE = "checkpoint.npz"
+LOG_FILE = "log.txt"
+STOPPED = {
+    "tolerance": "converged",
+    "max_outer": "max_outer",
+    "interrupted": "interrupted",
+    "nonfinite": "numerical_fault",
+}
 
 
 def resolve_config(spec: str) -> RunConfig:
@@ -60,9 +73,15 @@ def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int 
         "mfc_grad_norm": last.get("mfc_grad_norm"),
         "worst_agent_grad_norm": last.get("worst_agent_grad_norm"),
         "objective_Jr": last.get("objective_Jr"),
-        "wall_time_s": sol.wall_time_s,
+        "wall_time_s": last.get("wall_time_s", sol.wall_time_s),
         "compile_time_s": sol.compile_time_s,
+        "stopped": STOPPED.get(sol.stop_reason, sol.stop_reason),
+        "unconverged_agents": last.get("unconverged_agents"),
     }
+    if sol.fault is not None:
+        out["fault"] = sol.fault
+    if sol.checkpoint_iteration is not None:
+        out["checkpoint_iteration"] = sol.checkpoint_iteration
     out |= swarm_metrics(problem, sol.x0, sol.theta, sol.states, exact=exact, seed=seed)
     return out
 
@@ -87,6 +106,91 @@ def write_run(
         rd.save_solution(w.path("solution.npz"), problem, sol.x0, sol.theta, sol.states, sol.a)
         rd.save_dual(w.path("dual.npz"), problem, sol.a)
         return w.commit()
+
+
+def start_run_dir(out: Path, cfg: RunConfig, problem: Problem, *, force: bool, command: list[str] | None) -> Path:
+    """Create the run directory of a checkpointed solve: ``config.toml`` and ``meta.json`` at once.
+
+    The directory then holds a run in progress (no ``summary.json`` yet): its checkpoint and log are written
+    as it goes, so a killed run can be resumed from it.
+    """
+    rd.check_out_dir(out, force)
+    if force and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    from . import _io
+
+    (out / "config.toml").write_text(cfg.to_toml())
+    _io.write_json(out / "meta.json", rd.run_meta(problem, cfg.problem.seed, command))
+    return out
+
+
+def finish_run_dir(out: Path, problem: Problem, sol: Solution, summary: dict, *, extra: dict | None = None) -> Path:
+    """Write the results of a (possibly interrupted) solve into its run directory; ``summary.json`` last.
+
+    After a numerical fault no ``dual.npz`` is written (the run's ``a`` must not be reused); the last good
+    iterate is still in ``solution.npz`` and the checkpoint.
+    """
+    from . import _io
+
+    if extra:
+        _io.write_json(out / "meta.json", _read_meta(out) | extra)
+    _io._atomic_write(out / "history.csv", rd.history_csv(sol.history).encode())
+    rd.save_solution(out / "solution.npz", problem, sol.x0, sol.theta, sol.states, sol.a)
+    if sol.stop_reason != "nonfinite":
+        rd.save_dual(out / "dual.npz", problem, sol.a)
+    else:
+        (out / "dual.npz").unlink(missing_ok=True)
+    _io.write_json(out / "summary.json", _jsonable(summary))
+    return out
+
+
+def solve_in_dir(
+    cfg: RunConfig,
+    out: Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    checkpoint_every: int = 5,
+    progress: Callable[[dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
+    on_start: Callable[[], None] | None = None,
+    exact: bool = True,
+    command: list[str] | None = None,
+) -> tuple[Problem, Solution, dict]:
+    """A checkpointed solve into the run directory ``out``, or (``resume``) the continuation of one.
+
+    Resuming reads ``out/checkpoint.npz`` (checked against the problem and solver settings of ``cfg``) and
+    continues with the same iterates as an uninterrupted run; the initial states are drawn again from the
+    seed and must equal the checkpoint's. ``on_start`` is called once everything is checked, before solving.
+    """
+    problem = build_problem(cfg)
+    x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
+    solver = build_solver(cfg.solver)
+    ck = Checkpointer(
+        out / CHECKPOINT_FILE,
+        every=checkpoint_every,
+        problem_fingerprint=problem.fingerprint(),
+        settings=settings_fingerprint(solver.settings()),
+        on_write=on_checkpoint,
+    )
+    state = None
+    extra = None
+    if resume:
+        state = ck.load(solver.memory_template(problem))
+        if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
+            raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
+        resumed = _read_meta(out).get("resumed", [])
+        extra = {"resumed": [*resumed, {"from_iteration": state.iteration, "command": command}]}
+    else:
+        start_run_dir(out, cfg, problem, force=force, command=command)
+    if on_start is not None:
+        on_start()
+    sol = solver.solve(problem, x0, callback=progress, resume=state, checkpoint=ck, should_stop=should_stop)
+    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed)
+    finish_run_dir(out, problem, sol, summary, extra=extra)
+    return problem, sol, summary
 
 
 def solve_config(
@@ -141,6 +245,15 @@ def coupled_solve(
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = Coupled(form=form, tol=cfg.solver.tol if tol is None else tol, max_iterations=max_iterations)  # type: ignore[arg-type]
     return problem, solver.solve(problem, x0, callback=progress)
+
+
+def _read_meta(out: Path) -> dict:
+    """``meta.json`` of a run directory as a dict ({} when missing or unreadable: it is informational only)."""
+    try:
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
 
 
 def _jsonable(obj):

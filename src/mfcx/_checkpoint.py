@@ -1,0 +1,139 @@
+"""Checkpoints of the primal-dual loop: everything needed to continue a solve exactly where it stopped.
+
+A checkpoint holds the loop state after ``iteration`` completed outer iterations: the controls ``theta``, the
+dual variables ``a``, the primal solver's carried state (the agents' L-BFGS curvature memory, one leaf per
+array, agent axis first), the initial states ``x0`` (drawn once from the seed: the only randomness of a
+solve), the history so far, and the fingerprints of the problem and of the solver settings. Resuming from it
+feeds the same arrays to the same compiled step, so the iterates that follow are the ones an uninterrupted run
+computes (bit for bit on the same machine).
+
+Files are written atomically (:func:`mfcx._io.write_npz`: temporary file, fsync, rename): a kill at any
+instant leaves the previous checkpoint or the new one, never a torn file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import _io
+from . import _validate as v
+
+CHECKPOINT_FORMAT = "mfcx.checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SolverState:
+    """The primal-dual loop after ``iteration`` outer iterations (numpy arrays, agent axis first)."""
+
+    iteration: int
+    theta: np.ndarray  # (N, n, q)
+    a: np.ndarray  # (n, r): the dual variables the next iteration starts from
+    memory: tuple[np.ndarray, ...]  # leaves of the primal solver's carried state, each (N, ...)
+    x0: np.ndarray  # (N, d)
+    history: list[dict] = field(default_factory=list)
+
+
+def settings_fingerprint(solver_description: dict) -> str:
+    """A hash of the settings that determine the iterates (solver type, budgets, gamma, tol, chunking)."""
+    text = json.dumps(solver_description, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def save(path: str | Path, state: SolverState, *, problem_fingerprint: str, settings: str) -> None:
+    """Write ``state`` to ``path`` atomically."""
+    arrays = {
+        "theta": np.asarray(state.theta),
+        "a": np.asarray(state.a),
+        "x0": np.asarray(state.x0),
+    }
+    for i, leaf in enumerate(state.memory):
+        arrays[f"memory.{i}"] = np.asarray(leaf)
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "iteration": int(state.iteration),
+        "fingerprint": problem_fingerprint,
+        "settings": settings,
+        "history": state.history,
+    }
+    _io.write_npz(path, arrays, meta)
+
+
+def load(
+    path: str | Path, *, problem_fingerprint: str, settings: str, memory: tuple[tuple[tuple[int, ...], str], ...]
+) -> SolverState:
+    """Read a checkpoint, refusing one written for another problem or other solver settings.
+
+    Args:
+        memory: the expected per-agent (shape, dtype kind) of each leaf of the primal solver's carried state
+            (:meth:`mfcx.PrimalDual.memory_template`); every entry is checked against it.
+    """
+    path = Path(path)
+    schema: dict = {
+        "theta": (("N", "n", "q"), "f"),
+        "a": (("n", "r"), "f"),
+        "x0": (("N", "d"), "f"),
+    }
+    for i, (shape, kind) in enumerate(memory):
+        schema[f"memory.{i}"] = (("N", *shape), kind)
+    arrays, meta = _io.read_npz(path, CHECKPOINT_FORMAT, schema, versions=(CHECKPOINT_VERSION,))
+    if meta.get("fingerprint") != problem_fingerprint:
+        raise ValueError(
+            f"{path}: checkpoint of another problem (fingerprint {str(meta.get('fingerprint'))[:12]}, "
+            f"this config gives {problem_fingerprint[:12]})"
+        )
+    if meta.get("settings") != settings:
+        raise ValueError(f"{path}: checkpoint written with other solver settings; resume with the run's own config")
+    iteration = meta.get("iteration")
+    if not isinstance(iteration, int) or isinstance(iteration, bool) or iteration < 0:
+        raise ValueError(f"{path}: iteration: expected a non-negative integer, got {iteration!r}")
+    history = meta.get("history")
+    if not isinstance(history, list) or len(history) != iteration or not all(isinstance(h, dict) for h in history):
+        raise ValueError(f"{path}: history: expected {iteration} records")
+    return SolverState(
+        iteration=iteration,
+        theta=arrays["theta"],
+        a=arrays["a"],
+        memory=tuple(arrays[f"memory.{i}"] for i in range(len(memory))),
+        x0=arrays["x0"],
+        history=history,
+    )
+
+
+@dataclass(frozen=True)
+class Checkpointer:
+    """Where and how often a solve writes its checkpoint.
+
+    Attributes:
+        path: the checkpoint file (replaced atomically each time).
+        every: write after every ``every``-th outer iteration (and always when the solve stops early).
+        problem_fingerprint, settings: recorded in the file and checked on resume.
+        on_write: called with the iteration after each write (progress and logs).
+    """
+
+    path: Path
+    every: int = 5
+    problem_fingerprint: str = ""
+    settings: str = ""
+    on_write: Callable[[int], None] | None = None
+
+    def __post_init__(self) -> None:
+        v.positive_int("checkpoint_every", self.every)
+
+    def due(self, iteration: int) -> bool:
+        return iteration % self.every == 0
+
+    def write(self, state: SolverState) -> None:
+        save(self.path, state, problem_fingerprint=self.problem_fingerprint, settings=self.settings)
+        if self.on_write is not None:
+            self.on_write(state.iteration)
+
+    def load(self, memory: tuple[tuple[tuple[int, ...], str], ...]) -> SolverState:
+        return load(self.path, problem_fingerprint=self.problem_fingerprint, settings=self.settings, memory=memory)

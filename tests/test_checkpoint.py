@@ -1,0 +1,323 @@
+"""Checkpoints, resume, graceful stops and numerical faults: real solves, killed and resumed for real.
+
+The truth everywhere is an uninterrupted run of the same config: a resumed run must end on the same
+iterates (float64 on CPU, to 1e-12; in practice bit for bit).
+"""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfcx
+from mfcx import _checkpoint
+from mfcx._agent import agent_cost
+from mfcx._checkpoint import Checkpointer
+from mfcx._progress import Progress, RunLog, estimate_remaining
+from mfcx._rundir import load_solution
+
+_CACHE = tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
+ENV = {**os.environ, "MFCX_COMPILATION_CACHE": _CACHE, "JAX_PLATFORMS": "cpu"}
+# a float64 quadrotor solve long enough (tol unreachable) to be killed in the middle
+LONG = [
+    "--agents",
+    "24",
+    "--set",
+    "solver.precision=float64",
+    "--set",
+    "solver.max_outer=40",
+    "--set",
+    "solver.iterations=4",
+    "--set",
+    "solver.tol=1e-9",
+    "--set",
+    "problem.n=10",
+    "--checkpoint-every",
+    "1",
+    "--no-plots",
+    "--no-exact",
+]
+
+
+def mfcx_cli(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=ENV, timeout=600, **kw
+    )
+
+
+def _start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "mfcx.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"solve ended before {path.name} appeared: {proc.stderr.read()}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            raise AssertionError(f"no {path.name} after {timeout} s")
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> dict:
+    """The uninterrupted run of LONG."""
+    out = tmp_path_factory.mktemp("ref") / "run"
+    res = mfcx_cli("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    arrays, _ = load_solution(out / "solution.npz")
+    return arrays
+
+
+def _assert_same_iterates(run: Path, reference: dict) -> None:
+    arrays, _ = load_solution(run / "solution.npz")
+    np.testing.assert_allclose(arrays["a"], reference["a"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(arrays["theta"], reference["theta"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(arrays["states"], reference["states"], rtol=0, atol=1e-12)
+
+
+def test_sigkill_at_a_random_moment_then_resume_gives_the_uninterrupted_result(tmp_path, reference):
+    out = tmp_path / "run"
+    proc = _start("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
+    _wait_for(out / "checkpoint.npz", proc)
+    time.sleep(random.Random().uniform(0.0, 0.4))  # a random moment after the first checkpoint
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    killed_midway = not (out / "summary.json").exists()
+    # whatever instant the kill hit, the checkpoint is whole and readable
+    ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
+    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] <= 40
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")] or killed_midway
+    res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
+    assert res.returncode == 0, res.stderr
+    _assert_same_iterates(out, reference)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outer_iterations"] == 40 and summary["stopped"] == "max_outer"
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["resumed"][0]["from_iteration"] == ck["iteration"]
+
+
+def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, reference):
+    out = tmp_path / "run"
+    proc = _start("solve", "quadrotor", *LONG, "--out", str(out))
+    _wait_for(out / "checkpoint.npz", proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "SIGINT" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["converged"] is False and summary["stopped"] == "interrupted"
+    done = summary["outer_iterations"]
+    assert 1 <= done < 40
+    assert summary["checkpoint_iteration"] == done
+    ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
+    assert ck["iteration"] == done and len(ck["history"]) == done
+    assert "interrupted" in (out / "log.txt").read_text() or "SIGINT" in (out / "log.txt").read_text()
+    # the interrupted run continues to the uninterrupted result
+    res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
+    assert res.returncode == 0, res.stderr
+    _assert_same_iterates(out, reference)
+
+
+def test_sigterm_is_a_graceful_stop_too(tmp_path):
+    out = tmp_path / "run"
+    proc = _start("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
+    _wait_for(out / "checkpoint.npz", proc)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 143
+    assert json.loads((out / "summary.json").read_text())["stopped"] == "interrupted"
+
+
+def test_resume_refusals(tmp_path, reference):
+    res = mfcx_cli("solve", "--resume", str(tmp_path / "nothing"))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "not a run directory" in res.stderr
+    out = tmp_path / "run"
+    proc = _start("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
+    _wait_for(out / "checkpoint.npz", proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    res = mfcx_cli("solve", "quadrotor", "--resume", str(out), "--agents", "25")
+    assert res.returncode == 2 and "differs from the run's config" in res.stderr, res.stderr
+    res = mfcx_cli("solve", "--resume", str(out), "--set", "solver.gamma=3")
+    assert res.returncode == 2 and "would change the run's config" in res.stderr, res.stderr
+    blob = (out / "checkpoint.npz").read_bytes()
+    (out / "checkpoint.npz").write_bytes(blob[: len(blob) // 2])
+    res = mfcx_cli("solve", "--resume", str(out))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "checkpoint.npz" in res.stderr and "Traceback" not in res.stderr
+
+
+# ----------------------------------------------------------------------------- in-process (Python API)
+
+
+def _point_mass_problem(dynamics=None, n=10):
+    dyn = dynamics or mfcx.CustomDynamics(fn=lambda t, z, u: jnp.concatenate([z[3:], u - 0.5 * z[3:]]), d=6, q=3)
+    return mfcx.Problem(
+        dynamics=dyn,
+        kernel=mfcx.GaussianKernel(alpha=50.0),
+        expansion=mfcx.KernelExpansion(mfcx.RandomFourierFeatures.sample(jax.random.PRNGKey(0), r=16, alpha=50.0)),
+        terminal_cost=mfcx.QuadraticTerminal(alpha3=200.0, target=(0.0, 0.0, 3.0, 0.0, 0.0, 0.0)),
+        initial=mfcx.GaussianInitial(mean=np.zeros(6), cov=0.01),
+        grid=mfcx.TimeGrid(T=1.0, n=n),
+    )
+
+
+def _checkpointer(problem, solver, path, every=1):
+    return Checkpointer(
+        path,
+        every=every,
+        problem_fingerprint=problem.fingerprint(),
+        settings=_checkpoint.settings_fingerprint(solver.settings()),
+    )
+
+
+def test_api_resume_continues_with_the_same_iterates(tmp_path):
+    problem = _point_mass_problem()
+    x0 = problem.initial.sample(10, 0)
+    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
+    full = solver.solve(problem, x0)
+    ck = _checkpointer(problem, solver, tmp_path / "ck.npz", every=4)
+    calls = iter(range(100))
+    part = solver.solve(problem, x0, checkpoint=ck, should_stop=lambda: next(calls) >= 5)  # stop after iteration 6
+    assert part.stop_reason == "interrupted" and part.outer_iterations == 6 and part.checkpoint_iteration == 6
+    state = ck.load(solver.memory_template(problem))
+    assert state.iteration == 6 and len(state.history) == 6
+    rest = solver.solve(problem, x0, resume=state)
+    assert rest.outer_iterations == 9
+    np.testing.assert_array_equal(rest.theta, full.theta)
+    np.testing.assert_array_equal(rest.a, full.a)
+    for h_full, h_rest in zip(full.history, rest.history, strict=True):
+        assert h_full["objective_Jr"] == h_rest["objective_Jr"]
+
+
+def test_same_config_and_seed_give_the_same_result():
+    problem = _point_mass_problem()
+    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=4)
+    one = solver.solve(problem, problem.initial.sample(7, 3))
+    two = solver.solve(problem, problem.initial.sample(7, 3))
+    np.testing.assert_array_equal(one.theta, two.theta)
+    np.testing.assert_array_equal(one.a, two.a)
+
+
+def test_checkpoint_refuses_another_problem_or_other_settings(tmp_path):
+    problem = _point_mass_problem()
+    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=2)
+    ck = _checkpointer(problem, solver, tmp_path / "ck.npz")
+    solver.solve(problem, problem.initial.sample(5, 0), checkpoint=ck)
+    other = _point_mass_problem(n=12)
+    with pytest.raises(ValueError, match="checkpoint of another problem"):
+        _checkpointer(other, solver, tmp_path / "ck.npz").load(solver.memory_template(problem))
+    faster = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), gamma=20.0, tol=1e-9, max_outer=2)
+    with pytest.raises(ValueError, match="other solver settings"):
+        _checkpointer(problem, faster, tmp_path / "ck.npz").load(solver.memory_template(problem))
+    with pytest.raises(ValueError, match="memory"):
+        ck.load(mfcx.PrimalDual(solver=mfcx.LBFGS(memory=4)).memory_template(problem))
+
+
+VMAX = 2.0
+
+
+def _speed_limited(t, z, u):
+    """A defective user model: sqrt(max(0, .)) has a NaN gradient once an agent's speed exceeds VMAX."""
+    v = z[3:]
+    limit = jnp.sqrt(jnp.maximum(0.0, 1.0 - jnp.sum(v**2) / VMAX**2))
+    return jnp.concatenate([v, u * limit - 0.5 * v])
+
+
+def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpoint(tmp_path):
+    problem = _point_mass_problem(mfcx.CustomDynamics(fn=_speed_limited, d=6, q=3))
+    x0 = problem.initial.sample(8, 0)
+    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=1), tol=1e-9, max_outer=40)
+    ck = _checkpointer(problem, solver, tmp_path / "ck.npz")
+    sol = solver.solve(problem, x0, checkpoint=ck)
+    assert sol.stop_reason == "nonfinite" and not sol.converged
+    bad = sol.history[-1]
+    k = bad["iteration"]
+    assert k > 1, "the fault must come after good iterations for this test to mean anything"
+    # independent count: agents whose gradient at the faulty iterate is not finite
+    assert f"numerical fault at outer iteration {k}: {bad['nonfinite_agents']} of 8 agents" in sol.fault
+    assert "first offending quantity: gradient" in sol.fault
+    assert bad["nonfinite_agents"] >= 1
+    # the checkpoint and the returned iterate are the last good ones: finite, iteration k - 1
+    state = ck.load(solver.memory_template(problem))
+    assert state.iteration == k - 1 == sol.checkpoint_iteration
+    np.testing.assert_array_equal(state.theta, sol.theta)
+    grads = jax.vmap(jax.grad(lambda th, x: agent_cost(problem, x, th, jnp.asarray(sol.a))))(
+        jnp.asarray(sol.theta), jnp.asarray(x0)
+    )
+    assert np.all(np.isfinite(np.asarray(grads)))
+
+
+def test_unconverged_agents_are_counted_against_an_independent_gradient():
+    problem = _point_mass_problem()
+    x0 = problem.initial.sample(12, 1)
+    a = np.asarray(mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), max_outer=3, tol=1e-9).solve(problem, x0).a)
+    tol = 0.05
+    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=2), tol=tol, max_outer=1).solve(
+        problem, x0, a0=a, fixed_dual=True
+    )
+    grads = jax.vmap(jax.grad(lambda th, x: agent_cost(problem, x, th, jnp.asarray(a))))(
+        jnp.asarray(sol.theta), jnp.asarray(x0)
+    )
+    norms = np.linalg.norm(np.asarray(grads).reshape(12, -1), axis=1)
+    assert sol.final["unconverged_agents"] == int(np.sum(norms > tol))
+    assert 0 < sol.final["unconverged_agents"] <= 12
+
+
+def test_time_left_follows_a_geometric_decrease():
+    # criteria halving every iteration from 64 x tol: log2(ratio) iterations are left
+    hist = [{"primal_grad_norm": 0.5 * 64 / 2**i, "dual_residual": 0.1, "mfc_grad_norm": 0.1} for i in range(5)]
+    assert estimate_remaining(hist, 0.5, budget=100) == pytest.approx(2.0)
+    assert estimate_remaining(hist, 0.5, budget=1) == 1.0
+    rising = [{"primal_grad_norm": 1.0 + i, "dual_residual": 0.1, "mfc_grad_norm": 0.1} for i in range(5)]
+    assert estimate_remaining(rising, 0.5, budget=100) is None
+
+
+def test_progress_plain_lines_and_log(tmp_path):
+    import io
+
+    stream = io.StringIO()
+    log = RunLog(tmp_path / "run" / "log.txt")
+    log.write("before the run directory exists")
+    (tmp_path / "run").mkdir()
+    rec = {
+        "iteration": 1,
+        "primal_grad_norm": 2.0,
+        "dual_residual": 1.0,
+        "mfc_grad_norm": 3.0,
+        "worst_agent_grad_norm": 9.0,
+        "objective_Jr": 5.0,
+        "unconverged_agents": 4,
+        "wall_time_s": 0.1,
+    }
+    with Progress(10, 0.5, mode="normal", log=log, stream=stream, live=False) as p:
+        p(rec)
+        p.note("verbose detail", verbose_only=True)
+    log.close()
+    assert "iter    1" in stream.getvalue() and "unconverged 4" in stream.getvalue()
+    assert "verbose detail" not in stream.getvalue()
+    text = (tmp_path / "run" / "log.txt").read_text().splitlines()
+    assert text[0].endswith("before the run directory exists") and "primal 2.000e+00" in text[1]
+    assert "verbose detail" in text[2]
+    quiet = io.StringIO()
+    with Progress(10, 0.5, mode="quiet", stream=quiet, live=False) as p:
+        p(rec)
+    assert quiet.getvalue() == ""
