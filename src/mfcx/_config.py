@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import re
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_origin
 
 import tomli_w
-
-from . import _validate as v
 
 DYNAMICS = ("double-integrator", "quadrotor")
 OBSTACLES = ("none", "paper", "offset", "smooth")
@@ -26,9 +26,47 @@ PRECISIONS = ("float32", "float64")
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 
 
+MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}")  # run names become folder names under runs/
+MAX_SEED = 2**31 - 1  # seeds fit a 32-bit integer (JAX keys without x64)
+
+
+def _show(value: object, limit: int = 120) -> str:
+    """``repr(value)`` on one line, shortened when long."""
+    text = repr(tuple(value) if isinstance(value, list) else value)
+    text = text.replace("\n", "\\n").replace("\r", "\\r")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _choice(key: str, value: object, options: tuple[str, ...]) -> None:
-    if value not in options:
-        raise ValueError(f"{key}: expected one of {', '.join(options)}, got {value!r}")
+    if not isinstance(value, str) or value not in options:
+        raise ValueError(f"{key}: expected one of {', '.join(options)}, got {_show(value)}")
+
+
+def _int(key: str, value: object, lo: int, hi: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= value <= hi:
+        raise ValueError(f"{key}: expected an integer from {lo} to {hi}, got {_show(value)}")
+
+
+def _number(key: str, value: object, *, minimum: float = 0.0, strict: bool = True) -> None:
+    """A finite number above ``minimum`` (``>= minimum`` unless ``strict``)."""
+    ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value)
+    if ok and (value > minimum if strict else value >= minimum):
+        return
+    raise ValueError(f"{key}: expected a finite number {'>' if strict else '>='} {minimum:g}, got {_show(value)}")
+
+
+def _vector(key: str, value: object, length: int | None, what: str = "") -> tuple[float, ...]:
+    """A vector of finite numbers (of ``length`` entries, ``what`` saying why)."""
+    if not isinstance(value, (tuple, list)) or any(
+        isinstance(x, bool) or not isinstance(x, (int, float)) for x in value
+    ):
+        raise ValueError(f"{key}: expected a list of numbers, got {_show(value)}")
+    if length is not None and len(value) != length:
+        raise ValueError(f"{key}: expected {length} numbers{what}, got {len(value)}: {_show(value)}")
+    if not all(math.isfinite(x) for x in value):
+        raise ValueError(f"{key}: expected finite numbers, got {_show(value)}")
+    return tuple(float(x) for x in value)
 
 
 @dataclass(frozen=True)
@@ -53,19 +91,25 @@ class ProblemConfig:
         _choice("problem.dynamics", self.dynamics, DYNAMICS)
         _choice("problem.scheme", self.scheme, ("euler", "rk4"))
         _choice("problem.obstacles", self.obstacles, OBSTACLES)
-        v.positive("problem.mass", self.mass)
-        v.nonnegative("problem.gravity", self.gravity)
-        v.positive("problem.T", self.T)
-        v.positive_int("problem.n", self.n)
-        v.nonnegative("problem.alpha2", self.alpha2)
-        v.nonnegative("problem.alpha3", self.alpha3)
-        v.positive("problem.sharpness", self.sharpness)
-        v.positive("problem.cov", self.cov)
-        v.positive_int("problem.agents", self.agents)
-        v.positive_int("problem.seed", self.seed, minimum=0)
+        _number("problem.mass", self.mass)
+        _number("problem.gravity", self.gravity, strict=False)
+        _number("problem.T", self.T)
+        _int("problem.n", self.n, 1, 100_000)
+        _number("problem.alpha2", self.alpha2, strict=False)
+        _number("problem.alpha3", self.alpha3, strict=False)
+        _number("problem.sharpness", self.sharpness)
+        _number("problem.cov", self.cov)
+        _int("problem.agents", self.agents, 1, 100_000_000)
+        _int("problem.seed", self.seed, 0, MAX_SEED)
         d = self.state_dim
-        v.finite_vector("problem.x_mean", self.x_mean, d)
-        v.finite_vector("problem.target", self.target, d)
+        why = f" (the state dimension of problem.dynamics = {self.dynamics!r})"
+        object.__setattr__(self, "x_mean", _vector("problem.x_mean", self.x_mean, d, why))
+        object.__setattr__(self, "target", _vector("problem.target", self.target, d, why))
+        if self.obstacles == "none" and self.alpha2 != 0:
+            raise ValueError(
+                f'problem.alpha2: expected 0 with problem.obstacles = "none" (no obstacles to weigh), '
+                f"got {_show(self.alpha2)}"
+            )
 
     @property
     def state_dim(self) -> int:
@@ -82,10 +126,10 @@ class KernelConfig:
 
     def __post_init__(self) -> None:
         _choice("kernel.type", self.type, KERNEL_TYPES)
-        v.nonnegative("kernel.alpha1", self.alpha1)
-        v.positive("kernel.sigma", self.sigma)
-        v.positive("kernel.c", self.c)
-        v.positive("kernel.beta", self.beta)
+        _number("kernel.alpha1", self.alpha1, strict=False)
+        _number("kernel.sigma", self.sigma)
+        _number("kernel.c", self.c)
+        _number("kernel.beta", self.beta)
 
 
 @dataclass(frozen=True)
@@ -98,8 +142,12 @@ class FeaturesConfig:
 
     def __post_init__(self) -> None:
         _choice("features.type", self.type, FEATURE_TYPES)
-        v.positive_int("features.r", self.r, minimum=2)
-        v.positive_int("features.seed", self.seed, minimum=0)
+        if not isinstance(self.file, str) or "\0" in self.file or len(self.file) > 4096:
+            raise ValueError(f"features.file: expected a file path (a string), got {_show(self.file)}")
+        _int("features.r", self.r, 2, 100_000)
+        if not isinstance(self.centred, bool):
+            raise ValueError(f"features.centred: expected true or false, got {_show(self.centred)}")
+        _int("features.seed", self.seed, 0, MAX_SEED)
         if self.type == "rff" and self.r % 2:
             raise ValueError(f"features.r: expected an even number for random Fourier features, got {self.r}")
 
@@ -118,22 +166,23 @@ class SolverConfig:
     precision: str = "float32"  # "float32" or "float64"
 
     def __post_init__(self) -> None:
-        v.positive_int("solver.iterations", self.iterations, minimum=0)
-        v.positive_int("solver.memory", self.memory)
-        if not self.steps or any(x <= 0 for x in v.finite_vector("solver.steps", self.steps)):
-            raise ValueError(
-                f"solver.steps: expected a non-empty list of positive step lengths, got {list(self.steps)}"
-            )
-        v.positive_int("solver.gd_iterations", self.gd_iterations, minimum=0)
-        v.positive("solver.gd_learning_rate", self.gd_learning_rate)
-        v.positive("solver.gamma", self.gamma)
-        v.positive("solver.tol", self.tol)
-        v.positive_int("solver.max_outer", self.max_outer)
-        v.positive_int("solver.chunk", self.chunk)
+        _int("solver.iterations", self.iterations, 0, 1_000_000)
+        _int("solver.memory", self.memory, 1, 1000)
+        steps = _vector("solver.steps", self.steps, None)
+        if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
+            raise ValueError(f"solver.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")
+        object.__setattr__(self, "steps", steps)
+        _int("solver.gd_iterations", self.gd_iterations, 0, 10_000_000)
+        _number("solver.gd_learning_rate", self.gd_learning_rate)
+        _number("solver.gamma", self.gamma)
+        _number("solver.tol", self.tol)
+        _int("solver.max_outer", self.max_outer, 1, 10_000_000)
+        _int("solver.chunk", self.chunk, 1, 10_000_000)
         _choice("solver.precision", self.precision, PRECISIONS)
         if self.iterations + self.gd_iterations == 0:
             raise ValueError(
-                "solver.iterations: expected at least one primal iteration (iterations + gd_iterations >= 1)"
+                "solver.iterations: expected at least one primal iteration (solver.iterations + "
+                "solver.gd_iterations >= 1), got 0 and 0"
             )
 
 
@@ -144,6 +193,26 @@ class RunConfig:
     kernel: KernelConfig = field(default_factory=KernelConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not NAME_PATTERN.fullmatch(self.name):
+            raise ValueError(
+                "name: expected 1 to 100 letters, digits or _.+- (starting with a letter or digit), "
+                f"got {_show(self.name)}"
+            )
+        for key, cls in SECTIONS.items():
+            if not isinstance(getattr(self, key), cls):
+                raise ValueError(f"{key}: expected a {cls.__name__}, got {_show(getattr(self, key))}")
+        k, f = self.kernel, self.features
+        if f.type == "rff" and k.type != "gaussian":
+            raise ValueError(
+                f'features.type: "rff" (random Fourier features) needs kernel.type = "gaussian", got kernel.type = {k.type!r}'
+            )
+        if f.type == "neural" and not f.file and not (k.type == "gaussian" and k.sigma == 1.0):
+            raise ValueError(
+                "features.file: expected a weights file (from `mfcx fit-kernel`) for this kernel: the shipped weights fit "
+                f'the Gaussian kernel with sigma = 1, got "" with kernel.type = {k.type!r}, kernel.sigma = {k.sigma!r}'
+            )
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -163,113 +232,156 @@ def _coerce(key: str, typ: Any, value: object) -> object:
     """Check ``value`` against the annotated type ``typ`` (no silent conversion except int -> float)."""
     if typ in (float, "float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{key}: expected a number, got {value!r}")
+            raise ValueError(f"{key}: expected a number, got {_show(value)}")
         if not math.isfinite(float(value)):
-            raise ValueError(f"{key}: expected a finite number, got {value!r}")
+            raise ValueError(f"{key}: expected a finite number, got {_show(value)}")
         return float(value)
     if typ in (int, "int"):
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{key}: expected an integer, got {value!r}")
+            raise ValueError(f"{key}: expected an integer, got {_show(value)}")
         return value
     if typ in (str, "str"):
         if not isinstance(value, str):
-            raise ValueError(f"{key}: expected a string, got {value!r}")
+            raise ValueError(f"{key}: expected a string, got {_show(value)}")
         return value
     if typ in (bool, "bool"):
         if not isinstance(value, bool):
-            raise ValueError(f"{key}: expected true or false, got {value!r}")
+            raise ValueError(f"{key}: expected true or false, got {_show(value)}")
         return value
     if get_origin(typ) is tuple or (isinstance(typ, str) and typ.startswith("tuple")):
         if not isinstance(value, (list, tuple)) or any(
             isinstance(x, bool) or not isinstance(x, (int, float)) for x in value
         ):
-            raise ValueError(f"{key}: expected a list of numbers, got {value!r}")
+            raise ValueError(f"{key}: expected a list of numbers, got {_show(value)}")
         return tuple(float(x) for x in value)
     raise ValueError(f"{key}: unsupported type {typ!r}")
 
 
-def _section(key: str, cls: type, data: object) -> object:
+def _section_values(key: str, cls: type, data: object) -> dict:
+    """The type-checked values of one section's table (unknown keys refused, listing the known ones)."""
     if not isinstance(data, dict):
-        raise ValueError(f"{key}: expected a table, got {data!r}")
+        raise ValueError(f"{key}: expected a table of keys ([{key}] in TOML), got {_show(data)}")
     known = {f.name: f for f in fields(cls)}
     for name in data:
         if name not in known:
-            raise ValueError(f"{key}.{name}: unknown key (expected one of {', '.join(known)})")
-    kwargs = {name: _coerce(f"{key}.{name}", known[name].type, val) for name, val in data.items()}
-    return cls(**kwargs)
+            raise ValueError(f"{key}.{_name(name)}: unknown key (expected one of {', '.join(known)})")
+    return {name: _coerce(f"{key}.{name}", known[name].type, val) for name, val in data.items()}
+
+
+def _name(key: object) -> str:
+    """A key for a message: as written when it is a plain word, else quoted."""
+    return key if isinstance(key, str) and re.fullmatch(r"[A-Za-z0-9_.-]{1,60}", key) else _show(key, 60)
 
 
 def from_dict(data: dict, base: RunConfig | None = None) -> RunConfig:
-    """Build a config from a nested dict (a parsed TOML file); keys not given keep ``base``'s values."""
+    """Build a config from a nested dict (a parsed TOML file); keys not given keep ``base``'s values.
+
+    Every key is checked for its type first, then the whole config is built at once, so that fields that
+    depend on each other (e.g. ``problem.dynamics`` and the length of ``problem.target``) may change together.
+    """
     base = base or RunConfig()
     if not isinstance(data, dict):
-        raise ValueError("config: expected a table")
-    out = base
-    for name, val in data.items():
-        if name == "name":
-            out = replace(out, name=_coerce("name", str, val))
-        elif name == "preset":
-            continue
-        elif name in SECTIONS:
-            merged = dataclasses.asdict(getattr(out, name)) | (val if isinstance(val, dict) else {"": val})
-            out = replace(out, **{name: _section(name, SECTIONS[name], merged)})
+        raise ValueError(f"config: expected a table of sections, got {_show(data)}")
+    name = base.name
+    values = {key: dataclasses.asdict(getattr(base, key)) for key in SECTIONS}
+    for key, val in data.items():
+        if key == "name":
+            name = _coerce("name", str, val)
+        elif key == "preset":
+            if not isinstance(val, str):
+                raise ValueError(f"preset: expected a preset name (a string), got {_show(val)}")
+        elif key in SECTIONS:
+            values[key] |= _section_values(key, SECTIONS[key], val)
         else:
-            raise ValueError(f"{name}: unknown key (expected one of preset, name, {', '.join(SECTIONS)})")
-    return out
+            raise ValueError(f"{_name(key)}: unknown key (expected one of preset, name, {', '.join(SECTIONS)})")
+    sections = {key: cls(**values[key]) for key, cls in SECTIONS.items()}
+    return RunConfig(name=name, **sections)
 
 
 def load_toml(path: str | Path, presets: dict[str, RunConfig]) -> RunConfig:
-    """Read a TOML config; an optional top-level ``preset = "NAME"`` picks the base it overrides."""
+    """Read a TOML config; an optional top-level ``preset = "NAME"`` picks the base it overrides.
+
+    Nothing in the file is evaluated: it is parsed as TOML data and checked key by key.
+    """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such config file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+        if not path.exists():
+            raise ValueError(f"{path}: no such config file")
+        if not path.is_file():
+            raise ValueError(f"{path}: not a config file (a directory or a special file)")
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise ValueError(f"{path}: config file larger than {MAX_CONFIG_BYTES} bytes, refused")
+        with path.open("rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ValueError(f"{path}: config file larger than {MAX_CONFIG_BYTES} bytes, refused")
+        data = tomllib.loads(raw.decode("utf-8"))
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the config file ({exc.strerror or type(exc).__name__})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not valid TOML (not UTF-8 text)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({_one_line(exc)})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not valid TOML (nested too deeply)") from None
     base_name = data.get("preset", None)
     if base_name is None:
         base = RunConfig()
-    elif base_name not in presets:
-        raise ValueError(f"preset: unknown preset {base_name!r} (expected one of {', '.join(presets)})")
+    elif not isinstance(base_name, str) or base_name not in presets:
+        raise ValueError(f"preset: unknown preset {_show(base_name)} (expected one of {', '.join(presets)})")
     else:
         base = presets[base_name]
     return from_dict(data, base)
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:200]
+
+
 def parse_value(text: str) -> object:
-    """Parse the value of ``--set key=value`` as a TOML value, falling back to a bare string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    """Parse the value of ``--set key=value`` as one TOML value, falling back to a bare string."""
+    if "\n" in text or "\r" in text:
         return text
+    try:
+        parsed = tomllib.loads(f"v = {text}")
+    except (tomllib.TOMLDecodeError, RecursionError):
+        return text
+    return parsed["v"] if set(parsed) == {"v"} else text
 
 
 def apply_overrides(cfg: RunConfig, items: list[str]) -> RunConfig:
-    """Apply ``section.key=value`` overrides."""
+    """Apply ``section.key=value`` (or ``name=value``) overrides, all at once (the last of a repeated key wins)."""
+    data: dict[str, object] = {}
     for item in items:
-        if "=" not in item:
-            raise ValueError(f"--set: expected key=value, got {item!r}")
+        if not isinstance(item, str) or "=" not in item:
+            raise ValueError(f"--set: expected key=value, got {_show(item)}")
         key, text = item.split("=", 1)
         key = key.strip()
         parts = key.split(".")
+        if key == "name":
+            data["name"] = parse_value(text.strip())
+            continue
         if len(parts) != 2 or parts[0] not in SECTIONS:
             raise ValueError(
-                f"--set {key}: unknown key (expected section.key with section one of {', '.join(SECTIONS)})"
+                f"--set {_name(key)}: unknown key (expected name or section.key with section one of "
+                f"{', '.join(SECTIONS)})"
             )
-        cfg = from_dict({parts[0]: {parts[1]: parse_value(text.strip())}}, cfg)
-    return cfg
+        section = data.setdefault(parts[0], {})
+        assert isinstance(section, dict)
+        section[parts[1]] = parse_value(text.strip())
+    return from_dict(data, cfg) if data else cfg
 
 
 def field_help(cls: type) -> dict[str, str]:
     """The comment after each field in this file, used for ``mfcx presets --keys``."""
     import inspect
 
-    src = inspect.getsource(cls).splitlines()
+    names = {f.name for f in fields(cls)}
     out = {}
-    for line in src:
+    for line in inspect.getsource(cls).splitlines():
         s = line.strip()
-        if ":" in s and "#" in s and not s.startswith(("#", "def", "class", "@")):
+        if ":" in s and "#" in s:
             name = s.split(":", 1)[0].strip()
-            out[name] = s.split("#", 1)[1].strip()
+            if name in names:
+                out[name] = s.split("#", 1)[1].strip()
     return out

@@ -1,15 +1,20 @@
 """Pickle-free array files: ``.npz`` with a JSON metadata entry, written atomically, read against a schema.
 
 Every file carries ``__meta__``, a 0-d unicode array holding JSON with a ``format`` name and ``version``.
-Files are always opened with ``allow_pickle=False``; an object array, a missing or extra entry, a wrong
-shape, dtype or non-finite value is refused with a message that names the file and the entry.
+Files are always opened with ``allow_pickle=False``, nothing in them is ever evaluated, and they are checked
+from the zip directory and the ``.npy`` headers before any data is decompressed: an object array (pickle), a
+non-numeric dtype, a member that is not ``NAME.npy``, arrays declaring more than ``MFCX_MAX_ARRAY_BYTES``, a
+truncated or bit-flipped archive (zip CRC), an unknown format or version, a missing or extra entry, a wrong
+shape, dtype or non-finite value: each is refused with one ``ValueError`` line that names the file.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
+import stat
 import tempfile
 import zipfile
 from collections.abc import Iterator, Mapping
@@ -19,7 +24,9 @@ from typing import IO
 import numpy as np
 
 META_KEY = "__meta__"
-MAX_FILE_BYTES = 4 * 1024**3
+MAX_FILE_BYTES = 4 * 1024**3  # a larger file is refused without being opened
+MAX_ARRAY_BYTES = 8 * 1024**3  # the arrays of one file, uncompressed, as the archive declares them
+MAX_HEADER_BYTES = 10_000  # of one .npy member's header
 
 
 def write_json(path: str | os.PathLike, data: object) -> None:
@@ -48,6 +55,7 @@ def read_npz(
     *,
     versions: tuple[int, ...] = (1,),
     require_finite: bool = True,
+    max_bytes: int | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Read and check a file written by :func:`write_npz`.
 
@@ -59,16 +67,26 @@ def read_npz(
             dtype kind ``"f"`` (float), ``"i"`` (integer) or ``"b"`` (bool).
         versions: accepted format versions.
         require_finite: refuse NaN or infinite floats.
+        max_bytes: refuse a file whose arrays would take more than this many bytes in memory (default
+            :func:`array_limit`); checked from the sizes the archive declares, before anything is
+            decompressed.
     Returns:
         (arrays, metadata).
+    Raises:
+        ValueError: one line naming the file and what is wrong with it.
     """
-    arrays, meta = _open(path)
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
+    arrays, meta = _open(path, max_bytes)
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: expected format {fmt!r}, got metadata {_short(meta)} (not a JSON object)")
+    if meta.get("format") != fmt:
+        raise ValueError(f"{path}: expected format {fmt!r}, got {_short(meta.get('format'))}")
+    version = meta.get("version")
+    if type(version) is not int or version not in versions:
+        newer = type(version) is int and version > max(versions)
         raise ValueError(
-            f"{path}: expected format {fmt!r}, got {meta.get('format') if isinstance(meta, dict) else meta!r}"
+            f"{path}: expected format version {' or '.join(map(str, versions))} of {fmt!r}, got {_short(version)}"
+            + (" (written by a newer mfcx: upgrade to read it)" if newer else "")
         )
-    if meta.get("version") not in versions:
-        raise ValueError(f"{path}: expected format version in {list(versions)}, got {meta.get('version')!r}")
     missing = set(schema) - set(arrays)
     extra = set(arrays) - set(schema)
     if missing:
@@ -91,40 +109,144 @@ def read_npz(
                         f"{path}: entry {name!r}: size {want}={got} on axis {axis} disagrees with {sizes[want]} elsewhere"
                     )
         if require_finite and kind == "f" and not np.all(np.isfinite(arr)):
-            raise ValueError(f"{path}: entry {name!r}: non-finite values")
+            raise ValueError(f"{path}: entry {name!r}: non-finite values (NaN or infinity)")
     meta["sizes"] = sizes
     return arrays, meta
 
 
 def entry_names(path: str | os.PathLike) -> set[str]:
-    """The array entries of an mfcx file (opened safely, nothing checked beyond readability)."""
-    return set(_open(path)[0])
+    """The array entries of an mfcx file, from its zip directory alone (nothing decompressed)."""
+    return set(_open(path, None, names_only=True)[0])
 
 
-def _open(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
-    """Open an ``.npz`` without pickle: (arrays, metadata), refusing unreadable or non-mfcx files."""
+def array_limit() -> int:
+    """The cap on one file's arrays, in bytes: ``$MFCX_MAX_ARRAY_BYTES`` when set, else :data:`MAX_ARRAY_BYTES`."""
+    text = os.environ.get("MFCX_MAX_ARRAY_BYTES", "").strip()
+    if not text:
+        return MAX_ARRAY_BYTES
+    try:
+        out = int(float(text))
+    except ValueError:
+        out = 0
+    if out < 1:
+        raise ValueError(f"MFCX_MAX_ARRAY_BYTES: expected a positive number of bytes, got {text[:40]!r}")
+    return out
+
+
+def _short(value: object, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _refuse_json_constant(name: str) -> None:
+    raise ValueError(f"non-finite number {name} in the metadata")
+
+
+def _open(
+    path: str | os.PathLike, max_bytes: int | None, *, names_only: bool = False
+) -> tuple[dict[str, np.ndarray], object]:
+    """Open an ``.npz`` without pickle: (arrays, metadata), refusing unreadable, oversized or non-mfcx files.
+
+    The zip directory is read first: every member must be a ``NAME.npy`` whose declared size (and the shape
+    and dtype in its ``.npy`` header) fits ``max_bytes``, with a plain numeric dtype (the metadata entry: a
+    0-d unicode string), before any data is decompressed. Every failure, whichever library raises it, is
+    turned into one ``ValueError("<path>: ...")``.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    if path.stat().st_size > MAX_FILE_BYTES:
+    limit = array_limit() if max_bytes is None else int(max_bytes)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror or type(exc).__name__})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{path}: not a regular file")
+    if st.st_size > MAX_FILE_BYTES:
         raise ValueError(f"{path}: file is larger than {MAX_FILE_BYTES} bytes, refused")
     try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise ValueError(f"{path}: not an mfcx file (a plain array, not an .npz archive)")
-        with loaded as data:
-            names = set(data.files)
-            if META_KEY not in names:
-                raise ValueError(f"{path}: not an mfcx file (no metadata entry)")
-            meta = json.loads(str(data[META_KEY][()]))
-            arrays = {k: data[k] for k in names - {META_KEY}}
+        with path.open("rb") as fh:
+            if fh.read(6) == b"\x93NUMPY":
+                raise ValueError(f"{path}: not an mfcx file (a plain .npy array, not an .npz archive)")
+            fh.seek(0)
+            with zipfile.ZipFile(fh) as zf:
+                infos = _members(path, zf, limit)
+                if names_only:
+                    return dict.fromkeys(infos), None  # type: ignore[arg-type]
+                arrays = {key: _read_member(path, zf, key, info, limit) for key, info in infos.items()}
+        meta_arr = arrays.pop(META_KEY)
+        if meta_arr.dtype.kind != "U" or meta_arr.shape != ():
+            raise ValueError(f"{path}: not an mfcx file (the metadata entry is not a JSON string)")
+        meta = json.loads(str(meta_arr[()]), parse_constant=_refuse_json_constant)
     except ValueError as exc:
-        if str(exc).startswith(str(path)):
+        if str(exc).startswith(f"{path}:"):
             raise
-        raise ValueError(f"{path}: unreadable or unsafe array file ({exc})") from None
-    except (OSError, zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: corrupted or truncated file ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"{path}: corrupted or unsafe array file ({_reason(exc)})") from None
+    except Exception as exc:  # zipfile, zlib, numpy and the OS raise many kinds: all mean "unreadable"
+        raise ValueError(f"{path}: corrupted or truncated file ({_reason(exc)})") from None
     return arrays, meta
+
+
+def _reason(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:160]}" if text else type(exc).__name__
+
+
+def _members(path: Path, zf: zipfile.ZipFile, limit: int) -> dict[str, zipfile.ZipInfo]:
+    """The archive's members by entry name, checked from the zip directory alone."""
+    out: dict[str, zipfile.ZipInfo] = {}
+    total = 0
+    for info in zf.infolist():
+        name = info.filename
+        if info.is_dir() or not name.endswith(".npy") or "/" in name or "\\" in name:
+            raise ValueError(f"{path}: not an mfcx file (unexpected archive member {_short(name)})")
+        key = name[: -len(".npy")]
+        if key in out:
+            raise ValueError(f"{path}: not an mfcx file (archive member {_short(name)} appears twice)")
+        if info.flag_bits & 0x1:
+            raise ValueError(f"{path}: not an mfcx file (encrypted archive member {_short(name)})")
+        total += info.file_size
+        if total > limit:
+            raise ValueError(
+                f"{path}: oversized file: its arrays declare more than {limit} bytes uncompressed, refused "
+                "(set MFCX_MAX_ARRAY_BYTES to raise the limit for a legitimately large run)"
+            )
+        out[key] = info
+    if META_KEY not in out:
+        raise ValueError(f"{path}: not an mfcx file (no metadata entry)")
+    return out
+
+
+def _read_member(path: Path, zf: zipfile.ZipFile, key: str, info: zipfile.ZipInfo, limit: int) -> np.ndarray:
+    """One ``.npy`` member: header checked (dtype, declared size) before its data is read, CRC checked after."""
+    where = f"{path}: entry {key!r}"
+    with zf.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(member, max_header_size=MAX_HEADER_BYTES)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(member, max_header_size=MAX_HEADER_BYTES)
+        else:
+            raise ValueError(f"{where}: unsupported .npy format version {version}")
+        header_bytes = member.tell()
+        allowed = "U" if key == META_KEY else "biuf"
+        if dtype.hasobject:
+            raise ValueError(f"{where}: an object array (pickled Python objects), refused: files are pickle-free")
+        if dtype.names is not None or dtype.subdtype is not None or dtype.kind not in allowed:
+            raise ValueError(f"{where}: dtype {dtype} is not allowed (plain bool, integer or float arrays only)")
+        nbytes = math.prod(shape) * dtype.itemsize
+        if nbytes > limit:
+            raise ValueError(f"{where}: oversized: shape {shape} of {dtype} declares {nbytes} bytes, over {limit}")
+        if header_bytes + nbytes != info.file_size:
+            raise ValueError(
+                f"{where}: shape {shape} of {dtype} needs {nbytes} bytes, the archive member holds "
+                f"{info.file_size - header_bytes} (corrupted or truncated)"
+            )
+    with zf.open(info) as member:
+        arr = np.lib.format.read_array(member, allow_pickle=False, max_header_size=MAX_HEADER_BYTES)
+        if member.read(1):  # also reaches the end of the member, where zipfile checks the CRC
+            raise ValueError(f"{where}: trailing data after the array (corrupted)")
+    return arr
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
