@@ -270,6 +270,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from .viewer import write_viewer
+
+    path = write_viewer(args.run_dir, args.out, color=args.color, max_agents=args.max_agents, trails=args.trails)
+    print(f"viewer                   {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="mfcx", description="Mean-field control of swarms with kernel expansions (primal-dual).")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -335,6 +343,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plots", action="store_true")
     common_out(s)
     s.set_defaults(func=cmd_experiment)
+
+    s = sub.add_parser("view", help="write RUN_DIR/viewer.html: the swarm in 3-D, self-contained and interactive")
+    s.add_argument("run_dir")
+    s.add_argument("--out", help="the .html to write (default RUN_DIR/viewer.html)")
+    s.add_argument(
+        "--color", default="distance", help="initial colour metric: distance (to target) or nn (nearest neighbour)"
+    )
+    s.add_argument(
+        "--max-agents", type=int, default=10_000, help="show at most this many agents (evenly spaced subset)"
+    )
+    s.add_argument("--trails", type=int, default=50, help="draw the trajectories of this many agents (0: none)")
+    s.set_defaults(func=cmd_view)
     return p
 
 
