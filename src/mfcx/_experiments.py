@@ -1,6 +1,8 @@
 """The paper's experiments as importable ``run_*(out, ...)`` functions (PROBLEMS.md, "benchmark cases").
 
-Each writes its metrics as JSON and its figures as PNG into ``out`` and returns the metrics. ``quick=True``
+Each writes its metrics as JSON and its figures (PNG, and SVG for the paper's figures) into ``out`` and returns
+the metrics; a solve case writes its run directory and every figure of :func:`mfcx.report.write_figures` into
+``out/figures/`` (``trajectories.png`` and ``criteria.png`` also at the top). ``quick=True``
 runs a toy size of the same code path (the smoke tests use it).
 """
 
@@ -41,23 +43,17 @@ def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
     )
 
 
-def _figures(out: Path, problem, sol, cfg: RunConfig) -> list[str]:
-    from . import plots
-    from ._costs import Obstacles
+def _solve_figures(path: Path, quiet: bool) -> list[Path]:
+    """Every figure of a solved run directory (``mfcx.report.write_figures``), the two headline PNGs also on top."""
+    import shutil
 
-    boxes = []
-    if isinstance(problem.state_cost, Obstacles):
-        boxes = [(ob.lower, ob.upper) for ob in problem.state_cost.obstacles]
-    files = [
-        plots.save(
-            plots.trajectories(
-                sol.states, cfg.problem.target[:3], boxes, title=f"{cfg.name}, N = {sol.states.shape[0]}"
-            ),
-            out / "trajectories.png",
-        ),
-        plots.save(plots.criteria(sol.history, cfg.solver.tol, title=cfg.name), out / "criteria.png"),
-    ]
-    return [str(f.name) for f in files]
+    from .report import write_figures
+
+    files = write_figures(path, quiet=quiet)
+    for stem in ("trajectories", "criteria"):
+        if (path / "figures" / f"{stem}.png").is_file():
+            shutil.copyfile(path / "figures" / f"{stem}.png", path / f"{stem}.png")
+    return files
 
 
 def run_solve_case(
@@ -69,9 +65,9 @@ def run_solve_case(
     _log(quiet, f"{name}: {cfg.name}, N = {cfg.problem.agents}")
     problem, sol, summary = solve_config(cfg)
     path = write_run(out, cfg, problem, sol, summary, force=force, command=["mfcx", "experiment", name])
-    if plots:
-        _figures(path, problem, sol, cfg)
     _io.write_json(path / "metrics.json", _clean(summary))
+    if plots:
+        _solve_figures(path, quiet)
     return summary
 
 
@@ -154,7 +150,7 @@ def run_interaction_timing(
         if plots:
             from . import plots as pl
 
-            pl.save(pl.timing(rows), w.path("timing.png"))
+            pl.save_all(pl.timing(rows, title="interaction, one evaluation"), w.tmp, "timing")
         w.commit()
     return rows
 
@@ -195,9 +191,10 @@ def run_coupled_vs_pd(
             if plots:
                 from . import plots as pl
 
-                pl.save(
-                    pl.gradient_vs_time(curves, cfg.solver.tol, title=f"quadrotor, N = {n}"),
-                    w.path(f"gradnorm-N{n}.png"),
+                pl.save_all(
+                    pl.gradient_vs_time(curves, cfg.solver.tol, title=f"quadrotor, N = {n}: coupled vs primal-dual"),
+                    w.tmp,
+                    f"gradnorm-N{n}",
                 )
         w.json("metrics.json", _clean(results))
         w.commit()
@@ -251,9 +248,11 @@ def run_reuse(
         if plots:
             from . import plots as pl
 
-            pl.save(pl.reuse_summary(list(sizes), rel_traj, rel_a), w.path("reuse.png"))
+            target = test_cfg.problem.target[:3]
+            pl.save_all(pl.reuse_summary(list(sizes), rel_traj, rel_a), w.tmp, "reuse")
+            pl.save_all(pl.reuse_trajectories(trajs, target), w.tmp, "reuse-trajectories")
             pl.save(
-                pl.trajectories(trajs[sizes[0]], test_cfg.problem.target[:3], title=f"a* from N = {sizes[0]}"),
+                pl.trajectories(trajs[sizes[0]], target, title=f"{test_agents} fresh agents, a* from N = {sizes[0]}"),
                 w.path(f"trajectories-a{sizes[0]}.png"),
             )
         w.commit()

@@ -270,6 +270,42 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_precision(run_dir: str) -> Path:
+    """Check RUN_DIR (exit 2 when it is not a run) and configure JAX with the run's precision."""
+    from ._config import load_toml
+    from ._presets import PRESETS
+    from .report import check_run_dir
+
+    run = check_run_dir(run_dir)
+    configure_jax(load_toml(run / "config.toml", PRESETS).solver.precision)
+    return run
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    run = _run_precision(args.run_dir)
+    from .report import write_figures, write_report
+
+    formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    if args.refresh:
+        write_figures(run, formats=formats, quiet=args.quiet)
+    path = write_report(run, fmt=args.format, embed=args.embed, quiet=args.quiet)
+    print(f"report                   {path}")
+    return 0
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    run = _run_precision(args.run_dir)
+    from .report import write_animation
+
+    res = write_animation(run, args.out, fps=args.fps, mp4=not args.no_mp4)
+    print(f"gif                      {res.gif} ({res.frames} frames)")
+    if res.mp4 is not None:
+        print(f"mp4                      {res.mp4}")
+    elif res.message:
+        print(res.message)
+    return 0
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from .viewer import write_viewer
 
@@ -355,6 +391,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--trails", type=int, default=50, help="draw the trajectories of this many agents (0: none)")
     s.set_defaults(func=cmd_view)
+
+    s = sub.add_parser("report", help="write RUN_DIR/report.html: metrics, figures, command and config")
+    s.add_argument("run_dir")
+    s.add_argument("--format", choices=("html", "md"), default="html", help="report.html (default) or report.md")
+    s.add_argument("--embed", action="store_true", help="inline the images (base64) in report.html")
+    s.add_argument("--refresh", action="store_true", help="redraw every figure even when figures/ exists")
+    s.add_argument("--formats", default="png,svg", help="figure formats for --refresh (png, svg, pdf)")
+    s.add_argument("--quiet", action="store_true", help="no progress display")
+    s.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("animate", help="animate a run's swarm: GIF, and MP4 when ffmpeg is available")
+    s.add_argument("run_dir")
+    s.add_argument("--out", help="the .gif to write (default RUN_DIR/figures/animation.gif)")
+    s.add_argument("--fps", type=int, default=10)
+    s.add_argument("--no-mp4", action="store_true", help="GIF only")
+    s.set_defaults(func=cmd_animate)
     return p
 
 
