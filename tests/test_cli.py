@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -49,6 +50,14 @@ def quad_run(tmp_path_factory) -> Path:
     return out
 
 
+def test_solve_writes_its_figures_and_log_by_default(quad_run):
+    figures = sorted(p.name for p in (quad_run / "figures").iterdir())
+    assert any(n.startswith("trajectories") and n.endswith(".png") for n in figures), figures
+    assert any(n.endswith(".svg") for n in figures), figures
+    log = (quad_run / "log.txt").read_text().splitlines()
+    assert len([ln for ln in log if " iter " in ln]) == 2  # one line per outer iteration (TOY: 2)
+
+
 def test_presets_lists_both():
     res = mfcx("presets", "--keys")
     assert res.returncode == 0
@@ -58,7 +67,7 @@ def test_presets_lists_both():
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
 def test_solve_every_preset_writes_a_run(tmp_path, preset):
     out = tmp_path / preset
-    res = mfcx("solve", preset, "--agents", "5", "--out", str(out), "--quiet", *TOY)
+    res = mfcx("solve", preset, "--agents", "5", "--out", str(out), "--quiet", "--no-plots", *TOY)
     assert res.returncode == 0, res.stderr
     for name in ("config.toml", "meta.json", "summary.json", "history.csv", "solution.npz", "dual.npz"):
         assert (out / name).is_file(), name
@@ -86,6 +95,8 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["seed"] == 0 and "jax" in meta["versions"] and len(meta["fingerprint"]) == 64
     assert len((out / "history.csv").read_text().strip().splitlines()) == 3
+    assert not (out / "figures").exists()  # --no-plots
+    assert summary["stopped"] == "max_outer" and 0 <= summary["unconverged_agents"] <= 5
 
 
 def test_reuse_solves_fresh_agents(tmp_path, quad_run):
@@ -103,9 +114,7 @@ def test_reuse_solves_fresh_agents(tmp_path, quad_run):
 
 def test_reuse_refuses_another_problem(tmp_path, quad_run):
     other = tmp_path / "other"
-    other.mkdir()
-    for f in quad_run.iterdir():
-        (other / f.name).write_bytes(f.read_bytes())
+    shutil.copytree(quad_run, other)
     cfg = (other / "config.toml").read_text().replace("alpha3 = 2000.0", "alpha3 = 2500.0")
     assert "2500.0" in cfg
     (other / "config.toml").write_text(cfg)
@@ -116,9 +125,7 @@ def test_reuse_refuses_another_problem(tmp_path, quad_run):
 
 def test_reuse_refuses_other_grid(tmp_path, quad_run):
     other = tmp_path / "grid"
-    other.mkdir()
-    for f in quad_run.iterdir():
-        (other / f.name).write_bytes(f.read_bytes())
+    shutil.copytree(quad_run, other)
     (other / "config.toml").write_text((other / "config.toml").read_text().replace("n = 8\n", "n = 9\n"))
     res = mfcx("reuse", str(other), "--agents", "4", "--out", str(tmp_path / "y"))
     assert_usage_error(res)
@@ -131,9 +138,7 @@ def test_reuse_refuses_other_grid(tmp_path, quad_run):
 )
 def test_reuse_refuses_damaged_dual(tmp_path, quad_run, corrupt):
     run = tmp_path / "damaged"
-    run.mkdir()
-    for f in quad_run.iterdir():
-        (run / f.name).write_bytes(f.read_bytes())
+    shutil.copytree(quad_run, run)
     data = (run / "dual.npz").read_bytes()
     if corrupt == "truncate":
         (run / "dual.npz").write_bytes(data[: len(data) // 2])
@@ -174,8 +179,11 @@ def test_out_dir_holding_a_run_is_refused_unless_forced(quad_run, tmp_path):
     res = mfcx("solve", "quadrotor", "--agents", "3", "--out", str(quad_run), *TOY)
     assert_usage_error(res, "already holds a run")
     out = tmp_path / "again"
-    assert mfcx("solve", "quadrotor", "--agents", "3", "--out", str(out), "--quiet", *TOY).returncode == 0
-    assert mfcx("solve", "quadrotor", "--agents", "4", "--out", str(out), "--quiet", "--force", *TOY).returncode == 0
+    assert mfcx("solve", "quadrotor", "--agents", "3", "--out", str(out), "--quiet", "--no-plots", *TOY).returncode == 0
+    assert (
+        mfcx("solve", "quadrotor", "--agents", "4", "--out", str(out), "--quiet", "--force", "--no-plots", *TOY).returncode
+        == 0
+    )
     assert json.loads((out / "summary.json").read_text())["agents"] == 4
 
 

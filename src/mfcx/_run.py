@@ -108,7 +108,9 @@ def write_run(
         return w.commit()
 
 
-def start_run_dir(out: Path, cfg: RunConfig, problem: Problem, *, force: bool, command: list[str] | None) -> Path:
+def start_run_dir(
+    out: Path, cfg: RunConfig, problem: Problem, *, force: bool, command: list[str] | None, meta: dict | None = None
+) -> Path:
     """Create the run directory of a checkpointed solve: ``config.toml`` and ``meta.json`` at once.
 
     The directory then holds a run in progress (no ``summary.json`` yet): its checkpoint and log are written
@@ -121,7 +123,7 @@ def start_run_dir(out: Path, cfg: RunConfig, problem: Problem, *, force: bool, c
     from . import _io
 
     (out / "config.toml").write_text(cfg.to_toml())
-    _io.write_json(out / "meta.json", rd.run_meta(problem, cfg.problem.seed, command))
+    _io.write_json(out / "meta.json", rd.run_meta(problem, cfg.problem.seed, command) | (meta or {}))
     return out
 
 
@@ -158,14 +160,20 @@ def solve_in_dir(
     on_start: Callable[[], None] | None = None,
     exact: bool = True,
     command: list[str] | None = None,
+    problem: Problem | None = None,
+    reuse_a: np.ndarray | None = None,
+    meta: dict | None = None,
 ) -> tuple[Problem, Solution, dict]:
     """A checkpointed solve into the run directory ``out``, or (``resume``) the continuation of one.
 
-    Resuming reads ``out/checkpoint.npz`` (checked against the problem and solver settings of ``cfg``) and
+    With ``reuse_a`` it is a reuse run (primal only, ``a`` fixed, paper §V-E): ``problem`` must then be the
+    problem rebuilt with the stored features (:func:`load_run`), and ``dual.npz`` with that ``a`` is written
+    into ``out`` at the start, so that the run directory alone suffices to resume it. ``meta`` is added to
+    ``meta.json``. Resuming reads ``out/checkpoint.npz`` (checked against the problem and solver settings of ``cfg``) and
     continues with the same iterates as an uninterrupted run; the initial states are drawn again from the
     seed and must equal the checkpoint's. ``on_start`` is called once everything is checked, before solving.
     """
-    problem = build_problem(cfg)
+    problem = build_problem(cfg) if problem is None else problem
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = build_solver(cfg.solver)
     ck = Checkpointer(
@@ -184,11 +192,22 @@ def solve_in_dir(
         resumed = _read_meta(out).get("resumed", [])
         extra = {"resumed": [*resumed, {"from_iteration": state.iteration, "command": command}]}
     else:
-        start_run_dir(out, cfg, problem, force=force, command=command)
+        start_run_dir(out, cfg, problem, force=force, command=command, meta=meta)
+        if reuse_a is not None:
+            rd.save_dual(out / "dual.npz", problem, reuse_a)
     if on_start is not None:
         on_start()
-    sol = solver.solve(problem, x0, callback=progress, resume=state, checkpoint=ck, should_stop=should_stop)
-    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed)
+    sol = solver.solve(
+        problem,
+        x0,
+        a0=reuse_a,
+        fixed_dual=reuse_a is not None,
+        callback=progress,
+        resume=state,
+        checkpoint=ck,
+        should_stop=should_stop,
+    )
+    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | (meta or {})
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
 

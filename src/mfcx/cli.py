@@ -69,30 +69,6 @@ def _out_dir(args: argparse.Namespace, kind: str) -> Path:
     return out
 
 
-def _progress(quiet: bool):
-    if quiet:
-        return None
-    t0 = time.perf_counter()
-
-    def show(rec: dict) -> None:
-        if "primal_grad_norm" in rec:
-            print(
-                f"  iter {rec['iteration']:4d}  primal {rec['primal_grad_norm']:.3e}  dual {rec['dual_residual']:.3e}  "
-                f"mfc {rec['mfc_grad_norm']:.3e}  worst agent {rec['worst_agent_grad_norm']:.2e}  "
-                f"J_r {rec['objective_Jr']:.5g}  {time.perf_counter() - t0:7.1f} s",
-                file=sys.stderr,
-                flush=True,
-            )
-        else:
-            print(
-                f"  iter {rec['iteration']:5d}  grad {rec['grad_norm']:.3e}  J {rec['objective']:.6g}  {time.perf_counter() - t0:7.1f} s",
-                file=sys.stderr,
-                flush=True,
-            )
-
-    return show
-
-
 def _print_summary(summary: dict, path: Path) -> None:
     from ._run import SUMMARY_KEYS
 
@@ -123,66 +99,170 @@ def cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_FAULT = 3
+EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
+
+
+def _mode(args: argparse.Namespace) -> str:
+    if getattr(args, "quiet", False) and getattr(args, "verbose", False):
+        raise UsageError("--quiet and --verbose: expected at most one of them")
+    return "quiet" if args.quiet else "verbose" if getattr(args, "verbose", False) else "normal"
+
+
+def _resume_config(args: argparse.Namespace):
+    """The config of ``--resume RUN_DIR``: the run's own; a config or overrides given too must agree with it."""
+    from ._config import apply_overrides, load_toml
+    from ._presets import PRESETS, with_agents
+    from ._run import CHECKPOINT_FILE, resolve_config
+
+    run = Path(args.resume)
+    if not (run / "config.toml").is_file():
+        raise ValueError(f"--resume {run}: not a run directory (no config.toml)")
+    if not (run / CHECKPOINT_FILE).is_file():
+        raise ValueError(f"--resume {run}: no {CHECKPOINT_FILE} to resume from")
+    stored = load_toml(run / "config.toml", PRESETS)
+    if args.config is not None:
+        given = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
+        if given != stored:
+            raise ValueError(f"--resume {run}: the config given differs from the run's config.toml (omit it to resume)")
+    elif args.set or args.agents is not None or args.seed is not None:
+        stored = with_agents(apply_overrides(stored, args.set or []), args.agents, args.seed)
+        if stored != load_toml(run / "config.toml", PRESETS):
+            raise ValueError(f"--resume {run}: --set/--agents/--seed would change the run's config")
+    summary = run / "summary.json"
+    if summary.is_file() and '"converged": true' in summary.read_text():
+        raise ValueError(f"--resume {run}: the run has already converged")
+    return stored, run
+
+
+def _write_figures(path: Path, args: argparse.Namespace, progress) -> None:
+    """The run's figures (``figures/``) unless ``--no-plots``; a missing plotting extra is a note, not an error."""
+    if getattr(args, "no_plots", False):
+        return
+    try:
+        from .report import write_figures
+    except ImportError as exc:
+        progress.note(f"figures skipped: plotting needs the [plot] extra ({exc})")
+        return
+    files = write_figures(path)
+    progress.note(f"figures: {len(files)} files in {path / 'figures'}", verbose_only=True)
+
+
+def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw) -> int:
+    """A checkpointed solve or reuse into ``out`` with progress, log, graceful stops, figures and exit status.
+
+    Exit status: 0 when it ran to the end (converged or out of outer iterations: see ``converged``),
+    130/143 after SIGINT/SIGTERM (checkpoint and summary written), 3 after a numerical fault.
+    """
+    from ._interrupt import GracefulStop
+    from ._progress import Progress, RunLog
+    from ._run import LOG_FILE, solve_in_dir
+
+    log = RunLog(out / LOG_FILE)
+    with Progress(cfg.solver.max_outer, cfg.solver.tol, mode=_mode(args), log=log, label=cfg.name) as progress:
+        head = (
+            f"mfcx: {verb} {cfg.name}: {cfg.problem.agents} agents, seed {cfg.problem.seed}, "
+            f"{cfg.solver.precision}, run directory {out}"
+        )
+        stop = GracefulStop(
+            on_signal=lambda name: progress.note(f"{name}: stopping after the current iteration (again to abort)")
+        )
+        with stop:
+            _, sol, summary = solve_in_dir(
+                cfg,
+                out,
+                resume=bool(args.resume),
+                force=args.force,
+                checkpoint_every=args.checkpoint_every,
+                progress=progress,
+                should_stop=stop,
+                on_checkpoint=lambda it: progress.note(f"checkpoint written after iteration {it}", verbose_only=True),
+                on_start=lambda: progress.note(head),
+                exact=not args.no_exact,
+                command=["mfcx", *sys.argv[1:]],
+                **kw,
+            )
+        progress.note(f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations", verbose_only=True)
+        if sol.stop_reason == "interrupted":
+            progress.note(
+                f"interrupted by {stop.name}: checkpoint after iteration {sol.checkpoint_iteration}; "
+                f"continue with: mfcx {args.command} --resume {out}"
+            )
+        elif sol.stop_reason == "nonfinite":
+            log.write(f"error: {sol.fault}; last good checkpoint: iteration {sol.checkpoint_iteration}")
+        else:
+            _write_figures(out, args, progress)
+    log.close()
+    _print_summary(summary, out)
+    if sol.stop_reason == "nonfinite":
+        kept = f"iteration {sol.checkpoint_iteration}" if sol.checkpoint_iteration else "none written yet"
+        print(f"mfcx: error: {sol.fault} (last good checkpoint: {kept})", file=sys.stderr)
+        return EXIT_FAULT
+    if sol.stop_reason == "interrupted":
+        return EXIT_SIGNAL.get(stop.name or "", 130)
+    return 0
+
+
+def _check_run_flags(args: argparse.Namespace) -> None:
+    _mode(args)
+    if args.checkpoint_every < 1:
+        raise UsageError(f"--checkpoint-every: expected an integer >= 1, got {args.checkpoint_every}")
+    if args.resume and (args.out or args.force):
+        raise UsageError("--resume: continues in RUN_DIR itself; --out and --force do not apply")
+
+
 def cmd_solve(args: argparse.Namespace) -> int:
     from ._config import apply_overrides
     from ._run import resolve_config
 
-    cfg = apply_overrides(resolve_config(args.config), args.set or [])
-    from ._presets import with_agents
+    _check_run_flags(args)
+    if args.resume:
+        cfg, out = _resume_config(args)
+    else:
+        if args.config is None:
+            raise UsageError("solve: expected a preset name or a .toml config (or --resume RUN_DIR)")
+        cfg = apply_overrides(resolve_config(args.config), args.set or [])
+        from ._presets import with_agents
 
-    cfg = with_agents(cfg, args.agents, args.seed)
-    out = _out_dir(args, cfg.name)
+        cfg = with_agents(cfg, args.agents, args.seed)
+        out = _out_dir(args, cfg.name)
     configure_jax(cfg.solver.precision)
-    from ._run import solve_config, write_run
-
-    if not args.quiet:
-        print(
-            f"mfcx solve {cfg.name}: {cfg.problem.agents} agents, seed {cfg.problem.seed}, {cfg.solver.precision}",
-            file=sys.stderr,
-        )
-    problem, sol, summary = solve_config(cfg, progress=_progress(args.quiet), exact=not args.no_exact)
-    path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
-    _print_summary(summary, path)
-    return 0
+    return _run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving")
 
 
 def cmd_reuse(args: argparse.Namespace) -> int:
-
-    out = _out_dir(args, "reuse")
     from ._config import load_toml
     from ._presets import PRESETS, with_agents
+    from ._run import CHECKPOINT_FILE
 
-    run = Path(args.run_dir)
+    _check_run_flags(args)
+    if args.resume:
+        if args.run_dir is not None or args.agents is not None or args.seed is not None:
+            raise UsageError("--resume: the run directory holds the reuse's source a, agents and seed; give none")
+        run = Path(args.resume)
+        if not (run / CHECKPOINT_FILE).is_file():
+            raise ValueError(f"--resume {run}: no {CHECKPOINT_FILE} to resume from")
+    else:
+        if args.run_dir is None or args.agents is None:
+            raise UsageError("reuse: expected RUN_DIR and --agents N (or --resume REUSE_DIR)")
+        run = Path(args.run_dir)
     if not (run / "config.toml").is_file():
         raise ValueError(f"{run}: not a run directory (no config.toml)")
-    precision = load_toml(run / "config.toml", PRESETS).solver.precision
-    configure_jax(precision)
-    from ._run import load_run, reuse, summarise, write_run
+    cfg = load_toml(run / "config.toml", PRESETS)
+    if not args.resume:
+        cfg = with_agents(cfg, args.agents, args.seed)
+        out = _out_dir(args, "reuse")
+    else:
+        out = run
+    configure_jax(cfg.solver.precision)
+    from ._run import load_run
 
-    cfg, problem, a, _ = load_run(run)
-    cfg = with_agents(cfg, args.agents, args.seed)
-    x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
-    if not args.quiet:
-        print(
-            f"mfcx reuse {run}: {cfg.problem.agents} fresh agents, seed {cfg.problem.seed}, primal only",
-            file=sys.stderr,
-        )
-    sol = reuse(problem, a, x0, cfg, progress=_progress(args.quiet))
-    summary = summarise(
-        problem, sol, exact=not args.no_exact and cfg.problem.agents <= 20_000, seed=cfg.problem.seed
-    ) | {"reused_from": str(run)}
-    path = write_run(
-        out,
-        cfg,
-        problem,
-        sol,
-        summary,
-        force=args.force,
-        command=["mfcx", *sys.argv[1:]],
-        extra={"reused_from": str(run)},
-    )
-    _print_summary(summary, path)
-    return 0
+    _, problem, a, _ = load_run(run)
+    meta = None if args.resume else {"reused_from": str(run)}
+    exact_ok = cfg.problem.agents <= 20_000
+    args.no_exact = args.no_exact or not exact_ok
+    verb = "resuming reuse of a in" if args.resume else f"reusing a of {run} (primal only) for"
+    return _run_checkpointed(args, cfg, out, verb, problem=problem, reuse_a=a, meta=meta)
 
 
 def cmd_coupled(args: argparse.Namespace) -> int:
@@ -190,18 +270,23 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     from ._presets import with_agents
     from ._run import resolve_config
 
+    mode = _mode(args)
     cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
     out = _out_dir(args, f"coupled-{cfg.name}")
     configure_jax(cfg.solver.precision)
+    from ._progress import Progress
     from ._run import coupled_solve, summarise, write_run
 
-    problem, sol = coupled_solve(cfg, args.form, max_iterations=args.max_iterations, progress=_progress(args.quiet))
-    summary = summarise(problem, sol) | {
-        "form": args.form,
-        "objective": sol.final["objective"],
-        "grad_norm": sol.final["grad_norm"],
-    }
-    path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
+    with Progress(args.max_iterations, cfg.solver.tol, mode=mode, label=f"coupled {cfg.name}") as progress:
+        progress.note(f"mfcx coupled ({args.form}): {cfg.name}, {cfg.problem.agents} agents, one L-BFGS over all")
+        problem, sol = coupled_solve(cfg, args.form, max_iterations=args.max_iterations, progress=progress)
+        summary = summarise(problem, sol) | {
+            "form": args.form,
+            "objective": sol.final["objective"],
+            "grad_norm": sol.final["grad_norm"],
+        }
+        path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
+        _write_figures(path, args, progress)
     _print_summary(summary, path)
     return 0
 
@@ -327,20 +412,32 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--force", action="store_true", help="replace an existing run in --out")
         sp.add_argument("--quiet", action="store_true", help="no progress display")
 
+    def run_flags(sp):
+        sp.add_argument(
+            "--resume", metavar="RUN_DIR", help="continue the interrupted run in RUN_DIR from its checkpoint"
+        )
+        sp.add_argument(
+            "--checkpoint-every", type=int, default=5, metavar="K", help="write a checkpoint every K iterations (5)"
+        )
+        sp.add_argument("--verbose", action="store_true", help="also report checkpoints and timings")
+        sp.add_argument("--no-plots", action="store_true", help="do not draw the run's figures")
+
     s = sub.add_parser("solve", help="primal-dual solve of a preset or a TOML config")
-    s.add_argument("config", help="preset name (see `mfcx presets`) or path to a .toml config")
+    s.add_argument("config", nargs="?", help="preset name (see `mfcx presets`) or path to a .toml config")
     s.add_argument("--agents", type=int, help="number of agents N")
     s.add_argument("--seed", type=int, help="seed of the initial states")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. solver.tol=0.5")
     s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective in the summary")
+    run_flags(s)
     common_out(s)
     s.set_defaults(func=cmd_solve)
 
     s = sub.add_parser("reuse", help="solve the primal alone for fresh agents with a saved a")
-    s.add_argument("run_dir")
-    s.add_argument("--agents", type=int, required=True)
-    s.add_argument("--seed", type=int, default=None)
-    s.add_argument("--no-exact", action="store_true")
+    s.add_argument("run_dir", nargs="?", help="run directory whose a is reused")
+    s.add_argument("--agents", type=int, help="number of fresh agents N")
+    s.add_argument("--seed", type=int, default=None, help="seed of their initial states")
+    s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective (always beyond 20,000)")
+    run_flags(s)
     common_out(s)
     s.set_defaults(func=cmd_reuse)
 
@@ -351,6 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--form", choices=("exact", "expanded"), default="expanded")
     s.add_argument("--max-iterations", type=int, default=5000)
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
+    s.add_argument("--verbose", action="store_true", help="also report timings")
+    s.add_argument("--no-plots", action="store_true", help="do not draw the run's figures")
     common_out(s)
     s.set_defaults(func=cmd_coupled)
 
@@ -380,18 +479,6 @@ def build_parser() -> argparse.ArgumentParser:
     common_out(s)
     s.set_defaults(func=cmd_experiment)
 
-    s = sub.add_parser("view", help="write RUN_DIR/viewer.html: the swarm in 3-D, self-contained and interactive")
-    s.add_argument("run_dir")
-    s.add_argument("--out", help="the .html to write (default RUN_DIR/viewer.html)")
-    s.add_argument(
-        "--color", default="distance", help="initial colour metric: distance (to target) or nn (nearest neighbour)"
-    )
-    s.add_argument(
-        "--max-agents", type=int, default=10_000, help="show at most this many agents (evenly spaced subset)"
-    )
-    s.add_argument("--trails", type=int, default=50, help="draw the trajectories of this many agents (0: none)")
-    s.set_defaults(func=cmd_view)
-
     s = sub.add_parser("report", help="write RUN_DIR/report.html: metrics, figures, command and config")
     s.add_argument("run_dir")
     s.add_argument("--format", choices=("html", "md"), default="html", help="report.html (default) or report.md")
@@ -407,6 +494,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=int, default=10)
     s.add_argument("--no-mp4", action="store_true", help="GIF only")
     s.set_defaults(func=cmd_animate)
+
+    s = sub.add_parser("view", help="write RUN_DIR/viewer.html: the swarm in 3-D, self-contained and interactive")
+    s.add_argument("run_dir")
+    s.add_argument("--out", help="the .html to write (default RUN_DIR/viewer.html)")
+    s.add_argument(
+        "--color", default="distance", help="initial colour metric: distance (to target) or nn (nearest neighbour)"
+    )
+    s.add_argument(
+        "--max-agents", type=int, default=10_000, help="show at most this many agents (evenly spaced subset)"
+    )
+    s.add_argument("--trails", type=int, default=50, help="draw the trajectories of this many agents (0: none)")
+    s.set_defaults(func=cmd_view)
     return p
 
 
