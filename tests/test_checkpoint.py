@@ -5,12 +5,10 @@ iterates (float64 on CPU, to 1e-12; in practice bit for bit).
 """
 
 import json
-import os
 import random
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,14 +18,14 @@ import numpy as np
 import pytest
 
 import mfcx
+from helpers import ENV
+from helpers import mfcx as mfcx_cli
 from mfcx import _checkpoint
 from mfcx._agent import agent_cost
 from mfcx._checkpoint import Checkpointer
 from mfcx._progress import Progress, RunLog, estimate_remaining
 from mfcx._rundir import load_solution
 
-_CACHE = tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": _CACHE, "JAX_PLATFORMS": "cpu"}
 # a float64 quadrotor solve long enough (tol unreachable) to be killed in the middle
 LONG = [
     "--agents",
@@ -35,7 +33,7 @@ LONG = [
     "--set",
     "solver.precision=float64",
     "--set",
-    "solver.max_outer=40",
+    "solver.max_outer=100",
     "--set",
     "solver.iterations=4",
     "--set",
@@ -47,12 +45,6 @@ LONG = [
     "--no-plots",
     "--no-exact",
 ]
-
-
-def mfcx_cli(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=ENV, timeout=600, **kw
-    )
 
 
 def _start(*args: str) -> subprocess.Popen:
@@ -77,12 +69,17 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> dict:
+def reference_dir(tmp_path_factory) -> Path:
     """The uninterrupted run of LONG."""
     out = tmp_path_factory.mktemp("ref") / "run"
     res = mfcx_cli("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
     assert res.returncode == 0, res.stderr
-    arrays, _ = load_solution(out / "solution.npz")
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(reference_dir) -> dict:
+    arrays, _ = load_solution(reference_dir / "solution.npz")
     return arrays
 
 
@@ -103,13 +100,13 @@ def test_sigkill_at_a_random_moment_then_resume_gives_the_uninterrupted_result(t
     killed_midway = not (out / "summary.json").exists()
     # whatever instant the kill hit, the checkpoint is whole and readable
     ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
-    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] <= 40
+    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] <= 100
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")] or killed_midway
     res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
     _assert_same_iterates(out, reference)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["outer_iterations"] == 40 and summary["stopped"] == "max_outer"
+    assert summary["outer_iterations"] == 100 and summary["stopped"] == "max_outer"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["resumed"][0]["from_iteration"] == ck["iteration"]
 
@@ -125,7 +122,7 @@ def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["converged"] is False and summary["stopped"] == "interrupted"
     done = summary["outer_iterations"]
-    assert 1 <= done < 40
+    assert 1 <= done < 100
     assert summary["checkpoint_iteration"] == done
     ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
     assert ck["iteration"] == done and len(ck["history"]) == done
@@ -136,24 +133,16 @@ def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, 
     _assert_same_iterates(out, reference)
 
 
-def test_sigterm_is_a_graceful_stop_too(tmp_path):
-    out = tmp_path / "run"
-    proc = _start("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
-    _wait_for(out / "checkpoint.npz", proc)
-    proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=120)
-    assert proc.returncode == 143
-    assert json.loads((out / "summary.json").read_text())["stopped"] == "interrupted"
-
-
-def test_resume_refusals(tmp_path, reference):
+def test_sigterm_stop_then_resume_refusals(tmp_path, reference):
     res = mfcx_cli("solve", "--resume", str(tmp_path / "nothing"))
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "not a run directory" in res.stderr
     out = tmp_path / "run"
     proc = _start("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
     _wait_for(out / "checkpoint.npz", proc)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=60)
+    proc.send_signal(signal.SIGTERM)  # SIGTERM is a graceful stop too
+    proc.communicate(timeout=120)
+    assert proc.returncode == 143
+    assert json.loads((out / "summary.json").read_text())["stopped"] == "interrupted"
     res = mfcx_cli("solve", "quadrotor", "--resume", str(out), "--agents", "25")
     assert res.returncode == 2 and "differs from the run's config" in res.stderr, res.stderr
     res = mfcx_cli("solve", "--resume", str(out), "--set", "solver.gamma=3")
@@ -321,3 +310,47 @@ def test_progress_plain_lines_and_log(tmp_path):
     with Progress(10, 0.5, mode="quiet", stream=quiet, live=False) as p:
         p(rec)
     assert quiet.getvalue() == ""
+
+
+def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path, reference_dir):
+    args = ["--agents", "24", "--seed", "5", "--checkpoint-every", "1", "--no-plots", "--no-exact"]
+    full = tmp_path / "full"
+    res = mfcx_cli("reuse", str(reference_dir), *args, "--out", str(full), "--quiet")
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "cut"
+    proc = _start("reuse", str(reference_dir), *args, "--out", str(out), "--quiet")
+    _wait_for(out / "checkpoint.npz", proc)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    assert json.loads((out / "summary.json").read_text())["stopped"] == "interrupted"
+    res = mfcx_cli("reuse", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
+    assert res.returncode == 0, res.stderr
+    ref, _ = load_solution(full / "solution.npz")
+    _assert_same_iterates(out, ref)
+    np.testing.assert_array_equal(ref["a"], load_solution(reference_dir / "solution.npz")[0]["a"])  # a fixed
+
+
+def test_cli_numerical_fault_exits_3_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    """The command line with a model that blows up (swapped in for the preset's: configs cannot hold code)."""
+    import mfcx._run
+    from mfcx import cli
+
+    bad = _point_mass_problem(mfcx.CustomDynamics(fn=_speed_limited, d=6, q=3))
+    monkeypatch.setattr(mfcx._run, "build_problem", lambda cfg, **kw: bad)
+    out = tmp_path / "run"
+    argv = ["solve", "quadrotor", "--agents", "8", "--out", str(out), "--quiet", "--no-plots", "--no-exact"]
+    argv += ["--set", "solver.precision=float64", "--set", "solver.iterations=1", "--set", "solver.tol=1e-9"]
+    argv += ["--set", "solver.gamma=10", "--checkpoint-every", "1"]
+    assert cli.main(argv) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mfcx: error: numerical fault at outer iteration"), err
+    summary = json.loads((out / "summary.json").read_text())
+    k = summary["outer_iterations"]
+    assert summary["stopped"] == "numerical_fault" and summary["converged"] is False
+    assert f"outer iteration {k}" in summary["fault"] and f"last good checkpoint: iteration {k - 1}" in err[0]
+    assert not (out / "dual.npz").exists()  # a faulty run's a is not offered for reuse
+    ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
+    assert ck["iteration"] == k - 1 == summary["checkpoint_iteration"]
+    assert "numerical fault" in (out / "log.txt").read_text()
+    assert jax.config.jax_enable_x64  # the in-process run left the test session's precision alone

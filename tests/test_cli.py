@@ -1,36 +1,14 @@
 """The command line end to end: every preset and experiment at toy size, reuse, and refusals (exit 2, one line)."""
 
 import json
-import os
 import shutil
 import subprocess
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-# one persistent compilation cache for this test session: the toy runs share programs, and later
-# subprocesses load them instead of compiling again
-_CACHE = tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": _CACHE, "JAX_PLATFORMS": "cpu"}
-TOY = [
-    "--set",
-    "solver.max_outer=2",
-    "--set",
-    "solver.iterations=3",
-    "--set",
-    "solver.gd_iterations=2",
-    "--set",
-    "problem.n=8",
-]
-
-
-def mfcx(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=ENV, cwd=cwd, timeout=600
-    )
+from helpers import TOY, mfcx
 
 
 def assert_usage_error(res: subprocess.CompletedProcess, *fragments: str) -> None:
@@ -43,11 +21,8 @@ def assert_usage_error(res: subprocess.CompletedProcess, *fragments: str) -> Non
 
 
 @pytest.fixture(scope="module")
-def quad_run(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("runs") / "quad"
-    res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", *TOY)
-    assert res.returncode == 0, res.stderr
-    return out
+def quad_run(toy_quad_run) -> Path:
+    return toy_quad_run
 
 
 def test_solve_writes_its_figures_and_log_by_default(quad_run):
@@ -67,7 +42,7 @@ def test_presets_lists_both():
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
 def test_solve_every_preset_writes_a_run(tmp_path, preset):
     out = tmp_path / preset
-    res = mfcx("solve", preset, "--agents", "5", "--out", str(out), "--quiet", "--no-plots", *TOY)
+    res = mfcx("solve", preset, "--agents", "6", "--out", str(out), "--quiet", "--no-plots", *TOY)
     assert res.returncode == 0, res.stderr
     for name in ("config.toml", "meta.json", "summary.json", "history.csv", "solution.npz", "dual.npz"):
         assert (out / name).is_file(), name
@@ -91,20 +66,20 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset):
         "kernel_rel_error",
     ):
         assert key in summary, key
-    assert summary["agents"] == 5 and summary["outer_iterations"] == 2
+    assert summary["agents"] == 6 and summary["outer_iterations"] == 2
     meta = json.loads((out / "meta.json").read_text())
     assert meta["seed"] == 0 and "jax" in meta["versions"] and len(meta["fingerprint"]) == 64
     assert len((out / "history.csv").read_text().strip().splitlines()) == 3
     assert not (out / "figures").exists()  # --no-plots
-    assert summary["stopped"] == "max_outer" and 0 <= summary["unconverged_agents"] <= 5
+    assert summary["stopped"] == "max_outer" and 0 <= summary["unconverged_agents"] <= 6
 
 
 def test_reuse_solves_fresh_agents(tmp_path, quad_run):
     out = tmp_path / "reuse"
-    res = mfcx("reuse", str(quad_run), "--agents", "9", "--seed", "3", "--out", str(out), "--quiet")
+    res = mfcx("reuse", str(quad_run), "--agents", "6", "--seed", "3", "--out", str(out), "--quiet")
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["agents"] == 9
+    assert summary["agents"] == 6
     with (
         np.load(out / "dual.npz", allow_pickle=False) as new,
         np.load(quad_run / "dual.npz", allow_pickle=False) as old,
@@ -176,24 +151,23 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, fragment):
 
 
 def test_out_dir_holding_a_run_is_refused_unless_forced(quad_run, tmp_path):
-    res = mfcx("solve", "quadrotor", "--agents", "3", "--out", str(quad_run), *TOY)
+    res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(quad_run), *TOY)
     assert_usage_error(res, "already holds a run")
     out = tmp_path / "again"
-    assert mfcx("solve", "quadrotor", "--agents", "3", "--out", str(out), "--quiet", "--no-plots", *TOY).returncode == 0
-    assert (
-        mfcx("solve", "quadrotor", "--agents", "4", "--out", str(out), "--quiet", "--force", "--no-plots", *TOY).returncode
-        == 0
-    )
-    assert json.loads((out / "summary.json").read_text())["agents"] == 4
+    base = ["solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", "--no-plots", "--no-exact", *TOY]
+    assert mfcx(*base).returncode == 0
+    assert_usage_error(mfcx(*base, "--seed", "4"), "already holds a run")
+    assert mfcx(*base, "--seed", "4", "--force").returncode == 0
+    assert json.loads((out / "meta.json").read_text())["seed"] == 4
 
 
 def test_config_file_with_preset_base(tmp_path):
     cfg = tmp_path / "my.toml"
     cfg.write_text(
-        'preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 4\nn = 8\n[solver]\nmax_outer = 2\niterations = 3\ngd_iterations = 2\n'
+        'preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 6\nn = 8\n[solver]\nmax_outer = 2\niterations = 3\ngd_iterations = 2\n'
     )
     out = tmp_path / "mine"
-    res = mfcx("solve", str(cfg), "--out", str(out), "--quiet")
+    res = mfcx("solve", str(cfg), "--out", str(out), "--quiet", "--no-plots")
     assert res.returncode == 0, res.stderr
     assert 'dynamics = "double-integrator"' in (out / "config.toml").read_text()
     bad = tmp_path / "bad.toml"
@@ -205,14 +179,24 @@ def test_config_file_with_preset_base(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "name", ["di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit"]
+    "name",
+    [
+        "di-1k",
+        "quad-1k",
+        # at toy size quad-5k is quad-1k's code path with another agent count: run by `pytest -m slow`
+        pytest.param("quad-5k", marks=pytest.mark.slow),
+        "coupled-vs-pd",
+        "reuse",
+        "interaction-timing",
+        "kernel-fit",
+    ],
 )
 def test_every_experiment_runs_at_toy_size(tmp_path, name):
     out = tmp_path / name
     res = mfcx("experiment", name, "--quick", "--quiet", "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert any(out.glob("*.json")), list(out.iterdir())
-    pngs = list(out.glob("*.png"))
+    pngs = list(out.glob("*.png")) + list(out.glob("figures/*.png"))  # solve cases draw into figures/
     assert pngs, list(out.iterdir())
     assert all(p.stat().st_size > 5000 for p in pngs)
 

@@ -9,11 +9,9 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import tracemalloc
 import zipfile
 from collections.abc import Callable
@@ -22,28 +20,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import ENV, mfcx
 from mfcx import _io
 from mfcx import _rundir as rd
 from mfcx._run import load_run
 
-_CACHE = tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": _CACHE, "JAX_PLATFORMS": "cpu"}
-TOY = ["--set", "solver.max_outer=2", "--set", "solver.iterations=3", "--set", "solver.gd_iterations=2"]
-TOY += ["--set", "problem.n=8"]
-
-
-def mfcx(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=env or ENV, timeout=600
-    )
-
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("hostile") / "quad"
-    res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", *TOY)
-    assert res.returncode == 0, res.stderr
-    return out
+def run(toy_quad_run) -> Path:
+    return toy_quad_run
 
 
 # ---------------------------------------------------------------- building damaged files

@@ -72,7 +72,9 @@ def test_primal_dual_matches_linear_solve():
     np.testing.assert_allclose(sol.a, c @ np.asarray(problem.expansion.K_r), rtol=1e-6, atol=1e-8)
 
 
-@pytest.mark.parametrize("chunk", [1, 3, 16])
+@pytest.mark.parametrize(
+    "chunk", [pytest.param(1, marks=pytest.mark.slow), 3, pytest.param(16, marks=pytest.mark.slow)]
+)
 def test_agent_layout_does_not_change_the_solution(chunk):
     """Chunking and sharding the agent axis change nothing but reduction order (agents are independent given a).
 

@@ -11,9 +11,6 @@ import json
 import os
 import re
 import shutil
-import subprocess
-import sys
-import tempfile
 import time
 import types
 from dataclasses import replace
@@ -22,11 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import mfcx
 from mfcx import viewer
 
-_CACHE = tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": _CACHE, "JAX_PLATFORMS": "cpu"}
-TOY = ["--set", "solver.max_outer=2", "--set", "solver.iterations=3", "--set", "solver.gd_iterations=2"]
 CHROME_FLAGS = [
     "--headless=new",
     "--no-sandbox",
@@ -44,12 +39,6 @@ CHROME_FLAGS = [
 ]
 
 
-def mfcx(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "mfcx.cli", *args], capture_output=True, text=True, env=ENV, timeout=600
-    )
-
-
 def page_data(html: str) -> dict:
     m = re.search(r'<script type="application/json" id="mfcx-data">(.*?)</script>', html, re.S)
     assert m, "no embedded data block"
@@ -57,10 +46,9 @@ def page_data(html: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def quad_run(tmp_path_factory) -> Path:
+def quad_run(tmp_path_factory, toy_quad_run) -> Path:
     out = tmp_path_factory.mktemp("runs") / "quad"
-    res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", *TOY, "--set", "problem.n=8")
-    assert res.returncode == 0, res.stderr
+    shutil.copytree(toy_quad_run, out)  # the page is written into the run directory
     return out
 
 

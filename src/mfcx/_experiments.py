@@ -2,14 +2,14 @@
 
 Each writes its metrics as JSON and its figures (PNG, and SVG for the paper's figures) into ``out`` and returns
 the metrics; a solve case writes its run directory and every figure of :func:`mfcx.report.write_figures` into
-``out/figures/`` (``trajectories.png`` and ``criteria.png`` also at the top). ``quick=True``
-runs a toy size of the same code path (the smoke tests use it).
+``out/figures/``. ``quick=True`` runs a toy size of the same code path (the smoke tests use it).
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,16 +44,10 @@ def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
 
 
 def _solve_figures(path: Path, quiet: bool) -> list[Path]:
-    """Every figure of a solved run directory (``mfcx.report.write_figures``), the two headline PNGs also on top."""
-    import shutil
-
+    """Every figure of a solved run directory, in ``path / "figures"`` (``mfcx.report.write_figures``)."""
     from .report import write_figures
 
-    files = write_figures(path, quiet=quiet)
-    for stem in ("trajectories", "criteria"):
-        if (path / "figures" / f"{stem}.png").is_file():
-            shutil.copyfile(path / "figures" / f"{stem}.png", path / f"{stem}.png")
-    return files
+    return write_figures(path, quiet=quiet)
 
 
 def run_solve_case(
@@ -85,8 +79,12 @@ def run_kernel_fit(
     force: bool = False,
     quiet: bool = True,
     plots: bool = True,
+    progress: Callable[[int, float], None] | None = None,
 ) -> dict:
-    """Fit neural features, write ``features.npz`` + ``report.json`` (+ ``kernel.png``) into ``out``."""
+    """Fit neural features, write ``features.npz`` + ``report.json`` (+ ``kernel.png``) into ``out``.
+
+    ``progress(iteration, loss)`` is called every report interval (default: a plain line unless ``quiet``).
+    """
     k = GaussianKernel(sigma=sigma) if kernel == "gaussian" else InverseMultiquadricKernel(c=c, beta=beta)
     base = FitConfig()
     # the paper's schedule decays 5 times over 5e4 iterations: a shorter fit keeps the same shape
@@ -107,8 +105,8 @@ def run_kernel_fit(
             k,
             cfg,
             report_every=every,
-            progress=None
-            if quiet
+            progress=progress
+            if progress is not None or quiet
             else (
                 lambda i, loss: print(
                     f"  fit iteration {i:6d}  loss {loss:.4e}  {time.perf_counter() - t0:6.1f} s",

@@ -68,6 +68,8 @@ def describe_record(rec: dict) -> str:
         return line
     if "grad_norm" in rec:
         return f"iter {rec['iteration']:5d}  grad {rec['grad_norm']:.3e}  J {rec['objective']:.6g}"
+    if "loss" in rec:
+        return f"fit iteration {rec['iteration']:6d}  loss {rec['loss']:.4e}"
     return "  ".join(f"{k} {v}" for k, v in rec.items())
 
 
@@ -161,6 +163,9 @@ class Progress:
             print(msg, file=self.stream, flush=True)
 
     def eta_seconds(self) -> float | None:
+        if self.history and "loss" in self.history[-1]:  # a fit: a fixed number of iterations
+            done = self.history[-1]["iteration"]
+            return (time.perf_counter() - self.t0) / max(done, 1) * (self.total - done)
         remaining = estimate_remaining(self.history, self.tol, self.total - len(self.history))
         if remaining is None or not self.history:
             return None

@@ -34,7 +34,7 @@ RUN_MARKERS = ("summary.json", "config.toml", "dual.npz")
 
 def versions() -> dict:
     out = {"python": platform.python_version()}
-    for pkg in ("mfcx", "jax", "jaxlib", "optax", "equinox", "numpy"):
+    for pkg in ("mfcx", "jax", "jaxlib", "optax", "equinox", "numpy", "tomli-w", "rich", "matplotlib", "plotly"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -140,10 +140,14 @@ def save_dual(path: Path, problem: Problem, a: np.ndarray) -> None:
     _io.write_npz(path, arrays, meta)
 
 
-def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
-    """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked."""
-    import jax.numpy as jnp
+def _check_fingerprint(path: Path, meta: dict) -> None:
+    fp = meta.get("fingerprint")
+    if not isinstance(fp, str) or len(fp) != 64 or any(ch not in "0123456789abcdef" for ch in fp):
+        raise ValueError(f"{path}: no problem fingerprint (expected 64 hex digits, got {str(fp)[:70]!r})")
 
+
+def read_dual(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """The checked arrays and metadata of ``dual.npz`` (numpy only: usable before JAX is configured)."""
     schema: dict = {"a": (("n", "r"), "f"), "K_r": (("r", "r"), "f")}
     if "features.w1" in _io.entry_names(path):
         schema |= {
@@ -155,6 +159,19 @@ def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
     else:
         schema |= {"features.omega": (("half_r", "dim"), "f")}
     arrays, meta = _io.read_npz(path, DUAL_FORMAT, schema)
+    if meta.get("n") != arrays["a"].shape[0] or meta.get("r") != arrays["a"].shape[1]:
+        raise ValueError(
+            f"{path}: a: shape {arrays['a'].shape} disagrees with the recorded n={meta.get('n')}, r={meta.get('r')}"
+        )
+    _check_fingerprint(path, meta)
+    return arrays, meta
+
+
+def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
+    """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked."""
+    import jax.numpy as jnp
+
+    arrays, meta = read_dual(path)
     fmeta = meta.get("features", {})
     if not isinstance(fmeta, dict) or fmeta.get("type") not in ("neural", "rff"):
         raise ValueError(f"{path}: features: expected type 'neural' or 'rff'")
@@ -175,13 +192,6 @@ def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
         raise ValueError(
             f"{path}: a: expected {features.r} columns (the number of features), got {arrays['a'].shape[1]}"
         )
-    if meta.get("n") != arrays["a"].shape[0] or meta.get("r") != arrays["a"].shape[1]:
-        raise ValueError(
-            f"{path}: a: shape {arrays['a'].shape} disagrees with the recorded n={meta.get('n')}, r={meta.get('r')}"
-        )
-    fp = meta.get("fingerprint")
-    if not isinstance(fp, str) or len(fp) != 64 or any(ch not in "0123456789abcdef" for ch in fp):
-        raise ValueError(f"{path}: no problem fingerprint (expected 64 hex digits, got {str(fp)[:70]!r})")
     return arrays["a"], features, arrays["K_r"], meta
 
 
@@ -209,9 +219,7 @@ def load_solution(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         raise ValueError(
             f"{path}: states: expected n + 1 = {sizes['n'] + 1} time points for {sizes['n']} steps, got {sizes['n1']}"
         )
-    fp = meta.get("fingerprint")
-    if not isinstance(fp, str) or len(fp) != 64 or any(ch not in "0123456789abcdef" for ch in fp):
-        raise ValueError(f"{path}: no problem fingerprint (expected 64 hex digits, got {str(fp)[:70]!r})")
+    _check_fingerprint(path, meta)
     return arrays, meta
 
 

@@ -203,6 +203,22 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw)
     return 0
 
 
+def _write_history_log(path: Path, history: list[dict]) -> None:
+    """``log.txt`` of a run that is not checkpointed (coupled): its iterations, written when it ends."""
+    from ._progress import RunLog, describe_record
+
+    log = RunLog(path)
+    for rec in history:
+        log.write(f"{describe_record(rec)}  elapsed {rec.get('wall_time_s', float('nan')):.1f} s")
+    log.close()
+
+
+def _check_features_file(cfg) -> None:
+    """A configured weights file must exist before any work (its contents are checked when it is read)."""
+    if cfg.features.type == "neural" and cfg.features.file and not Path(cfg.features.file).is_file():
+        raise ValueError(f"features.file: no such weights file {cfg.features.file!r}")
+
+
 def _check_run_flags(args: argparse.Namespace) -> None:
     _mode(args)
     if args.checkpoint_every < 1:
@@ -225,6 +241,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         from ._presets import with_agents
 
         cfg = with_agents(cfg, args.agents, args.seed)
+        _check_features_file(cfg)
         out = _out_dir(args, cfg.name)
     configure_jax(cfg.solver.precision)
     return _run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving")
@@ -254,6 +271,11 @@ def cmd_reuse(args: argparse.Namespace) -> int:
         out = _out_dir(args, "reuse")
     else:
         out = run
+    from ._rundir import read_dual
+
+    if not (run / "dual.npz").is_file():
+        raise ValueError(f"{run}: not a run directory (no dual.npz)")
+    read_dual(run / "dual.npz")  # damaged or hostile files are refused before JAX starts
     configure_jax(cfg.solver.precision)
     from ._run import load_run
 
@@ -271,7 +293,10 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     from ._run import resolve_config
 
     mode = _mode(args)
+    if args.max_iterations < 1:
+        raise UsageError(f"--max-iterations: expected an integer >= 1, got {args.max_iterations}")
     cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
+    _check_features_file(cfg)
     out = _out_dir(args, f"coupled-{cfg.name}")
     configure_jax(cfg.solver.precision)
     from ._progress import Progress
@@ -286,31 +311,44 @@ def cmd_coupled(args: argparse.Namespace) -> int:
             "grad_norm": sol.final["grad_norm"],
         }
         path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
+        _write_history_log(path / "log.txt", sol.history)
         _write_figures(path, args, progress)
     _print_summary(summary, path)
     return 0
 
 
 def cmd_fit_kernel(args: argparse.Namespace) -> int:
+    from . import _validate as v
 
+    mode = _mode(args)
+    for name, val in (("--sigma", args.sigma), ("--c", args.c), ("--beta", args.beta)):
+        v.positive(name, val)
+    v.positive_int("--iterations", args.iterations)
+    v.positive_int("--seed", args.seed, minimum=0)
+    lower = _floats(args.lower, "--lower", 3) if args.lower else None
+    upper = _floats(args.upper, "--upper", 3) if args.upper else None
     out = _out_dir(args, "kernel-fit")
     configure_jax("float32")
     from ._experiments import run_kernel_fit
+    from ._progress import Progress
 
-    report = run_kernel_fit(
-        out,
-        kernel=args.kernel,
-        sigma=args.sigma,
-        c=args.c,
-        beta=args.beta,
-        lower=_floats(args.lower, "--lower", 3) if args.lower else None,
-        upper=_floats(args.upper, "--upper", 3) if args.upper else None,
-        iterations=args.iterations,
-        seed=args.seed,
-        force=args.force,
-        quiet=args.quiet,
-        plots=not args.no_plots,
-    )
+    with Progress(args.iterations, 0.0, mode=mode, label="fit-kernel") as progress:
+        progress.note(f"mfcx fit-kernel: {args.kernel} kernel, {args.iterations} iterations, writing {out}")
+        report = run_kernel_fit(
+            out,
+            kernel=args.kernel,
+            sigma=args.sigma,
+            c=args.c,
+            beta=args.beta,
+            lower=lower,
+            upper=upper,
+            iterations=args.iterations,
+            seed=args.seed,
+            force=args.force,
+            quiet=True,
+            progress=lambda i, loss: progress({"iteration": i, "loss": loss}),
+            plots=not args.no_plots,
+        )
     for k in (
         "validation_mse",
         "validation_rel_mse",
@@ -326,11 +364,12 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
 
 
 def cmd_interaction_timing(args: argparse.Namespace) -> int:
+    sizes = _ints(args.sizes, "--sizes")
+    out = _out_dir(args, "interaction-timing")
     configure_jax("float32")
     from ._experiments import run_interaction_timing
 
-    out = _out_dir(args, "interaction-timing")
-    rows = run_interaction_timing(out, sizes=_ints(args.sizes, "--sizes"), force=args.force, plots=not args.no_plots)
+    rows = run_interaction_timing(out, sizes=sizes, force=args.force, plots=not args.no_plots)
     print(f"{'N':>8s} {'exact (s)':>11s} {'expanded (s)':>13s} {'ratio':>9s} {'rel. error':>11s}")
     for r in rows:
         print(f"{r['N']:8d} {r['exact_s']:11.4g} {r['expanded_s']:13.4g} {r['ratio']:9.3g} {r['rel_error']:11.3g}")
