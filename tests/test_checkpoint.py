@@ -147,6 +147,13 @@ def test_sigterm_stop_then_resume_refusals(tmp_path, reference):
     assert res.returncode == 2 and "differs from the run's config" in res.stderr, res.stderr
     res = mfcx_cli("solve", "--resume", str(out), "--set", "solver.gamma=3")
     assert res.returncode == 2 and "would change the run's config" in res.stderr, res.stderr
+    # the iteration budget alone may change: the run continues to the new max_outer
+    done = json.loads((out / "summary.json").read_text())["outer_iterations"]
+    more = ["--set", f"solver.max_outer={done + 2}", "--quiet", "--no-plots", "--no-exact"]
+    res = mfcx_cli("solve", "--resume", str(out), *more)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "summary.json").read_text())["outer_iterations"] == done + 2
+    assert f"max_outer = {done + 2}" in (out / "config.toml").read_text()
     blob = (out / "checkpoint.npz").read_bytes()
     (out / "checkpoint.npz").write_bytes(blob[: len(blob) // 2])
     res = mfcx_cli("solve", "--resume", str(out))
@@ -354,3 +361,25 @@ def test_cli_numerical_fault_exits_3_keeps_the_last_good_checkpoint(tmp_path, mo
     assert ck["iteration"] == k - 1 == summary["checkpoint_iteration"]
     assert "numerical fault" in (out / "log.txt").read_text()
     assert jax.config.jax_enable_x64  # the in-process run left the test session's precision alone
+
+
+def test_progress_live_display_shows_iteration_criteria_and_notes(monkeypatch):
+    import io
+
+    monkeypatch.setenv("COLUMNS", "200")  # rich's width off a terminal
+    stream = io.StringIO()
+    rec = {
+        "iteration": 3,
+        "primal_grad_norm": 2.0,
+        "dual_residual": 1.0,
+        "mfc_grad_norm": 3.0,
+        "worst_agent_grad_norm": 9.0,
+        "objective_Jr": 5.0,
+        "wall_time_s": 0.3,
+    }
+    with Progress(10, 0.5, mode="verbose", stream=stream, live=True) as p:
+        p(rec)
+        p.note("checkpoint written after iteration 3", verbose_only=True)
+    out = stream.getvalue()
+    assert "3/10" in out and "primal 2.00e+00" in out and "(tol 0.5)" in out
+    assert "checkpoint written after iteration 3" in out

@@ -21,7 +21,8 @@ from ._config import RunConfig
 from ._fit import FitConfig, fit_features
 from ._kernels import GaussianKernel, InverseMultiquadricKernel
 from ._presets import PRESETS, build_problem, with_agents
-from ._run import coupled_solve, reuse, solve_config, write_run
+from ._progress import describe_record
+from ._run import coupled_solve, reuse, solve_config, solve_in_dir
 from ._timing import growth_exponents, interaction_timing
 
 EXPERIMENTS = ("di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit")
@@ -57,8 +58,15 @@ def run_solve_case(
     if quick:
         cfg = _quick(cfg, min(agents, 16))
     _log(quiet, f"{name}: {cfg.name}, N = {cfg.problem.agents}")
-    problem, sol, summary = solve_config(cfg)
-    path = write_run(out, cfg, problem, sol, summary, force=force, command=["mfcx", "experiment", name])
+    # a checkpointed run directory like `mfcx solve`'s: a killed quad-5k continues with `mfcx solve --resume OUT`
+    _, _, summary = solve_in_dir(
+        cfg,
+        out,
+        force=force,
+        progress=None if quiet else (lambda rec: _log(False, "  " + describe_record(rec))),
+        command=["mfcx", "experiment", name],
+    )
+    path = out
     _io.write_json(path / "metrics.json", _clean(summary))
     if plots:
         _solve_figures(path, quiet)

@@ -189,6 +189,9 @@ def solve_in_dir(
         state = ck.load(solver.memory_template(problem))
         if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
             raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
+        from . import _io
+
+        _io._atomic_write(out / "config.toml", cfg.to_toml().encode())  # solver.max_outer may have changed
         resumed = _read_meta(out).get("resumed", [])
         extra = {"resumed": [*resumed, {"from_iteration": state.iteration, "command": command}]}
     else:

@@ -110,7 +110,11 @@ def _mode(args: argparse.Namespace) -> str:
 
 
 def _resume_config(args: argparse.Namespace):
-    """The config of ``--resume RUN_DIR``: the run's own; a config or overrides given too must agree with it."""
+    """The config of ``--resume RUN_DIR``: the run's own. A config or overrides given too may change only
+    ``solver.max_outer`` (to continue a run that ran out of outer iterations); anything else is refused."""
+    import json
+    from dataclasses import replace
+
     from ._config import apply_overrides, load_toml
     from ._presets import PRESETS, with_agents
     from ._run import CHECKPOINT_FILE, resolve_config
@@ -122,17 +126,20 @@ def _resume_config(args: argparse.Namespace):
         raise ValueError(f"--resume {run}: no {CHECKPOINT_FILE} to resume from")
     stored = load_toml(run / "config.toml", PRESETS)
     if args.config is not None:
-        given = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
-        if given != stored:
-            raise ValueError(f"--resume {run}: the config given differs from the run's config.toml (omit it to resume)")
-    elif args.set or args.agents is not None or args.seed is not None:
-        stored = with_agents(apply_overrides(stored, args.set or []), args.agents, args.seed)
-        if stored != load_toml(run / "config.toml", PRESETS):
-            raise ValueError(f"--resume {run}: --set/--agents/--seed would change the run's config")
-    summary = run / "summary.json"
-    if summary.is_file() and '"converged": true' in summary.read_text():
+        cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
+        what = "the config given differs from the run's config.toml"
+    else:
+        cfg = with_agents(apply_overrides(stored, args.set or []), args.agents, args.seed)
+        what = "--set/--agents/--seed would change the run's config"
+    if replace(cfg, solver=replace(cfg.solver, max_outer=stored.solver.max_outer)) != stored:
+        raise ValueError(f"--resume {run}: {what} (only solver.max_outer may change on resume)")
+    try:
+        converged = json.loads((run / "summary.json").read_text()).get("converged") is True
+    except (OSError, ValueError, AttributeError):
+        converged = False
+    if converged:
         raise ValueError(f"--resume {run}: the run has already converged")
-    return stored, run
+    return cfg, run
 
 
 def _write_figures(path: Path, args: argparse.Namespace, progress) -> None:
