@@ -207,11 +207,13 @@ def test_fit_kernel_and_interaction_timing_commands(tmp_path):
     assert res.returncode == 0, res.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["validation_mse"] > 0 and report["fit_time_s"] > 0
+    assert "fit iteration    300  loss" in (out / "log.txt").read_text()
     res = mfcx(
         "solve",
         "quadrotor",
+        "--no-plots",
         "--agents",
-        "3",
+        "6",
         "--set",
         f'features.file="{out / "features.npz"}"',
         "--out",

@@ -166,7 +166,7 @@ def run_coupled_vs_pd(
 ) -> dict:
     """Time to ||grad J_r|| < tol: primal-dual vs coupled (expansion and exact), best of ``repeats``."""
     if quick:
-        sizes, repeats = (4, 6), 1
+        sizes, repeats = (6,), 1
     results: dict = {"sizes": list(sizes), "cases": []}
     with rd.RunWriter(out, force) as w:
         for n in sizes:

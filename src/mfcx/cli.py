@@ -211,12 +211,13 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw)
 
 
 def _write_history_log(path: Path, history: list[dict]) -> None:
-    """``log.txt`` of a run that is not checkpointed (coupled): its iterations, written when it ends."""
+    """``log.txt`` of a run that is not checkpointed (coupled, kernel fit): its iterations, written when it ends."""
     from ._progress import RunLog, describe_record
 
     log = RunLog(path)
     for rec in history:
-        log.write(f"{describe_record(rec)}  elapsed {rec.get('wall_time_s', float('nan')):.1f} s")
+        elapsed = f"  elapsed {rec['wall_time_s']:.1f} s" if "wall_time_s" in rec else ""
+        log.write(describe_record(rec) + elapsed)
     log.close()
 
 
@@ -356,6 +357,7 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
             progress=lambda i, loss: progress({"iteration": i, "loss": loss}),
             plots=not args.no_plots,
         )
+    _write_history_log(out / "log.txt", progress.history)
     for k in (
         "validation_mse",
         "validation_rel_mse",
