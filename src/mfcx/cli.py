@@ -189,7 +189,11 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw)
                 command=["mfcx", *sys.argv[1:]],
                 **kw,
             )
-        progress.note(f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations", verbose_only=True)
+        progress.note(
+            f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations; compile "
+            f"{sol.compile_time_s:.1f} s, iterations {sol.wall_time_s:.1f} s this session",
+            verbose_only=True,
+        )
         if sol.stop_reason == "interrupted":
             progress.note(
                 f"interrupted by {stop.name}: checkpoint after iteration {sol.checkpoint_iteration}; "
