@@ -279,3 +279,15 @@ def test_non_finite_values(tmp_path, bad, name):
     arr[name].flat[2] = bad
     with pytest.raises(ValueError, match=f"'{name}'.*non-finite"):
         _read(_write(tmp_path / "f.npz", arr))
+
+
+def test_atomic_writes_get_the_usual_file_mode(tmp_path):
+    """Run files are shared on clusters: the temporary file's owner-only mode must not leak into the result."""
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    _io.write_json(tmp_path / "x.json", {"a": 1})
+    _io.write_npz(tmp_path / "x.npz", {"v": np.zeros(3)}, {"format": "t", "version": 1})
+    for name in ("x.json", "x.npz"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o666 & ~mask
