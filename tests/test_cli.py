@@ -196,6 +196,8 @@ def test_every_experiment_runs_at_toy_size(tmp_path, name):
     res = mfcx("experiment", name, "--quick", "--quiet", "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert any(out.glob("*.json")), list(out.iterdir())
+    meta = json.loads((out / "meta.json").read_text())  # every results folder records what made it
+    assert "jax" in meta["versions"] and meta["device"]["platform"] == "cpu" and meta["command"][1] == "experiment"
     pngs = list(out.glob("*.png")) + list(out.glob("figures/*.png"))  # solve cases draw into figures/
     assert pngs, list(out.iterdir())
     assert all(p.stat().st_size > 5000 for p in pngs)
@@ -208,6 +210,7 @@ def test_fit_kernel_and_interaction_timing_commands(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["validation_mse"] > 0 and report["fit_time_s"] > 0
     assert "fit iteration    300  loss" in (out / "log.txt").read_text()
+    assert json.loads((out / "meta.json").read_text())["seed"] == 0
     res = mfcx(
         "solve",
         "quadrotor",

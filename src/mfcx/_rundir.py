@@ -226,13 +226,14 @@ def load_solution(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
-def run_meta(problem: Problem, seed: int, command: list[str] | None) -> dict:
+def run_meta(problem: Problem | None, seed: int | None, command: list[str] | None) -> dict:
+    """``meta.json``: versions, device, seed, command, problem fingerprint (None for results of no one problem)."""
     return {
         "versions": versions(),
         "device": device_info(),
         "seed": seed,
         "command": command if command is not None else sys.argv,
-        "fingerprint": problem.fingerprint(),
+        "fingerprint": None if problem is None else problem.fingerprint(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "x64": bool(jax.config.jax_enable_x64),
     }

@@ -214,6 +214,15 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw)
     return 0
 
 
+def _write_meta(out: Path, seed: int | None) -> None:
+    """``meta.json`` (versions, device, seed, command) in a results folder that has none of its own."""
+    from . import _io
+    from ._rundir import run_meta
+
+    if out.is_dir() and not (out / "meta.json").exists():
+        _io.write_json(out / "meta.json", run_meta(None, seed, ["mfcx", *sys.argv[1:]]))
+
+
 def _write_history_log(path: Path, history: list[dict]) -> None:
     """``log.txt`` of a run that is not checkpointed (coupled, kernel fit): its iterations, written when it ends."""
     from ._progress import RunLog, describe_record
@@ -362,6 +371,7 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
             plots=not args.no_plots,
         )
     _write_history_log(out / "log.txt", progress.history)
+    _write_meta(out, args.seed)
     for k in (
         "validation_mse",
         "validation_rel_mse",
@@ -383,6 +393,7 @@ def cmd_interaction_timing(args: argparse.Namespace) -> int:
     from ._experiments import run_interaction_timing
 
     rows = run_interaction_timing(out, sizes=sizes, force=args.force, plots=not args.no_plots)
+    _write_meta(out, None)
     print(f"{'N':>8s} {'exact (s)':>11s} {'expanded (s)':>13s} {'ratio':>9s} {'rel. error':>11s}")
     for r in rows:
         print(f"{r['N']:8d} {r['exact_s']:11.4g} {r['expanded_s']:13.4g} {r['ratio']:9.3g} {r['rel_error']:11.3g}")
@@ -400,6 +411,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     result = run_experiment(
         args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=not args.no_plots
     )
+    _write_meta(out, None)
     for k, val in result.items():
         if isinstance(val, (int, float, str, bool)):
             print(f"{k:32s} {val}")
