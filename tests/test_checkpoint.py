@@ -285,6 +285,10 @@ def test_time_left_follows_a_geometric_decrease():
     assert estimate_remaining(hist, 0.5, budget=1) == 1.0
     rising = [{"primal_grad_norm": 1.0 + i, "dual_residual": 0.1, "mfc_grad_norm": 0.1} for i in range(5)]
     assert estimate_remaining(rising, 0.5, budget=100) is None
+    # a reuse run stops on the primal criterion alone: a stalled dual residual does not matter there
+    stalled = [{"primal_grad_norm": 0.5 * 64 / 2**i, "dual_residual": 50.0, "mfc_grad_norm": 0.1} for i in range(5)]
+    assert estimate_remaining(stalled, 0.5, budget=100) is None
+    assert estimate_remaining(stalled, 0.5, budget=100, keys=("primal_grad_norm",)) == pytest.approx(2.0)
 
 
 def test_progress_plain_lines_and_log(tmp_path):

@@ -23,11 +23,17 @@ from typing import TextIO
 CRITERIA = (("primal_grad_norm", "primal"), ("dual_residual", "dual"), ("mfc_grad_norm", "mfc"))
 
 
-def estimate_remaining(history: list[dict], tol: float, budget: int, window: int = 6) -> float | None:
-    """Outer iterations still needed, from the log-linear trend of max criterion / tol; None when not decreasing."""
+def estimate_remaining(
+    history: list[dict], tol: float, budget: int, window: int = 6, keys: tuple[str, ...] | None = None
+) -> float | None:
+    """Outer iterations still needed, from the log-linear trend of max criterion / tol; None when not decreasing.
+
+    ``keys``: the criteria that decide convergence (default all three; a reuse run stops on the primal alone).
+    """
+    keys = keys or tuple(k for k, _ in CRITERIA)
     ratios = []
     for rec in history[-window:]:
-        vals = [rec[k] for k, _ in CRITERIA if k in rec and rec[k] is not None]
+        vals = [rec[k] for k in keys if k in rec and rec[k] is not None]
         if not vals and "grad_norm" in rec:
             vals = [rec["grad_norm"]]
         if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
@@ -112,6 +118,7 @@ class Progress:
         log: the run's :class:`RunLog` (or None).
         stream: where the display goes (stderr).
         live: force the live (rich) display on or off; default: when ``stream`` is a terminal.
+        criteria: the record keys that decide convergence, for the time-left estimate (default: all three).
     """
 
     def __init__(
@@ -124,10 +131,12 @@ class Progress:
         stream: TextIO | None = None,
         live: bool | None = None,
         label: str = "solve",
+        criteria: tuple[str, ...] | None = None,
     ) -> None:
         if mode not in ("quiet", "normal", "verbose"):
             raise ValueError(f"progress: expected quiet, normal or verbose, got {mode!r}")
         self.total, self.tol, self.mode, self.log, self.label = total, tol, mode, log, label
+        self.criteria = criteria
         self.stream = sys.stderr if stream is None else stream
         self.history: list[dict] = []
         self.t0 = time.perf_counter()
@@ -166,7 +175,7 @@ class Progress:
         if self.history and "loss" in self.history[-1]:  # a fit: a fixed number of iterations
             done = self.history[-1]["iteration"]
             return (time.perf_counter() - self.t0) / max(done, 1) * (self.total - done)
-        remaining = estimate_remaining(self.history, self.tol, self.total - len(self.history))
+        remaining = estimate_remaining(self.history, self.tol, self.total - len(self.history), keys=self.criteria)
         if remaining is None or not self.history:
             return None
         per_iter = self.history[-1].get("wall_time_s", time.perf_counter() - self.t0) / len(self.history)

@@ -166,7 +166,10 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw)
     from ._run import LOG_FILE, solve_in_dir
 
     log = RunLog(out / LOG_FILE)
-    with Progress(cfg.solver.max_outer, cfg.solver.tol, mode=_mode(args), log=log, label=cfg.name) as progress:
+    criteria = ("primal_grad_norm",) if kw.get("reuse_a") is not None else None  # a reuse stops on the primal
+    with Progress(
+        cfg.solver.max_outer, cfg.solver.tol, mode=_mode(args), log=log, label=cfg.name, criteria=criteria
+    ) as progress:
         head = (
             f"mfcx: {verb} {cfg.name}: {cfg.problem.agents} agents, seed {cfg.problem.seed}, "
             f"{cfg.solver.precision}, run directory {out}"
