@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import pickle
 import shutil
 import subprocess
 import sys
@@ -322,12 +323,13 @@ def test_load_run_refuses_config(run, tmp_path, case):
         load_run(bad)
 
 
-def test_pickle_payload_is_live_but_never_executed(run, tmp_path):
-    # the payload does run when a careless reader unpickles it ...
-    probe = tmp_path / "probe.npy"
-    probe.write_bytes(_npy(np.array([_Unpickled(str(tmp_path / "proof"))], dtype=object), allow_pickle=True))
-    np.load(probe, allow_pickle=True)
-    assert (tmp_path / "proof").exists()
+def test_pickle_payload_would_run_code_but_is_never_executed(run, tmp_path):
+    # the payload would run code in a careless reader: its opcodes call open() (read here without executing) ...
+    import pickletools
+
+    ops = [(op.name, arg) for op, arg, _ in pickletools.genops(pickle.dumps(_Unpickled(str(tmp_path / "proof"))))]
+    names = [arg for name, arg in ops if name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE")]
+    assert "open" in names and ("STACK_GLOBAL", None) in ops and ("REDUCE", None) in ops  # io.open(marker, "w")
     # ... and never through mfcx: not from the loaders, not from the low-level reader
     for case in ("pickled-entry", "pickled-npz", "raw-pickle", "pickled-npy-file"):
         bad = _damaged(run, tmp_path, case)
