@@ -5,6 +5,7 @@ iterates (float64 on CPU, to 1e-12; in practice bit for bit).
 """
 
 import json
+import os
 import random
 import signal
 import subprocess
@@ -20,9 +21,7 @@ import pytest
 import mfcx
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
-from mfcx import _checkpoint
 from mfcx._agent import agent_cost
-from mfcx._checkpoint import Checkpointer
 from mfcx._progress import Progress, RunLog, estimate_remaining
 from mfcx._rundir import load_solution
 
@@ -177,12 +176,7 @@ def _point_mass_problem(dynamics=None, n=10):
 
 
 def _checkpointer(problem, solver, path, every=1):
-    return Checkpointer(
-        path,
-        every=every,
-        problem_fingerprint=problem.fingerprint(),
-        settings=_checkpoint.settings_fingerprint(solver.settings()),
-    )
+    return mfcx.Checkpointer.for_solve(path, problem, solver, every=every)
 
 
 def test_api_resume_continues_with_the_same_iterates(tmp_path):
@@ -387,3 +381,17 @@ def test_progress_live_display_shows_iteration_criteria_and_notes(monkeypatch):
     out = stream.getvalue()
     assert "3/10" in out and "primal 2.00e+00" in out and "(tol 0.5)" in out
     assert "checkpoint written after iteration 3" in out
+
+
+def test_graceful_stop_turns_the_first_signal_into_a_request_and_restores_handlers():
+    before = signal.getsignal(signal.SIGINT)
+    seen = []
+    with mfcx.GracefulStop(on_signal=seen.append) as stop:
+        assert not stop()
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert stop() and stop.name == "SIGTERM" and seen == ["SIGTERM"]
+        with pytest.raises(KeyboardInterrupt):  # a second Ctrl-C aborts at once
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGINT) is before

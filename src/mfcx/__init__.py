@@ -6,6 +6,8 @@ The public API; see README.md for a tour. Numerics are JAX; plotting lives in :m
 from ._agent import agent_cost as agent_cost
 from ._agent import private_cost as private_cost
 from ._agent import rollout as rollout
+from ._checkpoint import Checkpointer as Checkpointer
+from ._checkpoint import SolverState as SolverState
 from ._config import RunConfig as RunConfig
 from ._costs import BoxGaussian as BoxGaussian
 from ._costs import ControlEnergy as ControlEnergy
@@ -37,6 +39,7 @@ from ._interaction import exact_interaction_value_and_grad as exact_interaction_
 from ._interaction import expanded_interaction as expanded_interaction
 from ._interaction import kernel_relative_error as kernel_relative_error
 from ._interaction import mean_features as mean_features
+from ._interrupt import GracefulStop as GracefulStop
 from ._kernels import CustomKernel as CustomKernel
 from ._kernels import GaussianKernel as GaussianKernel
 from ._kernels import InverseMultiquadricKernel as InverseMultiquadricKernel
@@ -51,6 +54,7 @@ from ._primal_dual import Solution as Solution
 from ._problem import Problem as Problem
 from ._run import load_run as load_run
 from ._run import reuse as reuse
+from ._run import solve_in_dir as solve_in_dir
 from ._run import summarise as summarise
 from ._run import write_run as write_run
 from ._rundir import load_dual as load_dual

@@ -127,6 +127,17 @@ class Checkpointer:
     def __post_init__(self) -> None:
         v.positive_int("checkpoint_every", self.every)
 
+    @classmethod
+    def for_solve(cls, path: str | Path, problem, solver, every: int = 5, on_write=None) -> Checkpointer:
+        """The checkpointer of ``solver.solve(problem, ...)`` (a :class:`mfcx.PrimalDual`): fingerprints filled in."""
+        return cls(
+            Path(path),
+            every=every,
+            problem_fingerprint=problem.fingerprint(),
+            settings=settings_fingerprint(solver.settings()),
+            on_write=on_write,
+        )
+
     def due(self, iteration: int) -> bool:
         return iteration % self.every == 0
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _rundir as rd
-from ._checkpoint import Checkpointer, settings_fingerprint
+from ._checkpoint import Checkpointer
 from ._config import RunConfig, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
@@ -176,13 +176,7 @@ def solve_in_dir(
     problem = build_problem(cfg) if problem is None else problem
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = build_solver(cfg.solver)
-    ck = Checkpointer(
-        out / CHECKPOINT_FILE,
-        every=checkpoint_every,
-        problem_fingerprint=problem.fingerprint(),
-        settings=settings_fingerprint(solver.settings()),
-        on_write=on_checkpoint,
-    )
+    ck = Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=checkpoint_every, on_write=on_checkpoint)
     state = None
     extra = None
     if resume:
