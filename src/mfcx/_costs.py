@@ -159,6 +159,10 @@ class Obstacles(StateCost):
             return jnp.where(jnp.any(inside), jnp.sum(dens) + 999.0, 0.0)
         return jnp.sum(jnp.where(inside, dens, 0.0))
 
+    def boxes(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """The obstacle boxes as (lower, upper) corners (for figures and the viewer)."""
+        return [(tuple(map(float, ob.lower)), tuple(map(float, ob.upper))) for ob in self.obstacles]
+
     def inside(self, p: Array) -> Array:
         """Whether position ``p`` lies in any obstacle box (for metrics)."""
         if not self.obstacles:

@@ -34,6 +34,11 @@ def write_json(path: str | os.PathLike, data: object) -> None:
     _atomic_write(Path(path), json.dumps(data, indent=2, sort_keys=True, allow_nan=False).encode() + b"\n")
 
 
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write text (UTF-8) atomically, like :func:`write_json`."""
+    _atomic_write(Path(path), text.encode())
+
+
 def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> None:
     """Write ``arrays`` and ``meta`` (which must name ``format`` and ``version``) atomically to ``path``."""
     if "format" not in meta or "version" not in meta:

@@ -14,6 +14,13 @@ from ._problem import Problem
 MAX_AGENTS_PAIRWISE = 20_000
 
 
+def distance_to_target(positions: np.ndarray, target) -> np.ndarray:
+    """Distance of every position to the target's: (..., k) positions, target's first k entries -> (...)."""
+    positions = np.asarray(positions, np.float64)
+    k = positions.shape[-1]
+    return np.linalg.norm(positions - np.asarray(target, np.float64)[:k], axis=-1)
+
+
 def min_pair_distances(pos: np.ndarray, block: int = 256) -> np.ndarray:
     """Minimum distance between two distinct agents at each step: pos (N, n, dim) -> (n,), tiled by rows."""
     p = jnp.asarray(pos)
@@ -51,7 +58,7 @@ def swarm_metrics(
     out: dict = {"agents": int(n_agents)}
     target = getattr(problem.terminal_cost, "target", None)
     if target is not None:
-        dist = np.linalg.norm(states[:, -1, :pdim] - np.asarray(target[:pdim]), axis=1)
+        dist = distance_to_target(states[:, -1, :pdim], target)
         out |= {
             "mean_final_distance": float(dist.mean()),
             "max_final_distance": float(dist.max()),

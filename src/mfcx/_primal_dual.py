@@ -129,15 +129,17 @@ def _evaluate(
     )
 
 
-def fault_message(rec: dict) -> str | None:
-    """The numerical-fault report of an iteration record, or None when everything is finite."""
-    counts = rec.get("nonfinite_by_quantity", {})
+def fault_message(rec: dict, counts: dict[str, int], n_agents: int) -> str | None:
+    """The numerical-fault report of an iteration record, or None when everything is finite.
+
+    ``counts``: agents with non-finite values per quantity of :data:`FAULT_QUANTITIES`.
+    """
     first = next((q for q in FAULT_QUANTITIES if counts.get(q)), None)
     if first is not None:
         others = [f"{q} ({counts[q]})" for q in FAULT_QUANTITIES if counts.get(q) and q != first]
         also = f"; also non-finite: {', '.join(others)}" if others else ""
         return (
-            f"numerical fault at outer iteration {rec['iteration']}: {rec['nonfinite_agents']} of {rec['agents']} "
+            f"numerical fault at outer iteration {rec['iteration']}: {rec['nonfinite_agents']} of {n_agents} "
             f"agents have non-finite values, first offending quantity: {first}{also}"
         )
     for key, name in (
@@ -231,7 +233,9 @@ class PrimalDual:
         if resume is not None:
             if resume.x0.shape != x0.shape or not np.array_equal(resume.x0, x0):
                 raise ValueError("resume: the checkpoint's initial states differ from x0")
-            theta0, a0 = resume.theta, resume.a if not fixed_dual else a0
+            theta0 = resume.theta
+            if not fixed_dual:
+                a0 = resume.a  # a reuse keeps its fixed a
         dtype = jnp.result_type(float)
         layout = AgentLayout.plan(n_agents, self.chunk)
         mask = layout.mask()
@@ -287,7 +291,6 @@ class PrimalDual:
         t0 = time.perf_counter()
         for it in range(start + 1, self.max_outer + 1):
             new_theta, new_memory, a_next, ev = step_c(xs, theta, memory, a, mask)
-            counts = np.asarray(ev.nonfinite)
             rec = {
                 "iteration": it,
                 "primal_grad_norm": float(ev.primal),
@@ -300,13 +303,8 @@ class PrimalDual:
                 "nonfinite_agents": int(ev.nonfinite_agents),
                 "wall_time_s": t_offset + time.perf_counter() - t0,
             }
-            fault = fault_message(
-                rec
-                | {
-                    "agents": n_agents,
-                    "nonfinite_by_quantity": dict(zip(FAULT_QUANTITIES, counts.tolist(), strict=True)),
-                }
-            )
+            counts = dict(zip(FAULT_QUANTITIES, np.asarray(ev.nonfinite).tolist(), strict=True))
+            fault = fault_message(rec, counts, n_agents)
             history.append(rec)
             if callback is not None:
                 callback(rec)

@@ -66,7 +66,6 @@ def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int 
     last = sol.final
     out = {
         "converged": bool(sol.converged),
-        "stop_reason": sol.stop_reason,
         "outer_iterations": sol.outer_iterations,
         "primal_grad_norm": last.get("primal_grad_norm"),
         "dual_residual": last.get("dual_residual"),
@@ -97,15 +96,29 @@ def write_run(
     command: list[str] | None,
     extra: dict | None = None,
 ) -> Path:
-    """Write a complete run directory atomically."""
+    """Write a complete run directory atomically (a temporary folder renamed into place)."""
     with rd.RunWriter(out, force) as w:
         w.text("config.toml", cfg.to_toml())
         w.json("meta.json", rd.run_meta(problem, cfg.problem.seed, command) | (extra or {}))
-        w.json("summary.json", _jsonable(summary))
-        w.text("history.csv", rd.history_csv(sol.history))
-        rd.save_solution(w.path("solution.npz"), problem, sol.x0, sol.theta, sol.states, sol.a)
-        rd.save_dual(w.path("dual.npz"), problem, sol.a)
+        _write_results(w.tmp, problem, sol, summary)
         return w.commit()
+
+
+def _write_results(out: Path, problem: Problem, sol: Solution, summary: dict) -> None:
+    """A solve's results, each file atomically and ``summary.json`` last (its presence marks a finished run).
+
+    After a numerical fault no ``dual.npz`` is written (the run's ``a`` must not be reused); the last good
+    iterate is still in ``solution.npz`` (and in the checkpoint of a checkpointed run).
+    """
+    from . import _io
+
+    _io.write_text(out / "history.csv", rd.history_csv(sol.history))
+    rd.save_solution(out / "solution.npz", problem, sol.x0, sol.theta, sol.states, sol.a)
+    if sol.stop_reason != "nonfinite":
+        rd.save_dual(out / "dual.npz", problem, sol.a)
+    else:
+        (out / "dual.npz").unlink(missing_ok=True)
+    _io.write_json(out / "summary.json", _jsonable(summary))
 
 
 def start_run_dir(
@@ -122,28 +135,18 @@ def start_run_dir(
     out.mkdir(parents=True)
     from . import _io
 
-    (out / "config.toml").write_text(cfg.to_toml())
+    _io.write_text(out / "config.toml", cfg.to_toml())
     _io.write_json(out / "meta.json", rd.run_meta(problem, cfg.problem.seed, command) | (meta or {}))
     return out
 
 
 def finish_run_dir(out: Path, problem: Problem, sol: Solution, summary: dict, *, extra: dict | None = None) -> Path:
-    """Write the results of a (possibly interrupted) solve into its run directory; ``summary.json`` last.
-
-    After a numerical fault no ``dual.npz`` is written (the run's ``a`` must not be reused); the last good
-    iterate is still in ``solution.npz`` and the checkpoint.
-    """
+    """Write the results of a (possibly interrupted) checkpointed solve into its run directory."""
     from . import _io
 
     if extra:
         _io.write_json(out / "meta.json", _read_meta(out) | extra)
-    _io._atomic_write(out / "history.csv", rd.history_csv(sol.history).encode())
-    rd.save_solution(out / "solution.npz", problem, sol.x0, sol.theta, sol.states, sol.a)
-    if sol.stop_reason != "nonfinite":
-        rd.save_dual(out / "dual.npz", problem, sol.a)
-    else:
-        (out / "dual.npz").unlink(missing_ok=True)
-    _io.write_json(out / "summary.json", _jsonable(summary))
+    _write_results(out, problem, sol, summary)
     return out
 
 
@@ -185,7 +188,7 @@ def solve_in_dir(
             raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
         from . import _io
 
-        _io._atomic_write(out / "config.toml", cfg.to_toml().encode())  # solver.max_outer may have changed
+        _io.write_text(out / "config.toml", cfg.to_toml())  # solver.max_outer may have changed
         resumed = _read_meta(out).get("resumed", [])
         extra = {"resumed": [*resumed, {"from_iteration": state.iteration, "command": command}]}
     else:

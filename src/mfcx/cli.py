@@ -109,21 +109,36 @@ def _mode(args: argparse.Namespace) -> str:
     return "quiet" if args.quiet else "verbose" if getattr(args, "verbose", False) else "normal"
 
 
-def _resume_config(args: argparse.Namespace):
-    """The config of ``--resume RUN_DIR``: the run's own. A config or overrides given too may change only
-    ``solver.max_outer`` (to continue a run that ran out of outer iterations); anything else is refused."""
+def _resume_dir(path: str) -> Path:
+    """The run directory of ``--resume``: a config, a checkpoint, and not already converged."""
     import json
-    from dataclasses import replace
 
-    from ._config import apply_overrides, load_toml
-    from ._presets import PRESETS, with_agents
-    from ._run import CHECKPOINT_FILE, resolve_config
+    from ._run import CHECKPOINT_FILE
 
-    run = Path(args.resume)
+    run = Path(path)
     if not (run / "config.toml").is_file():
         raise ValueError(f"--resume {run}: not a run directory (no config.toml)")
     if not (run / CHECKPOINT_FILE).is_file():
         raise ValueError(f"--resume {run}: no {CHECKPOINT_FILE} to resume from")
+    try:
+        converged = json.loads((run / "summary.json").read_text()).get("converged") is True
+    except (OSError, ValueError, AttributeError):
+        converged = False
+    if converged:
+        raise ValueError(f"--resume {run}: the run has already converged")
+    return run
+
+
+def _resume_config(args: argparse.Namespace):
+    """The config of ``--resume RUN_DIR``: the run's own. A config or overrides given too may change only
+    ``solver.max_outer`` (to continue a run that ran out of outer iterations); anything else is refused."""
+    from dataclasses import replace
+
+    from ._config import apply_overrides, load_toml
+    from ._presets import PRESETS, with_agents
+    from ._run import resolve_config
+
+    run = _resume_dir(args.resume)
     stored = load_toml(run / "config.toml", PRESETS)
     if args.config is not None:
         cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
@@ -133,12 +148,6 @@ def _resume_config(args: argparse.Namespace):
         what = "--set/--agents/--seed would change the run's config"
     if replace(cfg, solver=replace(cfg.solver, max_outer=stored.solver.max_outer)) != stored:
         raise ValueError(f"--resume {run}: {what} (only solver.max_outer may change on resume)")
-    try:
-        converged = json.loads((run / "summary.json").read_text()).get("converged") is True
-    except (OSError, ValueError, AttributeError):
-        converged = False
-    if converged:
-        raise ValueError(f"--resume {run}: the run has already converged")
     return cfg, run
 
 
@@ -155,7 +164,7 @@ def _write_figures(path: Path, args: argparse.Namespace, progress) -> None:
     progress.note(f"figures: {len(files)} files in {path / 'figures'}", verbose_only=True)
 
 
-def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw) -> int:
+def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, exact: bool, **kw) -> int:
     """A checkpointed solve or reuse into ``out`` with progress, log, graceful stops, figures and exit status.
 
     Exit status: 0 when it ran to the end (converged or out of outer iterations: see ``converged``),
@@ -188,7 +197,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, **kw)
                 should_stop=stop,
                 on_checkpoint=lambda it: progress.note(f"checkpoint written after iteration {it}", verbose_only=True),
                 on_start=lambda: progress.note(head),
-                exact=not args.no_exact,
+                exact=exact,
                 command=["mfcx", *sys.argv[1:]],
                 **kw,
             )
@@ -268,21 +277,18 @@ def cmd_solve(args: argparse.Namespace) -> int:
         _check_features_file(cfg)
         out = _out_dir(args, cfg.name)
     configure_jax(cfg.solver.precision)
-    return _run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving")
+    return _run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving", exact=not args.no_exact)
 
 
 def cmd_reuse(args: argparse.Namespace) -> int:
     from ._config import load_toml
     from ._presets import PRESETS, with_agents
-    from ._run import CHECKPOINT_FILE
 
     _check_run_flags(args)
     if args.resume:
         if args.run_dir is not None or args.agents is not None or args.seed is not None:
             raise UsageError("--resume: the run directory holds the reuse's source a, agents and seed; give none")
-        run = Path(args.resume)
-        if not (run / CHECKPOINT_FILE).is_file():
-            raise ValueError(f"--resume {run}: no {CHECKPOINT_FILE} to resume from")
+        run = _resume_dir(args.resume)
     else:
         if args.run_dir is None or args.agents is None:
             raise UsageError("reuse: expected RUN_DIR and --agents N (or --resume REUSE_DIR)")
@@ -305,10 +311,9 @@ def cmd_reuse(args: argparse.Namespace) -> int:
 
     _, problem, a, _ = load_run(run)
     meta = None if args.resume else {"reused_from": str(run)}
-    exact_ok = cfg.problem.agents <= 20_000
-    args.no_exact = args.no_exact or not exact_ok
+    exact = not args.no_exact and cfg.problem.agents <= 20_000  # the exact O(N^2) objective: affordable only so far
     verb = "resuming reuse of a in" if args.resume else f"reusing a of {run} (primal only) for"
-    return _run_checkpointed(args, cfg, out, verb, problem=problem, reuse_a=a, meta=meta)
+    return _run_checkpointed(args, cfg, out, verb, exact=exact, problem=problem, reuse_a=a, meta=meta)
 
 
 def cmd_coupled(args: argparse.Namespace) -> int:

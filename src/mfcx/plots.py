@@ -340,9 +340,9 @@ def dual_heatmap(a: np.ndarray, *, T: float = 1.0, title: str = "") -> Figure:
 
 def target_distances(states: np.ndarray, target) -> np.ndarray:
     """Distance of every agent's position to the target's at every step: (N, n+1, d) -> (N, n+1)."""
-    states = np.asarray(states)
-    tgt = np.asarray(target, dtype=float)[:3]
-    return np.linalg.norm(states[:, :, :3] - tgt, axis=-1)
+    from ._metrics import distance_to_target
+
+    return distance_to_target(np.asarray(states)[:, :, :3], target)
 
 
 def distances(

@@ -130,9 +130,7 @@ def _kind(meta: dict, summary: dict, history: list[dict]) -> str:
 def _boxes(problem) -> list:
     from ._costs import Obstacles
 
-    if isinstance(problem.state_cost, Obstacles):
-        return [(ob.lower, ob.upper) for ob in problem.state_cost.obstacles]
-    return []
+    return problem.state_cost.boxes() if isinstance(problem.state_cost, Obstacles) else []
 
 
 def _kernel_figure(cfg, problem):
@@ -350,7 +348,7 @@ def write_report(
     else:
         text = _html(title, summary_rows(summary), context, command_text, config, entries, run_dir, embed)
         path = run_dir / "report.html"
-    _io._atomic_write(path, text.encode())
+    _io.write_text(path, text)
     return path
 
 

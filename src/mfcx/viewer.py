@@ -48,11 +48,6 @@ DEFAULT_TRAILS = 50
 _CHUNK_ELEMENTS = 4_000_000
 
 
-def distance_to_target(positions: np.ndarray, target: Sequence[float]) -> np.ndarray:
-    """``positions`` (N, S, 3) -> (N, S): Euclidean distance of each agent to the target position."""
-    return np.linalg.norm(np.asarray(positions, np.float64) - np.asarray(target, np.float64)[:3], axis=-1)
-
-
 def nearest_neighbour_distance(positions: np.ndarray) -> np.ndarray:
     """``positions`` (N, S, 3) -> (N, S): distance of each agent to its nearest other agent at the same step.
 
@@ -134,11 +129,8 @@ def _obstacle_boxes(cfg) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
     from ._costs import Obstacles
     from ._presets import build_problem
 
-    problem = build_problem(cfg, features=_NoFeatures())
-    cost = problem.state_cost
-    if isinstance(cost, Obstacles):
-        return [(tuple(map(float, ob.lower)), tuple(map(float, ob.upper))) for ob in cost.obstacles]
-    return []
+    cost = build_problem(cfg, features=_NoFeatures()).state_cost
+    return cost.boxes() if isinstance(cost, Obstacles) else []
 
 
 def _NoFeatures():  # a tiny stand-in feature map: the viewer needs the problem's costs, not its features
@@ -169,6 +161,8 @@ def build_page(
     if not np.all(np.isfinite(P)):
         raise ValueError("states: positions contain NaN or infinity")
     N, S, _ = P.shape
+    from ._metrics import distance_to_target
+
     metrics = {"distance": distance_to_target(P, target), "nn": nearest_neighbour_distance(P)}
     mdata = {}
     for key, vals in metrics.items():
