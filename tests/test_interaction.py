@@ -42,24 +42,28 @@ KERNELS = [
 KIDS = [k[0] for k in KERNELS]
 
 
-def _double_loop(ref, p, include_self):
+PAIRS = ["all", "distinct", "unbiased"]
+
+
+def _double_loop(ref, p, pairs):
+    """The pair sum written out: "all" 1/(2N^2) sum_{i,j}; "distinct" 1/(2N^2) sum_{i!=j}; "unbiased" 1/(2N(N-1)) sum_{i!=j}."""
     n = p.shape[0]
     total = 0.0
     for i in range(n):
         for j in range(n):
-            if i == j and not include_self:
+            if i == j and pairs != "all":
                 continue
             total += ref(p[i], p[j])
-    norm = n * n if include_self else n * (n - 1)
+    norm = n * (n - 1) if pairs == "unbiased" else n * n
     return 0.5 * total / norm
 
 
-def _dense(kernel, p, include_self):
+def _dense(kernel, p, pairs):
     n = p.shape[0]
     K = jax.vmap(lambda x: jax.vmap(lambda y: kernel(x, y))(p))(p)
-    if include_self:
+    if pairs == "all":
         return 0.5 * jnp.sum(K) / n**2
-    return 0.5 * (jnp.sum(K) - jnp.sum(jnp.diag(K))) / (n * (n - 1))
+    return 0.5 * (jnp.sum(K) - jnp.sum(jnp.diag(K))) / (n * (n - 1) if pairs == "unbiased" else n * n)
 
 
 def _points(n, dim=3, seed=0):
@@ -67,48 +71,54 @@ def _points(n, dim=3, seed=0):
 
 
 @pytest.mark.parametrize("name,kernel,ref", KERNELS, ids=KIDS)
-@pytest.mark.parametrize("include_self", [True, False])
+@pytest.mark.parametrize("pairs", PAIRS)
 @pytest.mark.parametrize("n", [2, 5, 9])
-def test_exact_vs_double_loop(name, kernel, ref, include_self, n):
+def test_exact_vs_double_loop(name, kernel, ref, pairs, n):
     p = _points(n, seed=n)
-    got = float(exact_interaction(kernel, jnp.asarray(p), include_self=include_self))
-    assert got == pytest.approx(_double_loop(ref, p, include_self), rel=1e-13)
+    got = float(exact_interaction(kernel, jnp.asarray(p), pairs=pairs))
+    assert got == pytest.approx(_double_loop(ref, p, pairs), rel=1e-13)
 
 
 def test_self_pairs_bias_is_alpha_over_2N():
-    # F_self - F_noself * (N-1)/N = alpha/(2N) exactly: the diagonal contributes N * alpha
+    # every self-pair is K(p, p) = alpha, so "all" - "distinct" = N alpha / (2 N^2) = alpha / (2N) exactly, and
+    # "unbiased" = "distinct" * N / (N - 1)
     k = GaussianKernel(alpha=3.0)
     n = 6
     p = jnp.asarray(_points(n, seed=1))
-    f_self = float(exact_interaction(k, p))
-    f_no = float(exact_interaction(k, p, include_self=False))
-    assert f_self - f_no * (n - 1) / n == pytest.approx(3.0 / (2 * n), rel=1e-13)
+    f_all = float(exact_interaction(k, p))
+    f_distinct = float(exact_interaction(k, p, pairs="distinct"))
+    f_unbiased = float(exact_interaction(k, p, pairs="unbiased"))
+    assert f_all - f_distinct == pytest.approx(3.0 / (2 * n), rel=1e-13)
+    assert f_unbiased == pytest.approx(f_distinct * n / (n - 1), rel=1e-14)
 
 
-@pytest.mark.parametrize("include_self", [True, False])
+def test_pairs_is_checked():
+    with pytest.raises(ValueError, match="pairs: expected one of all, distinct, unbiased, got 'none'"):
+        exact_interaction(GaussianKernel(), jnp.zeros((3, 3)), pairs="none")
+
+
+@pytest.mark.parametrize("pairs", PAIRS)
 @pytest.mark.parametrize("block", [3, 7, 11, 64])
-def test_blocked_equals_unblocked(include_self, block):
+def test_blocked_equals_unblocked(pairs, block):
     n = 11  # not a multiple of 3 or 7
     k = GaussianKernel(alpha=1.3)
     p = jnp.asarray(_points(n, seed=2) * 1.5)
-    ref_v, ref_g = exact_interaction_value_and_grad(k, p, block=1024, include_self=include_self)
-    v, g = exact_interaction_value_and_grad(k, p, block=block, include_self=include_self)
+    ref_v, ref_g = exact_interaction_value_and_grad(k, p, block=1024, pairs=pairs)
+    v, g = exact_interaction_value_and_grad(k, p, block=block, pairs=pairs)
     np.testing.assert_allclose(float(v), float(ref_v), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g), np.asarray(ref_g), rtol=1e-12, atol=1e-14)
-    gb = jax.grad(lambda q: exact_interaction(k, q, block=block, include_self=include_self))(p)
+    gb = jax.grad(lambda q: exact_interaction(k, q, block=block, pairs=pairs))(p)
     np.testing.assert_allclose(np.asarray(gb), np.asarray(ref_g), rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("name,kernel,ref", KERNELS, ids=KIDS)
-@pytest.mark.parametrize("include_self", [True, False])
+@pytest.mark.parametrize("pairs", PAIRS)
 @pytest.mark.parametrize("block", [2, 1024])
-def test_grad_vs_dense_autodiff_and_finite_differences(name, kernel, ref, include_self, block):
+def test_grad_vs_dense_autodiff_and_finite_differences(name, kernel, ref, pairs, block):
     n = 7
     p = _points(n, seed=3)
-    g = np.asarray(
-        jax.grad(lambda q: exact_interaction(kernel, q, block=block, include_self=include_self))(jnp.asarray(p))
-    )
-    g_dense = np.asarray(jax.grad(lambda q: _dense(kernel, q, include_self))(jnp.asarray(p)))
+    g = np.asarray(jax.grad(lambda q: exact_interaction(kernel, q, block=block, pairs=pairs))(jnp.asarray(p)))
+    g_dense = np.asarray(jax.grad(lambda q: _dense(kernel, q, pairs))(jnp.asarray(p)))
     np.testing.assert_allclose(g, g_dense, rtol=1e-12, atol=1e-15)
     eps = 1e-6
     fd = np.zeros_like(p)
@@ -116,7 +126,7 @@ def test_grad_vs_dense_autodiff_and_finite_differences(name, kernel, ref, includ
         for d in range(3):
             e = np.zeros_like(p)
             e[i, d] = eps
-            fd[i, d] = (_double_loop(ref, p + e, include_self) - _double_loop(ref, p - e, include_self)) / (2 * eps)
+            fd[i, d] = (_double_loop(ref, p + e, pairs) - _double_loop(ref, p - e, pairs)) / (2 * eps)
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
 
 
@@ -129,27 +139,27 @@ def test_custom_vjp_composes_with_outer_functions():
         return lambda q: 3.0 * fun(q) ** 2 + jnp.sin(fun(q))
 
     g = jax.grad(outer(lambda q: exact_interaction(k, q, block=4)))(p)
-    g_dense = jax.grad(outer(lambda q: _dense(k, q, True)))(p)
+    g_dense = jax.grad(outer(lambda q: _dense(k, q, "all")))(p)
     np.testing.assert_allclose(np.asarray(g), np.asarray(g_dense), rtol=1e-12, atol=1e-15)
     # and inside jit + vmap over time steps (several position sets)
     ps = jnp.asarray(np.random.default_rng(5).normal(size=(3, 6, 3)))
     weights = jnp.asarray([1.0, -2.0, 0.5])
     total = lambda qs: jnp.sum(weights * jax.vmap(lambda q: exact_interaction(k, q, block=4))(qs))  # noqa: E731
-    total_dense = lambda qs: jnp.sum(weights * jax.vmap(lambda q: _dense(k, q, True))(qs))  # noqa: E731
+    total_dense = lambda qs: jnp.sum(weights * jax.vmap(lambda q: _dense(k, q, "all"))(qs))  # noqa: E731
     np.testing.assert_allclose(
         np.asarray(jax.jit(jax.grad(total))(ps)), np.asarray(jax.grad(total_dense)(ps)), rtol=1e-12, atol=1e-15
     )
 
 
-@pytest.mark.parametrize("include_self", [True, False])
-def test_value_and_grad_consistent(include_self):
+@pytest.mark.parametrize("pairs", PAIRS)
+def test_value_and_grad_consistent(pairs):
     k = InverseMultiquadricKernel(alpha=0.8, c=1.2, beta=1.0)
     p = jnp.asarray(_points(8, seed=6))
-    v, g = exact_interaction_value_and_grad(k, p, block=3, include_self=include_self)
-    v2, g2 = jax.value_and_grad(lambda q: _dense(k, q, include_self))(p)
+    v, g = exact_interaction_value_and_grad(k, p, block=3, pairs=pairs)
+    v2, g2 = jax.value_and_grad(lambda q: _dense(k, q, pairs))(p)
     assert float(v) == pytest.approx(float(v2), rel=1e-13)
     np.testing.assert_allclose(np.asarray(g), np.asarray(g2), rtol=1e-12, atol=1e-15)
-    assert float(exact_interaction(k, p, block=3, include_self=include_self)) == pytest.approx(float(v), rel=1e-14)
+    assert float(exact_interaction(k, p, block=3, pairs=pairs)) == pytest.approx(float(v), rel=1e-14)
 
 
 def test_single_agent():
@@ -194,22 +204,52 @@ def _poly_setup():
     return feats, K_r, kernel
 
 
-def test_exact_feature_map_reproduces_exact_interaction():
+@pytest.mark.parametrize("pairs", PAIRS)
+def test_exact_feature_map_reproduces_exact_interaction(pairs):
     feats, K_r, kernel = _poly_setup()
     exp = KernelExpansion(feats, K_r)
     p = _points(10, seed=8)
     # the expansion represents the kernel pointwise ...
     x, y = p[0], p[1]
     assert float(exp.kernel(jnp.asarray(x), jnp.asarray(y))) == pytest.approx(2 + 3 * x @ y + (x @ y) ** 2, rel=1e-13)
-    # ... so the interactions coincide (self-pairs included on both sides)
-    fe = float(exact_interaction(kernel, jnp.asarray(p), block=4))
-    fr = float(expanded_interaction(exp, jnp.asarray(p)))
+    # ... so the interactions coincide, under each pairs convention (the expanded form removes the self-pairs
+    # zeta_i^T K_r zeta_i itself)
+    fe = float(exact_interaction(kernel, jnp.asarray(p), block=4, pairs=pairs))
+    fr = float(expanded_interaction(exp, jnp.asarray(p), pairs=pairs))
     assert fr == pytest.approx(fe, rel=1e-12)
-    assert fe == pytest.approx(_double_loop(lambda a, b: 2 + 3 * a @ b + (a @ b) ** 2, p, True), rel=1e-13)
+    assert fe == pytest.approx(_double_loop(lambda a, b: 2 + 3 * a @ b + (a @ b) ** 2, p, pairs), rel=1e-13)
     # and so do their gradients
-    ge = jax.grad(lambda q: exact_interaction(kernel, q, block=4))(jnp.asarray(p))
-    gr = jax.grad(lambda q: expanded_interaction(exp, q))(jnp.asarray(p))
+    ge = jax.grad(lambda q: exact_interaction(kernel, q, block=4, pairs=pairs))(jnp.asarray(p))
+    gr = jax.grad(lambda q: expanded_interaction(exp, q, pairs=pairs))(jnp.asarray(p))
     np.testing.assert_allclose(np.asarray(gr), np.asarray(ge), rtol=1e-11, atol=1e-13)
+
+
+@pytest.mark.parametrize("pairs", PAIRS)
+def test_coupled_objective_forms_agree_on_an_exact_expansion(pairs):
+    """coupled_objective's "exact" and "expanded" forms, and exact_objective, take the same pairs convention: on a
+    problem whose expansion is exact they agree, and they equal a direct sum over the rolled-out positions."""
+    import mfcx
+
+    feats, K_r, kernel = _poly_setup()
+    problem = mfcx.Problem(
+        dynamics=mfcx.DoubleIntegrator(),
+        kernel=kernel,
+        expansion=KernelExpansion(feats, K_r),
+        terminal_cost=mfcx.QuadraticTerminal(alpha3=5.0, target=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0)),
+        initial=mfcx.GaussianInitial(np.zeros(6), 0.3),
+        grid=mfcx.TimeGrid(T=1.0, n=4),
+    )
+    rng = np.random.default_rng(11)
+    x0, theta = jnp.asarray(rng.normal(size=(6, 6))), jnp.asarray(rng.normal(size=(6, 4, 3)))
+    j_exact = float(mfcx.coupled_objective(problem, x0, theta, "exact", pairs=pairs))
+    j_expanded = float(mfcx.coupled_objective(problem, x0, theta, "expanded", pairs=pairs))
+    assert j_expanded == pytest.approx(j_exact, rel=1e-12)
+    assert mfcx.exact_objective(problem, x0, theta, pairs=pairs) == pytest.approx(j_exact, rel=1e-14)
+    states = np.asarray(jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(x0, theta))
+    private = np.mean([float(mfcx.private_cost(problem, x0[i], theta[i])) for i in range(6)])
+    ref = lambda a, b: 2 + 3 * a @ b + (a @ b) ** 2  # noqa: E731
+    inter = sum(_double_loop(ref, states[:, k, :3], pairs) for k in range(1, 5))
+    assert j_exact == pytest.approx(private + problem.grid.h * inter, rel=1e-12)
 
 
 def test_kernel_relative_error_zero_for_exact_expansion():

@@ -20,6 +20,7 @@ from ._costs import ZeroStateCost as ZeroStateCost
 from ._costs import paper_obstacles as paper_obstacles
 from ._coupled import Coupled as Coupled
 from ._coupled import coupled_objective as coupled_objective
+from ._coupled import exact_objective as exact_objective
 from ._dual import dual_residual as dual_residual
 from ._dual import dual_update as dual_update
 from ._dynamics import CustomDynamics as CustomDynamics
@@ -38,6 +39,7 @@ from ._interaction import exact_interaction as exact_interaction
 from ._interaction import exact_interaction_value_and_grad as exact_interaction_value_and_grad
 from ._interaction import expanded_interaction as expanded_interaction
 from ._interaction import kernel_relative_error as kernel_relative_error
+from ._interaction import PAIRS as PAIRS
 from ._interaction import mean_features as mean_features
 from ._interrupt import GracefulStop as GracefulStop
 from ._kernels import CustomKernel as CustomKernel

@@ -6,6 +6,10 @@ Two objectives, both agent averages over controls of shape (N, n, q):
   (tiled, see :mod:`mfcx._interaction`): the original problem;
 * ``"expanded"``: ``J_r``, the same with ``F_k`` replaced by ``1/2 c_k^T K_r c_k``.
 
+``pairs`` chooses which pairs the interaction sums and how it is normalised, in both forms alike: "all" (the
+paper's ``1/(2N^2) sum_{i,j}``, the default), "distinct" (``1/(2N^2) sum_{i != j}``) or "unbiased"
+(``1/(2N(N-1)) sum_{i != j}``); see :mod:`mfcx._interaction`. The primal-dual method solves the "all" form.
+
 The gradient norm of the optimised objective is recorded against cumulative wall time after every
 iteration, in the same norm as the primal-dual MFC criterion, and the run stops when it drops below ``tol``.
 """
@@ -25,31 +29,61 @@ from jax import Array
 
 from . import _validate as v
 from ._agent import positions, private_cost_from_states, rollout, step_features
-from ._interaction import exact_interaction
+from ._interaction import Pairs, check_pairs, exact_interaction, pair_normaliser
 from ._primal_dual import Solution, initial_controls
 from ._problem import Problem
 
 Form = Literal["exact", "expanded"]
 
 
-def coupled_objective(problem: Problem, x0: Array, theta: Array, form: Form = "expanded", block: int = 1024) -> Array:
-    """``J`` (exact kernel) or ``J_r`` (expansion) of all agents: x0 (N, d), theta (N, n, q)."""
+def coupled_objective(
+    problem: Problem, x0: Array, theta: Array, form: Form = "expanded", block: int = 1024, *, pairs: Pairs = "all"
+) -> Array:
+    """``J`` (``form="exact"``: the exact kernel) or ``J_r`` (``"expanded"``) of all agents, differentiable.
+
+    ``J = (1/N) sum_l private_l + h sum_{k=1}^n F_k`` for x0 (N, d) and theta (N, n, q); ``pairs`` as in
+    :func:`mfcx.exact_interaction` ("all", the paper's, by default).
+    """
+    check_pairs(pairs)
+    if form not in ("exact", "expanded"):
+        raise ValueError(f"form: expected 'exact' or 'expanded', got {form!r}")
     h = problem.grid.h
     states = jax.vmap(lambda x, th: rollout(problem, x, th))(x0, theta)
     private = jnp.mean(jax.vmap(lambda z, th: private_cost_from_states(problem, z, th))(states, theta))
     if form == "expanded":
-        c = jnp.mean(jax.vmap(lambda z: step_features(problem, z))(states), axis=0)  # (n, r)
-        inter = 0.5 * jnp.sum(c * (c @ problem.expansion.K_r))
+        feats = jax.vmap(lambda z: step_features(problem, z))(states)  # (N, n, r)
+        K_r = problem.expansion.K_r
+        c = jnp.mean(feats, axis=0)  # (n, r)
+        if pairs == "all":
+            inter = 0.5 * jnp.sum(c * (c @ K_r))
+        else:  # sum_{i != j} = N^2 c^T K_r c - sum_i zeta_i^T K_r zeta_i at every step, then renormalised
+            n_agents = feats.shape[0]
+            distinct = n_agents * n_agents * jnp.sum(c * (c @ K_r)) - jnp.sum(feats * (feats @ K_r))
+            inter = 0.5 * pair_normaliser(n_agents, pairs) * distinct
     else:
         pos = jnp.swapaxes(positions(problem, states[:, 1:]), 0, 1)  # (n, N, dim)
-        inter = jnp.sum(jax.lax.map(lambda p: exact_interaction(problem.kernel, p, block=block), pos))
+        inter = jnp.sum(jax.lax.map(lambda p: exact_interaction(problem.kernel, p, block=block, pairs=pairs), pos))
     return private + h * inter
 
 
-def exact_objective(problem: Problem, x0: np.ndarray, theta: np.ndarray, block: int = 1024) -> float:
-    """``J`` with the exact kernel for given controls (tiled: works for thousands of agents)."""
-    f = jax.jit(lambda x, th: coupled_objective(problem, x, th, "exact", block))
-    return float(f(jnp.asarray(x0), jnp.asarray(theta)))
+def exact_objective(
+    problem: Problem, x0: np.ndarray, theta: np.ndarray, block: int = 1024, *, pairs: Pairs = "all"
+) -> float:
+    """``J`` of the original problem (the exact kernel, no expansion) for given initial states and controls.
+
+    Scores any controls, from mfcx or from another solver: x0 (N, d), theta (N, n, q) with the problem's grid.
+    The interaction is tiled (memory O(N * block)), so it works for tens of thousands of agents at O(N^2) cost.
+    ``pairs`` as in :func:`mfcx.exact_interaction` ("all", the paper's objective, by default).
+    """
+    check_pairs(pairs)
+    x0, theta = jnp.asarray(x0), jnp.asarray(theta)
+    d, q, n = problem.dynamics.state_dim, problem.dynamics.control_dim, problem.n
+    if x0.ndim != 2 or x0.shape[1] != d:
+        raise ValueError(f"x0: expected shape (N, {d}) (agents x state dimension), got {tuple(x0.shape)}")
+    if theta.shape != (x0.shape[0], n, q):
+        raise ValueError(f"theta: expected shape ({x0.shape[0]}, {n}, {q}) (agents x steps x controls), got {tuple(theta.shape)}")
+    f = jax.jit(lambda x, th: coupled_objective(problem, x, th, "exact", block, pairs=pairs))
+    return float(f(x0, theta))
 
 
 @dataclass(frozen=True)
@@ -61,12 +95,15 @@ class Coupled:
         tol: stop when the gradient norm of the objective is below this (paper: 0.5).
         max_iterations: iteration cap.
         memory: L-BFGS memory.
+        pairs: which pairs the interaction sums: "all" (the paper's, default), "distinct" or "unbiased"
+            (see :func:`mfcx.exact_interaction`).
     """
 
     form: Form = "expanded"
     tol: float = 0.5
     max_iterations: int = 5000
     memory: int = 10
+    pairs: Pairs = "all"
 
     def __post_init__(self) -> None:
         if self.form not in ("exact", "expanded"):
@@ -74,6 +111,7 @@ class Coupled:
         v.positive("coupled.tol", self.tol)
         v.positive_int("coupled.max_iterations", self.max_iterations)
         v.positive_int("coupled.memory", self.memory)
+        check_pairs(self.pairs, "coupled.pairs")
 
     def solve(
         self,
@@ -87,7 +125,7 @@ class Coupled:
         x = jnp.asarray(x0, dtype)
         n_agents = x.shape[0]
         theta = jnp.asarray(initial_controls(problem, n_agents) if theta0 is None else theta0, dtype)
-        fun = lambda th: coupled_objective(problem, x, th, self.form)  # noqa: E731
+        fun = lambda th: coupled_objective(problem, x, th, self.form, pairs=self.pairs)  # noqa: E731
         opt = optax.lbfgs(memory_size=self.memory)
         vg = optax.value_and_grad_from_state(fun)
 

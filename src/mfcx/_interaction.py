@@ -2,9 +2,18 @@
 
 For positions ``p_1 .. p_N`` at one time step:
 
-* exact:    ``F = 1/2 (1/N^2) sum_i sum_j K(p_i, p_j)`` (self-pairs included, PROBLEMS.md), or with
-  ``include_self=False`` the unbiased ``1/2 (1/(N(N-1))) sum_{i != j} K(p_i, p_j)``;
+* exact:    ``F = 1/2 (1/N^2) sum_i sum_j K(p_i, p_j)``;
 * expanded: ``F_r = 1/2 c^T K_r c`` with ``c = (1/N) sum_i zeta(p_i)``.
+
+Which pairs count is one explicit choice, ``pairs`` (:data:`PAIRS`), the same in every function that sums
+pairs (here, :func:`mfcx.coupled_objective`, :func:`mfcx.exact_objective` and :class:`mfcx.Coupled`):
+
+* ``"all"`` (default): ``1/2 (1/N^2) sum_{i,j}``, self-pairs included: the paper's objective and PROBLEMS.md,
+  and what the expansion ``1/2 c^T K_r c`` computes;
+* ``"distinct"``: ``1/2 (1/N^2) sum_{i != j}``: the paper's objective with the self-pairs removed (the same
+  normaliser, so it differs from ``"all"`` by exactly ``1/(2N^2) sum_i K(p_i, p_i)``);
+* ``"unbiased"``: ``1/2 (1/(N(N-1))) sum_{i != j}``: the U-statistic, an unbiased estimate of the mean-field
+  interaction ``1/2 E K(x, y)`` for independent agents; it is ``N/(N-1)`` times ``"distinct"``.
 
 The exact sum is evaluated in (block x block) tiles, rows by ``lax.map`` and columns by ``lax.scan``, so its
 memory is O(N * dim + block^2) whatever N; its gradient ``dF/dp_i = (1/N^2) sum_j grad_1 K(p_i, p_j)`` (K is
@@ -15,6 +24,7 @@ symmetric) comes from the same pass and is wired in as a custom VJP, so ``jax.gr
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +35,21 @@ from ._features import KernelExpansion
 from ._kernels import Kernel
 
 DEFAULT_BLOCK = 1024
+Pairs = Literal["all", "distinct", "unbiased"]
+PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")
+
+
+def check_pairs(pairs: object, name: str = "pairs") -> str:
+    """``pairs`` if it is one of :data:`PAIRS`, else a ValueError naming ``name``."""
+    if not isinstance(pairs, str) or pairs not in PAIRS:
+        raise ValueError(f"{name}: expected one of {', '.join(PAIRS)}, got {pairs!r}")
+    return pairs
+
+
+def pair_normaliser(n: int, pairs: str) -> float:
+    """The factor in front of the pair sum: ``1/N^2`` for "all" and "distinct", ``1/(N(N-1))`` for "unbiased"."""
+    check_pairs(pairs)
+    return 1.0 / (n * max(n - 1, 1)) if pairs == "unbiased" else 1.0 / (n * n)
 
 
 def _pair_sums(
@@ -62,35 +87,35 @@ def _pair_sums(
     return s.reshape(-1)[:n], g.reshape(-1, dim)[:n]
 
 
-def _normaliser(n: int, include_self: bool) -> float:
-    return 1.0 / (n * n) if include_self else 1.0 / (n * max(n - 1, 1))
-
-
 def exact_interaction_value_and_grad(
-    kernel: Kernel, positions: Array, *, block: int = DEFAULT_BLOCK, include_self: bool = True
+    kernel: Kernel, positions: Array, *, block: int = DEFAULT_BLOCK, pairs: Pairs = "all"
 ) -> tuple[Array, Array]:
-    """``F`` and ``dF/dp`` (shape (N, dim)) of the exact interaction at one time step, in one tiled pass."""
+    """``F`` and ``dF/dp`` (shape (N, dim)) of the exact interaction at one time step, in one tiled pass.
+
+    ``pairs``: which pairs count and how they are normalised ("all", "distinct", "unbiased": module docstring).
+    """
     positions = jnp.asarray(positions)
     n = positions.shape[0]
-    s, g = _pair_sums(kernel, positions, block, include_self)
-    c = _normaliser(n, include_self)
+    s, g = _pair_sums(kernel, positions, block, include_self=check_pairs(pairs) == "all")
+    c = pair_normaliser(n, pairs)
     return 0.5 * c * jnp.sum(s), c * g
 
 
-def exact_interaction(
-    kernel: Kernel, positions: Array, *, block: int = DEFAULT_BLOCK, include_self: bool = True
-) -> Array:
+def exact_interaction(kernel: Kernel, positions: Array, *, block: int = DEFAULT_BLOCK, pairs: Pairs = "all") -> Array:
     """The exact interaction ``F`` at one time step for positions of shape (N, dim); differentiable.
 
-    ``jax.grad`` through it uses the tiled gradient (custom VJP), so memory stays O(N * dim + block^2).
+    ``pairs``: "all" (``1/(2N^2) sum_{i,j}``, the default and the paper's), "distinct" (``1/(2N^2) sum_{i!=j}``)
+    or "unbiased" (``1/(2N(N-1)) sum_{i!=j}``). ``jax.grad`` through it uses the tiled gradient (custom VJP), so
+    memory stays O(N * dim + block^2).
     """
+    check_pairs(pairs)
 
     @jax.custom_vjp
     def f(p):
-        return exact_interaction_value_and_grad(kernel, p, block=block, include_self=include_self)[0]
+        return exact_interaction_value_and_grad(kernel, p, block=block, pairs=pairs)[0]
 
     def fwd(p):
-        val, grad = exact_interaction_value_and_grad(kernel, p, block=block, include_self=include_self)
+        val, grad = exact_interaction_value_and_grad(kernel, p, block=block, pairs=pairs)
         return val, grad
 
     def bwd(grad, ct):
@@ -105,10 +130,27 @@ def mean_features(expansion: KernelExpansion, positions: Array, k: int | Array |
     return jnp.mean(jax.vmap(lambda x: expansion.zeta(x, k))(positions), axis=0)
 
 
-def expanded_interaction(expansion: KernelExpansion, positions: Array, k: int | Array | None = None) -> Array:
-    """The expanded interaction ``F_r = 1/2 c^T K_r c`` at time step ``k`` (O(N r))."""
-    c = mean_features(expansion, positions, k)
-    return 0.5 * c @ (expansion.K_r @ c)
+def expanded_interaction(
+    expansion: KernelExpansion, positions: Array, k: int | Array | None = None, *, pairs: Pairs = "all"
+) -> Array:
+    """The expanded interaction at time step ``k`` (O(N r)): ``F_r = 1/2 c^T K_r c`` for ``pairs="all"``.
+
+    "distinct" and "unbiased" remove the self-pairs ``zeta_i^T K_r zeta_i`` from the sum ``N^2 c^T K_r c`` first
+    (still O(N r)), with the normalisers of :func:`exact_interaction`.
+    """
+    feats = jax.vmap(lambda x: expansion.zeta(x, k))(jnp.asarray(positions))
+    return expanded_from_features(feats, expansion.K_r, pairs)
+
+
+def expanded_from_features(feats: Array, K_r: Array, pairs: Pairs = "all") -> Array:
+    """``F_r`` from the features of N agents at one step (shape (N, r)), for the given ``pairs`` convention."""
+    n = feats.shape[0]
+    c = jnp.mean(feats, axis=0)
+    total = c @ (K_r @ c)  # (1/N^2) sum_{i,j} zeta_i^T K_r zeta_j
+    if check_pairs(pairs) == "all":
+        return 0.5 * total
+    self_sum = jnp.sum(feats * (feats @ K_r))  # sum_i zeta_i^T K_r zeta_i
+    return 0.5 * pair_normaliser(n, pairs) * (n * n * total - self_sum)
 
 
 def kernel_relative_error(
