@@ -32,3 +32,57 @@ def mfcx(*args: str, env: dict | None = None, cwd=None, timeout: float = 600) ->
         cwd=cwd,
         timeout=timeout,
     )
+
+
+class JaxReached(Exception):
+    """Raised by the stand-in for ``mfcx.cli.configure_jax``: the command line accepted its input and was about to
+    start JAX (``precision`` is what it asked for)."""
+
+    def __init__(self, precision: str):
+        super().__init__(f"configure_jax({precision!r}) reached")
+        self.precision = precision
+
+
+def cli_in_process(argv: list[str], *, jax: str = "refuse") -> tuple[object, str, str]:
+    """``mfcx.cli.main(argv)`` in this process: (exit status, stderr, stdout), no JAX start-up, no subprocess.
+
+    ``jax`` says what reaching ``configure_jax`` means: ``"refuse"`` (the default: a refusal must come before it;
+    reaching it fails the test), ``"accept"`` (the input was accepted: ``main`` raises :class:`JaxReached` there,
+    nothing is solved) or ``"allow"`` (a refusal that needs the problem built, e.g. a fingerprint check, may pass
+    it: it is skipped, so the test process keeps its float64 setting, and a solve is a test failure).
+    """
+    import contextlib
+    import io
+    from unittest import mock
+
+    from mfcx import cli
+
+    def reached(precision: str = "float32") -> None:
+        if jax == "refuse":
+            raise AssertionError(f"configure_jax({precision!r}) reached: not refused before JAX starts")
+        if jax == "accept":
+            raise JaxReached(precision)
+
+    def solved(*args, **kw):
+        raise AssertionError("refused input was solved")
+
+    err, out = io.StringIO(), io.StringIO()
+    with (
+        mock.patch.object(cli, "configure_jax", side_effect=reached),
+        mock.patch.object(cli, "_run_checkpointed", side_effect=solved),
+        contextlib.redirect_stderr(err),
+        contextlib.redirect_stdout(out),
+    ):
+        rc = cli.main(argv)
+    return rc, err.getvalue(), out.getvalue()
+
+
+def assert_one_line_refusal(rc: object, stderr: str, *fragments: str) -> str:
+    """Exit status 2, exactly one line ``mfcx: error: ...`` on stderr holding every fragment, no traceback."""
+    assert rc == 2, (rc, stderr)
+    lines = stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mfcx: error: "), stderr
+    assert "Traceback" not in stderr, stderr
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+    return lines[0]
