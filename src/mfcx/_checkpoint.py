@@ -123,6 +123,7 @@ class Checkpointer:
     problem_fingerprint: str = ""
     settings: str = ""
     on_write: Callable[[int], None] | None = None
+    identity_gaps: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         v.positive_int("checkpoint_every", self.every)
@@ -136,6 +137,7 @@ class Checkpointer:
             problem_fingerprint=problem.fingerprint(),
             settings=settings_fingerprint(solver.settings()),
             on_write=on_write,
+            identity_gaps=tuple(problem.identity_gaps()),
         )
 
     def due(self, iteration: int) -> bool:
@@ -147,4 +149,9 @@ class Checkpointer:
             self.on_write(state.iteration)
 
     def load(self, memory: tuple[tuple[tuple[int, ...], str], ...]) -> SolverState:
+        if self.identity_gaps:  # the fingerprint could not tell this problem from another: no blind resume
+            raise ValueError(
+                f"{self.path}: cannot resume: the problem's identity cannot be established ({self.identity_gaps[0]}); "
+                'name the callable with identity="..."'
+            )
         return load(self.path, problem_fingerprint=self.problem_fingerprint, settings=self.settings, memory=memory)

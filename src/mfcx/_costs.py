@@ -21,6 +21,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
+from ._identity import callable_identity, check_identity_name
 
 ObstacleVariant = Literal["paper", "offset", "smooth"]
 OBSTACLE_VARIANTS: tuple[str, ...] = ("paper", "offset", "smooth")
@@ -199,46 +200,60 @@ class QuadraticTerminal(TerminalCost):
         return super().describe() | {"alpha3": self.alpha3, "target": list(self.target)}
 
 
-def _describe_fn(fn: Callable) -> str:
-    from ._dynamics import _callable_id
-
-    return _callable_id(fn)
 
 
 class CustomRunningCost(RunningCost):
     """User running cost: any JAX-traceable ``fn(t, z, u) -> scalar``."""
 
     fn: Callable[[Array, Array, Array], Array] = eqx.field(static=True)
+    identity: str | None = eqx.field(default=None, static=True, kw_only=True)
+
+    def __check_init__(self) -> None:
+        if not callable(self.fn):
+            raise ValueError(f"cost.fn: expected a callable, got {self.fn!r}")
+        check_identity_name("cost.identity", self.identity)
 
     def __call__(self, t: Array, z: Array, u: Array) -> Array:
         return self.fn(t, z, u)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": _describe_fn(self.fn)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 class CustomStateCost(StateCost):
     """User state cost: any JAX-traceable ``fn(t, z) -> scalar``."""
 
     fn: Callable[[Array, Array], Array] = eqx.field(static=True)
+    identity: str | None = eqx.field(default=None, static=True, kw_only=True)
+
+    def __check_init__(self) -> None:
+        if not callable(self.fn):
+            raise ValueError(f"cost.fn: expected a callable, got {self.fn!r}")
+        check_identity_name("cost.identity", self.identity)
 
     def __call__(self, t: Array, z: Array) -> Array:
         return self.fn(t, z)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": _describe_fn(self.fn)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 class CustomTerminalCost(TerminalCost):
     """User terminal cost: any JAX-traceable ``fn(z) -> scalar``."""
 
     fn: Callable[[Array], Array] = eqx.field(static=True)
+    identity: str | None = eqx.field(default=None, static=True, kw_only=True)
+
+    def __check_init__(self) -> None:
+        if not callable(self.fn):
+            raise ValueError(f"cost.fn: expected a callable, got {self.fn!r}")
+        check_identity_name("cost.identity", self.identity)
 
     def __call__(self, z: Array) -> Array:
         return self.fn(z)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": _describe_fn(self.fn)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 def paper_obstacles() -> tuple[BoxGaussian, BoxGaussian]:

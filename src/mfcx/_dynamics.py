@@ -12,10 +12,10 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import Array
 
 from . import _validate as v
+from ._identity import callable_identity, check_identity_name
 
 
 class Dynamics(eqx.Module):
@@ -104,7 +104,9 @@ class Quadrotor(Dynamics):
 class CustomDynamics(Dynamics):
     """User dynamics: any JAX-traceable ``fn(t, z, u) -> dz/dt`` with declared dimensions.
 
-    The output shape is checked once at construction (by abstract evaluation, no FLOPs spent).
+    The output shape is checked once at construction (by abstract evaluation, no FLOPs spent). The problem's
+    fingerprint hashes ``fn`` with everything it closes over and reads (:mod:`mfcx._identity`); where that cannot
+    be established (``fn`` uses an object of unknown kind), ``identity="my-dynamics-v1"`` names it instead.
     """
 
     fn: Callable[[Array, Array, Array], Array] = eqx.field(static=True, kw_only=True)
@@ -112,10 +114,12 @@ class CustomDynamics(Dynamics):
     q: int = eqx.field(static=True, kw_only=True)
     position_dim: int = eqx.field(default=3, static=True)
     name: str = eqx.field(default="custom", static=True)
+    identity: str | None = eqx.field(default=None, static=True, kw_only=True)
 
     def __check_init__(self) -> None:
         if not callable(self.fn):
             raise ValueError(f"dynamics.fn: expected a callable f(t, z, u), got {self.fn!r}")
+        check_identity_name("dynamics.identity", self.identity)
         v.positive_int("dynamics.state_dim", self.d)
         v.positive_int("dynamics.control_dim", self.q)
         v.positive_int("dynamics.position_dim", self.position_dim)
@@ -149,22 +153,4 @@ class CustomDynamics(Dynamics):
         return self.fn(t, z, u)
 
     def describe(self) -> dict:
-        return super().describe() | {"name": self.name, "fn": _callable_id(self.fn)}
-
-
-def _callable_id(fn: Callable) -> str:
-    """A stable identifier of a Python callable: qualified name plus a hash of its bytecode and constants."""
-    import hashlib
-
-    code = getattr(fn, "__code__", None)
-    h = hashlib.sha256()
-    h.update(getattr(fn, "__module__", "").encode() + b":" + getattr(fn, "__qualname__", repr(type(fn))).encode())
-    if code is not None:
-        h.update(code.co_code)
-        h.update(repr(code.co_consts).encode())
-    return h.hexdigest()[:16]
-
-
-def check_states(name: str, states: object, dynamics: Dynamics) -> np.ndarray:
-    """Validate an (N, d) array of initial states for ``dynamics``."""
-    return v.finite_array(name, states, (None, dynamics.state_dim))
+        return super().describe() | {"name": self.name, "fn": callable_identity(self.fn, self.identity)}

@@ -21,6 +21,7 @@ from jax import Array
 
 from . import _io
 from . import _validate as v
+from ._identity import callable_identity, check_identity_name
 
 FEATURES_FORMAT = "mfcx.neural-features"
 ACTIVATIONS: dict[str, Callable[[Array], Array]] = {"tanh": jnp.tanh, "softplus": jax.nn.softplus, "gelu": jax.nn.gelu}
@@ -205,15 +206,21 @@ class RandomFourierFeatures(FeatureMap):
 
 
 class CustomFeatures(FeatureMap):
-    """User feature map: a JAX-traceable ``fn(x) -> (r,)`` with declared ``r`` and ``dim`` (checked once)."""
+    """User feature map: a JAX-traceable ``fn(x) -> (r,)`` with declared ``r`` and ``dim`` (checked once).
+
+    The fingerprint hashes ``fn`` with what it closes over (e.g. a matrix ``S`` in ``lambda x: S @ x``); name it
+    with ``identity="..."`` when that cannot be established (see :class:`mfcx.CustomDynamics`).
+    """
 
     fn: Callable[[Array], Array] = eqx.field(static=True, kw_only=True)
     n_features: int = eqx.field(static=True, kw_only=True)
     position_dim: int = eqx.field(default=3, static=True, kw_only=True)
+    identity: str | None = eqx.field(default=None, static=True, kw_only=True)
 
     def __check_init__(self) -> None:
         if not callable(self.fn):
             raise ValueError(f"features.fn: expected a callable zeta(x), got {self.fn!r}")
+        check_identity_name("features.identity", self.identity)
         v.positive_int("features.r", self.n_features)
         v.positive_int("features.dim", self.position_dim)
         try:
@@ -237,9 +244,7 @@ class CustomFeatures(FeatureMap):
         return self.fn(x)
 
     def describe(self) -> dict:
-        from ._dynamics import _callable_id
-
-        return super().describe() | {"fn": _callable_id(self.fn)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 class KernelExpansion(eqx.Module):

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import _validate as v
+from ._identity import callable_identity, check_identity_name
 
 
 class Kernel(eqx.Module):
@@ -145,10 +146,12 @@ class CustomKernel(Kernel):
     fn: Callable[[Array, Array], Array] = eqx.field(static=True, kw_only=True)
     dim: int = eqx.field(default=3, static=True)
     invariant: bool = eqx.field(default=False, static=True)
+    identity: str | None = eqx.field(default=None, static=True, kw_only=True)
 
     def __check_init__(self) -> None:
         if not callable(self.fn):
             raise ValueError(f"kernel.fn: expected a callable K(x, y), got {self.fn!r}")
+        check_identity_name("kernel.identity", self.identity)
         v.positive_int("kernel.dim", self.dim)
 
     @property
@@ -159,9 +162,7 @@ class CustomKernel(Kernel):
         return self.fn(x, y)
 
     def describe(self) -> dict:
-        from ._dynamics import _callable_id
-
-        return super().describe() | {"fn": _callable_id(self.fn)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 KERNELS: dict[str, type[Kernel]] = {"gaussian": GaussianKernel, "imq": InverseMultiquadricKernel}

@@ -17,8 +17,11 @@ from ._costs import ControlEnergy, QuadraticTerminal, RunningCost, StateCost, Te
 from ._dynamics import Dynamics
 from ._features import KernelExpansion
 from ._grid import TimeGrid
+from ._identity import describe_unknown, digest
 from ._initial import InitialDistribution
 from ._kernels import Kernel
+
+IDENTITY_VERSION = 2  # 1: descriptions only (blind to a custom callable's closure); 2: digests of every part
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,8 +91,24 @@ class Problem:
     def r(self) -> int:
         return self.expansion.r
 
+    def _parts(self) -> dict[str, object]:
+        """The parts that define the problem (not the agents: ``initial`` is not one of them)."""
+        return {
+            "grid": self.grid,
+            "dynamics": self.dynamics,
+            "running_cost": self.running_cost,
+            "state_cost": self.state_cost,
+            "terminal_cost": self.terminal_cost,
+            "kernel": self.kernel,
+            "expansion": self.expansion,
+        }
+
     def describe(self) -> dict:
-        """A JSON-able description of everything that defines the problem (not the agents)."""
+        """A JSON-able description of everything that defines the problem (not the agents).
+
+        Besides each part's readable description, ``identity`` holds a digest of each part's every array,
+        constant and callable (:mod:`mfcx._identity`), or None where that cannot be established.
+        """
         return {
             "name": self.name,
             "grid": {"T": self.grid.T, "n": self.grid.n, "scheme": self.grid.scheme},
@@ -99,9 +118,29 @@ class Problem:
             "terminal_cost": self.terminal_cost.describe(),
             "kernel": self.kernel.describe(),
             "expansion": self.expansion.describe(),
+            "identity": {"version": IDENTITY_VERSION} | {k: digest(part) for k, part in self._parts().items()},
         }
 
     def fingerprint(self) -> str:
-        """SHA-256 of :meth:`describe`: two problems with the same fingerprint share a dual variable ``a``."""
+        """SHA-256 of :meth:`describe`: two problems with the same fingerprint share a dual variable ``a``.
+
+        It covers every array, constant and callable the problem computes with; where one cannot be identified
+        (see :meth:`identity_gaps`) the fingerprint cannot tell such problems apart, and :meth:`require_identity`
+        refuses to reuse or resume with it.
+        """
         blob = json.dumps(self.describe(), sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()
+
+    def identity_gaps(self) -> list[str]:
+        """One line for each part whose identity cannot be established (empty when the fingerprint is complete)."""
+        return [describe_unknown(part, k) for k, part in self._parts().items() if digest(part) is None]
+
+    def require_identity(self, action: str) -> None:
+        """Refuse ``action`` (e.g. "reuse a saved a") when the fingerprint cannot identify the problem."""
+        gaps = self.identity_gaps()
+        if gaps:
+            raise ValueError(
+                f"cannot {action}: the problem's identity cannot be established ({gaps[0]}); name the callable "
+                'with identity="..." (e.g. CustomFeatures(fn=..., identity="my-features-v1")), promising that the '
+                "same name means the same function"
+            )

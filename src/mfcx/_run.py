@@ -237,11 +237,8 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]
     cfg = load_toml(run_dir / "config.toml", PRESETS)
     a, features, K_r, meta = rd.load_dual(run_dir / "dual.npz")
     problem = build_problem(cfg, features=features, K_r=K_r)
-    if problem.fingerprint() != meta["fingerprint"]:
-        raise ValueError(
-            f"{run_dir / 'dual.npz'}: a was computed for another problem (fingerprint {meta['fingerprint'][:12]}, "
-            f"this config gives {problem.fingerprint()[:12]})"
-        )
+    problem.require_identity(f"reuse the a of {run_dir}")
+    rd.check_same_problem(run_dir / "dual.npz", meta["fingerprint"], problem)
     if a.shape != (problem.n, problem.r):
         raise ValueError(f"{run_dir / 'dual.npz'}: a: expected shape ({problem.n}, {problem.r}), got {a.shape}")
     return cfg, problem, a, meta

@@ -136,11 +136,21 @@ def save_dual(path: Path, problem: Problem, a: np.ndarray) -> None:
         "format": DUAL_FORMAT,
         "version": 1,
         "fingerprint": problem.fingerprint(),
+        "identity_complete": not problem.identity_gaps(),
         "n": problem.n,
         "r": problem.r,
         "features": fmeta,
     }
     _io.write_npz(path, arrays, meta)
+
+
+def check_same_problem(path: Path, fingerprint: str, problem: Problem) -> None:
+    """Refuse (one line) a stored result whose problem fingerprint is not ``problem``'s."""
+    if problem.fingerprint() != fingerprint:
+        raise ValueError(
+            f"{path}: a was computed for another problem (fingerprint {fingerprint[:12]}, "
+            f"this problem gives {problem.fingerprint()[:12]})"
+        )
 
 
 def _check_fingerprint(path: Path, meta: dict) -> None:
@@ -170,11 +180,24 @@ def read_dual(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
-def load_dual(path: Path) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
-    """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked."""
+def load_dual(path: Path, problem: Problem | None = None) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
+    """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked.
+
+    With ``problem``, the ``a`` must be that problem's: its identity must be established (see
+    :meth:`mfcx.Problem.require_identity`) and its fingerprint equal the file's, else one ValueError line.
+    """
     import jax.numpy as jnp
 
+    if problem is not None:
+        problem.require_identity(f"reuse the a of {path}")
     arrays, meta = read_dual(path)
+    if problem is not None:
+        if meta.get("identity_complete") is False:
+            raise ValueError(
+                f"{path}: cannot reuse this a: the problem it was computed for had no established identity "
+                "(a callable without identity=...), so it cannot be matched to this one"
+            )
+        check_same_problem(path, meta["fingerprint"], problem)
     fmeta = meta.get("features", {})
     if not isinstance(fmeta, dict) or fmeta.get("type") not in ("neural", "rff"):
         raise ValueError(f"{path}: features: expected type 'neural' or 'rff'")
