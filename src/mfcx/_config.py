@@ -86,6 +86,7 @@ class ProblemConfig:
     target: tuple[float, ...] = (0.0, 0.0, 7.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # terminal target
     agents: int = 1000  # N
     seed: int = 0  # seed of the initial states
+    x0_file: str = ""  # .npz with given initial states x0 (N, d), e.g. a run's solution.npz; "" = draw from rho_0
 
     def __post_init__(self) -> None:
         _choice("problem.dynamics", self.dynamics, DYNAMICS)
@@ -101,6 +102,8 @@ class ProblemConfig:
         _number("problem.cov", self.cov)
         _int("problem.agents", self.agents, 1, 100_000_000)
         _int("problem.seed", self.seed, 0, MAX_SEED)
+        if not isinstance(self.x0_file, str) or "\0" in self.x0_file or len(self.x0_file) > 4096:
+            raise ValueError(f"problem.x0_file: expected a file path (a string), got {_show(self.x0_file)}")
         d = self.state_dim
         why = f" (the state dimension of problem.dynamics = {self.dynamics!r})"
         object.__setattr__(self, "x_mean", _vector("problem.x_mean", self.x_mean, d, why))

@@ -119,6 +119,35 @@ def read_npz(
     return arrays, meta
 
 
+def read_states(path: str | os.PathLike, state_dim: int, name: str = "--x0") -> np.ndarray:
+    """Initial states (N, ``state_dim``) from an ``.npz`` holding an array ``x0``: a plain ``np.savez(path, x0=X)``
+    or an mfcx results file that has one (a run's ``solution.npz``, a checkpoint).
+
+    Checked like every array file (no pickle, plain dtypes, sizes from the zip directory first, CRC), then: a
+    float or integer (N, state_dim) array, N >= 1, finite. Refusals are one ``ValueError`` line naming ``name``.
+    """
+    try:
+        arrays, _meta = _open(path, None, plain=True)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+    if "x0" not in arrays:
+        raise ValueError(
+            f"{name}: {path}: expected an array named x0 (e.g. np.savez(path, x0=states)), got entries "
+            f"{sorted(arrays) or 'none'}"
+        )
+    x0 = arrays["x0"]
+    if x0.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: {path}: x0: expected a float array, got dtype {x0.dtype}")
+    if x0.ndim != 2 or x0.shape[0] < 1 or x0.shape[1] != state_dim:
+        raise ValueError(
+            f"{name}: {path}: x0: expected shape (N, {state_dim}) (agents x the state dimension), got {x0.shape}"
+        )
+    x0 = x0.astype(np.float64)
+    if not np.all(np.isfinite(x0)):
+        raise ValueError(f"{name}: {path}: x0: non-finite values (NaN or infinity)")
+    return x0
+
+
 def entry_names(path: str | os.PathLike) -> set[str]:
     """The array entries of an mfcx file, from its zip directory alone (nothing decompressed)."""
     return set(_open(path, None, names_only=True)[0])
@@ -148,7 +177,7 @@ def _refuse_json_constant(name: str) -> None:
 
 
 def _open(
-    path: str | os.PathLike, max_bytes: int | None, *, names_only: bool = False
+    path: str | os.PathLike, max_bytes: int | None, *, names_only: bool = False, plain: bool = False
 ) -> tuple[dict[str, np.ndarray], object]:
     """Open an ``.npz`` without pickle: (arrays, metadata), refusing unreadable, oversized or non-mfcx files.
 
@@ -175,10 +204,12 @@ def _open(
                 raise ValueError(f"{path}: not an mfcx file (a plain .npy array, not an .npz archive)")
             fh.seek(0)
             with zipfile.ZipFile(fh) as zf:
-                infos = _members(path, zf, limit)
+                infos = _members(path, zf, limit, plain)
                 if names_only:
                     return dict.fromkeys(infos), None  # type: ignore[arg-type]
                 arrays = {key: _read_member(path, zf, key, info, limit) for key, info in infos.items()}
+        if plain and META_KEY not in arrays:
+            return arrays, None
         meta_arr = arrays.pop(META_KEY)
         if meta_arr.dtype.kind != "U" or meta_arr.shape != ():
             raise ValueError(f"{path}: not an mfcx file (the metadata entry is not a JSON string)")
@@ -197,8 +228,8 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[:160]}" if text else type(exc).__name__
 
 
-def _members(path: Path, zf: zipfile.ZipFile, limit: int) -> dict[str, zipfile.ZipInfo]:
-    """The archive's members by entry name, checked from the zip directory alone."""
+def _members(path: Path, zf: zipfile.ZipFile, limit: int, plain: bool = False) -> dict[str, zipfile.ZipInfo]:
+    """The archive's members by entry name, checked from the zip directory alone (``plain``: no metadata needed)."""
     out: dict[str, zipfile.ZipInfo] = {}
     total = 0
     for info in zf.infolist():
@@ -217,7 +248,7 @@ def _members(path: Path, zf: zipfile.ZipFile, limit: int) -> dict[str, zipfile.Z
                 "(set MFCX_MAX_ARRAY_BYTES to raise the limit for a legitimately large run)"
             )
         out[key] = info
-    if META_KEY not in out:
+    if META_KEY not in out and not plain:
         raise ValueError(f"{path}: not an mfcx file (no metadata entry)")
     return out
 

@@ -9,12 +9,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from . import _io
 from ._config import FeaturesConfig, KernelConfig, ProblemConfig, RunConfig, SolverConfig
 from ._costs import ControlEnergy, Obstacles, QuadraticTerminal, ZeroStateCost, paper_obstacles
 from ._dynamics import DoubleIntegrator, Quadrotor
 from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourierFeatures
 from ._grid import TimeGrid
-from ._initial import GaussianInitial
+from ._initial import GaussianInitial, GivenStates, InitialDistribution
 from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
 from ._primal import LBFGS
 from ._primal_dual import PrimalDual
@@ -98,6 +99,18 @@ def build_features(cfg: FeaturesConfig, kernel: Kernel) -> FeatureMap:
     return NeuralFeatures.load(shipped_weights_path(cfg.centred), scale=scale)
 
 
+def build_initial(p: ProblemConfig) -> InitialDistribution:
+    """rho_0 of a config: the Gaussian (x_mean, cov), or the states of ``problem.x0_file`` (first ``agents``)."""
+    if not p.x0_file:
+        return GaussianInitial(p.x_mean, p.cov)
+    states = _io.read_states(p.x0_file, p.state_dim, "problem.x0_file")
+    if p.agents > states.shape[0]:
+        raise ValueError(
+            f"problem.agents: expected at most {states.shape[0]} (the initial states in {p.x0_file}), got {p.agents}"
+        )
+    return GivenStates(states)
+
+
 def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: object = None) -> Problem:
     """The :class:`Problem` a config describes (``features``/``K_r``: stored ones, when reusing a run)."""
     p = cfg.problem
@@ -118,7 +131,7 @@ def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: ob
         kernel=kernel,
         expansion=KernelExpansion(features, K_r, reference_path(cfg) if cfg.features.centred else None),
         terminal_cost=QuadraticTerminal(alpha3=p.alpha3, target=tuple(p.target)),
-        initial=GaussianInitial(p.x_mean, p.cov),
+        initial=build_initial(p),
         grid=TimeGrid(T=p.T, n=p.n, scheme=p.scheme),
         running_cost=ControlEnergy(),
         state_cost=state_cost,

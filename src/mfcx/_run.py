@@ -18,7 +18,7 @@ from ._checkpoint import Checkpointer
 from ._config import RunConfig, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
-from ._presets import PRESETS, build_problem, build_solver
+from ._presets import PRESETS, build_initial, build_problem, build_solver
 from ._primal_dual import Solution
 from ._problem import Problem
 
@@ -177,7 +177,9 @@ def solve_in_dir(
     seed and must equal the checkpoint's. ``on_start`` is called once everything is checked, before solving.
     """
     problem = build_problem(cfg) if problem is None else problem
-    x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
+    # the agents are the config's: problem.x0_file when given (a reuse on given states), else rho_0
+    initial = build_initial(cfg.problem) if cfg.problem.x0_file else problem.initial
+    x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = build_solver(cfg.solver)
     ck = Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=checkpoint_every, on_write=on_checkpoint)
     state = None
@@ -255,11 +257,22 @@ def reuse(
 
 
 def coupled_solve(
-    cfg: RunConfig, form: str, *, tol: float | None = None, max_iterations: int = 5000, progress=None
+    cfg: RunConfig,
+    form: str,
+    *,
+    tol: float | None = None,
+    max_iterations: int = 5000,
+    progress=None,
+    pairs: str = "all",
 ) -> tuple[Problem, Solution]:
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
-    solver = Coupled(form=form, tol=cfg.solver.tol if tol is None else tol, max_iterations=max_iterations)  # type: ignore[arg-type]
+    solver = Coupled(
+        form=form,  # type: ignore[arg-type]
+        tol=cfg.solver.tol if tol is None else tol,
+        max_iterations=max_iterations,
+        pairs=pairs,  # type: ignore[arg-type]
+    )
     return problem, solver.solve(problem, x0, callback=progress)
 
 

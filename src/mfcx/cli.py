@@ -246,6 +246,24 @@ def _write_history_log(path: Path, history: list[dict]) -> None:
     log.close()
 
 
+def _with_x0(cfg, args: argparse.Namespace):
+    """``--x0 FILE.npz``: the config with ``problem.x0_file`` (an absolute path, so that the run's config.toml
+    works from any folder) and, unless ``--agents`` says fewer, as many agents as the file holds. The file is
+    read and checked here, before JAX starts."""
+    from dataclasses import replace
+
+    from ._io import read_states
+
+    if getattr(args, "x0", None) is None:
+        return cfg
+    path = Path(args.x0)
+    states = read_states(path, cfg.problem.state_dim, "--x0")
+    agents = states.shape[0] if args.agents is None else args.agents
+    if agents > states.shape[0]:
+        raise UsageError(f"--agents: expected at most {states.shape[0]} (the initial states in {path}), got {agents}")
+    return replace(cfg, problem=replace(cfg.problem, x0_file=str(path.resolve()), agents=agents))
+
+
 def _check_features_file(cfg) -> None:
     """A configured weights file must exist before any work (its contents are checked when it is read)."""
     if cfg.features.type == "neural" and cfg.features.file and not Path(cfg.features.file).is_file():
@@ -273,11 +291,20 @@ def cmd_solve(args: argparse.Namespace) -> int:
         cfg = apply_overrides(resolve_config(args.config), args.set or [])
         from ._presets import with_agents
 
-        cfg = with_agents(cfg, args.agents, args.seed)
+        cfg = _with_x0(with_agents(cfg, args.agents, args.seed), args)
         _check_features_file(cfg)
+        _check_x0_file(cfg)
         out = _out_dir(args, cfg.name)
     configure_jax(cfg.solver.precision)
     return _run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving", exact=not args.no_exact)
+
+
+def _check_x0_file(cfg) -> None:
+    """A config's ``problem.x0_file`` is read and checked (and the agents counted) before any work."""
+    from ._presets import build_initial
+
+    if cfg.problem.x0_file:
+        build_initial(cfg.problem)
 
 
 def cmd_reuse(args: argparse.Namespace) -> int:
@@ -286,21 +313,26 @@ def cmd_reuse(args: argparse.Namespace) -> int:
 
     _check_run_flags(args)
     if args.resume:
-        if args.run_dir is not None or args.agents is not None or args.seed is not None:
+        if args.run_dir is not None or args.agents is not None or args.seed is not None or args.x0 is not None:
             raise UsageError("--resume: the run directory holds the reuse's source a, agents and seed; give none")
         run = _resume_dir(args.resume)
     else:
-        if args.run_dir is None or args.agents is None:
-            raise UsageError("reuse: expected RUN_DIR and --agents N (or --resume REUSE_DIR)")
+        if args.run_dir is None or (args.agents is None and args.x0 is None):
+            raise UsageError("reuse: expected RUN_DIR and --agents N or --x0 FILE.npz (or --resume REUSE_DIR)")
         run = Path(args.run_dir)
     if not (run / "config.toml").is_file():
         raise ValueError(f"{run}: not a run directory (no config.toml)")
     cfg = load_toml(run / "config.toml", PRESETS)
     if not args.resume:
-        cfg = with_agents(cfg, args.agents, args.seed)
+        from dataclasses import replace
+
+        # fresh agents: drawn from rho_0 (not the source run's own given states), or the states of --x0
+        cfg = replace(cfg, problem=replace(cfg.problem, x0_file=""))
+        cfg = _with_x0(with_agents(cfg, args.agents, args.seed), args)
         out = _out_dir(args, "reuse")
     else:
         out = run
+        _check_x0_file(cfg)
     from ._rundir import read_dual
 
     if not (run / "dual.npz").is_file():
@@ -325,17 +357,24 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     if args.max_iterations < 1:
         raise UsageError(f"--max-iterations: expected an integer >= 1, got {args.max_iterations}")
     cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
+    cfg = _with_x0(cfg, args)
     _check_features_file(cfg)
+    _check_x0_file(cfg)
     out = _out_dir(args, f"coupled-{cfg.name}")
     configure_jax(cfg.solver.precision)
     from ._progress import Progress
     from ._run import coupled_solve, summarise, write_run
 
     with Progress(args.max_iterations, cfg.solver.tol, mode=mode, label=f"coupled {cfg.name}") as progress:
-        progress.note(f"mfcx coupled ({args.form}): {cfg.name}, {cfg.problem.agents} agents, one L-BFGS over all")
-        problem, sol = coupled_solve(cfg, args.form, max_iterations=args.max_iterations, progress=progress)
+        progress.note(
+            f"mfcx coupled ({args.form}, pairs {args.pairs}): {cfg.name}, {cfg.problem.agents} agents, one L-BFGS over all"
+        )
+        problem, sol = coupled_solve(
+            cfg, args.form, max_iterations=args.max_iterations, progress=progress, pairs=args.pairs
+        )
         summary = summarise(problem, sol) | {
             "form": args.form,
+            "pairs": args.pairs,
             "objective": sol.final["objective"],
             "grad_norm": sol.final["grad_norm"],
         }
@@ -500,6 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="seed of the initial states")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. solver.tol=0.5")
     s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective in the summary")
+    s.add_argument("--x0", metavar="FILE.npz", help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz")
     run_flags(s)
     common_out(s)
     s.set_defaults(func=cmd_solve)
@@ -509,6 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--agents", type=int, help="number of fresh agents N")
     s.add_argument("--seed", type=int, default=None, help="seed of their initial states")
     s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective (always beyond 20,000)")
+    s.add_argument("--x0", metavar="FILE.npz", help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz")
     run_flags(s)
     common_out(s)
     s.set_defaults(func=cmd_reuse)
@@ -518,6 +559,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--agents", type=int)
     s.add_argument("--seed", type=int)
     s.add_argument("--form", choices=("exact", "expanded"), default="expanded")
+    s.add_argument(
+        "--pairs",
+        choices=("all", "distinct", "unbiased"),
+        default="all",
+        help="which pairs the interaction sums: all (the paper's, 1/N^2 sum_ij), distinct (1/N^2 sum_i!=j), "
+        "unbiased (1/(N(N-1)) sum_i!=j)",
+    )
+    s.add_argument("--x0", metavar="FILE.npz", help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz")
     s.add_argument("--max-iterations", type=int, default=5000)
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.add_argument("--verbose", action="store_true", help="also report timings")
