@@ -4,7 +4,17 @@ Linear dynamics (double integrator), quadratic costs and an affine feature map z
 K_r, and the kernel K(x, y) = zeta(x)^T K_r zeta(y), so the expansion is exact and the whole objective
 J(theta) is a convex quadratic in the N x n x q controls. Its minimiser solves H theta = -g(0), with H and
 g(0) from autodiff of the coupled objective: a computation that shares nothing with the primal-dual loop.
+J is quadratic jointly in (x0, theta), so H does not depend on the initial states: it is built once.
+
+N = 5 agents: on the test session's 2 CPU devices every layout of 5 agents has padding lanes, on 1 device the
+one-chunk layout has none.
 """
+
+import functools
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -12,8 +22,13 @@ import numpy as np
 import pytest
 
 import mfcx
+from mfcx._swarm import AgentLayout
 
-N, STEPS, R = 4, 8, 4
+N, STEPS, R = 5, 8, 4
+
+# gamma = 50 and 60 inner iterations were chosen by a sweep on this problem so that the loop reaches tol 1e-6
+# (in 181 outer iterations, measured); the shipped gamma = 10 does not (test_default_settings_reach_the_lq_optimum)
+SWEPT = {"solver": mfcx.LBFGS(iterations=60), "gamma": 50.0, "tol": 1e-6, "max_outer": 400}
 
 
 def _lq_problem(scale: float = 30.0) -> mfcx.Problem:
@@ -39,14 +54,70 @@ def _lq_problem(scale: float = 30.0) -> mfcx.Problem:
     )
 
 
-def _exact_optimum(problem: mfcx.Problem, x0: np.ndarray) -> np.ndarray:
-    x = jnp.asarray(x0)
+def _objective(problem: mfcx.Problem):
     shape = (N, STEPS, problem.dynamics.control_dim)
-    f = lambda flat: mfcx.coupled_objective(problem, x, flat.reshape(shape), "exact")  # noqa: E731
-    zero = jnp.zeros(int(np.prod(shape)))
-    g0 = jax.grad(f)(zero)
-    H = jax.hessian(f)(zero)
-    return np.asarray(jnp.linalg.solve(H, -g0)).reshape(shape)
+    return shape, lambda x, flat: mfcx.coupled_objective(problem, x, flat.reshape(shape), "exact")
+
+
+@functools.cache
+def _hessian() -> np.ndarray:
+    """H of J (exact kernel) in the flattened controls, once per session (compiled: eager autodiff takes 14 s)."""
+    problem = _lq_problem()
+    shape, f = _objective(problem)
+    x = jnp.zeros((N, problem.dynamics.state_dim))  # any x0: H does not depend on it
+    return np.asarray(jax.jit(jax.hessian(f, argnums=1))(x, jnp.zeros(int(np.prod(shape)))))
+
+
+def _exact_optimum(problem: mfcx.Problem, x0: np.ndarray) -> np.ndarray:
+    shape, f = _objective(problem)
+    x, zero = jnp.asarray(x0), jnp.zeros(int(np.prod(shape)))
+    grad = jax.jit(jax.grad(f, argnums=1))
+    g0 = np.asarray(grad(x, zero))
+    theta = np.linalg.solve(_hessian(), -g0)
+    # the linear solve is the minimiser: the gradient vanishes there (measured 2.9e-16 of |g(0)|)
+    assert np.linalg.norm(np.asarray(grad(x, jnp.asarray(theta)))) <= 3e-15 * np.linalg.norm(g0)
+    return theta.reshape(shape)
+
+
+class _Recorder:
+    """A checkpointer that keeps every iteration's state in memory (``PrimalDual.solve`` calls ``due`` and
+    ``write``): the iterates theta^k, a^k of one solve, to compare solves iteration by iteration."""
+
+    def __init__(self):
+        self.states = []
+
+    def due(self, iteration: int) -> bool:
+        return True
+
+    def write(self, state) -> None:
+        self.states.append(state)
+
+
+def _recorded_solve(chunk: int, seed: int = 1) -> dict[str, np.ndarray]:
+    """The swept-gamma solve of the LQ problem with its every iterate, on whatever devices JAX has."""
+    problem = _lq_problem()
+    x0 = problem.initial.sample(N, seed=seed)
+    rec = _Recorder()
+    sol = mfcx.PrimalDual(**SWEPT, chunk=chunk).solve(problem, x0, checkpoint=rec)
+    layout = AgentLayout.plan(N, chunk)
+    return {
+        "x0": x0,
+        "theta": sol.theta,
+        "a": sol.a,
+        "converged": np.array(sol.converged),
+        "objective": np.array([h["objective_Jr"] for h in sol.history]),
+        "thetas": np.stack([s.theta for s in rec.states]),  # iterations 1 .. K-1 (K: the converged one)
+        "as": np.stack([s.a for s in rec.states]),
+        "layout": np.array([layout.devices, layout.chunks, layout.lanes]),
+    }
+
+
+@pytest.fixture(scope="module")
+def reference() -> dict[str, np.ndarray]:
+    """The solve on the session's 2 devices in ONE chunk of 6 lanes (3 per device, 1 of them padding)."""
+    out = _recorded_solve(chunk=N)
+    assert out["layout"].tolist() == [2, 1, 6]
+    return out
 
 
 def test_expansion_is_exact_for_the_lq_kernel():
@@ -57,39 +128,106 @@ def test_expansion_is_exact_for_the_lq_kernel():
     assert float(jnp.abs(exact - expanded)) <= 1e-12 * float(jnp.abs(exact))
 
 
-def test_primal_dual_matches_linear_solve():
+def test_primal_dual_matches_linear_solve(reference):
+    """With the swept gamma (SWEPT) the loop converges to the exact optimum (measured relative error 2.0e-9)."""
+    problem = _lq_problem()
+    x0 = reference["x0"]
+    theta_star = _exact_optimum(problem, x0)
+    assert reference["converged"]
+    rel = np.linalg.norm(reference["theta"] - theta_star) / np.linalg.norm(theta_star)
+    assert rel <= 2e-8, rel
+    # the returned a is the fixed point K_r c of the returned controls, to the dual criterion's tol 1e-6
+    # (measured: 7.5e-7 at most)
+    theta = jnp.asarray(reference["theta"])
+    states = np.asarray(jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(jnp.asarray(x0), theta))
+    c = np.mean(np.asarray(jax.vmap(jax.vmap(problem.expansion.features))(jnp.asarray(states[:, 1:, :3]))), axis=0)
+    np.testing.assert_allclose(reference["a"], c @ np.asarray(problem.expansion.K_r), rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 9: the fixed dual step (shipped gamma = 10, h_a = 1.25 here) contracts the dual residual by only "
+    "2.5 % per outer iteration on this LQ problem (no divergence): after the default 200 outer iterations it is "
+    "still 0.31 and the controls are 6.7e-4 (relative) from the optimum (measured)",
+)
+def test_default_settings_reach_the_lq_optimum():
+    """The DEFAULT PrimalDual (gamma, primal solver, max_outer) reaches the optimum; only tol is ours, set to
+    what a 1e-6 accuracy needs (the default 0.5 stops after 179 iterations at a relative error of 1.1e-3,
+    measured)."""
     problem = _lq_problem()
     x0 = problem.initial.sample(N, seed=1)
+    sol = mfcx.PrimalDual(tol=1e-6).solve(problem, x0)
+    assert sol.converged, sol.final
     theta_star = _exact_optimum(problem, x0)
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=60), gamma=50.0, tol=1e-6, max_outer=400, chunk=3)
-    sol = solver.solve(problem, x0)
-    assert sol.converged, sol.history[-1]
-    rel = np.linalg.norm(sol.theta - theta_star) / np.linalg.norm(theta_star)
-    assert rel <= 1e-6, rel
-    # the returned a is the fixed point K_r c of the returned controls
-    states = np.asarray(jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(jnp.asarray(x0), jnp.asarray(sol.theta)))
-    c = np.mean(np.asarray(jax.vmap(jax.vmap(problem.expansion.features))(jnp.asarray(states[:, 1:, :3]))), axis=0)
-    np.testing.assert_allclose(sol.a, c @ np.asarray(problem.expansion.K_r), rtol=1e-6, atol=1e-8)
+    assert np.linalg.norm(sol.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)
+
+
+def _assert_same_iterates(sol: dict, ref: dict) -> None:
+    """Two layouts of the same solve: the same iterates up to reduction order, in every iteration.
+
+    Measured against the reference (3 other layouts, 181 iterations each): iteration 1 agrees to 1.1e-13
+    (theta, of magnitude 37) and 3.2e-14 (a, of magnitude 107). Iteration 2 drifts to 3.6e-9 (theta) and 1.1e-9
+    (a): a round-off difference decides one line-search comparison differently there. The drift then contracts,
+    and the converged iterates agree to 4.4e-14 (theta) and 1.4e-13 (a), reached in the same iteration; the
+    objectives of all iterations to 1.3e-11 (relative).
+    """
+    np.testing.assert_allclose(sol["thetas"][0], ref["thetas"][0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sol["as"][0], ref["as"][0], rtol=0, atol=3e-13)
+    assert sol["thetas"].shape == ref["thetas"].shape  # converged in the same iteration
+    np.testing.assert_allclose(sol["thetas"], ref["thetas"], rtol=0, atol=4e-8)
+    np.testing.assert_allclose(sol["as"], ref["as"], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(sol["theta"], ref["theta"], rtol=0, atol=5e-13)
+    np.testing.assert_allclose(sol["a"], ref["a"], rtol=0, atol=1.5e-12)
+    np.testing.assert_allclose(sol["objective"], ref["objective"], rtol=1.5e-10)
+    assert sol["converged"]
 
 
 @pytest.mark.parametrize(
-    "chunk", [pytest.param(1, marks=pytest.mark.slow), 3, pytest.param(16, marks=pytest.mark.slow)]
+    ("chunk", "layout"),
+    [(1, [2, 3, 2]), pytest.param(2, [2, 2, 4], marks=pytest.mark.slow)],
+    ids=["3x2-lanes", "2x4-lanes"],
 )
-def test_agent_layout_does_not_change_the_solution(chunk):
-    """Chunking and sharding the agent axis change nothing but reduction order (agents are independent given a).
+def test_agent_layout_does_not_change_the_solution(reference, chunk, layout):
+    """Chunking and padding the agent axis change nothing but reduction order (agents are independent given a).
 
-    One outer iteration agrees to round-off. Later iterates may drift apart by more, because a line search
-    that fails at the round-off level resets that agent's curvature memory, but both layouts reach the same
-    optimum.
+    Against the reference's one chunk of 6 lanes (1 padding lane): 3 chunks of 2 lanes (1 padding lane) and,
+    slow, 2 chunks of 4 lanes (3 padding lanes); both reach the exact optimum.
     """
-    problem = _lq_problem()
-    x0 = problem.initial.sample(N, seed=2)
-    ref = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=10), max_outer=1, chunk=N).solve(problem, x0)
-    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=10), max_outer=1, chunk=chunk).solve(problem, x0)
-    np.testing.assert_allclose(sol.theta, ref.theta, rtol=1e-8, atol=1e-9)
-    np.testing.assert_allclose(sol.a, ref.a, rtol=1e-8, atol=1e-9)
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=30), gamma=50.0, tol=1e-6, max_outer=400, chunk=chunk)
-    full = solver.solve(problem, x0)
-    theta_star = _exact_optimum(problem, x0)
-    assert full.converged
-    assert np.linalg.norm(full.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)
+    sol = _recorded_solve(chunk)
+    assert sol["layout"].tolist() == layout  # [devices, chunks, lanes]: really another layout
+    _assert_same_iterates(sol, reference)
+    theta_star = _exact_optimum(_lq_problem(), sol["x0"])
+    assert np.linalg.norm(sol["theta"] - theta_star) <= 2e-8 * np.linalg.norm(theta_star)  # measured 2.0e-9
+
+
+ONE_DEVICE = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", 1)
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+import test_linear_quadratic as t
+assert len(jax.devices()) == 1
+np.savez(sys.argv[2], **t._recorded_solve(chunk=t.N))
+"""
+
+
+def test_one_device_and_two_devices_give_the_same_iterates(reference, tmp_path):
+    """The same solve in a process with ONE CPU device (one unsharded chunk of 5 lanes, no padding) and in this
+    session's two (sharded, one padding lane): the same iterates in every iteration."""
+    out = tmp_path / "one-device.npz"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    res = subprocess.run(
+        [sys.executable, "-c", ONE_DEVICE, str(Path(__file__).parent), str(out)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr
+    with np.load(out, allow_pickle=False) as f:
+        one = dict(f)
+    assert one["layout"].tolist() == [1, 1, 5]
+    np.testing.assert_array_equal(one["x0"], reference["x0"])
+    _assert_same_iterates(one, reference)

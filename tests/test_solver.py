@@ -103,6 +103,7 @@ def test_batched_primal_equals_each_agent_alone():
     theta0 = np.broadcast_to(np.array([9.81, 0, 0, 0]), (n_agents, problem.n, 4)).copy()
     solver = mfcx.LBFGS(iterations=15)
     layout = AgentLayout.plan(n_agents, chunk=2)
+    assert (layout.chunks, layout.lanes, layout.padded) == (2, 4, 8)  # 2 devices x 2, one padding lane
     xs, ths = layout.pack(x0), layout.pack(theta0)
     batched = layout.unpack(
         jax.jit(
@@ -111,9 +112,12 @@ def test_batched_primal_equals_each_agent_alone():
             )
         )(xs, ths, a)
     )
+    # one agent alone, compiled once for all agents (its x0 and controls are arguments); measured: equal to
+    # 1e-13 in controls of magnitude 69
+    alone = jax.jit(lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th))
     for i in range(n_agents):
-        alone = solver.minimise(lambda t, i=i: agent_cost(problem, jnp.asarray(x0[i]), t, a), jnp.asarray(theta0[i]))
-        np.testing.assert_allclose(batched[i], np.asarray(alone), rtol=1e-8, atol=1e-8)
+        theta_i = np.asarray(alone(jnp.asarray(x0[i]), jnp.asarray(theta0[i]), a))
+        np.testing.assert_allclose(batched[i], theta_i, rtol=0, atol=1e-12)
 
 
 def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):
@@ -129,30 +133,64 @@ def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):
     return mfcx.build_problem(cfg)
 
 
-def test_primal_dual_and_coupled_agree_at_small_N():
-    """Same stationary point from both methods (the double integrator: convex private costs, mild interaction)."""
-    problem = _small_double_integrator()
+STALLS = pytest.mark.xfail(
+    strict=True,
+    reason="issue 9: the fixed dual step (gamma = 10, h_a = 1 here) stalls at alpha1 = 2e3: the dual residual "
+    "hovers near 22 for all 300 outer iterations (measured) while the coupled L-BFGS converges",
+)
+
+
+@pytest.mark.parametrize("alpha1", [1e3, pytest.param(2e3, marks=STALLS)])
+def test_primal_dual_and_coupled_agree_at_small_N(alpha1):
+    """Same stationary point from both methods (the double integrator: convex private costs, mild interaction).
+
+    Measured at alpha1 = 1e3: objectives agree to 7.7e-13 (relative), controls to 1.1e-6 and a to 8.9e-7
+    (relative norms: both stop at their tolerances, tol 1e-4 and 1e-5); at alpha1 = 2e3 the primal-dual loop
+    does not converge.
+    """
+    problem = _small_double_integrator(alpha1=alpha1)
     x0 = problem.initial.sample(5, seed=6)
     pd = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=40), gamma=10.0, tol=1e-4, max_outer=300).solve(problem, x0)
+    assert pd.converged, pd.final
     co = mfcx.Coupled(form="expanded", tol=1e-5, max_iterations=3000).solve(problem, x0)
-    assert pd.converged and co.converged
+    assert co.converged, co.final
     j_pd, j_co = pd.final["objective_Jr"], co.final["objective"]
-    assert abs(j_pd - j_co) <= 1e-3 * abs(j_co), (j_pd, j_co)
-    # the coupled objective evaluated independently at the primal-dual controls
+    assert abs(j_pd - j_co) <= 1e-11 * abs(j_co), (j_pd, j_co)
+    rel_theta = np.linalg.norm(pd.theta - co.theta) / np.linalg.norm(co.theta)
+    assert rel_theta <= 1e-5, rel_theta
+    rel_a = np.linalg.norm(pd.a - co.a) / np.linalg.norm(co.a)  # the coupled a: K_r c of its controls
+    assert rel_a <= 1e-5, rel_a
+    # the coupled objective evaluated independently at the primal-dual controls (measured: equal to 2e-16)
     j_check = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(pd.theta), "expanded"))
-    assert j_check == pytest.approx(j_pd, rel=1e-9)
+    assert j_check == pytest.approx(j_pd, rel=1e-13)
+
+
+class _Recorder:
+    """A checkpointer that keeps every iteration's state in memory (``PrimalDual.solve`` calls ``due`` and
+    ``write``)."""
+
+    def __init__(self):
+        self.states = []
+
+    def due(self, iteration: int) -> bool:
+        return True
+
+    def write(self, state) -> None:
+        self.states.append(state)
 
 
 def test_mfc_criterion_is_the_gradient_of_J_r():
-    """The reported MFC norm equals ||grad J_r|| from autodiff of the coupled objective."""
+    """The reported MFC norm equals ||grad J_r|| from autodiff of the coupled objective, in every iteration."""
     problem = _small_quadrotor()
     x0 = problem.initial.sample(6, seed=7)
-    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0)
-    # history[-1] was measured at the returned controls only if it did not stop early: recompute at theta_1
-    sol1 = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=1).solve(problem, x0)
-    g = jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded"))(jnp.asarray(sol1.theta))
-    assert sol1.history[0]["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=1e-8)
-    assert len(sol.history) == 2
+    rec = _Recorder()
+    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0, checkpoint=rec)
+    assert len(sol.history) == 2 and [s.iteration for s in rec.states] == [1, 2]
+    grad = jax.jit(jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded")))
+    for h, state in zip(sol.history, rec.states, strict=True):  # history[k] is measured at theta_{k+1}
+        g = grad(jnp.asarray(state.theta))
+        # measured: equal to 5e-16 (relative), norms ~1e3
+        assert h["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=1e-14)
 
 
 def test_fixed_dual_reproduces_controls_of_a_converged_solve():
