@@ -152,16 +152,46 @@ def _resume_config(args: argparse.Namespace):
 
 
 def _write_figures(path: Path, args: argparse.Namespace, progress) -> None:
-    """The run's figures (``figures/``) unless ``--no-plots``; a missing plotting extra is a note, not an error."""
+    """The run's figures (``figures/``) unless ``--no-plots``. A missing drawing package is one line on stderr
+    (and in the log) naming the command that adds it, not an error: the results are written and the exit is 0."""
+    from ._optional import FIGURES, install_hint, missing
+
     if getattr(args, "no_plots", False):
         return
-    try:
-        from .report import write_figures
-    except ImportError as exc:
-        progress.note(f"figures skipped: plotting needs the [plot] extra ({exc})")
-        return
-    files = write_figures(path)
-    progress.note(f"figures: {len(files)} files in {path / 'figures'}", verbose_only=True)
+    absent = missing(FIGURES)
+    if not absent:
+        try:
+            from .report import write_figures
+
+            files = write_figures(path)
+        except ImportError as exc:  # a part of a drawing package that is broken or trimmed away
+            absent = [exc.name or str(exc)]
+        else:
+            progress.note(f"figures: {len(files)} files in {path / 'figures'}", verbose_only=True)
+            return
+    line = f"mfcx: figures skipped: {install_hint(absent)} (then: mfcx report {path} --refresh)"
+    if progress.log is not None:
+        progress.log.write(line)
+    print(line, file=sys.stderr, flush=True)
+
+
+def _can_draw(out: Path) -> bool:
+    """Whether the drawing packages are here; if not, the one line that says figures are skipped."""
+    from ._optional import FIGURES, install_hint, missing
+
+    absent = missing(FIGURES)
+    if absent:
+        print(f"mfcx: figures skipped: {install_hint(absent)} (then: mfcx report RUN_DIR --refresh)", file=sys.stderr)
+    return not absent
+
+
+def _require(modules: dict[str, str], what: str) -> None:
+    """Refuse (exit 2, one line) a command that only draws when a package it needs is missing."""
+    from ._optional import install_hint, missing
+
+    absent = missing(modules)
+    if absent:
+        raise UsageError(f"{what} needs {install_hint(absent)}")
 
 
 def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, exact: bool, **kw) -> int:
@@ -396,6 +426,7 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
     lower = _floats(args.lower, "--lower", 3) if args.lower else None
     upper = _floats(args.upper, "--upper", 3) if args.upper else None
     out = _out_dir(args, "kernel-fit")
+    plots = not args.no_plots and _can_draw(out)
     configure_jax("float32")
     from ._experiments import run_kernel_fit
     from ._progress import Progress
@@ -415,7 +446,7 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
             force=args.force,
             quiet=True,
             progress=lambda i, loss: progress({"iteration": i, "loss": loss}),
-            plots=not args.no_plots,
+            plots=plots,
         )
     _write_history_log(out / "log.txt", progress.history)
     _write_meta(out, args.seed)
@@ -436,10 +467,11 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
 def cmd_interaction_timing(args: argparse.Namespace) -> int:
     sizes = _ints(args.sizes, "--sizes")
     out = _out_dir(args, "interaction-timing")
+    plots = not args.no_plots and _can_draw(out)
     configure_jax("float32")
     from ._experiments import run_interaction_timing
 
-    rows = run_interaction_timing(out, sizes=sizes, force=args.force, plots=not args.no_plots)
+    rows = run_interaction_timing(out, sizes=sizes, force=args.force, plots=plots)
     _write_meta(out, None)
     print(f"{'N':>8s} {'exact (s)':>11s} {'expanded (s)':>13s} {'ratio':>9s} {'rel. error':>11s}")
     for r in rows:
@@ -454,10 +486,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise ValueError(f"experiment: unknown experiment {args.name!r} (expected one of {', '.join(EXPERIMENTS)})")
     out = _out_dir(args, args.name)
+    plots = not args.no_plots and _can_draw(out)
     configure_jax("float32")
-    result = run_experiment(
-        args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=not args.no_plots
-    )
+    result = run_experiment(args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=plots)
     _write_meta(out, None)
     for k, val in result.items():
         if isinstance(val, (int, float, str, bool)):
@@ -478,6 +509,9 @@ def _run_precision(run_dir: str) -> Path:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from ._optional import FIGURES
+
+    _require(FIGURES, "report")
     run = _run_precision(args.run_dir)
     from .report import write_figures, write_report
 
@@ -490,6 +524,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_animate(args: argparse.Namespace) -> int:
+    from ._optional import FIGURES
+
+    _require(FIGURES, "animate")
     run = _run_precision(args.run_dir)
     from .report import write_animation
 
@@ -503,6 +540,9 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    from ._optional import VIEWER
+
+    _require(VIEWER, "view")
     from .viewer import write_viewer
 
     path = write_viewer(args.run_dir, args.out, color=args.color, max_agents=args.max_agents, trails=args.trails)
