@@ -35,11 +35,11 @@ from ._fit import fit_features as fit_features
 from ._grid import TimeGrid as TimeGrid
 from ._initial import GaussianInitial as GaussianInitial
 from ._initial import GivenStates as GivenStates
+from ._interaction import PAIRS as PAIRS
 from ._interaction import exact_interaction as exact_interaction
 from ._interaction import exact_interaction_value_and_grad as exact_interaction_value_and_grad
 from ._interaction import expanded_interaction as expanded_interaction
 from ._interaction import kernel_relative_error as kernel_relative_error
-from ._interaction import PAIRS as PAIRS
 from ._interaction import mean_features as mean_features
 from ._interrupt import GracefulStop as GracefulStop
 from ._kernels import CustomKernel as CustomKernel
