@@ -3,6 +3,7 @@
 The public API; see README.md for a tour. Numerics are JAX; plotting lives in :mod:`mfcx.plots`.
 """
 
+from ._agent import AgentProblem as AgentProblem
 from ._agent import agent_cost as agent_cost
 from ._agent import private_cost as private_cost
 from ._agent import rollout as rollout

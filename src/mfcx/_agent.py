@@ -12,6 +12,7 @@ Everything here is for ONE agent; callers batch with ``vmap``.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -72,3 +73,64 @@ def agent_cost_and_features(problem: Problem, x: Array, theta: Array, a: Array) 
     feats = step_features(problem, states)
     cost = private_cost_from_states(problem, states, theta) + problem.grid.h * jnp.sum(a * feats)
     return cost, (feats, jnp.all(jnp.isfinite(states)))
+
+
+class AgentProblem(eqx.Module):
+    """ONE agent's optimal control problem given the broadcast prices ``a``: its stages, for stage-wise solvers.
+
+    The agent's objective :func:`agent_cost` written as ``sum_{k=0}^{n-1} stage_cost(z_k, u_k, k) +
+    terminal_cost(z_n)`` with ``z_{k+1} = dynamics(z_k, u_k, k)`` and ``z_0 = x0`` (trajax's shape of a problem):
+
+        stage_cost(z_k, u_k, k) = h L(t_k, z_k, u_k) + [k >= 1] h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))
+        terminal_cost(z_n)      = G(z_n) + h V(t_n, z_n) + h a_n^T zeta_n(p(z_n))
+
+    (``a`` has one row per step 1..n: ``a_k`` is ``a[k - 1]``). It is a pytree of ``x0`` and ``a``, so a batch of
+    agents is a ``vmap`` over ``x0`` with ``a`` shared.
+    """
+
+    problem: Problem = eqx.field(static=True)
+    x0: Array  # (d,) initial state
+    a: Array  # (n, r) prices: the dual variables the agent sees
+
+    def dynamics(self, z: Array, u: Array, k: Array | int) -> Array:
+        """The discrete step ``z_{k+1}`` from ``z_k`` under control ``u`` held on ``[t_k, t_{k+1})``."""
+        grid = self.problem.grid
+        return grid.step(self.problem.dynamics, jnp.asarray(k, z.dtype) * grid.h, z, u)
+
+    def _state_terms(self, z: Array, k: Array | int) -> Array:
+        """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` for k in 1..n."""
+        p, h = self.problem, self.problem.grid.h
+        t = jnp.asarray(k, z.dtype) * h
+        feats = p.expansion.zeta(z[: p.dynamics.position_dim], k)
+        return h * (p.state_cost(t, z) + jnp.dot(self.a[k - 1], feats))
+
+    def stage_cost(self, z: Array, u: Array, k: Array | int) -> Array:
+        """The cost of stage k = 0..n-1 (see the class docstring)."""
+        p, h = self.problem, self.problem.grid.h
+        t = jnp.asarray(k, z.dtype) * h
+        running = h * p.running_cost(t, z, u)
+        k_state = jnp.maximum(k, 1)  # stage 0 has no state term: z_0 is given
+        return running + jnp.where(k >= 1, self._state_terms(z, k_state), 0.0)
+
+    def terminal_cost(self, z: Array) -> Array:
+        """``G(z_n)`` plus the state terms of step n."""
+        return self.problem.terminal_cost(z) + self._state_terms(z, self.problem.n)
+
+    def rollout(self, theta: Array) -> Array:
+        """States ``z_0 .. z_n`` (n+1, d) under controls ``theta`` (n, q), by :meth:`dynamics`."""
+
+        def step(z, ku):
+            k, u = ku
+            z_next = self.dynamics(z, u, k)
+            return z_next, z_next
+
+        ks = jnp.arange(self.problem.n)
+        _, zs = jax.lax.scan(step, self.x0, (ks, theta))
+        return jnp.concatenate([self.x0[None], zs])
+
+    def objective(self, theta: Array) -> Array:
+        """The sum of the stage costs along the rollout and the terminal cost: equals :func:`agent_cost`."""
+        states = self.rollout(theta)
+        ks = jnp.arange(self.problem.n)
+        stages = jax.vmap(self.stage_cost)(states[:-1], theta, ks)
+        return jnp.sum(stages) + self.terminal_cost(states[-1])

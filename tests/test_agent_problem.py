@@ -1,0 +1,63 @@
+"""The per-agent problem object: its stages add up to the agent's objective (issue 14, item 1).
+
+The truth is :func:`mfcx.agent_cost`, written independently as one rollout and vectorised cost sums: the stage
+decomposition must give the same value, the same gradient and the same trajectory, for both presets (the
+double integrator with its obstacle state cost), Euler and RK4, and batched over agents with vmap.
+"""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfcx
+
+
+def _problem(name: str, scheme: str) -> mfcx.Problem:
+    cfg = mfcx.preset(name)
+    cfg = replace(cfg, problem=replace(cfg.problem, n=7, scheme=scheme))
+    return mfcx.build_problem(cfg)
+
+
+@pytest.mark.parametrize("scheme", ["euler", "rk4"])
+@pytest.mark.parametrize("name", ["quadrotor", "double-integrator"])
+def test_stages_add_up_to_the_agent_cost(name, scheme):
+    problem = _problem(name, scheme)
+    rng = np.random.default_rng(1)
+    x0 = jnp.asarray(problem.initial.sample(3, seed=2))
+    a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 50)
+    theta = jnp.asarray(rng.normal(size=(3, problem.n, problem.dynamics.control_dim)))
+    if name == "quadrotor":
+        theta = theta + jnp.asarray([9.81, 0, 0, 0])
+    agents = jax.vmap(lambda x: mfcx.AgentProblem(problem, x, a))(x0)  # a batch: vmap over x0, a shared
+    got = jax.vmap(lambda ag, th: ag.objective(th))(agents, theta)
+    want = jax.vmap(lambda x, th: mfcx.agent_cost(problem, x, th, a))(x0, theta)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12)
+    for i in range(3):
+        agent = mfcx.AgentProblem(problem, x0[i], a)
+        np.testing.assert_allclose(
+            np.asarray(agent.rollout(theta[i])), np.asarray(mfcx.rollout(problem, x0[i], theta[i])), rtol=1e-13
+        )
+        g = jax.grad(agent.objective)(theta[i])
+        g_ref = jax.grad(lambda th, i=i: mfcx.agent_cost(problem, x0[i], th, a))(theta[i])
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10, atol=1e-10)
+    if name == "double-integrator":  # the obstacle term is really in the stages
+        assert float(jnp.abs(mfcx.private_cost(problem, x0[0], theta[0]))) > 0
+
+
+def test_stage_zero_has_no_state_term_and_the_terminal_holds_step_n():
+    """Stage 0 is only the running cost (z_0 is given); the terminal cost holds G and step n's state terms."""
+    problem = _problem("double-integrator", "euler")
+    x0 = jnp.asarray(problem.initial.sample(1, seed=0)[0])
+    a = jnp.asarray(np.random.default_rng(3).normal(size=(problem.n, problem.r)))
+    agent = mfcx.AgentProblem(problem, x0, a)
+    u = jnp.asarray([0.3, -0.2, 1.0])
+    h = problem.grid.h
+    assert float(agent.stage_cost(x0, u, 0)) == pytest.approx(h * float(problem.running_cost(0.0, x0, u)), rel=1e-14)
+    z = x0 + 0.1
+    n = problem.n
+    feats = problem.expansion.zeta(z[:3], n)
+    want = float(problem.terminal_cost(z) + h * problem.state_cost(n * h, z) + h * jnp.dot(a[n - 1], feats))
+    assert float(agent.terminal_cost(z)) == pytest.approx(want, rel=1e-13)
