@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
-from typing import Literal
 
 import equinox as eqx
 import jax
@@ -23,7 +22,6 @@ from jax import Array
 from . import _validate as v
 from ._identity import callable_identity, check_identity_name
 
-ObstacleVariant = Literal["paper", "offset", "smooth"]
 OBSTACLE_VARIANTS: tuple[str, ...] = ("paper", "offset", "smooth")
 
 

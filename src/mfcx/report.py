@@ -45,7 +45,6 @@ CAPTIONS = {
     "animation": "The swarm over time (points, with short trails for a subsample).",
 }
 MAX_PAIR_AGENTS = 5000
-RUN_FILES = ("config.toml", "meta.json", "summary.json", "history.csv", "solution.npz", "dual.npz")
 
 
 def _log(quiet: bool, msg: str) -> None:
