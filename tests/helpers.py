@@ -47,8 +47,8 @@ def cli_in_process(argv: list[str], *, jax: str = "refuse") -> tuple[object, str
     """``mfcx.cli.main(argv)`` in this process: (exit status, stderr, stdout), no JAX start-up, no subprocess.
 
     ``jax`` says what reaching ``configure_jax`` means: ``"refuse"`` (the default: a refusal must come before it;
-    reaching it fails the test), ``"accept"`` (the input was accepted: ``main`` raises :class:`JaxReached` there,
-    nothing is solved) or ``"allow"`` (a refusal that needs the problem built, e.g. a fingerprint check, may pass
+    reaching it fails the test), ``"accept"`` (the input was accepted: ``main`` stops there and the exit status
+    returned is the :class:`JaxReached`, nothing is solved) or ``"allow"`` (a refusal that needs the problem built, e.g. a fingerprint check, may pass
     it: it is skipped, so the test process keeps its float64 setting, and a solve is a test failure).
     """
     import contextlib
@@ -73,7 +73,10 @@ def cli_in_process(argv: list[str], *, jax: str = "refuse") -> tuple[object, str
         contextlib.redirect_stderr(err),
         contextlib.redirect_stdout(out),
     ):
-        rc = cli.main(argv)
+        try:
+            rc: object = cli.main(argv)
+        except JaxReached as reached_jax:
+            rc = reached_jax
     return rc, err.getvalue(), out.getvalue()
 
 

@@ -1,42 +1,60 @@
-"""Generated invalid configs and argument lists thrown at the CLI: every one ends with exit status 2 and one
-line, before any work: no traceback, no output directory, JAX never configured.
+"""Generated configs and argument lists thrown at the CLI's validation layer, in this process.
 
-The generated cases call ``mfcx.cli.main`` in this process (hundreds of subprocesses would each start JAX);
-a handful of the same kinds run as real subprocesses at the end.
+INVALID ones (one defect each) must end with exit status 2 and ONE line that names the injected field (the dotted
+key, or the argument, or the file) and says what was expected; nothing is written and JAX is never configured.
+What each message must say is worked out here from the documented ranges (the tables below, `mfcx presets --keys`),
+not taken from the validator.
+
+VALID ones (every field drawn inside its documented range, the cross-field rules holding) must be ACCEPTED: the
+command line gets as far as configuring JAX (stopped there: nothing is solved), with the config it resolved holding
+exactly the values drawn, and that config must round-trip through its TOML form.
+
+Hypothesis runs seeded (MFCX_FUZZ_SEED, printed) without a database; a failure prints its example and blob.
+A couple of refusals run as real subprocesses at the end (exit status, one line, no traceback).
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 import os
-import subprocess
-import sys
 import tempfile
+from collections import Counter
+from dataclasses import fields
 from pathlib import Path
 from unittest import mock
 
 import jax
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
+from helpers import JaxReached, assert_one_line_refusal, cli_in_process, mfcx
 from mfcx import cli
-from mfcx._config import NAME_PATTERN, SECTIONS, apply_overrides, from_dict, load_toml
+from mfcx._config import NAME_PATTERN, SECTIONS, RunConfig, apply_overrides, from_dict, load_toml
 from mfcx._presets import PRESETS
 
-DYNAMICS = ("double-integrator", "quadrotor")
-STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
-SETTINGS = {"deadline": None, "database": None, "suppress_health_check": [HealthCheck.too_slow]}
-N_TOML, N_SET, N_ARGS, N_REUSE = 250, 200, 80, 40  # 570 generated cases in all
+SEED = int(os.environ.get("MFCX_FUZZ_SEED", "20250613"))
+SETTINGS = {
+    "deadline": None,
+    "database": None,
+    "print_blob": True,
+    "suppress_health_check": [HealthCheck.too_slow, HealthCheck.filter_too_much],
+}
+N_TOML, N_SET, N_ARGS, N_REUSE, N_PER_FIELD = 250, 150, 80, 40, 8  # invalid cases (N_PER_FIELD for each field)
+N_VALID_TOML, N_VALID_SET = 120, 120  # valid cases
 
-# ---------------------------------------------------------------- invalid values, key by key
+
+@pytest.fixture(autouse=True)
+def _log_seed():
+    print(f"hypothesis seed {SEED} (rerun with MFCX_FUZZ_SEED={SEED})")
+
+
+# ---------------------------------------------------------------- the schema, as documented
 
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
 POSITIVE += ["kernel.beta", "solver.gd_learning_rate", "solver.gamma", "solver.tol"]
-NONNEGATIVE = ["problem.gravity", "problem.alpha3", "kernel.alpha1"]
+NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1"]
 INTS = {
     "problem.n": (1, 100_000),
     "problem.agents": (1, 100_000_000),
@@ -49,14 +67,72 @@ INTS = {
     "solver.iterations": (0, 1_000_000),
     "solver.gd_iterations": (0, 10_000_000),
 }
+DYNAMICS = ("double-integrator", "quadrotor")
 CHOICES = {
-    "problem.dynamics": ("double-integrator", "quadrotor"),
+    "problem.dynamics": DYNAMICS,
     "problem.scheme": ("euler", "rk4"),
     "problem.obstacles": ("none", "paper", "offset", "smooth"),
     "kernel.type": ("gaussian", "imq"),
     "features.type": ("neural", "rff"),
     "solver.precision": ("float32", "float64"),
 }
+VECTORS = ("problem.x_mean", "problem.target")  # one number per state dimension
+SCHEMA = {f"{s}.{f.name}" for s, cls in SECTIONS.items() for f in fields(cls)}
+# file paths (strings without NUL); problem.x0_file, given initial states, comes with `solve --x0` (test_x0.py)
+PATHS = tuple(k for k in ("features.file", "problem.x0_file") if k == "features.file" or k in SCHEMA)
+OTHER = ("solver.steps", "features.centred", *PATHS)
+FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *INTS, *CHOICES, *VECTORS, *OTHER]
+STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
+PRESET_LIST = ", ".join(PRESETS)
+
+
+def test_the_fuzz_knows_every_config_field():
+    assert sorted(FIELD_KEYS) == sorted(SCHEMA)  # a new field needs its ranges here
+
+
+def _is_number(v: object) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float))
+
+
+def expected_message(key: str, value: object, dim: int) -> str:
+    """How the message for ``value`` at ``key`` must start (``dim``: the state dimension of the config)."""
+    if key in POSITIVE or key in NONNEGATIVE:
+        if not _is_number(value):
+            return f"{key}: expected a number, got"
+        if not math.isfinite(value):
+            return f"{key}: expected a finite number, got"
+        return f"{key}: expected a finite number {'>' if key in POSITIVE else '>='} 0, got"
+    if key in INTS:
+        if isinstance(value, bool) or not isinstance(value, int):
+            return f"{key}: expected an integer, got"
+        return f"{key}: expected an integer from {INTS[key][0]} to {INTS[key][1]}, got {value}"
+    if key in CHOICES:
+        return (
+            f"{key}: expected one of {', '.join(CHOICES[key])}, got"
+            if isinstance(value, str)
+            else f"{key}: expected a string, got"
+        )
+    if key in VECTORS or key == "solver.steps":
+        if not isinstance(value, list) or not all(_is_number(x) for x in value):
+            return f"{key}: expected a list of numbers, got"
+        if key == "solver.steps" and all(math.isfinite(x) for x in value):
+            return f"{key}: expected a list of 1 to 64 positive step lengths, got"
+        if key != "solver.steps" and len(value) != dim:
+            return f"{key}: expected {dim} numbers (the state dimension of problem.dynamics"
+        return f"{key}: expected finite numbers, got"
+    if key == "features.centred":
+        return f"{key}: expected true or false, got"
+    if key in PATHS:
+        return f"{key}: expected {'a file path (a string)' if isinstance(value, str) else 'a string'}, got"
+    raise AssertionError(f"no expectation for {key}")
+
+
+def expected_name_message(value: object) -> str:
+    return "name: expected 1 to 100 letters, digits or _.+-" if isinstance(value, str) else "name: expected a string"
+
+
+# ---------------------------------------------------------------- invalid values, key by key
+
 NON_FINITE = st.sampled_from([math.nan, math.inf, -math.inf])
 NOT_A_NUMBER = st.one_of(
     st.text(max_size=8),
@@ -85,55 +161,88 @@ def _vector_bad():
     )
 
 
-def _bad_field():
-    """(section, key, value): one field with a value its schema refuses, whatever the other fields are."""
-    cases = [st.tuples(st.just(k), st.one_of(st.floats(max_value=0.0), NON_FINITE, NOT_A_NUMBER)) for k in POSITIVE]
-    cases += [st.tuples(st.just(k), st.one_of(TINY_NEG, NON_FINITE, NOT_A_NUMBER)) for k in NONNEGATIVE]
-    cases += [st.tuples(st.just(k), _int_bad(*r)) for k, r in INTS.items()]
-    cases += [
-        st.tuples(st.just(k), st.one_of(st.text(max_size=12).filter(lambda s, o=opts: s not in o), st.integers()))
-        for k, opts in CHOICES.items()
-    ]
-    cases += [st.tuples(st.sampled_from(["problem.x_mean", "problem.target"]), _vector_bad())]
-    cases += [
-        st.tuples(
-            st.just("solver.steps"),
-            st.one_of(
-                st.just([]),
-                st.lists(st.floats(0.01, 1), min_size=0, max_size=4).map(lambda xs: [*xs, -0.5]),
-                st.lists(st.floats(0.01, 1), min_size=65, max_size=70),
-                st.just([1.0, math.nan]),
-                st.floats(0.1, 1),
-            ),
+def bad_value(key: str):
+    """Values the schema refuses at ``key``, whatever the other fields are."""
+    if key in POSITIVE:
+        return st.one_of(st.floats(max_value=0.0), NON_FINITE, NOT_A_NUMBER)
+    if key in NONNEGATIVE:
+        return st.one_of(TINY_NEG, NON_FINITE, NOT_A_NUMBER)
+    if key in INTS:
+        return _int_bad(*INTS[key])
+    if key in CHOICES:
+        return st.one_of(st.text(max_size=12).filter(lambda s: s not in CHOICES[key]), st.integers())
+    if key in VECTORS:
+        return _vector_bad()
+    if key == "solver.steps":
+        return st.one_of(
+            st.just([]),
+            st.lists(st.floats(0.01, 1), min_size=0, max_size=4).map(lambda xs: [*xs, -0.5]),
+            st.lists(st.floats(0.01, 1), min_size=65, max_size=70),
+            st.just([1.0, math.nan]),
+            st.floats(0.1, 1),
         )
-    ]
-    cases += [st.tuples(st.just("features.centred"), st.one_of(st.integers(), st.text(max_size=4), st.floats()))]
-    cases += [st.tuples(st.just("features.file"), st.one_of(st.integers(), st.lists(st.text(max_size=2), max_size=2)))]
-    cases += [st.tuples(st.just("features.file"), st.text(max_size=5).map(lambda s: s + "\0"))]
-    return st.one_of(*cases).map(lambda kv: (*kv[0].split("."), kv[1]))
+    if key == "features.centred":
+        return st.one_of(st.integers(), st.text(max_size=4), st.floats())
+    assert key in PATHS
+    return st.one_of(
+        st.integers(), st.lists(st.text(max_size=2), max_size=2), st.text(max_size=5).map(lambda s: s + "\0")
+    )
+
+
+def _bad_field():
+    """(dotted key, value): one field with a value its schema refuses."""
+    return st.sampled_from(FIELD_KEYS).flatmap(lambda k: st.tuples(st.just(k), bad_value(k)))
 
 
 def _unknown_key():
+    """(section, key, value, expected message) of a key no section has."""
     section = st.sampled_from(list(SECTIONS))
     return section.flatmap(
         lambda s: st.tuples(
             st.just(s),
             st.from_regex(r"[a-z_][a-z0-9_]{0,10}", fullmatch=True).filter(
-                lambda k, s=s: k not in {f.name for f in SECTIONS[s].__dataclass_fields__.values()}
+                lambda k, s=s: k not in {f.name for f in fields(SECTIONS[s])}
             ),
             st.integers(0, 5),
+        ).map(
+            lambda t: (
+                *t,
+                f"{t[0]}.{t[1]}: unknown key (expected one of {', '.join(f.name for f in fields(SECTIONS[t[0]]))})",
+            )
         )
     )
 
 
+# (config dict, how the message must start): values fine alone, refused together
 INCONSISTENT = st.one_of(
-    st.just({"kernel": {"type": "imq"}, "features": {"type": "rff", "r": 10}}),
-    st.just({"kernel": {"type": "imq"}}),  # the shipped neural weights fit the Gaussian kernel only
-    st.floats(0.01, 100).filter(lambda x: x != 1.0).map(lambda s: {"kernel": {"sigma": s}}),
-    st.floats(1e-3, 1e8).map(lambda a: {"problem": {"obstacles": "none", "alpha2": a}}),
-    st.just({"solver": {"iterations": 0, "gd_iterations": 0}}),
-    st.integers(1, 500).map(lambda k: {"features": {"type": "rff", "r": 2 * k + 1}}),
-    st.sampled_from(DYNAMICS).map(lambda d: {"problem": {"dynamics": d, "x_mean": [0.0] * (18 - STATE_DIM[d])}}),
+    st.just(
+        (
+            {"kernel": {"type": "imq"}, "features": {"type": "rff", "r": 10}},
+            'features.type: "rff" (random Fourier features) needs kernel.type = "gaussian"',
+        )
+    ),
+    st.just(({"kernel": {"type": "imq"}}, "features.file: expected a weights file")),  # shipped weights: Gaussian
+    st.floats(0.01, 100)
+    .filter(lambda x: x != 1.0)
+    .map(lambda s: ({"kernel": {"sigma": s}}, "features.file: expected a weights file")),
+    st.floats(1e-3, 1e8).map(
+        lambda a: (
+            {"problem": {"obstacles": "none", "alpha2": a}},
+            'problem.alpha2: expected 0 with problem.obstacles = "none"',
+        )
+    ),
+    st.just(
+        ({"solver": {"iterations": 0, "gd_iterations": 0}}, "solver.iterations: expected at least one primal iteration")
+    ),
+    st.integers(1, 500).map(
+        lambda k: ({"features": {"type": "rff", "r": 2 * k + 1}}, "features.r: expected an even number")
+    ),
+    st.sampled_from(DYNAMICS).map(
+        lambda d: (
+            {"problem": {"dynamics": d, "x_mean": [0.0] * (18 - STATE_DIM[d])}},
+            f"problem.x_mean: expected {STATE_DIM[d]} numbers",
+        )
+    ),
 )
 VALID_EXTRA = st.dictionaries(
     st.sampled_from(["agents", "seed", "n"]), st.integers(1, 9), max_size=2
@@ -154,58 +263,55 @@ def _merge(base: dict, extra: dict) -> dict:
     return out
 
 
+KINDS = ("field", "unknown", "top", "section", "cross", "name", "preset")
+
+
 @st.composite
-def invalid_config(draw) -> dict:
-    """A config dict with exactly one kind of defect, on a valid base."""
+def invalid_config(draw) -> tuple[dict, str, str]:
+    """(config dict with exactly one kind of defect on a valid base, how the message must start, the kind)."""
     base: dict = {}
-    preset = draw(st.sampled_from([None, "quadrotor"]))
+    preset = draw(st.sampled_from([None, "quadrotor"]))  # both bases have the quadrotor's 12 state dimensions
     if preset:
         base["preset"] = preset
     if extra := draw(VALID_EXTRA):
         base["problem"] = extra
-    kind = draw(st.sampled_from(["field", "field", "field", "unknown", "top", "section", "cross", "name", "preset"]))
+    kind = draw(st.sampled_from(["field", "field", *KINDS]))
     if kind == "field":
-        section, key, value = draw(_bad_field())
-        return _merge(base, {section: {key: value}})
+        key, value = draw(_bad_field())
+        section, name = key.split(".")
+        return _merge(base, {section: {name: value}}), expected_message(key, value, 12), kind
     if kind == "unknown":
-        section, key, value = draw(_unknown_key())
-        return _merge(base, {section: {key: value}})
+        section, key, value, msg = draw(_unknown_key())
+        return _merge(base, {section: {key: value}}), msg, kind
     if kind == "top":
         key = draw(
             st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True).filter(
                 lambda k: k not in (*SECTIONS, "name", "preset")
             )
         )
-        return base | {key: draw(st.integers() | st.text(max_size=4) | st.just({"a": 1}))}
+        msg = f"{key}: unknown key (expected one of preset, name, {', '.join(SECTIONS)})"
+        return base | {key: draw(st.integers() | st.text(max_size=4) | st.just({"a": 1}))}, msg, kind
     if kind == "section":
-        return base | {
-            draw(st.sampled_from(list(SECTIONS))): draw(
-                st.integers() | st.text(max_size=4) | st.lists(st.integers(), max_size=2)
-            )
-        }
+        section = draw(st.sampled_from(list(SECTIONS)))
+        value = draw(st.integers() | st.text(max_size=4) | st.lists(st.integers(), max_size=2))
+        return base | {section: value}, f"{section}: expected a table of keys ([{section}] in TOML)", kind
     if kind == "cross":
-        return _merge(base, draw(INCONSISTENT))
+        cfg, msg = draw(INCONSISTENT)
+        return _merge(base, cfg), msg, kind
     if kind == "name":
-        return base | {"name": draw(_bad_name())}
-    return base | {
-        "preset": draw(
-            st.text(max_size=10).filter(lambda s: s not in PRESETS)
-            | st.integers()
-            | st.lists(st.integers(), max_size=2)
-        )
-    }
-
-
-def _toml_text(cfg: dict) -> str:
-    """TOML for ``cfg`` (values TOML cannot hold as typed, e.g. a NUL, are simply what TOML makes of them)."""
-    return tomli_w.dumps(cfg)
+        name = draw(_bad_name())
+        return base | {"name": name}, expected_name_message(name), kind
+    value = draw(
+        st.text(max_size=10).filter(lambda s: s not in PRESETS) | st.integers() | st.lists(st.integers(), max_size=2)
+    )
+    return base | {"preset": value}, "preset: unknown preset ", kind
 
 
 def _literal(value: object) -> str:
     """``value`` as one inline TOML value, as a user would type it after ``--set key=``."""
     if isinstance(value, dict):
         return "{" + ", ".join(f"{k} = {_literal(v)}" for k, v in value.items()) + "}"
-    if isinstance(value, list):
+    if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_literal(v) for v in value) + "]"
     return tomli_w.dumps({"v": value}).split("=", 1)[1].strip()
 
@@ -213,151 +319,207 @@ def _literal(value: object) -> str:
 # ---------------------------------------------------------------- running one case
 
 
-def _run_cli(argv: list[str]) -> tuple[int, str, str]:
-    err, out = io.StringIO(), io.StringIO()
-    with (
-        mock.patch.object(cli, "configure_jax", side_effect=AssertionError("configure_jax reached")),
-        contextlib.redirect_stderr(err),
-        contextlib.redirect_stdout(out),
-    ):
-        rc = cli.main(argv)
-    return rc, err.getvalue(), out.getvalue()
-
-
-def _assert_refused(argv: list[str], tmp: Path, allowed: set[str]) -> str:
+def _assert_refused(argv: list[str], tmp: Path, allowed: set[str], start: str) -> str:
+    """Refused in this process: exit 2, one line starting ``mfcx: error: START``, nothing written, no JAX."""
     out = tmp / "out"
-    rc, err, stdout = _run_cli(
-        [*argv, "--out", str(out)] if argv and argv[0] in ("solve", "reuse", "coupled") else argv
-    )
-    assert rc == 2, (argv, rc, err)
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("mfcx: error: "), (argv, err)
-    assert "Traceback" not in err and stdout == "", (argv, err, stdout)
+    argv = [*argv, "--out", str(out)] if argv and argv[0] in ("solve", "reuse", "coupled") else argv
+    rc, err, stdout = cli_in_process(argv)  # configure_jax reached = AssertionError
+    line = assert_one_line_refusal(rc, err)
+    assert line.startswith(f"mfcx: error: {start}"), (argv, start, line)
+    assert stdout == "", (argv, stdout)
     assert not out.exists(), argv
     assert {p.name for p in tmp.iterdir()} <= allowed, (argv, sorted(p.name for p in tmp.iterdir()))
     assert jax.config.jax_enable_x64, "the process's float64 setting was changed"
-    return lines[0]
+    return line
 
 
 def _tmp():
     return tempfile.TemporaryDirectory(prefix="mfcx-fuzz-")
 
 
-# ---------------------------------------------------------------- the generated cases
+# ---------------------------------------------------------------- the generated invalid cases
 
 
 def test_generated_invalid_toml_configs():
-    seen = []
+    seen: Counter = Counter()
 
+    @seed(SEED)
     @settings(max_examples=N_TOML, **SETTINGS)
-    @given(cfg=invalid_config(), broken=st.sampled_from([None, None, None, None, "syntax", "binary", "dir", "missing"]))
-    def check(cfg, broken):
-        seen.append(1)
+    @given(
+        case=invalid_config(), broken=st.sampled_from([None, None, None, None, "syntax", "binary", "dir", "missing"])
+    )
+    def check(case, broken):
+        cfg, start, kind = case
+        seen[broken or kind] += 1
         with _tmp() as d:
             tmp = Path(d)
             path = tmp / "cfg.toml"
             if broken is None:
-                path.write_text(_toml_text(cfg))
+                path.write_text(tomli_w.dumps(cfg))
             elif broken == "syntax":
-                path.write_text(_toml_text(cfg) + "\n[problem\nagents = \n")
+                path.write_text(tomli_w.dumps(cfg) + "\n[problem\nagents = \n")
+                start = f"{path}: not valid TOML ("
             elif broken == "binary":
-                path.write_bytes(b"\xff\xfe\x00garbage" + _toml_text(cfg).encode())
+                path.write_bytes(b"\xff\xfe\x00garbage" + tomli_w.dumps(cfg).encode())
+                start = f"{path}: not valid TOML (not UTF-8 text)"
             elif broken == "dir":
                 path.mkdir()
-            msg = _assert_refused(["solve", str(path), "--quiet"], tmp, {"cfg.toml"})
-            if broken in ("syntax", "binary"):
-                assert "not valid TOML" in msg, msg
+                start = f"{path}: not a config file"
+            else:
+                start = f"{path}: no such config file"
+            _assert_refused(["solve", str(path), "--quiet"], tmp, {"cfg.toml"}, start)
 
     check()
-    assert len(seen) >= N_TOML
+    assert sum(seen.values()) >= N_TOML  # the cases that actually ran
+    assert set(seen) == {*KINDS, "syntax", "binary", "dir", "missing"}, seen  # every kind of defect among them
+
+
+def _bad_items(dim: int):
+    """(``--set`` items, the last one bad, how the message must start) on a base with ``dim`` state dimensions."""
+    field = _bad_field().map(lambda kv: ([f"{kv[0]}={_literal(kv[1])}"], expected_message(kv[0], kv[1], dim)))
+    unknown = _unknown_key().map(lambda t: ([f"{t[0]}.{t[1]}={t[2]}"], t[3]))
+    cross = INCONSISTENT.map(
+        lambda t: ([f"{s}.{k}={_literal(v)}" for s, kv in t[0].items() for k, v in kv.items()], t[1])
+    )
+    not_set = f"--set {{}}: unknown key (expected name or section.key with section one of {', '.join(SECTIONS)})"
+    malformed = st.one_of(
+        st.text(max_size=12)
+        .filter(lambda s: "=" not in s and not s.startswith("-"))
+        .map(lambda s: (s, "--set: expected key=value, got")),
+        st.from_regex(r"[a-z]{1,8}(\.[a-z]{1,8}){0,3}", fullmatch=True)
+        .filter(lambda k: k.split(".")[0] not in SECTIONS and k != "name")
+        .map(lambda k: (f"{k}=1", not_set.format(k))),
+        st.sampled_from(list(SECTIONS)).map(lambda s: (f"{s}=1", not_set.format(s))),
+        st.sampled_from(
+            [
+                ("solver.tol=abc", "solver.tol: expected a number, got 'abc'"),  # not TOML: the bare string
+                ("problem.n=[1,2", "problem.n: expected an integer, got '[1,2'"),
+                ("problem.x_mean=nan", "problem.x_mean: expected a list of numbers, got nan"),
+                ("solver.tol=0.5\nsolver.x=1", "solver.tol: expected a number, got"),  # one value, not two lines
+            ]
+        ),
+        _bad_name().map(lambda n: (f"name={_literal(n)}", expected_name_message(n))),
+    ).map(lambda t: ([t[0]], t[1]))
+    valid = st.lists(st.sampled_from(["problem.agents=5", "solver.tol=0.3", "problem.n=8"]), max_size=2)
+    return st.tuples(valid, st.one_of(field, unknown, cross, malformed)).map(
+        lambda t: (t[0] + t[1][0], t[1][1])
+    )  # bad last: it wins
 
 
 def test_generated_invalid_set_overrides():
-    seen = []
+    seen: Counter = Counter()
 
-    def bad_items():
-        field = _bad_field().map(lambda skv: [f"{skv[0]}.{skv[1]}={_literal(skv[2])}"])
-        unknown = _unknown_key().map(lambda skv: [f"{skv[0]}.{skv[1]}={skv[2]}"])
-        cross = INCONSISTENT.map(lambda d: [f"{s}.{k}={_literal(v)}" for s, kv in d.items() for k, v in kv.items()])
-        malformed = st.one_of(
-            st.text(max_size=12).filter(lambda s: "=" not in s and not s.startswith("-")),
-            st.from_regex(r"[a-z]{1,8}(\.[a-z]{1,8}){0,3}", fullmatch=True)
-            .filter(lambda k: k.split(".")[0] not in SECTIONS and k != "name")
-            .map(lambda k: f"{k}=1"),
-            st.sampled_from(list(SECTIONS)).map(lambda s: f"{s}=1"),
-            st.sampled_from(["solver.tol=abc", "problem.n=[1,2", "problem.x_mean=nan", "solver.tol=0.5\nsolver.x=1"]),
-            _bad_name().map(lambda n: f"name={_literal(n)}"),
-        ).map(lambda s: [s])
-        valid = st.lists(st.sampled_from(["problem.agents=5", "solver.tol=0.3", "problem.n=8"]), max_size=2)
-        return st.tuples(valid, st.one_of(field, unknown, cross, malformed)).map(
-            lambda t: t[0] + t[1]
-        )  # bad last: it wins
-
+    @seed(SEED)
     @settings(max_examples=N_SET, **SETTINGS)
     @given(
-        items=bad_items(),
-        base=st.sampled_from(["quadrotor", "double-integrator"]),
+        base=st.sampled_from(list(PRESETS)).flatmap(
+            lambda b: st.tuples(st.just(b), _bad_items(PRESETS[b].problem.state_dim))
+        ),
         cmd=st.sampled_from(["solve", "solve", "coupled"]),
     )
-    def check(items, base, cmd):
-        seen.append(1)
-        argv = [cmd, base, "--quiet"]
+    def check(base, cmd):
+        preset, (items, start) = base
+        seen[cmd, preset] += 1
+        argv = [cmd, preset, "--quiet"]
         for item in items:
             argv += ["--set", item]
         with _tmp() as d:
-            _assert_refused(argv, Path(d), set())
+            _assert_refused(argv, Path(d), set(), start)
 
     check()
-    assert len(seen) >= N_SET
+    assert sum(seen.values()) >= N_SET
+    assert len(seen) == 4, seen  # both commands on both presets
+
+
+@pytest.mark.parametrize("key", FIELD_KEYS)
+def test_every_field_refuses_its_bad_values(key):
+    """Each field of the schema on its own, so that none is left to chance: the message names it."""
+    seen = []
+
+    @seed(SEED)
+    @settings(max_examples=N_PER_FIELD, **SETTINGS)
+    @given(value=bad_value(key), preset=st.sampled_from(list(PRESETS)))
+    def check(value, preset):
+        seen.append(value)
+        start = expected_message(key, value, PRESETS[preset].problem.state_dim)
+        with _tmp() as d:
+            _assert_refused(["solve", preset, "--quiet", "--set", f"{key}={_literal(value)}"], Path(d), set(), start)
+        with pytest.raises(ValueError) as info:  # the same through a parsed TOML table
+            section, name = key.split(".")
+            from_dict({section: {name: value}}, PRESETS[preset])
+        assert str(info.value).startswith(start), (str(info.value), start)
+
+    check()
+    assert len(seen) >= N_PER_FIELD
 
 
 def test_generated_bad_arguments():
-    seen = []
+    seen: Counter = Counter()
+    commands = st.sampled_from(["solve", "coupled"])
     bad = st.one_of(
-        st.tuples(st.sampled_from(["solve", "coupled"]), st.just("--agents"), st.integers(max_value=0).map(str)),
-        st.tuples(
-            st.sampled_from(["solve", "coupled"]), st.just("--agents"), st.sampled_from(["x", "1.5", "1e3", "", "two"])
-        ),
-        st.tuples(st.sampled_from(["solve", "coupled"]), st.just("--seed"), st.integers(max_value=-1).map(str)),
-        st.tuples(st.sampled_from(["solve", "coupled"]), st.just("--seed"), st.integers(min_value=2**31).map(str)),
+        st.tuples(commands, st.just("--agents"), st.integers(max_value=0).map(str)),
+        st.tuples(commands, st.just("--agents"), st.sampled_from(["x", "1.5", "1e3", "", "two"])),
+        st.tuples(commands, st.just("--seed"), st.integers(max_value=-1).map(str)),
+        st.tuples(commands, st.just("--seed"), st.integers(min_value=2**31).map(str)),
         st.tuples(
             st.just("coupled"),
             st.just("--form"),
             st.text(max_size=6).filter(lambda s: s not in ("exact", "expanded") and not s.startswith("-")),
         ),
-        st.tuples(
-            st.sampled_from(["solve", "coupled"]),
-            st.sampled_from(["--bogus", "--agent-count", "--frobnicate"]),
-            st.just("1"),
-        ),
+        st.tuples(commands, st.sampled_from(["--bogus", "--agent-count", "--frobnicate"]), st.just("1")),
     )
 
+    def expected(cmd: str, flag: str, value: str, preset: str) -> str:
+        """Argument errors come first (argparse), then the config named (an unknown preset), then its fields."""
+        if flag not in ("--agents", "--seed", "--form"):
+            return f"mfcx: unrecognized arguments: {flag} {value}"
+        if flag == "--form":
+            return f"mfcx {cmd}: argument --form: invalid choice: {value!r} (choose from 'exact', 'expanded')"
+        try:
+            number = int(value)
+        except ValueError:
+            return f"mfcx {cmd}: argument {flag}: invalid int value: {value!r}"
+        if preset not in PRESETS:
+            return f"preset: unknown preset or config file {preset!r} (presets: {PRESET_LIST})"
+        lo, hi = INTS["problem.agents" if flag == "--agents" else "problem.seed"]
+        return f"problem.{flag[2:]}: expected an integer from {lo} to {hi}, got {number}"
+
+    @seed(SEED)
     @settings(max_examples=N_ARGS, **SETTINGS)
     @given(case=bad, preset=st.sampled_from([*PRESETS, "nope-preset"]))
     def check(case, preset):
-        seen.append(1)
         cmd, flag, value = case
+        seen[flag] += 1
         with _tmp() as d:
-            _assert_refused([cmd, preset, "--quiet", flag, value], Path(d), set())
+            _assert_refused([cmd, preset, "--quiet", flag, value], Path(d), set(), expected(cmd, flag, value, preset))
 
     check()
-    assert len(seen) >= N_ARGS
-    for argv in (["frobnicate"], [], ["solve"], ["reuse"], ["solve", "nope-preset"], ["experiment", "nope"]):
+    assert sum(seen.values()) >= N_ARGS and len(seen) == 6, seen
+    for argv, start in (
+        (["frobnicate"], "mfcx: argument command: invalid choice: 'frobnicate' (choose from 'presets', 'solve'"),
+        ([], "mfcx: the following arguments are required: command"),
+        (["solve"], "solve: expected a preset name or a .toml config (or --resume RUN_DIR)"),
+        (["reuse"], "reuse: expected RUN_DIR and --agents N"),
+        (["solve", "nope-preset"], "preset: unknown preset or config file 'nope-preset'"),
+        (["experiment", "nope"], "experiment: unknown experiment 'nope' (expected one of "),
+    ):
         with _tmp() as d:
-            _assert_refused(argv, Path(d), set())
+            _assert_refused(argv, Path(d), set(), start)
 
 
 def test_generated_bad_run_dirs_for_reuse():
-    seen = []
+    seen: Counter = Counter()
 
+    @seed(SEED)
     @settings(max_examples=N_REUSE, **SETTINGS)
     @given(
         kind=st.sampled_from(["missing", "file", "empty", "config-dir", "config"]),
-        cfg=invalid_config(),
+        case=invalid_config(),
         agents=st.sampled_from(["4", "0", "-3"]),
     )
-    def check(kind, cfg, agents):
-        seen.append(1)
+    def check(kind, case, agents):
+        seen[kind] += 1
+        cfg, start, _ = case
         with _tmp() as d:
             tmp = Path(d)
             run = tmp / "run"
@@ -368,15 +530,197 @@ def test_generated_bad_run_dirs_for_reuse():
             if kind == "config-dir":
                 (run / "config.toml").mkdir()
             if kind == "config":
-                (run / "config.toml").write_text(_toml_text(cfg))
-            _assert_refused(["reuse", str(run), "--agents", agents, "--quiet"], tmp, {"run"})
+                (run / "config.toml").write_text(tomli_w.dumps(cfg))  # its defect comes first, before --agents
+            else:
+                start = f"{run}: not a run directory (no config.toml)"
+            _assert_refused(["reuse", str(run), "--agents", agents, "--quiet"], tmp, {"run"}, start)
 
     check()
-    assert len(seen) >= N_REUSE
+    assert sum(seen.values()) >= N_REUSE and len(seen) == 5, seen
 
 
-def test_total_generated_cases():
-    assert N_TOML + N_SET + N_ARGS + N_REUSE >= 500
+# ---------------------------------------------------------------- the generated VALID cases
+
+FINITE = {"allow_nan": False, "allow_infinity": False}
+POSITIVE_VALUE = st.one_of(  # floats > 0 from the smallest subnormal up, and integers (read as floats)
+    st.floats(min_value=0.0, exclude_min=True, **FINITE), st.integers(1, 2**63 - 1), st.sampled_from([5e-324, 1e300])
+)
+NONNEGATIVE_VALUE = st.one_of(st.floats(min_value=0.0, **FINITE), st.integers(0, 2**63 - 1), st.sampled_from([0, -0.0]))
+
+
+def _int_in(lo: int, hi: int):
+    return st.one_of(st.sampled_from([lo, hi]), st.integers(lo, hi))
+
+
+def _vector(d: int):
+    return st.lists(st.one_of(st.floats(**FINITE), st.integers(-(10**6), 10**6)), min_size=d, max_size=d)
+
+
+@st.composite
+def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
+    """(overrides, expected): overrides ``{section: {key: value}}`` (and maybe ``name``) of a VALID config on ``base``
+    (each field keeps base's value or takes one drawn inside its documented range, the cross-field rules holding
+    for the result) and the full config they must give (``dataclasses.asdict`` form: ints read as floats where a
+    field is a float, lists as tuples of floats). ``weights``: an existing file, for ``features.file``."""
+    expected = base.to_dict()
+    over: dict = {s: {} for s in SECTIONS}
+    touched = set()
+
+    def field(key: str, strategy, keep: bool = True):
+        touched.add(key)
+        s, k = key.split(".")
+        if not (keep and draw(st.booleans())):
+            v = draw(strategy)
+            over[s][k] = v
+            old = expected[s][k]
+            expected[s][k] = (
+                tuple(map(float, v)) if isinstance(old, tuple) else float(v) if isinstance(old, float) else v
+            )
+        return expected[s][k]
+
+    d = STATE_DIM[field("problem.dynamics", st.sampled_from(DYNAMICS))]
+    for key in VECTORS:
+        field(key, _vector(d), keep=len(expected["problem"][key.split(".")[1]]) == d)
+    for key in POSITIVE:
+        field(key, POSITIVE_VALUE)
+    for key in NONNEGATIVE:
+        if key != "problem.alpha2":
+            field(key, NONNEGATIVE_VALUE)
+    for key, (lo, hi) in INTS.items():
+        if key not in ("features.r", "solver.iterations", "solver.gd_iterations"):
+            field(key, _int_in(lo, hi))
+    for key in ("problem.scheme", "solver.precision", "problem.obstacles", "kernel.type"):
+        field(key, st.sampled_from(CHOICES[key]))
+    # the cross-field rules, on the values chosen so far
+    if expected["problem"]["obstacles"] == "none":
+        field("problem.alpha2", st.sampled_from([0, 0.0]), keep=expected["problem"]["alpha2"] == 0)
+    else:
+        field("problem.alpha2", NONNEGATIVE_VALUE)
+    gaussian = expected["kernel"]["type"] == "gaussian"
+    kinds = ("neural", "rff") if gaussian else ("neural",)
+    rff = field("features.type", st.sampled_from(kinds), keep=expected["features"]["type"] in kinds) == "rff"
+    if rff:
+        field("features.r", st.integers(1, 50_000).map(lambda k: 2 * k), keep=expected["features"]["r"] % 2 == 0)
+        field("features.file", st.text(max_size=30).filter(lambda s: "\0" not in s))  # unused: any path text
+    else:
+        field("features.r", _int_in(2, 100_000))
+        if gaussian and expected["kernel"]["sigma"] == 1.0:  # the shipped weights fit
+            field("features.file", st.sampled_from(["", weights]))
+        else:
+            field("features.file", st.just(weights), keep=bool(expected["features"]["file"]))
+    field("features.centred", st.booleans())
+    if "problem.x0_file" in PATHS:  # "" (draw from rho_0): given states are read and counted, see test_x0.py
+        field("problem.x0_file", st.just(""))
+    iterations = field("solver.iterations", _int_in(0, 1_000_000))
+    field(
+        "solver.gd_iterations",
+        _int_in(int(iterations == 0), 10_000_000),
+        keep=iterations + expected["solver"]["gd_iterations"] >= 1,
+    )
+    field("solver.steps", st.lists(POSITIVE_VALUE, min_size=1, max_size=64))
+    if draw(st.booleans()):
+        over["name"] = expected["name"] = draw(st.from_regex(NAME_PATTERN, fullmatch=True))
+    assert touched == set(FIELD_KEYS), set(FIELD_KEYS) ^ touched  # a new field needs its valid values here
+    return {k: v for k, v in over.items() if v}, expected
+
+
+def _accepts(argv: list[str], out: Path) -> RunConfig:
+    """The config ``mfcx ARGV`` resolved, once it got as far as configuring JAX (stopped there: nothing solved)."""
+    seen = []
+    check = cli._check_features_file
+
+    def record(cfg):
+        seen.append(cfg)
+        check(cfg)
+
+    with mock.patch.object(cli, "_check_features_file", side_effect=record):
+        rc, err, stdout = cli_in_process([*argv, "--out", str(out), "--quiet"], jax="accept")
+    assert isinstance(rc, JaxReached), (argv, rc, err)
+    assert err == "" and stdout == "" and not out.exists(), (argv, err, stdout)
+    assert len(seen) == 1 and rc.precision == seen[0].solver.precision, (argv, seen)
+    return seen[0]
+
+
+def _round_trips(cfg: RunConfig, path: Path) -> None:
+    path.write_text(cfg.to_toml())
+    assert load_toml(path, PRESETS) == cfg
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> str:
+    """A file to name in ``features.file`` (existence is all the validation checks; it is read when solving)."""
+    path = tmp_path_factory.mktemp("weights") / "features.npz"
+    path.write_bytes(b"read only when solving")
+    return str(path)
+
+
+def test_generated_valid_toml_configs_are_accepted_and_round_trip(weights):
+    seen: Counter = Counter()
+    bases = {None: RunConfig(), **PRESETS}
+
+    @seed(SEED)
+    @settings(max_examples=N_VALID_TOML, **SETTINGS)
+    @given(
+        case=st.sampled_from(list(bases)).flatmap(lambda b: st.tuples(st.just(b), valid_overrides(bases[b], weights))),
+        cmd=st.sampled_from(["solve", "coupled"]),
+    )
+    def check(case, cmd):
+        base, (over, expected) = case
+        seen[base] += 1
+        with _tmp() as d:
+            path = Path(d) / "cfg.toml"
+            path.write_text(tomli_w.dumps(over if base is None else {"preset": base, **over}))
+            cfg = _accepts([cmd, str(path)], Path(d) / "out")
+            assert cfg.to_dict() == expected
+            _round_trips(cfg, Path(d) / "resolved.toml")
+
+    check()
+    assert sum(seen.values()) >= N_VALID_TOML and len(seen) == len(bases), seen
+
+
+def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
+    seen: Counter = Counter()
+
+    @seed(SEED)
+    @settings(max_examples=N_VALID_SET, **SETTINGS)
+    @given(
+        case=st.sampled_from(list(PRESETS)).flatmap(
+            lambda b: st.tuples(st.just(b), valid_overrides(PRESETS[b], weights))
+        ),
+        cmd=st.sampled_from(["solve", "coupled"]),
+        flags=st.sampled_from(["--set", "--agents/--seed"]),
+        order=st.randoms(use_true_random=False),
+        stale=st.booleans(),
+    )
+    def check(case, cmd, flags, order, stale):
+        base, (over, expected) = case
+        problem = dict(over.get("problem", {}))
+        argv = [cmd, base]
+        if flags == "--agents/--seed":  # the two flags instead of their --set keys
+            for key in ("agents", "seed"):
+                if key in problem:
+                    argv += [f"--{key}", str(problem.pop(key))]
+        items = [
+            f"{s}.{k}={_literal(v)}"
+            for s, kv in (over | {"problem": problem}).items()
+            if s in SECTIONS
+            for k, v in kv.items()
+        ]
+        if "name" in over:
+            items.append(f"name={_literal(over['name'])}")
+        order.shuffle(items)
+        if stale and items:  # an earlier value of a key is overridden by its last one, even an invalid one
+            items.insert(0, items[-1].split("=", 1)[0] + "=0")
+        seen[flags, stale and bool(items)] += 1
+        for item in items:
+            argv += ["--set", item]
+        with _tmp() as d:
+            cfg = _accepts(argv, Path(d) / "out")
+            assert cfg.to_dict() == expected, argv
+            _round_trips(cfg, Path(d) / "resolved.toml")
+
+    check()
+    assert sum(seen.values()) >= N_VALID_SET and len(seen) == 4, seen
 
 
 # ---------------------------------------------------------------- the schema itself
@@ -442,41 +786,43 @@ def test_config_file_refusals(tmp_path):
             load_toml(path, PRESETS)
 
 
-# ---------------------------------------------------------------- the real command line, a handful of cases
-
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": "off", "JAX_PLATFORMS": "cpu"}
+# ---------------------------------------------------------------- named cases, in process and (two) for real
 
 
-def test_real_cli_subprocesses_refuse_the_same_way(tmp_path):
+def _named_cases(tmp_path: Path) -> list[tuple[list[str], str]]:
     syntax = tmp_path / "syntax.toml"
     syntax.write_text('preset = "quadrotor"\n[problem\nagents = 3\n')
     garbage = tmp_path / "garbage.toml"
     garbage.write_bytes(bytes(range(256)) * 8)
     (tmp_path / "dir.toml").mkdir()
     wrong = tmp_path / "wrong.toml"
-    wrong.write_text(_toml_text({"problem": {"x_mean": [0.0, 1.0]}}))
-    cases = [
-        (["solve", str(syntax)], "not valid TOML"),
-        (["solve", str(garbage)], "not valid TOML"),
+    wrong.write_text(tomli_w.dumps({"problem": {"x_mean": [0.0, 1.0]}}))
+    return [
+        (["solve", str(syntax)], f"{syntax}: not valid TOML"),
+        (["solve", str(garbage)], f"{garbage}: not valid TOML"),
         (["solve", str(tmp_path / "dir.toml")], "not a config file"),
         (["solve", str(wrong)], "problem.x_mean: expected 12 numbers"),
-        (["solve", "quadrotor", "--set", "problem.cov=-0.8"], "problem.cov"),
-        (["solve", "quadrotor", "--set", "solver.steps=[]"], "solver.steps"),
-        (["solve", "quadrotor", "--set", "kernel.type=imq"], "features.file"),
-        (["solve", "quadrotor", "--agents", "-5"], "problem.agents"),
-        (["coupled", "quadrotor", "--set", "problem.n=0"], "problem.n"),
+        (["solve", "quadrotor", "--set", "problem.cov=-0.8"], "problem.cov: expected a finite number > 0"),
+        (["solve", "quadrotor", "--set", "solver.steps=[]"], "solver.steps: expected a list of 1 to 64"),
+        (["solve", "quadrotor", "--set", "kernel.type=imq"], "features.file: expected a weights file"),
+        (["solve", "quadrotor", "--agents", "-5"], "problem.agents: expected an integer from 1"),
+        (["coupled", "quadrotor", "--set", "problem.n=0"], "problem.n: expected an integer from 1"),
         (["reuse", str(tmp_path), "--agents", "4"], "not a run directory"),
     ]
-    for i, (args, fragment) in enumerate(cases):
+
+
+def test_named_refusals_in_process(tmp_path):
+    for i, (args, fragment) in enumerate(_named_cases(tmp_path)):
         out = tmp_path / f"out{i}"
-        res = subprocess.run(
-            [sys.executable, "-m", "mfcx.cli", *args, "--out", str(out)],
-            capture_output=True,
-            text=True,
-            env=ENV,
-            timeout=120,
-        )
-        lines = res.stderr.strip().splitlines()
-        assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, (args, res.stderr)
-        assert lines[0].startswith("mfcx: error: ") and fragment in lines[0], (args, lines[0])
-        assert not out.exists() and not list(tmp_path.glob(f".out{i}*")), args
+        rc, err, stdout = cli_in_process([*args, "--out", str(out)])
+        assert_one_line_refusal(rc, err, fragment)
+        assert stdout == "" and not out.exists() and not list(tmp_path.glob(f".out{i}*")), args
+
+
+@pytest.mark.parametrize("case", [0, 4])  # a broken TOML file, a bad --set value
+def test_real_cli_subprocess_refuses_the_same_way(tmp_path, case):
+    args, fragment = _named_cases(tmp_path)[case]
+    out = tmp_path / "out"
+    res = mfcx(*args, "--out", str(out), timeout=120)
+    assert_one_line_refusal(res.returncode, res.stderr, fragment)
+    assert not out.exists() and not list(tmp_path.glob(".out*")), args
