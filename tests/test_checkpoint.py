@@ -1,12 +1,16 @@
 """Checkpoints, resume, graceful stops and numerical faults: real solves, killed and resumed for real.
 
 The truth everywhere is an uninterrupted run of the same config: a resumed run must end on the same
-iterates (float64 on CPU, to 1e-12; in practice bit for bit).
+iterates (float64 on CPU, to 1e-12; in practice bit for bit; float32, the command line's default, bit for bit).
+Kills come at a seeded random moment (the seed is printed) and, deterministically, between the fsync of a new
+checkpoint's temporary file and its rename.
 """
 
 import json
 import os
 import random
+import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,6 +26,8 @@ import mfcx
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
 from mfcx._agent import agent_cost
+from mfcx._config import load_toml
+from mfcx._presets import PRESETS
 from mfcx._progress import Progress, RunLog, estimate_remaining
 from mfcx._rundir import load_solution
 
@@ -89,18 +95,56 @@ def _assert_same_iterates(run: Path, reference: dict) -> None:
     np.testing.assert_allclose(arrays["states"], reference["states"], rtol=0, atol=1e-12)
 
 
+def _test_seed() -> int:
+    """A fresh seed each run, printed (pytest shows it with a failure); MFCX_TEST_SEED=S repeats run S."""
+    seed = int(os.environ.get("MFCX_TEST_SEED") or secrets.randbelow(2**32))
+    print(f"seed {seed} (repeat with MFCX_TEST_SEED={seed})")
+    return seed
+
+
+def _tmp_files(run: Path) -> list[Path]:
+    return sorted(p for p in run.iterdir() if p.name.endswith(".tmp"))
+
+
+def _meta(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as f:
+        return json.loads(str(f["__meta__"]))
+
+
+def _load_checkpoint(run: Path, path: Path):
+    """The checkpoint at ``path`` read as a resume of the run in ``run`` reads it: checked against the problem and
+    solver settings of the run's own config, every array against its schema."""
+    cfg = load_toml(run / "config.toml", PRESETS)
+    problem, solver = mfcx.build_problem(cfg), mfcx.build_solver(cfg.solver)
+    return mfcx.Checkpointer.for_solve(path, problem, solver).load(solver.memory_template(problem))
+
+
+def _same_history(ours: list[dict], theirs: list[dict]) -> None:
+    """Records of the same iterations, wall times aside."""
+    assert len(ours) <= len(theirs)
+    for mine, ref in zip(ours, theirs, strict=False):
+        assert {k: v for k, v in mine.items() if k != "wall_time_s"} == {
+            k: v for k, v in ref.items() if k != "wall_time_s"
+        }
+
+
 def test_sigkill_at_a_random_moment_then_resume_gives_the_uninterrupted_result(tmp_path, reference):
     out = tmp_path / "run"
+    delay = random.Random(_test_seed()).uniform(0.0, 0.4)  # a random moment after the first checkpoint
     proc = _start("solve", "quadrotor", *LONG, "--out", str(out), "--quiet")
     _wait_for(out / "checkpoint.npz", proc)
-    time.sleep(random.Random().uniform(0.0, 0.4))  # a random moment after the first checkpoint
+    time.sleep(delay)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
-    killed_midway = not (out / "summary.json").exists()
-    # whatever instant the kill hit, the checkpoint is whole and readable
-    ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
-    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] <= 100
-    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")] or killed_midway
+    ck = _meta(out / "checkpoint.npz")
+    print(f"killed {delay:.3f} s after the first checkpoint; the checkpoint holds iteration {ck['iteration']}")
+    # 100 outer iterations take about 10 s on 2 busy cores (measured): 0.4 s after the first checkpoint the run
+    # is still going
+    assert not (out / "summary.json").exists()
+    # whatever instant the kill hit, the checkpoint is whole and readable, and at most the one file being
+    # written when the process died is left as a temporary file
+    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] < 100
+    assert len(_tmp_files(out)) <= 1, _tmp_files(out)
     res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
     _assert_same_iterates(out, reference)
@@ -108,6 +152,62 @@ def test_sigkill_at_a_random_moment_then_resume_gives_the_uninterrupted_result(t
     assert summary["outer_iterations"] == 100 and summary["stopped"] == "max_outer"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["resumed"][0]["from_iteration"] == ck["iteration"]
+
+
+# Runs the command line in a process that SIGKILLs itself at its K-th rename of a temporary file onto
+# checkpoint.npz: the new checkpoint is written and fsynced (mfcx._io._atomic), the rename has not happened.
+KILL_AT_RENAME = """
+import os, signal, sys
+from pathlib import Path
+
+k, renames, rename = int(sys.argv[1]), 0, os.replace
+
+
+def replace(src, dst, *args, **kwargs):
+    global renames
+    if Path(dst).name == "checkpoint.npz":
+        renames += 1
+        if renames == k:
+            os.kill(os.getpid(), signal.SIGKILL)
+    return rename(src, dst, *args, **kwargs)
+
+
+os.replace = replace
+from mfcx.cli import main
+
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_sigkill_between_the_temporary_checkpoint_and_its_rename_keeps_the_old_one(tmp_path, reference_dir, reference):
+    out = tmp_path / "run"
+    k = 3  # --checkpoint-every 1: the 3rd rename would replace iteration 2's checkpoint by iteration 3's
+    res = subprocess.run(
+        [sys.executable, "-c", KILL_AT_RENAME, str(k), "solve", "quadrotor", *LONG, "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
+    assert res.returncode == -signal.SIGKILL, (res.returncode, res.stderr)
+    assert not (out / "summary.json").exists()
+    # the old checkpoint is intact: it loads with the run's problem and settings, and it is iteration k - 1
+    # of the uninterrupted run
+    old = _load_checkpoint(out, out / "checkpoint.npz")
+    assert old.iteration == k - 1 and len(old.history) == k - 1
+    full = _meta(reference_dir / "checkpoint.npz")["history"]
+    _same_history(old.history, full)
+    # the new one was complete in its temporary file (nothing removes a temporary file after a SIGKILL, and
+    # the resume neither reads nor needs it): proof that the kill came after the fsync and before the rename
+    tmp = _tmp_files(out)
+    assert len(tmp) == 1 and tmp[0].name.startswith(".checkpoint.npz."), tmp
+    new = _load_checkpoint(out, tmp[0])
+    assert new.iteration == k
+    _same_history(new.history, full)
+    res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "meta.json").read_text())["resumed"][0]["from_iteration"] == k - 1
+    _assert_same_iterates(out, reference)
 
 
 def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, reference):
@@ -196,6 +296,35 @@ def test_api_resume_continues_with_the_same_iterates(tmp_path):
     np.testing.assert_array_equal(rest.a, full.a)
     for h_full, h_rest in zip(full.history, rest.history, strict=True):
         assert h_full["objective_Jr"] == h_rest["objective_Jr"]
+
+
+def test_float32_resume_continues_with_bit_identical_iterates(tmp_path):
+    """The same in float32, the command line's default precision: the checkpoint keeps float32 arrays as they are.
+
+    One uninterrupted checkpointed solve, whose checkpoint of iteration 6 is kept aside, and its resume.
+    """
+    path, kept = tmp_path / "ck.npz", tmp_path / "ck-6.npz"
+    with jax.enable_x64(False):
+        problem = _point_mass_problem()
+        x0 = problem.initial.sample(10, 0)
+        solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
+
+        def keep(iteration: int) -> None:
+            if iteration == 6:
+                shutil.copyfile(path, kept)
+
+        ck = mfcx.Checkpointer.for_solve(path, problem, solver, every=3, on_write=keep)
+        full = solver.solve(problem, x0, checkpoint=ck)
+        state = mfcx.Checkpointer.for_solve(kept, problem, solver).load(solver.memory_template(problem))
+        assert state.iteration == 6 and state.theta.dtype == state.a.dtype == np.float32
+        assert {leaf.dtype for leaf in state.memory if leaf.dtype.kind == "f"} == {np.dtype(np.float32)}
+        rest = solver.solve(problem, x0, resume=state)
+    assert full.theta.dtype == rest.theta.dtype == np.float32
+    assert rest.outer_iterations == full.outer_iterations == 9
+    np.testing.assert_array_equal(rest.theta, full.theta)
+    np.testing.assert_array_equal(rest.a, full.a)
+    np.testing.assert_array_equal(rest.states, full.states)
+    _same_history(rest.history, full.history)
 
 
 def test_same_config_and_seed_give_the_same_result():

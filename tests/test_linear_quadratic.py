@@ -146,6 +146,7 @@ def test_primal_dual_matches_linear_solve(reference):
 
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason="issue 9: the fixed dual step (shipped gamma = 10, h_a = 1.25 here) contracts the dual residual by only "
     "2.5 % per outer iteration on this LQ problem (no divergence): after the default 200 outer iterations it is "
     "still 0.31 and the controls are 6.7e-4 (relative) from the optimum (measured)",

@@ -135,6 +135,7 @@ def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):
 
 STALLS = pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason="issue 9: the fixed dual step (gamma = 10, h_a = 1 here) stalls at alpha1 = 2e3: the dual residual "
     "hovers near 22 for all 300 outer iterations (measured) while the coupled L-BFGS converges",
 )
