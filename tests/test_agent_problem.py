@@ -61,3 +61,15 @@ def test_stage_zero_has_no_state_term_and_the_terminal_holds_step_n():
     feats = problem.expansion.zeta(z[:3], n)
     want = float(problem.terminal_cost(z) + h * problem.state_cost(n * h, z) + h * jnp.dot(a[n - 1], feats))
     assert float(agent.terminal_cost(z)) == pytest.approx(want, rel=1e-13)
+
+
+@pytest.mark.parametrize("solver", [mfcx.LBFGS(steps=(1.0, 0.3), tol=0.1), mfcx.ZoomLBFGS(linesearch_steps=7)])
+def test_primal_describe_lists_every_field(solver):
+    """describe() is generated from the fields: every setting reaches the checkpoint's settings fingerprint."""
+    import dataclasses
+
+    desc = solver.describe()
+    names = [f.name for f in dataclasses.fields(solver)]
+    assert desc["type"] == type(solver).__name__ and set(desc) == {"type", *names}
+    changed = dataclasses.replace(solver, iterations=solver.iterations + 1)
+    assert changed.describe() != desc

@@ -10,6 +10,7 @@ vmapped batch costs the same whatever the agents do; an agent whose gradient nor
 from __future__ import annotations
 
 import abc
+import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -39,7 +40,13 @@ class PrimalSolver(eqx.Module):
         return self.minimise(fun, theta0), state
 
     def describe(self) -> dict:
-        return {"type": type(self).__name__}
+        """The solver's type and EVERY field (generated, so that no setting can drop out of the checkpoint's
+        settings fingerprint); tuples become lists (JSON)."""
+        out: dict = {"type": type(self).__name__}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
 
 
 def _guarded_loop(
@@ -242,16 +249,6 @@ class LBFGS(PrimalSolver):
             )
         return theta, mem
 
-    def describe(self) -> dict:
-        return super().describe() | {
-            "iterations": self.iterations,
-            "memory": self.memory,
-            "steps": list(self.steps),
-            "gd_iterations": self.gd_iterations,
-            "gd_learning_rate": self.gd_learning_rate,
-            "tol": self.tol,
-        }
-
 
 class ZoomLBFGS(PrimalSolver):
     """optax's L-BFGS with its zoom (strong Wolfe) line search, optionally followed by gradient descent.
@@ -299,13 +296,3 @@ class ZoomLBFGS(PrimalSolver):
             )
             theta = _guarded_loop(gd, fun, theta, self.gd_iterations, self.tol)
         return theta
-
-    def describe(self) -> dict:
-        return super().describe() | {
-            "iterations": self.iterations,
-            "memory": self.memory,
-            "linesearch_steps": self.linesearch_steps,
-            "gd_iterations": self.gd_iterations,
-            "gd_learning_rate": self.gd_learning_rate,
-            "tol": self.tol,
-        }
