@@ -1,4 +1,6 @@
-"""``write_report`` / ``mfcx report``: the metrics table, every figure referenced and present, command and config."""
+"""``write_report`` / ``mfcx report``: the metrics table (each value that of summary.json), every figure referenced
+and present, command and config; ``--refresh`` redraws the figures from the run's data (and the MP4 through
+ffmpeg, here a fake one that records what it is given)."""
 
 import html
 import json
@@ -7,12 +9,54 @@ import re
 import subprocess
 import sys
 
+import numpy as np
+import pytest
+
+import test_commands
+import test_plots
 from mfcx.cli import main
-from test_plots import EXPECTED_PX, N_STEPS, check_png, copy_run, gif_frames
+from test_plots import (
+    EXPECTED_PX,
+    N_STEPS,
+    check_criteria,
+    check_distances,
+    check_dual,
+    check_png,
+    check_trajectories,
+    copy_run,
+    gif_frames,
+    read_rows,
+    run_arrays,
+)
+
+# fixtures shared with the command and figure tests
+cli, fake_ffmpeg, drawn = test_commands.cli, test_commands.fake_ffmpeg, test_plots.drawn
 
 
 def referenced(text: str) -> list[str]:
     return re.findall(r'(?:src|href)="([^"]+)"', text)
+
+
+def check_summary_table(text: str, summary: dict) -> None:
+    """Every row of the report's summary table is summary.json's value (floats printed to 6 significant digits:
+    within 5e-6 relative), nested dicts as key.subkey, number lists as count, min and max; every key is shown."""
+    table = text.split('<div id="summary">', 1)[1].split("</table>", 1)[0]
+    rows = dict(re.findall(r"<tr><th>(.*?)</th><td>(.*?)</td></tr>", table))
+    want = {}
+    for key, val in summary.items():
+        if isinstance(val, dict):
+            want |= {f"{key}.{k}": v for k, v in val.items()}
+        else:
+            want[key] = val
+    assert set(rows) == set(want), set(rows) ^ set(want)
+    for key, val in want.items():
+        shown = html.unescape(rows[key])
+        if isinstance(val, list):
+            assert shown == f"{len(val)} values, min {min(val):.4g}, max {max(val):.4g}", key
+        elif isinstance(val, float):
+            assert float(shown) == pytest.approx(val, rel=5e-6), key
+        else:
+            assert shown == str(val), key
 
 
 def test_report_html_has_table_figures_command_and_config(tmp_path):
@@ -25,7 +69,7 @@ def test_report_html_has_table_figures_command_and_config(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert '<div id="summary"><table>' in text
     assert f"<th>outer_iterations</th><td>{summary['outer_iterations']}</td>" in text
-    assert "<th>kernel_rel_error.pair_rel_error</th>" in text
+    check_summary_table(text, summary)
     assert '<pre id="command">mfcx solve quadrotor</pre>' in text
     assert html.escape((run / "config.toml").read_text()) in text
     assert "version.jax" in text and "device.platform" in text
@@ -82,3 +126,35 @@ def test_report_bad_run_dir_exits_2_with_one_line(tmp_path, capsys):
     assert len(err) == 1 and "not a run directory" in err[0]
     assert main(["report", str(tmp_path / "empty"), "--format", "pdf"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_report_refresh_redraws_the_figures_from_the_data(tmp_path, toy_quad_run, fake_ffmpeg, drawn, cli):
+    """Without --refresh a run's figures are kept as they are (only missing ones are drawn); with it every one
+    is drawn again from the run's files, in the --formats given, and the MP4 goes through ffmpeg."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(toy_quad_run, run)  # the CLI solve's figures (PNG, SVG, GIF), a float32 run
+    fig = run / "figures"
+    (fig / "trajectories.png").write_bytes(b"stale")
+    svg = (fig / "criteria.svg").read_bytes()
+    rc, out, _ = cli("report", str(run), "--quiet")
+    assert rc == 0 and out == [f"report                   {run / 'report.html'}"]
+    assert (fig / "trajectories.png").read_bytes() == b"stale" and drawn.figures == {} and not fake_ffmpeg.calls()
+
+    rc, out, _ = cli("report", str(run), "--refresh", "--formats", "png", "--quiet")
+    assert rc == 0 and out == [f"report                   {run / 'report.html'}"]
+    for stem, px in EXPECTED_PX.items():
+        check_png(fig / f"{stem}.png", px)
+    assert (fig / "criteria.svg").read_bytes() == svg  # png only: the SVGs are left alone
+    assert gif_frames(fig / "animation.gif") == (N_STEPS + 1, (400, 400))
+    (call,) = fake_ffmpeg.calls()
+    assert call["stdin_bytes"] == (N_STEPS + 1) * 400 * 400 * 4 and (fig / "animation.mp4").is_file()
+    assert 'href="figures/animation.mp4"' in (run / "report.html").read_text()
+
+    states, a, _ = run_arrays(run)  # what the redrawn figures show is the run's data
+    assert sorted(drawn.figures) == sorted(EXPECTED_PX)
+    check_trajectories(drawn.figures["trajectories"], states, np.arange(6))
+    check_criteria(drawn.figures["criteria"], read_rows(run / "history.csv"), tol=0.5)
+    check_distances(drawn.figures["distances"], states, T=1.0)
+    check_dual(drawn.figures["dual"], a, T=1.0)
