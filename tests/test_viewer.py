@@ -6,6 +6,7 @@ installs both); without them they FAIL, unless ``MFCX_SKIP_BROWSER=1`` (then the
 Chromium's "automatic fallback to software WebGL is deprecated" warning out of the console.
 """
 
+import base64
 import io
 import json
 import os
@@ -19,8 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import test_commands
 from helpers import mfcx
 from mfcx import viewer
+
+cli = test_commands.cli  # mfcx.cli.main in-process (fixture)
 
 CHROME_FLAGS = [
     "--headless=new",
@@ -98,23 +102,39 @@ def test_page_is_self_contained_and_has_the_metrics(quad_page):
     assert not list(quad_page.parent.glob(".viewer.html.*"))  # no temporary file left behind
 
 
+def decode(q: dict, S: int, parts: int, N: int) -> np.ndarray:
+    """An embedded uint16 block back to numbers, as the page decodes it: (S, parts, N)."""
+    u = np.frombuffer(base64.b64decode(q["b64"]), "<u2").astype(float).reshape(S, parts, N)
+    return np.asarray(q["lo"])[None, :, None] + u * np.asarray(q["scale"])[None, :, None]
+
+
+def quantisation_bound(values: np.ndarray, axis=None) -> np.ndarray:
+    """README: "uint16, quantisation error <= range / 131070" (half a step of range / 65535), per coordinate
+    for positions; 1e-12 covers the float64 rounding of decoding (measured: the worst error is 0.995 of it)."""
+    return np.ptp(values, axis=axis) / 131070 + 1e-12
+
+
 def test_embedded_positions_and_metrics_decode_to_the_solution(quad_run, quad_page):
+    from scipy.spatial import cKDTree
+
     from mfcx._rundir import load_solution
 
     states = load_solution(quad_run / "solution.npz")[0]["states"]
     data = page_data(quad_page.read_text())
     N, S = data["N"], data["S"]
+    P = states[:, :, :3]
 
-    def decode(q, parts):
-        u = np.frombuffer(__import__("base64").b64decode(q["b64"]), "<u2").astype(float).reshape(S, parts, N)
-        return np.asarray(q["lo"])[None, :, None] + u * np.asarray(q["scale"])[None, :, None]
-
-    pos = decode(data["pos"], 3).transpose(2, 0, 1)  # (N, S, 3)
-    span = np.ptp(states[:, :, :3], axis=(0, 1))
-    np.testing.assert_allclose(pos, states[:, :, :3], atol=float(span.max()) / 65535)
-    dist = decode(data["metrics"]["distance"], 1)[:, 0, :].T
-    ref = np.linalg.norm(states[:, :, :3] - np.array([0.0, 0.0, 7.0]), axis=-1)
-    np.testing.assert_allclose(dist, ref, atol=float(np.ptp(ref)) / 65535 + 1e-12)
+    pos = decode(data["pos"], S, 3, N).transpose(2, 0, 1)  # (N, S, 3)
+    err = np.abs(pos - P).max(axis=(0, 1))
+    bound = quantisation_bound(P, axis=(0, 1))
+    assert np.all(err <= bound), (err, bound)
+    # 54 values a coordinate: were they stored finer than uint16, the worst error would not come near the bound
+    assert np.all(err > 0.5 * (bound - 1e-12)), (err, bound)
+    dist = np.linalg.norm(P - np.array([0.0, 0.0, 7.0]), axis=-1)
+    nn = np.stack([cKDTree(P[:, s]).query(P[:, s], k=2)[0][:, 1] for s in range(S)], axis=1)
+    for key, ref in (("distance", dist), ("nn", nn)):
+        got = decode(data["metrics"][key], S, 1, N)[:, 0, :].T
+        assert np.abs(got - ref).max() <= quantisation_bound(ref), key
 
 
 def test_nearest_neighbour_distance_is_exact():
@@ -147,6 +167,43 @@ def test_more_agents_than_max_agents_shows_a_subset(tmp_path):
     data = page_data(path.read_text())
     assert (data["N"], data["totalAgents"], data["metric"], data["trail"]) == (100, 300, "nn", None)
     assert "100 agents of 300" in data["title"]
+
+
+def test_view_command_out_trails_color_and_max_agents(tmp_path, toy_quad_run, cli):
+    """``mfcx view RUN --out FILE --trails 2 --color nn --max-agents 4`` (in-process): the page goes to FILE,
+    shows 4 evenly spaced agents of 6 with their nearest-neighbour distances and the trails of 2 of them."""
+    from scipy.spatial import cKDTree
+
+    from mfcx._rundir import load_solution
+
+    run = tmp_path / "run"
+    shutil.copytree(toy_quad_run, run, ignore=shutil.ignore_patterns("viewer.html"))
+    out = tmp_path / "swarm.html"
+    argv = ["view", str(run), "--out", str(out), "--trails", "2", "--color", "nn", "--max-agents", "4"]
+    rc, lines, _ = cli(*argv)
+    assert rc == 0 and [line.split() for line in lines] == [["viewer", str(out)]]
+    assert out.is_file() and not (run / "viewer.html").exists()
+    data = page_data(out.read_text())
+    N, S = data["N"], data["S"]
+    assert (N, S, data["totalAgents"], data["metric"]) == (4, 9, 6, "nn")  # the toy run: 6 agents, 8 steps
+    assert "4 agents of 6" in data["title"]
+    states = load_solution(run / "solution.npz")[0]["states"][:, :, :3]
+    P = states[[0, 2, 3, 5]]  # 4 evenly spaced of 6: round(linspace(0, 5, 4))
+    pos = decode(data["pos"], S, 3, N).transpose(2, 0, 1)
+    assert np.all(np.abs(pos - P).max(axis=(0, 1)) <= quantisation_bound(P, axis=(0, 1)))
+    nn = np.stack([cKDTree(P[:, s]).query(P[:, s], k=2)[0][:, 1] for s in range(S)], axis=1)  # among those shown
+    assert np.abs(decode(data["metrics"]["nn"], S, 1, N)[:, 0, :].T - nn).max() <= quantisation_bound(nn)
+
+    trail = data["trail"]
+    assert trail["name"] == "trails (2 agents)"
+    for c, axis in enumerate("xyz"):  # agents 0 and 5 (round(linspace(0, 3, 2)) of those shown), None between
+        xs = np.array([np.nan if v is None else v for v in trail[axis]]).reshape(2, S + 1)
+        assert np.isnan(xs[:, S]).all()
+        np.testing.assert_allclose(xs[:, :S], P[[0, 3], :, c], rtol=0, atol=5e-5 + 1e-12)  # rounded to 4 digits
+
+    assert cli("view", str(run), "--out", str(tmp_path / "bare.html"), "--trails", "0")[0] == 0
+    bare = page_data((tmp_path / "bare.html").read_text())
+    assert bare["trail"] is None and bare["metric"] == "distance" and bare["N"] == 6
 
 
 def test_refusals(tmp_path, quad_run):
@@ -241,11 +298,27 @@ def redraw_to(drv, step: int) -> float:
     )
 
 
-def trace_x(drv) -> list[float]:
-    return drv.execute_script("return Array.from(document.getElementById('plot')._fullData[0].x)")
+def agent_trace(drv) -> dict[str, np.ndarray]:
+    """The agent trace as plotly holds it: x, y, z and the marker colours."""
+    got = drv.execute_script(
+        "const t = document.getElementById('plot')._fullData[0];"
+        "return [t.x, t.y, t.z, t.marker.color].map((a) => Array.from(a));"
+    )
+    return dict(zip("xyzc", (np.asarray(v, dtype=float) for v in got), strict=True))
 
 
-def test_page_draws_and_the_slider_redraws(browser, quad_page):
+def check_trace(trace: dict, P: np.ndarray, k: int) -> None:
+    """The trace shows step k of positions P (N, S, 3), coloured by the distance to the target: each value within
+    the quantisation bound plus the page's float32 rounding (2^-24 relative)."""
+    f32 = 2.0**-24
+    for c, axis in enumerate("xyz"):
+        bound = quantisation_bound(P[:, :, c]) + f32 * np.abs(P[:, :, c]).max()
+        assert np.abs(trace[axis] - P[:, k, c]).max() <= bound, (axis, k)
+    dist = np.linalg.norm(P - np.array([0.0, 0.0, 7.0]), axis=-1)
+    assert np.abs(trace["c"] - dist[:, k]).max() <= quantisation_bound(dist) + f32 * dist.max(), k
+
+
+def test_page_draws_and_the_slider_redraws(browser, quad_run, quad_page):
     open_page(browser, quad_page)
     assert severe(browser) == []
     img = canvas_image(browser)
@@ -253,16 +326,15 @@ def test_page_draws_and_the_slider_redraws(browser, quad_page):
     drawn = np.mean(np.any(img < 250, axis=-1))
     assert colours > 50 and drawn > 0.01, (colours, drawn)  # axes, grid, agents, trails: not a blank canvas
 
-    x0, m0 = (
-        trace_x(browser),
-        browser.execute_script("return Array.from(document.getElementById('plot')._fullData[0].marker.color)"),
-    )
+    from mfcx._rundir import load_solution
+
+    P = load_solution(quad_run / "solution.npz")[0]["states"][:, :, :3]
+    check_trace(agent_trace(browser), P, 0)  # the page opens at step 0
     ms = redraw_to(browser, 8)
     img2 = canvas_image(browser)
     assert browser.execute_script("return window.mfcxViewer.step") == 8
     assert "step 8 / 8" in browser.find_element("id", "time").text
-    assert trace_x(browser) != x0
-    assert browser.execute_script("return Array.from(document.getElementById('plot')._fullData[0].marker.color)") != m0
+    check_trace(agent_trace(browser), P, 8)  # the slider's step, from the embedded data
     assert np.mean(np.any(img2 != img, axis=-1)) > 0.001, "the drawing did not change"
     print(f"\nslider redraw, 6 agents: {ms:.0f} ms")
 
@@ -289,18 +361,28 @@ def test_page_draws_and_the_slider_redraws(browser, quad_page):
 
 
 def test_5000_agents_51_steps_load_and_redraw(browser, tmp_path):
+    """At 5,000 agents x 51 steps the page loads and each slider move redraws once, to that step's positions and
+    colours (how fast is benchmarks/viewer.py's business: 0.44 s median there, 0.5-0.9 s beside other tests)."""
+    from mfcx._rundir import load_solution
+
     run = synthetic_run(tmp_path, N=5000, n=50)
+    P = load_solution(run / "solution.npz")[0]["states"][:, :, :3]
     t0 = time.perf_counter()
     path = viewer.write_viewer(run)
     build_s = time.perf_counter() - t0
     size_mb = path.stat().st_size / 1e6
     load_s = open_page(browser, path)
-    times = [redraw_to(browser, k) for k in (10, 25, 50)]
-    assert browser.execute_script("return document.getElementById('plot')._fullData[0].x.length") == 5000
+    check_trace(agent_trace(browser), P, 0)
+    times = []
+    for k in (10, 25, 50):
+        before = browser.execute_script("return window.mfcxViewer.redraws")
+        times.append(redraw_to(browser, k))
+        assert browser.execute_script("return [window.mfcxViewer.step, window.mfcxViewer.redraws]") == [k, before + 1]
+        check_trace(agent_trace(browser), P, k)
     assert severe(browser) == []
     print(
         f"\n5,000 agents x 51 steps: file {size_mb:.1f} MB, written in {build_s:.1f} s, loaded in {load_s:.1f} s, "
         f"slider redraws {', '.join(f'{t:.0f}' for t in times)} ms"
     )
-    assert size_mb < 20
-    assert all(t > 0 for t in times)  # each slider move redrew; how fast is benchmarks/viewer.py's business
+    assert size_mb < 20  # README: 8.3 MB
+    assert all(0 < t < 30_000 for t in times), times  # a hang guard (30x the slowest measured), not a speed target
