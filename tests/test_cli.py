@@ -1,4 +1,4 @@
-"""The command line end to end: every preset and experiment at toy size, reuse, and refusals (exit 2, one line)."""
+"""The command line end to end: every preset at toy size, reuse, and refusals (exit 2, one line)."""
 
 import json
 import shutil
@@ -176,56 +176,3 @@ def test_config_file_with_preset_base(tmp_path):
     broken = tmp_path / "broken.toml"
     broken.write_text("[problem\n")
     assert_usage_error(mfcx("solve", str(broken), "--out", str(tmp_path / "c")), "not valid TOML")
-
-
-@pytest.mark.parametrize(
-    "name",
-    [
-        "di-1k",
-        "quad-1k",
-        # at toy size quad-5k is quad-1k's code path with another agent count: run by `pytest -m slow`
-        pytest.param("quad-5k", marks=pytest.mark.slow),
-        "coupled-vs-pd",
-        "reuse",
-        "interaction-timing",
-        "kernel-fit",
-    ],
-)
-def test_every_experiment_runs_at_toy_size(tmp_path, name):
-    out = tmp_path / name
-    res = mfcx("experiment", name, "--quick", "--quiet", "--out", str(out))
-    assert res.returncode == 0, res.stderr
-    assert any(out.glob("*.json")), list(out.iterdir())
-    meta = json.loads((out / "meta.json").read_text())  # every results folder records what made it
-    assert "jax" in meta["versions"] and meta["device"]["platform"] == "cpu" and meta["command"][1] == "experiment"
-    pngs = list(out.glob("*.png")) + list(out.glob("figures/*.png"))  # solve cases draw into figures/
-    assert pngs, list(out.iterdir())
-    assert all(p.stat().st_size > 5000 for p in pngs)
-
-
-def test_fit_kernel_and_interaction_timing_commands(tmp_path):
-    out = tmp_path / "fit"
-    res = mfcx("fit-kernel", "--iterations", "300", "--out", str(out), "--quiet", "--no-plots")
-    assert res.returncode == 0, res.stderr
-    report = json.loads((out / "report.json").read_text())
-    assert report["validation_mse"] > 0 and report["fit_time_s"] > 0
-    assert "fit iteration    300  loss" in (out / "log.txt").read_text()
-    assert json.loads((out / "meta.json").read_text())["seed"] == 0
-    res = mfcx(
-        "solve",
-        "quadrotor",
-        "--no-plots",
-        "--agents",
-        "6",
-        "--set",
-        f'features.file="{out / "features.npz"}"',
-        "--out",
-        str(tmp_path / "s"),
-        "--quiet",
-        *TOY,
-    )
-    assert res.returncode == 0, res.stderr
-    res = mfcx("interaction-timing", "--sizes", "50,200", "--out", str(tmp_path / "t"), "--no-plots")
-    assert res.returncode == 0, res.stderr
-    rows = json.loads((tmp_path / "t" / "timing.json").read_text())["rows"]
-    assert [r["N"] for r in rows] == [50, 200]

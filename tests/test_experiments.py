@@ -1,0 +1,136 @@
+"""Every paper experiment at toy size (``mfcx experiment NAME --quick``, one process each, as a user runs it),
+checked against the data it writes: summaries against their solution.npz and history.csv (test_metrics), shapes
+and agent counts, the reuse experiment's relative differences recomputed from its a_star.npz, the coupled-vs-pd
+records against their histories, the timing rows against a numpy interaction and the kernel fit's MSE against its
+features.npz (test_commands). The figures' content is test_plots' business; here they must exist."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from helpers import mfcx
+from mfcx._rundir import load_solution
+from test_commands import check_fit_report, check_timing
+from test_metrics import check_summary_against_history, check_summary_against_solution, read_csv
+
+QUICK_AGENTS = 16  # a solve case's --quick swarm
+QUICK_OUTER = 3  # and its outer iterations
+STEPS = 50  # the presets' n (PROBLEMS.md)
+TOL = 0.5
+
+
+def printed(stdout: str) -> dict[str, str]:
+    """The ``key value`` lines an experiment prints."""
+    return dict(parts for line in stdout.splitlines() if len(parts := line.split(maxsplit=1)) == 2)
+
+
+def check_solve_case(out, stdout: str, name: str) -> None:
+    d, q = (6, 3) if name == "di-1k" else (12, 4)
+    summary = json.loads((out / "summary.json").read_text())
+    assert json.loads((out / "metrics.json").read_text()) == summary
+    z = load_solution(out / "solution.npz")[0]
+    assert z["x0"].shape == (QUICK_AGENTS, d) and z["theta"].shape == (QUICK_AGENTS, STEPS, q)
+    assert z["states"].shape == (QUICK_AGENTS, STEPS + 1, d)
+    np.testing.assert_array_equal(z["states"][:, 0], z["x0"].astype(np.float32))  # a float32 run starts at x0
+    check_summary_against_solution(summary, z["states"], obstacles=name == "di-1k")
+    history = read_csv(out / "history.csv")
+    check_summary_against_history(summary, history)
+    assert len(history) == QUICK_OUTER or summary["converged"]
+    with np.load(out / "dual.npz", allow_pickle=False) as dual:
+        np.testing.assert_array_equal(dual["a"], z["a"])
+    assert f"agents = {QUICK_AGENTS}" in (out / "config.toml").read_text()
+    assert printed(stdout)["agents"] == str(QUICK_AGENTS)
+    assert float(printed(stdout)["mean_final_distance"]) == summary["mean_final_distance"]
+    for stem in ("trajectories", "criteria", "distances", "dual", "kernel"):
+        assert (out / "figures" / f"{stem}.png").is_file() and (out / "figures" / f"{stem}.svg").is_file(), stem
+    with Image.open(out / "figures" / "animation.gif") as im:
+        assert im.n_frames == STEPS + 1  # every step (<= 51 frames)
+
+
+def check_coupled_vs_pd(out, stdout: str) -> None:
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sizes"] == [6] and [case["N"] for case in metrics["cases"]] == [6]
+    case = metrics["cases"][0]
+    histories = json.loads((out / "history-N6.json").read_text())
+    caps = {"primal-dual": 5, "coupled-expanded": 20, "coupled-exact": 20}  # --quick: outer / L-BFGS iterations
+    assert set(histories) == set(caps)
+    for method, hist in histories.items():
+        rec = case[method]
+        assert rec["iterations"] == len(hist) and [h["iteration"] for h in hist] == list(range(1, len(hist) + 1))
+        last = hist[-1]
+        if method == "primal-dual":
+            done = last["primal_grad_norm"] <= TOL and last["dual_residual"] < TOL and last["mfc_grad_norm"] < TOL
+        else:
+            done = last["grad_norm"] < TOL
+        assert rec["converged"] == done, method
+        assert done or len(hist) == caps[method], method
+        times = [h["wall_time_s"] for h in hist]
+        assert times == sorted(times) and times[-1] <= rec["wall_time_s"], method  # cumulative, within the run
+    assert (out / "gradnorm-N6.png").is_file() and (out / "gradnorm-N6.svg").is_file()
+
+
+def check_reuse(out, stdout: str) -> None:
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sizes"] == [6, 10] and metrics["test_agents"] == 10
+    with np.load(out / "a_star.npz", allow_pickle=False) as z:
+        assert sorted(k for k in z.files if k != "__meta__") == ["a_10", "a_6"]
+        a = {n: z[f"a_{n}"].astype(np.float64) for n in (6, 10)}
+    assert all(x.shape == (STEPS, 50) for x in a.values())  # n steps x r features
+    ref = a[10]  # the largest estimate is the reference
+    rel_a = [np.linalg.norm(a[n] - ref) / np.linalg.norm(ref) for n in (6, 10)]
+    # computed in float32 by the experiment, in float64 here: measured 6e-8 relative
+    np.testing.assert_allclose(metrics["rel_a_difference"], rel_a, rtol=1e-6)
+    assert rel_a[0] > 0.01  # two estimates from different swarms differ
+    rel_z = metrics["rel_trajectory_difference"]  # the trajectories themselves are not written: only their shape
+    assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf
+    for n in (6, 10):
+        est = json.loads((out / f"estimate-N{n}.json").read_text())
+        assert est["agents"] == n
+        assert est["outer_iterations"] == QUICK_OUTER or est["converged"]
+        assert len(est["min_pair_distance_per_step"]) == STEPS
+    for name in ("reuse.png", "reuse.svg", "reuse-trajectories.png", "reuse-trajectories.svg", "trajectories-a6.png"):
+        assert (out / name).is_file(), name
+
+
+def check_interaction_timing(out, stdout: str) -> None:
+    check_timing(out / "timing.json", [100, 300])
+    assert (out / "timing.png").is_file() and (out / "timing.svg").is_file()
+
+
+def check_kernel_fit(out, stdout: str) -> None:
+    report = check_fit_report(out, 200)
+    assert float(printed(stdout)["validation_mse"]) == report["validation_mse"]
+    assert (out / "kernel.png").is_file()
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "di-1k",
+        "quad-1k",
+        # at toy size quad-5k is quad-1k's code path with another agent count: run by `pytest -m slow`
+        pytest.param("quad-5k", marks=pytest.mark.slow),
+        "coupled-vs-pd",
+        "reuse",
+        "interaction-timing",
+        "kernel-fit",
+    ],
+)
+def test_every_experiment_runs_at_toy_size(tmp_path, name):
+    out = tmp_path / name
+    res = mfcx("experiment", name, "--quick", "--quiet", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    meta = json.loads((out / "meta.json").read_text())  # every results folder records what made it
+    assert "jax" in meta["versions"] and meta["device"]["platform"] == "cpu" and meta["command"][1] == "experiment"
+    if name in ("di-1k", "quad-1k", "quad-5k"):
+        check_solve_case(out, res.stdout, name)
+    else:
+        {
+            "coupled-vs-pd": check_coupled_vs_pd,
+            "reuse": check_reuse,
+            "interaction-timing": check_interaction_timing,
+            "kernel-fit": check_kernel_fit,
+        }[name](out, res.stdout)
+    assert f"results                          {out}" in res.stdout
