@@ -161,9 +161,9 @@ def test_primal_dual_and_coupled_agree_at_small_N(alpha1):
     assert rel_theta <= 1e-5, rel_theta
     rel_a = np.linalg.norm(pd.a - co.a) / np.linalg.norm(co.a)  # the coupled a: K_r c of its controls
     assert rel_a <= 1e-5, rel_a
-    # the coupled objective evaluated independently at the primal-dual controls (measured: equal to 2e-16)
+    # the coupled objective evaluated independently at the primal-dual controls (measured: no difference)
     j_check = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(pd.theta), "expanded"))
-    assert j_check == pytest.approx(j_pd, rel=1e-13)
+    assert j_check == pytest.approx(j_pd, rel=2e-15)
 
 
 class _Recorder:
@@ -191,7 +191,7 @@ def test_mfc_criterion_is_the_gradient_of_J_r():
     for h, state in zip(sol.history, rec.states, strict=True):  # history[k] is measured at theta_{k+1}
         g = grad(jnp.asarray(state.theta))
         # measured: equal to 5e-16 (relative), norms ~1e3
-        assert h["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=1e-14)
+        assert h["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=5e-15)
 
 
 def test_fixed_dual_reproduces_controls_of_a_converged_solve():

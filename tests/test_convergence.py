@@ -1,0 +1,85 @@
+"""The shipped presets with their DEFAULT solver settings (neural features, the presets' alphas, n = 50), solved
+in float32 as the command line does: the quadrotor converges, the double integrator is known not to.
+
+The independent check of a converged solve: its three criteria recomputed in float64 from the returned
+controls and ``a`` alone, by autodiff of the coupled objective J_r (MFC), of each agent's cost (primal) and by
+a rollout of the mean features (dual), with a problem rebuilt in float64.
+"""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfcx
+from mfcx._agent import agent_cost, step_features
+
+
+def _solve_preset_float32(name: str, agents: int) -> tuple[mfcx.PrimalDual, mfcx.Solution]:
+    cfg = mfcx.preset(name)
+    assert cfg.solver.precision == "float32"
+    with jax.enable_x64(False):
+        problem = mfcx.build_problem(cfg)
+        solver = mfcx.build_solver(cfg.solver)
+        x0 = problem.initial.sample(agents, cfg.problem.seed)
+        t0 = time.perf_counter()
+        sol = solver.solve(problem, x0)
+    print(
+        f"{name}, {agents} agents, float32: {sol.stop_reason} after {sol.outer_iterations} outer iterations, "
+        f"{time.perf_counter() - t0:.1f} s; final {sol.final}"
+    )
+    assert sol.theta.dtype == np.float32
+    return solver, sol
+
+
+def _criteria_float64(name: str, sol: mfcx.Solution) -> dict[str, float]:
+    """The primal, dual and MFC criteria of (theta, a) in float64 (PROBLEMS.md, "Stopping")."""
+    problem = mfcx.build_problem(mfcx.preset(name))
+    x0, theta, a = jnp.asarray(sol.x0), jnp.asarray(sol.theta, jnp.float64), jnp.asarray(sol.a, jnp.float64)
+    n_agents = x0.shape[0]
+    j_r = jax.jit(jax.value_and_grad(lambda th: mfcx.coupled_objective(problem, x0, th, "expanded")))
+    objective, g_mfc = j_r(theta)
+    per_agent = jax.jit(jax.vmap(jax.grad(lambda th, x: agent_cost(problem, x, th, a))))(theta, x0)
+    states = jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(x0, theta)
+    c = jnp.mean(jax.vmap(lambda z: step_features(problem, z))(states), axis=0)  # (n, r), centred features
+    return {
+        "primal_grad_norm": float(jnp.linalg.norm(per_agent)) / n_agents,
+        "dual_residual": float(mfcx.dual_residual(a, c, problem.expansion.K_r)),
+        "mfc_grad_norm": float(jnp.linalg.norm(g_mfc)),
+        "objective_Jr": float(objective),
+    }
+
+
+@pytest.mark.slow  # 45 s on 2 busy cores (float32)
+def test_quadrotor_preset_converges_with_its_default_settings():
+    """The paper's quadrotor problem with the shipped solver settings, 200 agents (converges in 43 outer
+    iterations, measured; 50 agents do not converge in 200: their mean features are too noisy)."""
+    solver, sol = _solve_preset_float32("quadrotor", 200)
+    assert sol.converged and sol.stop_reason == "tolerance", sol.final
+    ours = _criteria_float64("quadrotor", sol)
+    print("float64 recomputation:", ours)
+    # the float32 loop's own values against float64, measured relative differences: primal 5.2e-4 and MFC 4.3e-4
+    # (norms of 0.1, float32 gradients), dual 2e-7, objective 7e-8
+    rel = {"primal_grad_norm": 5e-3, "mfc_grad_norm": 5e-3, "dual_residual": 2e-6, "objective_Jr": 1e-6}
+    for key, tol in rel.items():
+        assert ours[key] == pytest.approx(sol.final[key], rel=tol), key
+    for key in ("primal_grad_norm", "dual_residual", "mfc_grad_norm"):
+        assert ours[key] < solver.tol, (key, ours[key])
+
+
+@pytest.mark.slow  # 5.5 to 7 minutes on 2 busy cores (3.5 min of CPU time): 200 x (250 L-BFGS + 750 GD) iterations
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="the double-integrator preset with its default solver settings does not converge: with 10 agents the "
+    "primal criterion stalls between 125 and 145 from the 10th to the 200th dual update, the dual residual "
+    "between 13 and 120 (measured in float32 at every 10th update; 265 and 719 at the first)",
+)
+def test_double_integrator_preset_converges_with_its_default_settings():
+    solver, sol = _solve_preset_float32("double-integrator", 10)
+    assert sol.converged, sol.final
+    ours = _criteria_float64("double-integrator", sol)
+    for key in ("primal_grad_norm", "dual_residual", "mfc_grad_norm"):
+        assert ours[key] < solver.tol, (key, ours[key])
