@@ -148,6 +148,7 @@ def test_sigkill_at_a_random_moment_then_resume_gives_the_uninterrupted_result(t
     res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
     _assert_same_iterates(out, reference)
+    assert _tmp_files(out) == []
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outer_iterations"] == 100 and summary["stopped"] == "max_outer"
     meta = json.loads((out / "meta.json").read_text())
@@ -197,8 +198,8 @@ def test_sigkill_between_the_temporary_checkpoint_and_its_rename_keeps_the_old_o
     assert old.iteration == k - 1 and len(old.history) == k - 1
     full = _meta(reference_dir / "checkpoint.npz")["history"]
     _same_history(old.history, full)
-    # the new one was complete in its temporary file (nothing removes a temporary file after a SIGKILL, and
-    # the resume neither reads nor needs it): proof that the kill came after the fsync and before the rename
+    # the new one was complete in its temporary file (nothing can remove it at a SIGKILL; the resume removes it
+    # without reading it): proof that the kill came after the fsync and before the rename
     tmp = _tmp_files(out)
     assert len(tmp) == 1 and tmp[0].name.startswith(".checkpoint.npz."), tmp
     new = _load_checkpoint(out, tmp[0])
@@ -208,6 +209,7 @@ def test_sigkill_between_the_temporary_checkpoint_and_its_rename_keeps_the_old_o
     assert res.returncode == 0, res.stderr
     assert json.loads((out / "meta.json").read_text())["resumed"][0]["from_iteration"] == k - 1
     _assert_same_iterates(out, reference)
+    assert _tmp_files(out) == []  # the resume removed what the killed writer left behind
 
 
 def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, reference):

@@ -309,6 +309,15 @@ def _atomic(path: Path) -> Iterator[IO[bytes]]:
     _fsync_dir(path.parent)
 
 
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files (``.NAME.*.tmp``, see :func:`_atomic`) that a writer killed mid-write left in
+    ``folder``; returns them. Only for a folder that no other process is writing into (a run being resumed)."""
+    stale = sorted(p for p in Path(folder).glob(".*.tmp") if p.is_file() and not p.is_symlink())
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
 def _current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

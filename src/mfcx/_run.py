@@ -185,6 +185,9 @@ def solve_in_dir(
     state = None
     extra = None
     if resume:
+        from . import _io
+
+        _io.remove_stale_temporaries(out)  # what a kill mid-write left: the resume owns the folder now
         state = ck.load(solver.memory_template(problem))
         if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
             raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
