@@ -1,6 +1,6 @@
 """What the command-line tests share: one persistent JAX compilation cache for the whole test session (toy runs
-compile the same programs; later subprocesses load them instead of compiling again), the toy solver settings and
-a runner for ``python -m mfcx.cli``."""
+compile the same programs; later subprocesses load them instead of compiling again), the toy solver settings, a
+runner for ``python -m mfcx.cli`` and one for ``mfcx.cli.main`` in this process (refusals: no JAX start-up)."""
 
 import os
 import subprocess
@@ -9,7 +9,16 @@ import tempfile
 
 CACHE = os.environ.get("MFCX_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
 os.environ["MFCX_TEST_JAX_CACHE"] = CACHE  # the same folder for every module of the session
-ENV = {**os.environ, "MFCX_COMPILATION_CACHE": CACHE, "JAX_PLATFORMS": "cpu"}
+# The cache is given to JAX itself, with no minimum compile time: a toy solve compiles ~80 programs of 0.1-0.3 s,
+# which mfcx's own cache setting (programs of 0.5 s and more) leaves out. Measured, a toy quadrotor solve
+# (6 agents, 8 steps) on 2 busy cores: 15.5 s warm with mfcx's setting, 6.3 s with this one (14.7 s cold).
+ENV = {
+    **os.environ,
+    "MFCX_COMPILATION_CACHE": "off",  # mfcx leaves JAX's cache settings alone ...
+    "JAX_COMPILATION_CACHE_DIR": CACHE,  # ... so JAX reads these
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_PLATFORMS": "cpu",
+}
 TOY = [
     "--set",
     "solver.max_outer=2",

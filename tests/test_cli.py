@@ -1,23 +1,39 @@
-"""The command line end to end: every preset at toy size, reuse, and refusals (exit 2, one line)."""
+"""The command line end to end: every preset at toy size, reuse, and refusals (exit 2, one line).
+
+Solves run as real subprocesses (as a user runs them); refusals run ``mfcx.cli.main`` in this process (a
+subprocess costs a JAX start-up for one line of output), with one real subprocess refusal as a canary.
+"""
 
 import json
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
+from unittest import mock
 
+import jax
 import numpy as np
 import pytest
 
-from helpers import TOY, mfcx
+from helpers import TOY, JaxReached, assert_one_line_refusal, cli_in_process, mfcx
+from mfcx import cli
+from mfcx._presets import PRESETS
 
 
 def assert_usage_error(res: subprocess.CompletedProcess, *fragments: str) -> None:
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    assert "Traceback" not in res.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
+    assert_one_line_refusal(res.returncode, res.stderr, *fragments)
+
+
+def assert_refused_in_process(argv: list[str], *fragments: str, jax_mode: str = "refuse") -> str:
+    """``mfcx ARGV`` in this process: exit 2, one line with every fragment, nothing on stdout.
+
+    ``jax_mode="refuse"``: refused before JAX is configured; ``"allow"``: a refusal that needs the problem built
+    (the fingerprint of a reused run) comes after, and the run is still never solved."""
+    rc, err, out = cli_in_process(argv, jax=jax_mode)
+    line = assert_one_line_refusal(rc, err, *fragments)
+    assert out == "", out
+    assert jax.config.jax_enable_x64, "the process's float64 setting was changed"
+    return line
 
 
 @pytest.fixture(scope="module")
@@ -34,16 +50,20 @@ def test_solve_writes_its_figures_and_log_by_default(quad_run):
 
 
 def test_presets_lists_both():
-    res = mfcx("presets", "--keys")
-    assert res.returncode == 0
-    assert "quadrotor" in res.stdout and "double-integrator" in res.stdout and "solver.gamma" in res.stdout
+    rc, err, out = cli_in_process(["presets", "--keys"])
+    assert rc == 0 and err == "", err
+    assert "quadrotor" in out and "double-integrator" in out and "solver.gamma" in out
 
 
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
-def test_solve_every_preset_writes_a_run(tmp_path, preset):
-    out = tmp_path / preset
-    res = mfcx("solve", preset, "--agents", "6", "--out", str(out), "--quiet", "--no-plots", *TOY)
-    assert res.returncode == 0, res.stderr
+def test_solve_every_preset_writes_a_run(tmp_path, preset, quad_run):
+    if preset == "quadrotor":  # the session's toy run is this very command (with figures): not solved twice
+        out = quad_run
+    else:
+        out = tmp_path / preset
+        res = mfcx("solve", preset, "--agents", "6", "--out", str(out), "--quiet", "--no-plots", *TOY)
+        assert res.returncode == 0, res.stderr
+        assert not (out / "figures").exists()  # --no-plots
     for name in ("config.toml", "meta.json", "summary.json", "history.csv", "solution.npz", "dual.npz"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
@@ -70,7 +90,6 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["seed"] == 0 and "jax" in meta["versions"] and len(meta["fingerprint"]) == 64
     assert len((out / "history.csv").read_text().strip().splitlines()) == 3
-    assert not (out / "figures").exists()  # --no-plots
     assert summary["stopped"] == "max_outer" and 0 <= summary["unconverged_agents"] <= 6
 
 
@@ -93,8 +112,9 @@ def test_reuse_refuses_another_problem(tmp_path, quad_run):
     cfg = (other / "config.toml").read_text().replace("alpha3 = 2000.0", "alpha3 = 2500.0")
     assert "2500.0" in cfg
     (other / "config.toml").write_text(cfg)
-    res = mfcx("reuse", str(other), "--agents", "4", "--out", str(tmp_path / "x"))
-    assert_usage_error(res, "another problem")
+    assert_refused_in_process(
+        ["reuse", str(other), "--agents", "4", "--out", str(tmp_path / "x")], "another problem", jax_mode="allow"
+    )
     assert not (tmp_path / "x").exists()
 
 
@@ -102,18 +122,19 @@ def test_reuse_refuses_other_grid(tmp_path, quad_run):
     other = tmp_path / "grid"
     shutil.copytree(quad_run, other)
     (other / "config.toml").write_text((other / "config.toml").read_text().replace("n = 8\n", "n = 9\n"))
-    res = mfcx("reuse", str(other), "--agents", "4", "--out", str(tmp_path / "y"))
-    assert_usage_error(res)
+    assert_refused_in_process(
+        ["reuse", str(other), "--agents", "4", "--out", str(tmp_path / "y")], "another problem", jax_mode="allow"
+    )
     assert not (tmp_path / "y").exists()
 
 
 @pytest.mark.parametrize(
-    "corrupt",
-    ["truncate", "garbage", "missing"],
+    "corrupt,fragment",
+    [("truncate", "corrupted or truncated"), ("garbage", "not a zip file"), ("missing", "(no dual.npz)")],
 )
-def test_reuse_refuses_damaged_dual(tmp_path, quad_run, corrupt):
+def test_reuse_refuses_damaged_dual(tmp_path, quad_run, corrupt, fragment):
     run = tmp_path / "damaged"
-    shutil.copytree(quad_run, run)
+    shutil.copytree(quad_run, run, ignore=shutil.ignore_patterns("figures"))
     data = (run / "dual.npz").read_bytes()
     if corrupt == "truncate":
         (run / "dual.npz").write_bytes(data[: len(data) // 2])
@@ -121,8 +142,7 @@ def test_reuse_refuses_damaged_dual(tmp_path, quad_run, corrupt):
         (run / "dual.npz").write_bytes(b"not a zip file at all" * 10)
     else:
         (run / "dual.npz").unlink()
-    res = mfcx("reuse", str(run), "--agents", "4", "--out", str(tmp_path / "z"))
-    assert_usage_error(res)
+    assert_refused_in_process(["reuse", str(run), "--agents", "4", "--out", str(tmp_path / "z")], fragment)
     assert not (tmp_path / "z").exists()
 
 
@@ -145,20 +165,33 @@ def test_reuse_refuses_damaged_dual(tmp_path, quad_run, corrupt):
 )
 def test_bad_input_exits_2_with_one_line(tmp_path, args, fragment):
     out = tmp_path / "never"
-    res = mfcx(*args, "--out", str(out)) if args[0] in ("solve", "reuse", "experiment") else mfcx(*args)
-    assert_usage_error(res, fragment)
+    assert_refused_in_process(
+        [*args, "--out", str(out)] if args[0] in ("solve", "reuse", "experiment") else args, fragment
+    )
     assert not out.exists()
 
 
+def test_bad_input_real_subprocess_canary(tmp_path):
+    """The same refusal from a real ``python -m mfcx.cli``: exit status 2, one line, no traceback, no output."""
+    out = tmp_path / "never"
+    res = mfcx("solve", "quadrotor", "--set", "solver.tol=-1", "--out", str(out))
+    assert_usage_error(res, "solver.tol: expected a finite number > 0")
+    assert res.stdout == "" and not out.exists()
+
+
 def test_out_dir_holding_a_run_is_refused_unless_forced(quad_run, tmp_path):
-    res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(quad_run), *TOY)
-    assert_usage_error(res, "already holds a run")
+    assert_refused_in_process(
+        ["solve", "quadrotor", "--agents", "6", "--out", str(quad_run), *TOY], "already holds a run"
+    )
     out = tmp_path / "again"
+    shutil.copytree(quad_run, out)  # a run already there (the session's, with its figures)
     base = ["solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", "--no-plots", "--no-exact", *TOY]
-    assert mfcx(*base).returncode == 0
-    assert_usage_error(mfcx(*base, "--seed", "4"), "already holds a run")
-    assert mfcx(*base, "--seed", "4", "--force").returncode == 0
+    assert_refused_in_process([*base, "--seed", "4"], "already holds a run")
+    assert json.loads((out / "meta.json").read_text())["seed"] == 0  # untouched by the refusal
+    res = mfcx(*base, "--seed", "4", "--force")
+    assert res.returncode == 0, res.stderr
     assert json.loads((out / "meta.json").read_text())["seed"] == 4
+    assert not (out / "figures").exists()  # the old run replaced as a whole (and --no-plots drew none)
 
 
 def test_config_file_with_preset_base(tmp_path):
@@ -166,13 +199,28 @@ def test_config_file_with_preset_base(tmp_path):
     cfg.write_text(
         'preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 6\nn = 8\n[solver]\nmax_outer = 2\niterations = 3\ngd_iterations = 2\n'
     )
+    # accepted, resolved onto the preset (in this process, stopped where JAX would start: the same solve from a
+    # preset is test_solve_every_preset_writes_a_run[double-integrator])
     out = tmp_path / "mine"
-    res = mfcx("solve", str(cfg), "--out", str(out), "--quiet", "--no-plots")
-    assert res.returncode == 0, res.stderr
-    assert 'dynamics = "double-integrator"' in (out / "config.toml").read_text()
+    resolved = []
+    check = cli._check_features_file
+    with mock.patch.object(cli, "_check_features_file", side_effect=lambda c: (resolved.append(c), check(c))):
+        rc, err, stdout = cli_in_process(["solve", str(cfg), "--out", str(out), "--quiet", "--no-plots"], jax="accept")
+    assert isinstance(rc, JaxReached) and err == "" and stdout == "", (rc, err)
+    di = PRESETS["double-integrator"]
+    assert resolved == [
+        replace(
+            di,
+            name="mine",
+            problem=replace(di.problem, agents=6, n=8),
+            solver=replace(di.solver, max_outer=2, iterations=3, gd_iterations=2),
+        )
+    ]
+    assert 'dynamics = "double-integrator"' in resolved[0].to_toml() and not out.exists()
     bad = tmp_path / "bad.toml"
     bad.write_text("[problem]\nagents = -3\n")
-    assert_usage_error(mfcx("solve", str(bad), "--out", str(tmp_path / "b")), "problem.agents")
+    assert_refused_in_process(["solve", str(bad), "--out", str(tmp_path / "b")], "problem.agents")
     broken = tmp_path / "broken.toml"
     broken.write_text("[problem\n")
-    assert_usage_error(mfcx("solve", str(broken), "--out", str(tmp_path / "c")), "not valid TOML")
+    assert_refused_in_process(["solve", str(broken), "--out", str(tmp_path / "c")], "not valid TOML")
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()

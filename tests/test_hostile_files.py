@@ -2,6 +2,7 @@
 with a ValueError that says what is wrong, and by ``mfcx reuse`` with exit status 2, one line and no output.
 
 One small real run is solved once (a subprocess, as the user would); each case copies it and damages one file.
+``mfcx reuse`` runs in this process for every case (``mfcx.cli.main``), and as a real subprocess for one.
 """
 
 from __future__ import annotations
@@ -11,17 +12,16 @@ import io
 import json
 import pickle
 import shutil
-import subprocess
-import sys
 import tracemalloc
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
-from helpers import ENV, mfcx
+from helpers import assert_one_line_refusal, cli_in_process, mfcx
 from mfcx import _io
 from mfcx import _rundir as rd
 from mfcx._run import load_run
@@ -273,7 +273,7 @@ SOLUTION_CASES = [
 def _damaged(run: Path, tmp: Path, case: str, file: str | None = None) -> Path:
     target, damage, _ = CASES[case]
     bad = tmp / f"run-{case}"
-    shutil.copytree(run, bad, symlinks=True)
+    shutil.copytree(run, bad, symlinks=True, ignore=shutil.ignore_patterns("figures"))  # the figures play no part
     damage(bad / (file or target), run, tmp)
     return bad
 
@@ -372,67 +372,55 @@ def test_huge_file_refused_without_reading(run, tmp_path, monkeypatch):
         rd.load_dual(run / "dual.npz")
 
 
-# ---------------------------------------------------------------- mfcx reuse, the real command line
+# ---------------------------------------------------------------- mfcx reuse, the command line
 
-_BATCH = r"""
-import contextlib, io, json, sys
-from pathlib import Path
-from mfcx.cli import main
-out = []
-for run, dest in json.loads(sys.argv[1]):
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        try:
-            rc = main(["reuse", run, "--agents", "4", "--out", dest, "--quiet"])
-        except BaseException as exc:
-            rc = f"raised {type(exc).__name__}: {exc}"
-    out.append({"rc": rc, "stderr": err.getvalue()})
-print(json.dumps(out))
-"""
+# refused only once the problem is built (its fingerprint against the stored one): JAX is configured first
+AFTER_JAX = {case for case, (_, _, fragment) in CASES.items() if fragment == "another problem"}
 
 
 def _assert_refused(rc: object, stderr: str, fragment: str, dest: Path) -> None:
-    assert rc == 2, (rc, stderr)
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("mfcx: error: "), stderr
-    assert "Traceback" not in stderr and fragment in lines[0], lines[0]
+    assert_one_line_refusal(rc, stderr, fragment)
     assert not dest.exists(), dest
     assert not [p for p in dest.parent.iterdir() if p.name.startswith(f".{dest.name}")], list(dest.parent.iterdir())
 
 
+def _reuse_in_process(bad: Path, dest: Path, case: str) -> None:
+    """``mfcx reuse BAD`` through ``mfcx.cli.main`` here: refused before JAX is configured, except the cases that
+    need the problem built (configure_jax is then skipped, so this process keeps float64); never solved."""
+    rc, err, out = cli_in_process(
+        ["reuse", str(bad), "--agents", "4", "--out", str(dest), "--quiet"],
+        jax="allow" if case in AFTER_JAX else "refuse",
+    )
+    _assert_refused(rc, err, CASES[case][2], dest)
+    assert out == "" and jax.config.jax_enable_x64
+
+
 def test_reuse_refuses_every_damaged_run(run, tmp_path):
-    """Every case through the CLI's ``main`` in ONE fresh process (one JAX start-up, not thirty)."""
-    cases = list(CASES)
-    jobs = []
-    for case in cases:
+    assert AFTER_JAX == {"other-problem", "config-edited", "config-other-n"}
+    for case in CASES:
         bad = _damaged(run, tmp_path, case)
         (tmp_path / f"out-{case}").mkdir()
-        jobs.append((str(bad), str(tmp_path / f"out-{case}" / "reuse")))
-    res = subprocess.run(
-        [sys.executable, "-c", _BATCH, json.dumps(jobs)], capture_output=True, text=True, env=ENV, timeout=600
-    )
-    assert res.returncode == 0, res.stderr
-    results = json.loads(res.stdout.strip().splitlines()[-1])
-    for case, (_, dest), r in zip(cases, jobs, results, strict=True):
-        _assert_refused(r["rc"], r["stderr"], CASES[case][2], Path(dest))
+        _reuse_in_process(bad, tmp_path / f"out-{case}" / "reuse", case)
     assert not (tmp_path / "pwned").exists()
 
 
-@pytest.mark.parametrize("case", ["bit-flip-data", "pickled-entry", "other-problem", "oversized-shape"])
-def test_reuse_subprocess_refuses(run, tmp_path, case):
-    bad = _damaged(run, tmp_path, case)
+def test_reuse_subprocess_refuses(run, tmp_path):
+    """The real command line, once: a pickle payload is refused with exit status 2, one line, and never runs."""
+    bad = _damaged(run, tmp_path, "pickled-entry")
     dest = tmp_path / "outs" / "reuse"
     dest.parent.mkdir()
     res = mfcx("reuse", str(bad), "--agents", "4", "--out", str(dest))
-    _assert_refused(res.returncode, res.stderr, CASES[case][2], dest)
+    _assert_refused(res.returncode, res.stderr, CASES["pickled-entry"][2], dest)
     assert not (tmp_path / "pwned").exists()
 
 
-def test_reuse_subprocess_refuses_zip_bomb(run, tmp_path):
+def test_reuse_refuses_zip_bomb(run, tmp_path, monkeypatch):
     bad = _damaged(run, tmp_path, "truncated-half")
     shutil.copyfile(run / "dual.npz", bad / "dual.npz")
     _zip_bomb(bad / "dual.npz", "a", 64 * 1024**2)
     dest = tmp_path / "outs" / "reuse"
     dest.parent.mkdir()
-    res = mfcx("reuse", str(bad), "--agents", "4", "--out", str(dest), env=ENV | {"MFCX_MAX_ARRAY_BYTES": "8e6"})
-    _assert_refused(res.returncode, res.stderr, "oversized file", dest)
+    monkeypatch.setenv("MFCX_MAX_ARRAY_BYTES", "8e6")  # read when the file is, as from a user's environment
+    rc, err, _ = cli_in_process(["reuse", str(bad), "--agents", "4", "--out", str(dest), "--quiet"])
+    _assert_refused(rc, err, "oversized file", dest)
+    assert "8000000" in err  # the cap set in the environment, not the default
