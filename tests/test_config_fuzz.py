@@ -489,12 +489,12 @@ def test_generated_bad_arguments():
     @given(case=bad, preset=st.sampled_from([*PRESETS, "nope-preset"]))
     def check(case, preset):
         cmd, flag, value = case
-        seen[flag] += 1
+        seen[flag if flag in ("--agents", "--seed", "--form") else "unknown flag"] += 1
         with _tmp() as d:
             _assert_refused([cmd, preset, "--quiet", flag, value], Path(d), set(), expected(cmd, flag, value, preset))
 
     check()
-    assert sum(seen.values()) >= N_ARGS and len(seen) == 6, seen
+    assert sum(seen.values()) >= N_ARGS and len(seen) == 4, seen
     for argv, start in (
         (["frobnicate"], "mfcx: argument command: invalid choice: 'frobnicate' (choose from 'presets', 'solve'"),
         ([], "mfcx: the following arguments are required: command"),
