@@ -31,18 +31,22 @@ def test_stages_add_up_to_the_agent_cost(name, scheme):
     theta = jnp.asarray(rng.normal(size=(3, problem.n, problem.dynamics.control_dim)))
     if name == "quadrotor":
         theta = theta + jnp.asarray([9.81, 0, 0, 0])
-    agents = jax.vmap(lambda x: mfcx.AgentProblem(problem, x, a))(x0)  # a batch: vmap over x0, a shared
-    got = jax.vmap(lambda ag, th: ag.objective(th))(agents, theta)
-    want = jax.vmap(lambda x, th: mfcx.agent_cost(problem, x, th, a))(x0, theta)
+
+    @jax.jit
+    def stagewise(x0, theta, a):  # a batch of agents: vmap over x0, a shared
+        agents = jax.vmap(lambda x: mfcx.AgentProblem(problem, x, a))(x0)
+        value, grad = jax.vmap(lambda ag, th: jax.value_and_grad(ag.objective)(th))(agents, theta)
+        return value, grad, jax.vmap(lambda ag, th: ag.rollout(th))(agents, theta)
+
+    @jax.jit
+    def reference(x0, theta, a):
+        value, grad = jax.vmap(jax.value_and_grad(lambda th, x: mfcx.agent_cost(problem, x, th, a)))(theta, x0)
+        return value, grad, jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(x0, theta)
+
+    (got, g, z), (want, g_ref, z_ref) = stagewise(x0, theta, a), reference(x0, theta, a)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12)
-    for i in range(3):
-        agent = mfcx.AgentProblem(problem, x0[i], a)
-        np.testing.assert_allclose(
-            np.asarray(agent.rollout(theta[i])), np.asarray(mfcx.rollout(problem, x0[i], theta[i])), rtol=1e-13
-        )
-        g = jax.grad(agent.objective)(theta[i])
-        g_ref = jax.grad(lambda th, i=i: mfcx.agent_cost(problem, x0[i], th, a))(theta[i])
-        np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(z), np.asarray(z_ref), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10, atol=1e-10)
     if name == "double-integrator":  # the obstacle term is really in the stages
         assert float(jnp.abs(mfcx.private_cost(problem, x0[0], theta[0]))) > 0
 

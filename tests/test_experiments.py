@@ -17,7 +17,7 @@ from test_metrics import check_summary_against_history, check_summary_against_so
 
 QUICK_AGENTS = 16  # a solve case's --quick swarm
 QUICK_OUTER = 3  # and its outer iterations
-STEPS = 50  # the presets' n (PROBLEMS.md)
+STEPS = 10  # --quick: the presets' n = 50 cut to mfcx._experiments.QUICK_STEPS
 TOL = 0.5
 
 

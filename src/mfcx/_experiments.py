@@ -33,11 +33,16 @@ def _log(quiet: bool, msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
 
+QUICK_STEPS = 10  # --quick: time steps (the presets have 50)
+
+
 def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
+    """A toy size of the same code path: few agents, ``QUICK_STEPS`` steps, a few outer and inner iterations."""
     s = cfg.solver
     return with_agents(
         replace(
             cfg,
+            problem=replace(cfg.problem, n=min(cfg.problem.n, QUICK_STEPS)),
             solver=replace(s, max_outer=outer, iterations=min(s.iterations, 5), gd_iterations=min(s.gd_iterations, 5)),
         ),
         agents,
