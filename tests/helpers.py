@@ -98,3 +98,17 @@ def assert_one_line_refusal(rc: object, stderr: str, *fragments: str) -> str:
     for f in fragments:
         assert f in lines[0], (f, lines[0])
     return lines[0]
+
+
+class Recorder:
+    """A checkpointer that keeps every iteration's state in memory (``PrimalDual.solve`` calls ``due`` and
+    ``write``): the iterates theta^k, a^k of one solve, to compare solves iteration by iteration."""
+
+    def __init__(self):
+        self.states = []
+
+    def due(self, iteration: int) -> bool:
+        return True
+
+    def write(self, state) -> None:
+        self.states.append(state)

@@ -41,10 +41,11 @@ def _run_hidden(*commands: list[str]) -> subprocess.CompletedProcess:
     )
 
 
-def test_solve_and_reuse_without_matplotlib_write_results_and_say_so_in_one_line(tmp_path):
+def test_solve_resume_and_reuse_without_matplotlib_write_results_and_say_so_in_one_line(tmp_path):
     solve, reuse = tmp_path / "solve", tmp_path / "reuse"
     res = _run_hidden(
         ["solve", "quadrotor", "--agents", "4", "--out", str(solve), "--quiet", "--no-exact", *TOY],
+        ["solve", "--resume", str(solve), "--set", "solver.max_outer=3", "--quiet", "--no-exact"],
         ["reuse", str(solve), "--agents", "3", "--out", str(reuse), "--quiet", "--no-exact"],
     )
     assert res.returncode == 0, res.stderr
@@ -52,8 +53,9 @@ def test_solve_and_reuse_without_matplotlib_write_results_and_say_so_in_one_line
     lines = [ln for ln in res.stderr.splitlines() if not ln.startswith("rc ")]
     assert [ln.split(" (then:")[0] for ln in lines] == [
         "mfcx: figures skipped: matplotlib, pillow are not installed; add with: pip install matplotlib pillow"
-    ] * 2, res.stderr
-    assert res.stderr.count("rc 0") == 2
+    ] * 3, res.stderr
+    assert res.stderr.count("rc 0") == 3
+    assert json.loads((solve / "summary.json").read_text())["outer_iterations"] == 3  # the resume ran
     for run in (solve, reuse):
         summary = json.loads((run / "summary.json").read_text())
         assert summary["outer_iterations"] >= 1

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 import mfcx
+from helpers import Recorder
 from mfcx._swarm import AgentLayout
 
 N, STEPS, R = 5, 8, 4
@@ -79,25 +80,11 @@ def _exact_optimum(problem: mfcx.Problem, x0: np.ndarray) -> np.ndarray:
     return theta.reshape(shape)
 
 
-class _Recorder:
-    """A checkpointer that keeps every iteration's state in memory (``PrimalDual.solve`` calls ``due`` and
-    ``write``): the iterates theta^k, a^k of one solve, to compare solves iteration by iteration."""
-
-    def __init__(self):
-        self.states = []
-
-    def due(self, iteration: int) -> bool:
-        return True
-
-    def write(self, state) -> None:
-        self.states.append(state)
-
-
 def _recorded_solve(chunk: int, seed: int = 1) -> dict[str, np.ndarray]:
     """The swept-gamma solve of the LQ problem with its every iterate, on whatever devices JAX has."""
     problem = _lq_problem()
     x0 = problem.initial.sample(N, seed=seed)
-    rec = _Recorder()
+    rec = Recorder()
     sol = mfcx.PrimalDual(**SWEPT, chunk=chunk).solve(problem, x0, checkpoint=rec)
     layout = AgentLayout.plan(N, chunk)
     return {

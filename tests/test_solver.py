@@ -7,6 +7,7 @@ import pytest
 import scipy.optimize
 
 import mfcx
+from helpers import Recorder
 from mfcx._agent import agent_cost
 from mfcx._dual import dual_matrix
 from mfcx._swarm import AgentLayout, per_agent
@@ -166,25 +167,11 @@ def test_primal_dual_and_coupled_agree_at_small_N(alpha1):
     assert j_check == pytest.approx(j_pd, rel=2e-15)
 
 
-class _Recorder:
-    """A checkpointer that keeps every iteration's state in memory (``PrimalDual.solve`` calls ``due`` and
-    ``write``)."""
-
-    def __init__(self):
-        self.states = []
-
-    def due(self, iteration: int) -> bool:
-        return True
-
-    def write(self, state) -> None:
-        self.states.append(state)
-
-
 def test_mfc_criterion_is_the_gradient_of_J_r():
     """The reported MFC norm equals ||grad J_r|| from autodiff of the coupled objective, in every iteration."""
     problem = _small_quadrotor()
     x0 = problem.initial.sample(6, seed=7)
-    rec = _Recorder()
+    rec = Recorder()
     sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0, checkpoint=rec)
     assert len(sol.history) == 2 and [s.iteration for s in rec.states] == [1, 2]
     grad = jax.jit(jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded")))
