@@ -5,6 +5,7 @@ decomposition must give the same value, the same gradient and the same trajector
 double integrator with its obstacle state cost), Euler and RK4, and batched over agents with vmap.
 """
 
+import itertools
 from dataclasses import replace
 
 import jax
@@ -77,3 +78,27 @@ def test_primal_describe_lists_every_field(solver):
     assert desc["type"] == type(solver).__name__ and set(desc) == {"type", *names}
     changed = dataclasses.replace(solver, iterations=solver.iterations + 1)
     assert changed.describe() != desc
+
+
+PRIMAL_SOLVERS = [mfcx.LBFGS(iterations=4, memory=3), mfcx.ZoomLBFGS(iterations=4, memory=3)]
+
+
+@pytest.mark.parametrize("solver", PRIMAL_SOLVERS, ids=lambda s: type(s).__name__)
+def test_primal_protocol_init_and_step(solver):
+    """One entry point carrying its state: minimise is one step from init; steps chained with their state go on
+    decreasing a strictly convex quadratic, and end at its minimiser (a linear solve, numpy)."""
+    rng = np.random.default_rng(4)
+    M = rng.normal(size=(6, 6))
+    A, b = M @ M.T + 6 * np.eye(6), rng.normal(size=6)
+    fun = lambda x: 0.5 * x @ jnp.asarray(A) @ x - jnp.asarray(b) @ x  # noqa: E731
+    x0 = jnp.zeros(6)
+    step = jax.jit(solver.step, static_argnums=0)  # the state is a pytree: it goes in and out of jit
+    x1, state = step(fun, x0, solver.init(x0))
+    np.testing.assert_array_equal(np.asarray(x1), np.asarray(jax.jit(solver.minimise, static_argnums=0)(fun, x0)))
+    values = [float(fun(x0)), float(fun(x1))]
+    x = x1
+    for _ in range(5):
+        x, state = step(fun, x, state)
+        values.append(float(fun(x)))
+    assert all(later <= earlier + 1e-12 for earlier, later in itertools.pairwise(values)), values
+    np.testing.assert_allclose(np.asarray(x), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)

@@ -1,8 +1,8 @@
 """Primal solvers: each agent minimises its own decoupled cost (paper eq. primal_update).
 
-A primal solver is an object with ``minimise(fun, theta0) -> (theta, grad_norm)`` for ONE agent; the
-caller batches it with ``vmap`` so that every agent carries its own optimiser state and line search and
-converges on its own (no L-BFGS over the stacked sum of all agents). Inner iteration counts are fixed, so a
+A primal solver (:class:`PrimalSolver`) is an object with ``init(theta) -> state`` and ``step(fun, theta,
+state) -> (theta, state)`` for ONE agent (one inner budget per call); the caller batches it with ``vmap`` so
+that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the stacked sum of all agents). Inner iteration counts are fixed, so a
 vmapped batch costs the same whatever the agents do; an agent whose gradient norm is already at or below
 ``tol`` takes no further steps.
 """
@@ -25,19 +25,26 @@ from ._config import LINE_SEARCH_STEPS
 
 
 class PrimalSolver(eqx.Module):
-    """Abstract single-agent minimiser of a smooth scalar function of the controls."""
+    """The primal-solver protocol: ONE agent's approximate minimiser of a smooth scalar function of its controls.
+
+    ``init(theta)`` makes the solver's state (a pytree; None when nothing is carried), and ``step(fun, theta,
+    state)`` spends one inner budget (a fixed number of iterations, so that a vmapped batch costs the same for
+    every agent) and returns the new controls and state. The primal-dual loop calls ``step`` once per dual update
+    and carries the state from one to the next; the checkpoint stores its leaves. ``minimise`` is one ``step``
+    from a fresh state.
+    """
 
     @abc.abstractmethod
+    def init(self, theta: Array) -> object:
+        """The state carried from one inner budget to the next, for controls shaped like ``theta``."""
+
+    @abc.abstractmethod
+    def step(self, fun: Callable[[Array], Array], theta: Array, state: object) -> tuple[Array, object]:
+        """One inner budget on ``fun`` from ``theta`` with ``state``: (new controls, new state)."""
+
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
-        """Approximately minimise ``fun`` from ``theta0``; return the new controls."""
-
-    def init_state(self, theta: Array) -> object:
-        """Optimiser state carried from one dual iteration to the next (None: nothing carried)."""
-        return None
-
-    def minimise_with_state(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, object]:
-        """:meth:`minimise` that also takes and returns the carried state (default: carries nothing)."""
-        return self.minimise(fun, theta0), state
+        """One inner budget from a fresh state; the new controls."""
+        return self.step(fun, theta0, self.init(theta0))[0]
 
     def describe(self) -> dict:
         """The solver's type and EVERY field (generated, so that no setting can drop out of the checkpoint's
@@ -227,13 +234,10 @@ class LBFGS(PrimalSolver):
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
-    def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
-        return self.minimise_with_state(fun, theta0, None)[0]
-
-    def init_state(self, theta: Array) -> CurvatureMemory:
+    def init(self, theta: Array) -> CurvatureMemory:
         return CurvatureMemory.empty(self.memory, theta.size, theta.dtype)
 
-    def minimise_with_state(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, object]:
+    def step(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, object]:
         """Minimise from ``theta0`` starting with the curvature pairs ``state`` of the previous dual iteration.
 
         The objective changes with ``a`` between calls, but only through the interaction term, so the stored
@@ -277,7 +281,11 @@ class ZoomLBFGS(PrimalSolver):
         _check_budget(self)
         v.positive_int("primal.linesearch_steps", self.linesearch_steps)
 
-    def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
+    def init(self, theta: Array) -> None:
+        """Nothing is carried: optax's L-BFGS state starts afresh at every inner budget."""
+        return None
+
+    def step(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, None]:
         theta = theta0
         if self.iterations:
             opt = optax.lbfgs(
@@ -295,4 +303,4 @@ class ZoomLBFGS(PrimalSolver):
                 ),
             )
             theta = _guarded_loop(gd, fun, theta, self.gd_iterations, self.tol)
-        return theta
+        return theta, None

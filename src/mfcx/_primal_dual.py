@@ -190,7 +190,7 @@ class PrimalDual:
     def memory_template(self, problem: Problem) -> tuple[tuple[tuple[int, ...], str], ...]:
         """Per-agent (shape, dtype kind) of each leaf of the primal solver's carried state."""
         theta = jax.ShapeDtypeStruct((problem.n, problem.dynamics.control_dim), jnp.result_type(float))
-        leaves = jax.tree.leaves(jax.eval_shape(self.solver.init_state, theta))
+        leaves = jax.tree.leaves(jax.eval_shape(self.solver.init, theta))
         return tuple((tuple(leaf.shape), np.dtype(leaf.dtype).kind) for leaf in leaves)
 
     def solve(
@@ -248,7 +248,7 @@ class PrimalDual:
 
         def primal(xs, theta, memory, a):
             def one(x, th, mem, aa):
-                return solver.minimise_with_state(lambda t: agent_cost(problem, x, t, aa), th, mem)
+                return solver.step(lambda t: agent_cost(problem, x, t, aa), th, mem)
 
             return per_agent(one, xs, theta, memory, shared=(a,))
 
@@ -266,9 +266,9 @@ class PrimalDual:
         else:
             a = jnp.asarray(v.finite_array("a", a0, (problem.n, problem.r)), dtype)
         if resume is None:
-            memory = jax.jit(lambda th: per_agent(solver.init_state, th))(theta)
+            memory = jax.jit(lambda th: per_agent(solver.init, th))(theta)
         else:
-            treedef = jax.tree.structure(jax.eval_shape(lambda th: per_agent(solver.init_state, th), theta))
+            treedef = jax.tree.structure(jax.eval_shape(lambda th: per_agent(solver.init, th), theta))
             memory = jax.tree.unflatten(treedef, [layout.pack(leaf) for leaf in resume.memory])
         step_c = jax.jit(step, donate_argnums=(2,)).lower(xs, theta, memory, a, mask).compile()
         compile_time = time.perf_counter() - t_compile
