@@ -73,7 +73,8 @@ def test_quadrotor_preset_converges_with_its_default_settings():
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="the double-integrator preset with its default solver settings does not converge: with 10 agents the "
+    reason="issues 9 and 10 (the fixed dual step; the paper's L-BFGS + GD budget): the double-integrator preset "
+    "with its default solver settings does not converge: with 10 agents the "
     "primal criterion stalls between 125 and 145 from the 10th to the 200th dual update, the dual residual "
     "between 13 and 120 (measured in float32 at every 10th update; 265 and 719 at the first)",
 )

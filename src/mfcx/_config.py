@@ -23,6 +23,7 @@ OBSTACLES = ("none", "paper", "offset", "smooth")
 KERNEL_TYPES = ("gaussian", "imq")
 FEATURE_TYPES = ("neural", "rff")
 PRECISIONS = ("float32", "float64")
+PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an interaction sums (mfcx._interaction)
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._identity import callable_identity, check_identity_name
+from ._identity import callable_name, check_identity_name
 
 OBSTACLE_VARIANTS: tuple[str, ...] = ("paper", "offset", "smooth")
 
@@ -198,8 +198,6 @@ class QuadraticTerminal(TerminalCost):
         return super().describe() | {"alpha3": self.alpha3, "target": list(self.target)}
 
 
-
-
 class CustomRunningCost(RunningCost):
     """User running cost: any JAX-traceable ``fn(t, z, u) -> scalar``."""
 
@@ -215,7 +213,7 @@ class CustomRunningCost(RunningCost):
         return self.fn(t, z, u)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
 
 
 class CustomStateCost(StateCost):
@@ -233,7 +231,7 @@ class CustomStateCost(StateCost):
         return self.fn(t, z)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
 
 
 class CustomTerminalCost(TerminalCost):
@@ -251,7 +249,7 @@ class CustomTerminalCost(TerminalCost):
         return self.fn(z)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
 
 
 def paper_obstacles() -> tuple[BoxGaussian, BoxGaussian]:

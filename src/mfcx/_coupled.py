@@ -29,7 +29,7 @@ from jax import Array
 
 from . import _validate as v
 from ._agent import positions, private_cost_from_states, rollout, step_features
-from ._interaction import Pairs, check_pairs, exact_interaction, pair_normaliser
+from ._interaction import Pairs, check_pairs, exact_interaction, expanded_pair_sum
 from ._primal_dual import Solution, initial_controls
 from ._problem import Problem
 
@@ -52,14 +52,7 @@ def coupled_objective(
     private = jnp.mean(jax.vmap(lambda z, th: private_cost_from_states(problem, z, th))(states, theta))
     if form == "expanded":
         feats = jax.vmap(lambda z: step_features(problem, z))(states)  # (N, n, r)
-        K_r = problem.expansion.K_r
-        c = jnp.mean(feats, axis=0)  # (n, r)
-        if pairs == "all":
-            inter = 0.5 * jnp.sum(c * (c @ K_r))
-        else:  # sum_{i != j} = N^2 c^T K_r c - sum_i zeta_i^T K_r zeta_i at every step, then renormalised
-            n_agents = feats.shape[0]
-            distinct = n_agents * n_agents * jnp.sum(c * (c @ K_r)) - jnp.sum(feats * (feats @ K_r))
-            inter = 0.5 * pair_normaliser(n_agents, pairs) * distinct
+        inter = expanded_pair_sum(feats, problem.expansion.K_r, pairs)
     else:
         pos = jnp.swapaxes(positions(problem, states[:, 1:]), 0, 1)  # (n, N, dim)
         inter = jnp.sum(jax.lax.map(lambda p: exact_interaction(problem.kernel, p, block=block, pairs=pairs), pos))
@@ -81,7 +74,9 @@ def exact_objective(
     if x0.ndim != 2 or x0.shape[1] != d:
         raise ValueError(f"x0: expected shape (N, {d}) (agents x state dimension), got {tuple(x0.shape)}")
     if theta.shape != (x0.shape[0], n, q):
-        raise ValueError(f"theta: expected shape ({x0.shape[0]}, {n}, {q}) (agents x steps x controls), got {tuple(theta.shape)}")
+        raise ValueError(
+            f"theta: expected shape ({x0.shape[0]}, {n}, {q}) (agents x steps x controls), got {tuple(theta.shape)}"
+        )
     f = jax.jit(lambda x, th: coupled_objective(problem, x, th, "exact", block, pairs=pairs))
     return float(f(x0, theta))
 

@@ -227,11 +227,14 @@ def _is_array(obj: object) -> bool:
     return jax is not None and isinstance(obj, jax.Array)
 
 
-def callable_identity(fn: Callable, identity: str | None) -> str | None:
-    """The identity of a user callable: the explicit ``identity`` when given, else :func:`digest` (or None)."""
+def callable_name(fn: Callable, identity: str | None) -> str:
+    """A readable name of a user callable for ``describe()``: its ``identity`` when given, else module:qualname.
+
+    (Its content is in the problem's ``identity`` digests, :meth:`mfcx.Problem.describe`, not hashed twice.)
+    """
     if identity is not None:
         return f"named:{identity}"
-    return digest(fn)
+    return f"{getattr(fn, '__module__', '')}:{getattr(fn, '__qualname__', type(fn).__qualname__)}"
 
 
 def check_identity_name(name: str, identity: object) -> None:

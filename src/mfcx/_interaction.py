@@ -31,12 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._config import PAIRS
 from ._features import KernelExpansion
 from ._kernels import Kernel
 
 DEFAULT_BLOCK = 1024
 Pairs = Literal["all", "distinct", "unbiased"]
-PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")
 
 
 def check_pairs(pairs: object, name: str = "pairs") -> str:
@@ -133,23 +133,25 @@ def mean_features(expansion: KernelExpansion, positions: Array, k: int | Array |
 def expanded_interaction(
     expansion: KernelExpansion, positions: Array, k: int | Array | None = None, *, pairs: Pairs = "all"
 ) -> Array:
-    """The expanded interaction at time step ``k`` (O(N r)): ``F_r = 1/2 c^T K_r c`` for ``pairs="all"``.
-
-    "distinct" and "unbiased" remove the self-pairs ``zeta_i^T K_r zeta_i`` from the sum ``N^2 c^T K_r c`` first
-    (still O(N r)), with the normalisers of :func:`exact_interaction`.
-    """
+    """The expanded interaction at time step ``k`` (O(N r)): ``F_r = 1/2 c^T K_r c`` for ``pairs="all"``."""
     feats = jax.vmap(lambda x: expansion.zeta(x, k))(jnp.asarray(positions))
-    return expanded_from_features(feats, expansion.K_r, pairs)
+    return expanded_pair_sum(feats, expansion.K_r, pairs)
 
 
-def expanded_from_features(feats: Array, K_r: Array, pairs: Pairs = "all") -> Array:
-    """``F_r`` from the features of N agents at one step (shape (N, r)), for the given ``pairs`` convention."""
+def expanded_pair_sum(feats: Array, K_r: Array, pairs: Pairs = "all") -> Array:
+    """``sum_k F_r,k`` from the features of N agents, shape (N, r) for one step or (N, n, r) for n steps.
+
+    "all": ``1/2 c_k^T K_r c_k`` with ``c_k`` the mean features; "distinct" and "unbiased" first remove the
+    self-pairs ``zeta_i^T K_r zeta_i`` from ``N^2 c_k^T K_r c_k`` (still O(N r)), with the normalisers of
+    :func:`exact_interaction`.
+    """
+    check_pairs(pairs)
     n = feats.shape[0]
     c = jnp.mean(feats, axis=0)
-    total = c @ (K_r @ c)  # (1/N^2) sum_{i,j} zeta_i^T K_r zeta_j
-    if check_pairs(pairs) == "all":
+    total = jnp.sum(c * (c @ K_r))  # sum over steps of (1/N^2) sum_{i,j} zeta_i^T K_r zeta_j
+    if pairs == "all":
         return 0.5 * total
-    self_sum = jnp.sum(feats * (feats @ K_r))  # sum_i zeta_i^T K_r zeta_i
+    self_sum = jnp.sum(feats * (feats @ K_r))  # sum over steps of sum_i zeta_i^T K_r zeta_i
     return 0.5 * pair_normaliser(n, pairs) * (n * n * total - self_sum)
 
 

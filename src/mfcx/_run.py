@@ -176,9 +176,11 @@ def solve_in_dir(
     continues with the same iterates as an uninterrupted run; the initial states are drawn again from the
     seed and must equal the checkpoint's. ``on_start`` is called once everything is checked, before solving.
     """
+    # the agents are the config's: a problem given by the caller (a reuse's, rebuilt from the source run) still
+    # takes the states of this config's problem.x0_file when it has one
+    initial = None if problem is None or not cfg.problem.x0_file else build_initial(cfg.problem)
     problem = build_problem(cfg) if problem is None else problem
-    # the agents are the config's: problem.x0_file when given (a reuse on given states), else rho_0
-    initial = build_initial(cfg.problem) if cfg.problem.x0_file else problem.initial
+    initial = problem.initial if initial is None else initial
     x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = build_solver(cfg.solver)
     ck = Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=checkpoint_every, on_write=on_checkpoint)

@@ -154,7 +154,7 @@ def _resume_config(args: argparse.Namespace):
 def _write_figures(path: Path, args: argparse.Namespace, progress) -> None:
     """The run's figures (``figures/``) unless ``--no-plots``. A missing drawing package is one line on stderr
     (and in the log) naming the command that adds it, not an error: the results are written and the exit is 0."""
-    from ._optional import FIGURES, install_hint, missing
+    from ._optional import FIGURES, missing
 
     if getattr(args, "no_plots", False):
         return
@@ -169,19 +169,26 @@ def _write_figures(path: Path, args: argparse.Namespace, progress) -> None:
         else:
             progress.note(f"figures: {len(files)} files in {path / 'figures'}", verbose_only=True)
             return
-    line = f"mfcx: figures skipped: {install_hint(absent)} (then: mfcx report {path} --refresh)"
-    if progress.log is not None:
-        progress.log.write(line)
+    _say_figures_skipped(absent, str(path), progress.log)
+
+
+def _say_figures_skipped(absent: list[str], run: str, log=None) -> None:
+    """THE one line (stderr, and the run's log) that says figures were skipped and how to add them."""
+    from ._optional import install_hint
+
+    line = f"mfcx: figures skipped: {install_hint(absent)} (then: mfcx report {run} --refresh)"
+    if log is not None:
+        log.write(line)
     print(line, file=sys.stderr, flush=True)
 
 
-def _can_draw(out: Path) -> bool:
+def _can_draw() -> bool:
     """Whether the drawing packages are here; if not, the one line that says figures are skipped."""
-    from ._optional import FIGURES, install_hint, missing
+    from ._optional import FIGURES, missing
 
     absent = missing(FIGURES)
     if absent:
-        print(f"mfcx: figures skipped: {install_hint(absent)} (then: mfcx report RUN_DIR --refresh)", file=sys.stderr)
+        _say_figures_skipped(absent, "RUN_DIR")
     return not absent
 
 
@@ -276,17 +283,24 @@ def _write_history_log(path: Path, history: list[dict]) -> None:
     log.close()
 
 
-def _with_x0(cfg, args: argparse.Namespace):
-    """``--x0 FILE.npz``: the config with ``problem.x0_file`` (an absolute path, so that the run's config.toml
-    works from any folder) and, unless ``--agents`` says fewer, as many agents as the file holds. The file is
-    read and checked here, before JAX starts."""
+def _given_states(cfg, args: argparse.Namespace | None = None):
+    """The config's given initial states, checked before JAX starts (one read of the file).
+
+    ``--x0 FILE.npz`` sets ``problem.x0_file`` (an absolute path, so that the run's config.toml works from any
+    folder) and, unless ``--agents`` says fewer, as many agents as the file holds; a ``problem.x0_file`` from a
+    config is checked the same way (first ``agents`` of its states).
+    """
     from dataclasses import replace
 
     from ._io import read_states
+    from ._presets import build_initial
 
-    if getattr(args, "x0", None) is None:
+    x0 = getattr(args, "x0", None)
+    if x0 is None:
+        if cfg.problem.x0_file:
+            build_initial(cfg.problem)
         return cfg
-    path = Path(args.x0)
+    path = Path(x0)
     states = read_states(path, cfg.problem.state_dim, "--x0")
     agents = states.shape[0] if args.agents is None else args.agents
     if agents > states.shape[0]:
@@ -321,20 +335,11 @@ def cmd_solve(args: argparse.Namespace) -> int:
         cfg = apply_overrides(resolve_config(args.config), args.set or [])
         from ._presets import with_agents
 
-        cfg = _with_x0(with_agents(cfg, args.agents, args.seed), args)
+        cfg = _given_states(with_agents(cfg, args.agents, args.seed), args)
         _check_features_file(cfg)
-        _check_x0_file(cfg)
         out = _out_dir(args, cfg.name)
     configure_jax(cfg.solver.precision)
     return _run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving", exact=not args.no_exact)
-
-
-def _check_x0_file(cfg) -> None:
-    """A config's ``problem.x0_file`` is read and checked (and the agents counted) before any work."""
-    from ._presets import build_initial
-
-    if cfg.problem.x0_file:
-        build_initial(cfg.problem)
 
 
 def cmd_reuse(args: argparse.Namespace) -> int:
@@ -358,11 +363,11 @@ def cmd_reuse(args: argparse.Namespace) -> int:
 
         # fresh agents: drawn from rho_0 (not the source run's own given states), or the states of --x0
         cfg = replace(cfg, problem=replace(cfg.problem, x0_file=""))
-        cfg = _with_x0(with_agents(cfg, args.agents, args.seed), args)
+        cfg = _given_states(with_agents(cfg, args.agents, args.seed), args)
         out = _out_dir(args, "reuse")
     else:
         out = run
-        _check_x0_file(cfg)
+        _given_states(cfg)
     from ._rundir import read_dual
 
     if not (run / "dual.npz").is_file():
@@ -387,9 +392,8 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     if args.max_iterations < 1:
         raise UsageError(f"--max-iterations: expected an integer >= 1, got {args.max_iterations}")
     cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
-    cfg = _with_x0(cfg, args)
+    cfg = _given_states(cfg, args)
     _check_features_file(cfg)
-    _check_x0_file(cfg)
     out = _out_dir(args, f"coupled-{cfg.name}")
     configure_jax(cfg.solver.precision)
     from ._progress import Progress
@@ -426,7 +430,7 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
     lower = _floats(args.lower, "--lower", 3) if args.lower else None
     upper = _floats(args.upper, "--upper", 3) if args.upper else None
     out = _out_dir(args, "kernel-fit")
-    plots = not args.no_plots and _can_draw(out)
+    plots = not args.no_plots and _can_draw()
     configure_jax("float32")
     from ._experiments import run_kernel_fit
     from ._progress import Progress
@@ -467,7 +471,7 @@ def cmd_fit_kernel(args: argparse.Namespace) -> int:
 def cmd_interaction_timing(args: argparse.Namespace) -> int:
     sizes = _ints(args.sizes, "--sizes")
     out = _out_dir(args, "interaction-timing")
-    plots = not args.no_plots and _can_draw(out)
+    plots = not args.no_plots and _can_draw()
     configure_jax("float32")
     from ._experiments import run_interaction_timing
 
@@ -486,7 +490,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise ValueError(f"experiment: unknown experiment {args.name!r} (expected one of {', '.join(EXPERIMENTS)})")
     out = _out_dir(args, args.name)
-    plots = not args.no_plots and _can_draw(out)
+    plots = not args.no_plots and _can_draw()
     configure_jax("float32")
     result = run_experiment(args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=plots)
     _write_meta(out, None)
@@ -551,6 +555,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ._config import PAIRS  # numpy-free and JAX-free, like everything the parser needs
+
     p = _Parser(prog="mfcx", description="Mean-field control of swarms with kernel expansions (primal-dual).")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -562,6 +568,13 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--out", help="output directory (default: runs/NAME-TIMESTAMP)")
         sp.add_argument("--force", action="store_true", help="replace an existing run in --out")
         sp.add_argument("--quiet", action="store_true", help="no progress display")
+
+    def x0_flag(sp):
+        sp.add_argument(
+            "--x0",
+            metavar="FILE.npz",
+            help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz",
+        )
 
     def run_flags(sp):
         sp.add_argument(
@@ -579,7 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="seed of the initial states")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. solver.tol=0.5")
     s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective in the summary")
-    s.add_argument("--x0", metavar="FILE.npz", help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz")
+    x0_flag(s)
     run_flags(s)
     common_out(s)
     s.set_defaults(func=cmd_solve)
@@ -589,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--agents", type=int, help="number of fresh agents N")
     s.add_argument("--seed", type=int, default=None, help="seed of their initial states")
     s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective (always beyond 20,000)")
-    s.add_argument("--x0", metavar="FILE.npz", help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz")
+    x0_flag(s)
     run_flags(s)
     common_out(s)
     s.set_defaults(func=cmd_reuse)
@@ -601,12 +614,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--form", choices=("exact", "expanded"), default="expanded")
     s.add_argument(
         "--pairs",
-        choices=("all", "distinct", "unbiased"),
+        choices=PAIRS,
         default="all",
         help="which pairs the interaction sums: all (the paper's, 1/N^2 sum_ij), distinct (1/N^2 sum_i!=j), "
         "unbiased (1/(N(N-1)) sum_i!=j)",
     )
-    s.add_argument("--x0", metavar="FILE.npz", help="given initial states: an .npz with an array x0 (N, d), e.g. a run's solution.npz")
+    x0_flag(s)
     s.add_argument("--max-iterations", type=int, default=5000)
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.add_argument("--verbose", action="store_true", help="also report timings")
