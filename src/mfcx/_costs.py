@@ -20,7 +20,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._identity import callable_name, check_identity_name
+from ._identity import callable_identity, check_identity_name
 
 OBSTACLE_VARIANTS: tuple[str, ...] = ("paper", "offset", "smooth")
 
@@ -213,7 +213,7 @@ class CustomRunningCost(RunningCost):
         return self.fn(t, z, u)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 class CustomStateCost(StateCost):
@@ -231,7 +231,7 @@ class CustomStateCost(StateCost):
         return self.fn(t, z)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 class CustomTerminalCost(TerminalCost):
@@ -249,7 +249,7 @@ class CustomTerminalCost(TerminalCost):
         return self.fn(z)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 def paper_obstacles() -> tuple[BoxGaussian, BoxGaussian]:

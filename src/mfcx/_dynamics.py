@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import _validate as v
-from ._identity import callable_name, check_identity_name
+from ._identity import callable_identity, check_identity_name
 
 
 class Dynamics(eqx.Module):
@@ -153,4 +153,4 @@ class CustomDynamics(Dynamics):
         return self.fn(t, z, u)
 
     def describe(self) -> dict:
-        return super().describe() | {"name": self.name, "fn": callable_name(self.fn, self.identity)}
+        return super().describe() | {"name": self.name, "fn": callable_identity(self.fn, self.identity)}

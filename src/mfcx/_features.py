@@ -21,7 +21,7 @@ from jax import Array
 
 from . import _io
 from . import _validate as v
-from ._identity import callable_name, check_identity_name
+from ._identity import callable_identity, check_identity_name
 
 FEATURES_FORMAT = "mfcx.neural-features"
 ACTIVATIONS: dict[str, Callable[[Array], Array]] = {"tanh": jnp.tanh, "softplus": jax.nn.softplus, "gelu": jax.nn.gelu}
@@ -244,7 +244,7 @@ class CustomFeatures(FeatureMap):
         return self.fn(x)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 class KernelExpansion(eqx.Module):

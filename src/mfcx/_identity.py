@@ -227,14 +227,12 @@ def _is_array(obj: object) -> bool:
     return jax is not None and isinstance(obj, jax.Array)
 
 
-def callable_name(fn: Callable, identity: str | None) -> str:
-    """A readable name of a user callable for ``describe()``: its ``identity`` when given, else module:qualname.
-
-    (Its content is in the problem's ``identity`` digests, :meth:`mfcx.Problem.describe`, not hashed twice.)
-    """
+def callable_identity(fn: Callable, identity: str | None) -> str | None:
+    """The identity of a user callable for ``describe()``: the explicit ``identity`` when given, else :func:`digest`
+    (None when it cannot be established), so that a model's own description tells two functions apart."""
     if identity is not None:
         return f"named:{identity}"
-    return f"{getattr(fn, '__module__', '')}:{getattr(fn, '__qualname__', type(fn).__qualname__)}"
+    return digest(fn)
 
 
 def check_identity_name(name: str, identity: object) -> None:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import _validate as v
-from ._identity import callable_name, check_identity_name
+from ._identity import callable_identity, check_identity_name
 
 
 class Kernel(eqx.Module):
@@ -162,7 +162,7 @@ class CustomKernel(Kernel):
         return self.fn(x, y)
 
     def describe(self) -> dict:
-        return super().describe() | {"fn": callable_name(self.fn, self.identity)}
+        return super().describe() | {"fn": callable_identity(self.fn, self.identity)}
 
 
 KERNELS: dict[str, type[Kernel]] = {"gaussian": GaussianKernel, "imq": InverseMultiquadricKernel}
