@@ -1,0 +1,51 @@
+"""``mfcx reuse``: the primal alone for fresh agents with a saved a (with ``--resume``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .. import cli as _cli  # the package: see "Patching" in its docstring
+from ._common import UsageError, _check_run_flags, _given_states, _out_dir
+from ._solve import _resume_dir
+
+
+def cmd_reuse(args: argparse.Namespace) -> int:
+    from .._config import load_toml
+    from .._presets import PRESETS, with_agents
+
+    _check_run_flags(args)
+    if args.resume:
+        if args.run_dir is not None or args.agents is not None or args.seed is not None or args.x0 is not None:
+            raise UsageError("--resume: the run directory holds the reuse's source a, agents and seed; give none")
+        run = _resume_dir(args.resume)
+    else:
+        if args.run_dir is None or (args.agents is None and args.x0 is None):
+            raise UsageError("reuse: expected RUN_DIR and --agents N or --x0 FILE.npz (or --resume REUSE_DIR)")
+        run = Path(args.run_dir)
+    if not (run / "config.toml").is_file():
+        raise ValueError(f"{run}: not a run directory (no config.toml)")
+    cfg = load_toml(run / "config.toml", PRESETS)
+    if not args.resume:
+        from dataclasses import replace
+
+        # fresh agents: drawn from rho_0 (not the source run's own given states), or the states of --x0
+        cfg = replace(cfg, problem=replace(cfg.problem, x0_file=""))
+        cfg = _given_states(with_agents(cfg, args.agents, args.seed), args)
+        out = _out_dir(args, "reuse")
+    else:
+        out = run
+        _given_states(cfg)
+    from .._rundir import read_dual
+
+    if not (run / "dual.npz").is_file():
+        raise ValueError(f"{run}: not a run directory (no dual.npz)")
+    read_dual(run / "dual.npz")  # damaged or hostile files are refused before JAX starts
+    _cli.configure_jax(cfg.solver.precision)
+    from .._run import load_run
+
+    _, problem, a, _ = load_run(run)
+    meta = None if args.resume else {"reused_from": str(run)}
+    exact = not args.no_exact and cfg.problem.agents <= 20_000  # the exact O(N^2) objective: affordable only so far
+    verb = "resuming reuse of a in" if args.resume else f"reusing a of {run} (primal only) for"
+    return _cli._run_checkpointed(args, cfg, out, verb, exact=exact, problem=problem, reuse_a=a, meta=meta)

@@ -1,0 +1,144 @@
+"""``mfcx solve`` (with ``--resume``), and the checkpointed run it shares with ``mfcx reuse``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .. import cli as _cli  # the package: see "Patching" in its docstring
+from ._common import (
+    EXIT_FAULT,
+    EXIT_SIGNAL,
+    UsageError,
+    _check_run_flags,
+    _given_states,
+    _mode,
+    _out_dir,
+    _print_summary,
+    _write_figures,
+)
+
+
+def _resume_dir(path: str) -> Path:
+    """The run directory of ``--resume``: a config, a checkpoint, and not already converged."""
+    import json
+
+    from .._run import CHECKPOINT_FILE
+
+    run = Path(path)
+    if not (run / "config.toml").is_file():
+        raise ValueError(f"--resume {run}: not a run directory (no config.toml)")
+    if not (run / CHECKPOINT_FILE).is_file():
+        raise ValueError(f"--resume {run}: no {CHECKPOINT_FILE} to resume from")
+    try:
+        converged = json.loads((run / "summary.json").read_text()).get("converged") is True
+    except (OSError, ValueError, AttributeError):
+        converged = False
+    if converged:
+        raise ValueError(f"--resume {run}: the run has already converged")
+    return run
+
+
+def _resume_config(args: argparse.Namespace):
+    """The config of ``--resume RUN_DIR``: the run's own. A config or overrides given too may change only
+    ``solver.max_outer`` (to continue a run that ran out of outer iterations); anything else is refused."""
+    from dataclasses import replace
+
+    from .._config import apply_overrides, load_toml
+    from .._presets import PRESETS, with_agents
+    from .._run import resolve_config
+
+    run = _resume_dir(args.resume)
+    stored = load_toml(run / "config.toml", PRESETS)
+    if args.config is not None:
+        cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
+        what = "the config given differs from the run's config.toml"
+    else:
+        cfg = with_agents(apply_overrides(stored, args.set or []), args.agents, args.seed)
+        what = "--set/--agents/--seed would change the run's config"
+    if replace(cfg, solver=replace(cfg.solver, max_outer=stored.solver.max_outer)) != stored:
+        raise ValueError(f"--resume {run}: {what} (only solver.max_outer may change on resume)")
+    return cfg, run
+
+
+def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, exact: bool, **kw) -> int:
+    """A checkpointed solve or reuse into ``out`` with progress, log, graceful stops, figures and exit status.
+
+    Exit status: 0 when it ran to the end (converged or out of outer iterations: see ``converged``),
+    130/143 after SIGINT/SIGTERM (checkpoint and summary written), 3 after a numerical fault.
+    """
+    from .._interrupt import GracefulStop
+    from .._progress import Progress, RunLog
+    from .._run import LOG_FILE, solve_in_dir
+
+    log = RunLog(out / LOG_FILE)
+    criteria = ("primal_grad_norm",) if kw.get("reuse_a") is not None else None  # a reuse stops on the primal
+    with Progress(
+        cfg.solver.max_outer, cfg.solver.tol, mode=_mode(args), log=log, label=cfg.name, criteria=criteria
+    ) as progress:
+        head = (
+            f"mfcx: {verb} {cfg.name}: {cfg.problem.agents} agents, seed {cfg.problem.seed}, "
+            f"{cfg.solver.precision}, run directory {out}"
+        )
+        stop = GracefulStop(
+            on_signal=lambda name: progress.note(f"{name}: stopping after the current iteration (again to abort)")
+        )
+        with stop:
+            _, sol, summary = solve_in_dir(
+                cfg,
+                out,
+                resume=bool(args.resume),
+                force=args.force,
+                checkpoint_every=args.checkpoint_every,
+                progress=progress,
+                should_stop=stop,
+                on_checkpoint=lambda it: progress.note(f"checkpoint written after iteration {it}", verbose_only=True),
+                on_start=lambda: progress.note(head),
+                exact=exact,
+                command=["mfcx", *sys.argv[1:]],
+                **kw,
+            )
+        progress.note(
+            f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations; compile "
+            f"{sol.compile_time_s:.1f} s, iterations {sol.wall_time_s:.1f} s this session",
+            verbose_only=True,
+        )
+        if sol.stop_reason == "interrupted":
+            progress.note(
+                f"interrupted by {stop.name}: checkpoint after iteration {sol.checkpoint_iteration}; "
+                f"continue with: mfcx {args.command} --resume {out}"
+            )
+        elif sol.stop_reason == "nonfinite":
+            log.write(f"error: {sol.fault}; last good checkpoint: iteration {sol.checkpoint_iteration}")
+        else:
+            _write_figures(out, args, progress)
+    log.close()
+    _print_summary(summary, out)
+    if sol.stop_reason == "nonfinite":
+        kept = f"iteration {sol.checkpoint_iteration}" if sol.checkpoint_iteration else "none written yet"
+        print(f"mfcx: error: {sol.fault} (last good checkpoint: {kept})", file=sys.stderr)
+        return EXIT_FAULT
+    if sol.stop_reason == "interrupted":
+        return EXIT_SIGNAL.get(stop.name or "", 130)
+    return 0
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    from .._config import apply_overrides
+    from .._run import resolve_config
+
+    _check_run_flags(args)
+    if args.resume:
+        cfg, out = _resume_config(args)
+    else:
+        if args.config is None:
+            raise UsageError("solve: expected a preset name or a .toml config (or --resume RUN_DIR)")
+        cfg = apply_overrides(resolve_config(args.config), args.set or [])
+        from .._presets import with_agents
+
+        cfg = _given_states(with_agents(cfg, args.agents, args.seed), args)
+        _cli._check_features_file(cfg)
+        out = _out_dir(args, cfg.name)
+    _cli.configure_jax(cfg.solver.precision)
+    return _cli._run_checkpointed(args, cfg, out, "resuming" if args.resume else "solving", exact=not args.no_exact)
