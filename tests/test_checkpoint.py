@@ -116,7 +116,7 @@ def _load_checkpoint(run: Path, path: Path):
     solver settings of the run's own config, every array against its schema."""
     cfg = load_toml(run / "config.toml", PRESETS)
     problem, solver = mfcx.build_problem(cfg), mfcx.build_solver(cfg.solver)
-    return mfcx.Checkpointer.for_solve(path, problem, solver).load(solver.memory_template(problem))
+    return mfcx.Checkpointer.for_solve(path, problem, solver).load(solver.snapshot_template(problem))
 
 
 def _same_history(ours: list[dict], theirs: list[dict]) -> None:
@@ -284,13 +284,13 @@ def _checkpointer(problem, solver, path, every=1):
 def test_api_resume_continues_with_the_same_iterates(tmp_path):
     problem = _point_mass_problem()
     x0 = problem.initial.sample(10, 0)
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
     full = solver.solve(problem, x0)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz", every=4)
     calls = iter(range(100))
     part = solver.solve(problem, x0, checkpoint=ck, should_stop=lambda: next(calls) >= 5)  # stop after iteration 6
     assert part.stop_reason == "interrupted" and part.outer_iterations == 6 and part.checkpoint_iteration == 6
-    state = ck.load(solver.memory_template(problem))
+    state = ck.load(solver.snapshot_template(problem))
     assert state.iteration == 6 and len(state.history) == 6
     rest = solver.solve(problem, x0, resume=state)
     assert rest.outer_iterations == 9
@@ -309,7 +309,7 @@ def test_float32_resume_continues_with_bit_identical_iterates(tmp_path):
     with jax.enable_x64(False):
         problem = _point_mass_problem()
         x0 = problem.initial.sample(10, 0)
-        solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
+        solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
 
         def keep(iteration: int) -> None:
             if iteration == 6:
@@ -317,9 +317,9 @@ def test_float32_resume_continues_with_bit_identical_iterates(tmp_path):
 
         ck = mfcx.Checkpointer.for_solve(path, problem, solver, every=3, on_write=keep)
         full = solver.solve(problem, x0, checkpoint=ck)
-        state = mfcx.Checkpointer.for_solve(kept, problem, solver).load(solver.memory_template(problem))
+        state = mfcx.Checkpointer.for_solve(kept, problem, solver).load(solver.snapshot_template(problem))
         assert state.iteration == 6 and state.theta.dtype == state.a.dtype == np.float32
-        assert {leaf.dtype for leaf in state.memory if leaf.dtype.kind == "f"} == {np.dtype(np.float32)}
+        assert {leaf.dtype for leaf in state.primal if leaf.dtype.kind == "f"} == {np.dtype(np.float32)}
         rest = solver.solve(problem, x0, resume=state)
     assert full.theta.dtype == rest.theta.dtype == np.float32
     assert rest.outer_iterations == full.outer_iterations == 9
@@ -331,7 +331,7 @@ def test_float32_resume_continues_with_bit_identical_iterates(tmp_path):
 
 def test_same_config_and_seed_give_the_same_result():
     problem = _point_mass_problem()
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=4)
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=4)
     one = solver.solve(problem, problem.initial.sample(7, 3))
     two = solver.solve(problem, problem.initial.sample(7, 3))
     np.testing.assert_array_equal(one.theta, two.theta)
@@ -340,17 +340,19 @@ def test_same_config_and_seed_give_the_same_result():
 
 def test_checkpoint_refuses_another_problem_or_other_settings(tmp_path):
     problem = _point_mass_problem()
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=2)
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=2)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz")
     solver.solve(problem, problem.initial.sample(5, 0), checkpoint=ck)
     other = _point_mass_problem(n=12)
     with pytest.raises(ValueError, match="checkpoint of another problem"):
-        _checkpointer(other, solver, tmp_path / "ck.npz").load(solver.memory_template(problem))
-    faster = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), gamma=20.0, tol=1e-9, max_outer=2)
+        _checkpointer(other, solver, tmp_path / "ck.npz").load(solver.snapshot_template(problem))
+    faster = mfcx.PrimalDual(
+        primal=mfcx.LBFGS(iterations=3), outer=mfcx.ProximalDual(gamma=20.0), tol=1e-9, max_outer=2
+    )
     with pytest.raises(ValueError, match="other solver settings"):
-        _checkpointer(problem, faster, tmp_path / "ck.npz").load(solver.memory_template(problem))
-    with pytest.raises(ValueError, match="memory"):
-        ck.load(mfcx.PrimalDual(solver=mfcx.LBFGS(memory=4)).memory_template(problem))
+        _checkpointer(problem, faster, tmp_path / "ck.npz").load(solver.snapshot_template(problem))
+    with pytest.raises(ValueError, match="entry 'primal.0'"):  # another primal state (4 curvature pairs, not 10)
+        ck.load(mfcx.PrimalDual(primal=mfcx.LBFGS(memory=4)).snapshot_template(problem))
 
 
 VMAX = 2.0
@@ -366,7 +368,7 @@ def _speed_limited(t, z, u):
 def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpoint(tmp_path):
     problem = _point_mass_problem(mfcx.CustomDynamics(fn=_speed_limited, d=6, q=3))
     x0 = problem.initial.sample(8, 0)
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=1), tol=1e-9, max_outer=40)
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1), tol=1e-9, max_outer=40)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz")
     sol = solver.solve(problem, x0, checkpoint=ck)
     assert sol.stop_reason == "nonfinite" and not sol.converged
@@ -378,7 +380,7 @@ def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpo
     assert "first offending quantity: gradient" in sol.fault
     assert bad["nonfinite_agents"] >= 1
     # the checkpoint and the returned iterate are the last good ones: finite, iteration k - 1
-    state = ck.load(solver.memory_template(problem))
+    state = ck.load(solver.snapshot_template(problem))
     assert state.iteration == k - 1 == sol.checkpoint_iteration
     np.testing.assert_array_equal(state.theta, sol.theta)
     grads = jax.vmap(jax.grad(lambda th, x: agent_cost(problem, x, th, jnp.asarray(sol.a))))(
@@ -390,11 +392,10 @@ def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpo
 def test_unconverged_agents_are_counted_against_an_independent_gradient():
     problem = _point_mass_problem()
     x0 = problem.initial.sample(12, 1)
-    a = np.asarray(mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=3), max_outer=3, tol=1e-9).solve(problem, x0).a)
+    a = np.asarray(mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), max_outer=3, tol=1e-9).solve(problem, x0).a)
     tol = 0.05
-    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=2), tol=tol, max_outer=1).solve(
-        problem, x0, a0=a, fixed_dual=True
-    )
+    reuse = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=2), outer=mfcx.Reuse(), tol=tol, max_outer=1)
+    sol = reuse.solve(problem, x0, a0=a)
     grads = jax.vmap(jax.grad(lambda th, x: agent_cost(problem, x, th, jnp.asarray(a))))(
         jnp.asarray(sol.theta), jnp.asarray(x0)
     )

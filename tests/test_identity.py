@@ -168,7 +168,7 @@ def test_reuse_and_resume_refuse_a_problem_without_identity(tmp_path):
     with pytest.raises(ValueError, match="had no established identity"):
         mfcx.load_dual(tmp_path / "blind.npz", saved)
     # resume
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=1), max_outer=1)
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1), max_outer=1)
     ck = mfcx.Checkpointer.for_solve(tmp_path / "ck.npz", blind, solver)
     with pytest.raises(ValueError, match="cannot resume: the problem's identity cannot be established"):
-        ck.load(solver.memory_template(blind))
+        ck.load(solver.snapshot_template(blind))

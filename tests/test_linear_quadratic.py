@@ -6,8 +6,8 @@ J(theta) is a convex quadratic in the N x n x q controls. Its minimiser solves H
 g(0) from autodiff of the coupled objective: a computation that shares nothing with the primal-dual loop.
 J is quadratic jointly in (x0, theta), so H does not depend on the initial states: it is built once.
 
-N = 5 agents: on the test session's 2 CPU devices every layout of 5 agents has padding lanes, on 1 device the
-one-chunk layout has none.
+N = 5 agents: every block plan of 5 agents but one of 1-agent blocks has a padding lane. The same plan on one
+device, on the test session's two and on in-process shards gives the same iterates to the last bit.
 """
 
 import functools
@@ -23,13 +23,13 @@ import pytest
 
 import mfcx
 from helpers import Recorder
-from mfcx._swarm import AgentLayout
+from mfcx.backends import BlockPlan
 
 N, STEPS, R = 5, 8, 4
 
 # gamma = 50 and 60 inner iterations were chosen by a sweep on this problem so that the loop reaches tol 1e-6
 # (in 181 outer iterations, measured); the shipped gamma = 10 does not (test_default_settings_reach_the_lq_optimum)
-SWEPT = {"solver": mfcx.LBFGS(iterations=60), "gamma": 50.0, "tol": 1e-6, "max_outer": 400}
+SWEPT = {"primal": mfcx.LBFGS(iterations=60), "outer": mfcx.ProximalDual(gamma=50.0), "tol": 1e-6, "max_outer": 400}
 
 
 def _lq_problem(scale: float = 30.0) -> mfcx.Problem:
@@ -80,13 +80,15 @@ def _exact_optimum(problem: mfcx.Problem, x0: np.ndarray) -> np.ndarray:
     return theta.reshape(shape)
 
 
-def _recorded_solve(chunk: int, seed: int = 1) -> dict[str, np.ndarray]:
-    """The swept-gamma solve of the LQ problem with its every iterate, on whatever devices JAX has."""
+def _recorded_solve(chunk: int, seed: int = 1, backend: mfcx.Backend | None = None) -> dict[str, np.ndarray]:
+    """The swept-gamma solve of the LQ problem with its every iterate, on whatever devices JAX has (or on
+    ``backend``)."""
     problem = _lq_problem()
     x0 = problem.initial.sample(N, seed=seed)
     rec = Recorder()
-    sol = mfcx.PrimalDual(**SWEPT, chunk=chunk).solve(problem, x0, checkpoint=rec)
-    layout = AgentLayout.plan(N, chunk)
+    solver = mfcx.PrimalDual(**SWEPT, chunk=chunk, backend=backend or mfcx.LocalBackend())
+    sol = solver.solve(problem, x0, checkpoint=rec)
+    plan = BlockPlan.plan(N, chunk)
     return {
         "x0": x0,
         "theta": sol.theta,
@@ -95,15 +97,15 @@ def _recorded_solve(chunk: int, seed: int = 1) -> dict[str, np.ndarray]:
         "objective": np.array([h["objective_Jr"] for h in sol.history]),
         "thetas": np.stack([s.theta for s in rec.states]),  # iterations 1 .. K-1 (K: the converged one)
         "as": np.stack([s.a for s in rec.states]),
-        "layout": np.array([layout.devices, layout.chunks, layout.lanes]),
+        "layout": np.array([mfcx.LocalBackend().device_count(plan.blocks), plan.blocks, plan.block]),
     }
 
 
 @pytest.fixture(scope="module")
 def reference() -> dict[str, np.ndarray]:
-    """The solve on the session's 2 devices in ONE chunk of 6 lanes (3 per device, 1 of them padding)."""
+    """The solve on the session's 2 devices in 2 blocks of 3 agents (one per device, 1 padding lane)."""
     out = _recorded_solve(chunk=N)
-    assert out["layout"].tolist() == [2, 1, 6]
+    assert out["layout"].tolist() == [2, 2, 3]
     return out
 
 
@@ -172,17 +174,17 @@ def _assert_same_iterates(sol: dict, ref: dict) -> None:
 
 @pytest.mark.parametrize(
     ("chunk", "layout"),
-    [(1, [2, 3, 2]), pytest.param(2, [2, 2, 4], marks=pytest.mark.slow)],
-    ids=["3x2-lanes", "2x4-lanes"],
+    [(1, [2, 5, 1]), pytest.param(2, [2, 3, 2], marks=pytest.mark.slow)],
+    ids=["5x1-agents", "3x2-agents"],
 )
 def test_agent_layout_does_not_change_the_solution(reference, chunk, layout):
-    """Chunking and padding the agent axis change nothing but reduction order (agents are independent given a).
+    """Blocking and padding the agent axis change nothing but reduction order (agents are independent given a).
 
-    Against the reference's one chunk of 6 lanes (1 padding lane): 3 chunks of 2 lanes (1 padding lane) and,
-    slow, 2 chunks of 4 lanes (3 padding lanes); both reach the exact optimum.
+    Against the reference's 2 blocks of 3 agents (1 padding lane): 5 blocks of 1 agent (no padding) and, slow,
+    3 blocks of 2 agents (1 padding lane); both reach the exact optimum.
     """
     sol = _recorded_solve(chunk)
-    assert sol["layout"].tolist() == layout  # [devices, chunks, lanes]: really another layout
+    assert sol["layout"].tolist() == layout  # [devices, blocks, agents per block]: really another layout
     _assert_same_iterates(sol, reference)
     theta_star = _exact_optimum(_lq_problem(), sol["x0"])
     assert np.linalg.norm(sol["theta"] - theta_star) <= 2e-8 * np.linalg.norm(theta_star)  # measured 2.0e-9
@@ -202,8 +204,8 @@ np.savez(sys.argv[2], **t._recorded_solve(chunk=t.N))
 
 
 def test_one_device_and_two_devices_give_the_same_iterates(reference, tmp_path):
-    """The same solve in a process with ONE CPU device (one unsharded chunk of 5 lanes, no padding) and in this
-    session's two (sharded, one padding lane): the same iterates in every iteration."""
+    """The same solve in a process with ONE CPU device (both blocks on it) and in this session's two (a block on
+    each): the same history and iterates to the last bit."""
     out = tmp_path / "one-device.npz"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     res = subprocess.run(
@@ -216,6 +218,16 @@ def test_one_device_and_two_devices_give_the_same_iterates(reference, tmp_path):
     assert res.returncode == 0, res.stderr
     with np.load(out, allow_pickle=False) as f:
         one = dict(f)
-    assert one["layout"].tolist() == [1, 1, 5]
+    assert one["layout"].tolist() == [1, 2, 3]
     np.testing.assert_array_equal(one["x0"], reference["x0"])
     _assert_same_iterates(one, reference)
+    for key in reference:
+        if key != "layout":
+            np.testing.assert_array_equal(one[key], reference[key], err_msg=key)
+
+
+def test_in_process_shards_give_the_same_iterates_to_the_last_bit(reference):
+    """The blocks run as separate shards (the test double of a distributed backend): bit for bit the same."""
+    sol = _recorded_solve(chunk=N, backend=mfcx.InProcessShards(shards=2))
+    for key in reference:
+        np.testing.assert_array_equal(sol[key], reference[key], err_msg=key)

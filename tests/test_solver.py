@@ -1,5 +1,7 @@
 """The primal solver, the dual step and the primal-dual loop against independent computations."""
 
+from dataclasses import replace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,10 +9,11 @@ import pytest
 import scipy.optimize
 
 import mfcx
+from catalogue import BACKENDS, PRIMAL_SOLVERS
 from helpers import Recorder
 from mfcx._agent import agent_cost
 from mfcx._dual import dual_matrix
-from mfcx._swarm import AgentLayout, per_agent
+from mfcx.backends import BlockPlan
 
 
 def _rosenbrock(x):
@@ -95,24 +98,25 @@ def _small_quadrotor(n_steps=10, r=16):
     return mfcx.build_problem(cfg)
 
 
-def test_batched_primal_equals_each_agent_alone():
-    """The vmapped, chunked, sharded primal step gives each agent what solving it alone gives."""
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("make_primal", PRIMAL_SOLVERS)
+def test_batched_primal_equals_each_agent_alone(make_primal, backend):
+    """The vmapped, blocked primal step on any backend gives each agent what solving it alone gives."""
     problem = _small_quadrotor()
     n_agents = 7
     x0 = problem.initial.sample(n_agents, seed=4)
     a = jnp.asarray(np.random.default_rng(5).normal(size=(problem.n, problem.r)))
     theta0 = np.broadcast_to(np.array([9.81, 0, 0, 0]), (n_agents, problem.n, 4)).copy()
-    solver = mfcx.LBFGS(iterations=15)
-    layout = AgentLayout.plan(n_agents, chunk=2)
-    assert (layout.chunks, layout.lanes, layout.padded) == (2, 4, 8)  # 2 devices x 2, one padding lane
-    xs, ths = layout.pack(x0), layout.pack(theta0)
-    batched = layout.unpack(
-        jax.jit(
-            lambda xs, ths, a: per_agent(
-                lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), xs, ths, shared=(a,)
-            )
-        )(xs, ths, a)
-    )
+    solver = make_primal(15)
+    plan = BlockPlan.plan(n_agents, chunk=2)
+    assert (plan.blocks, plan.block, plan.padded) == (4, 2, 8)  # 4 blocks of 2, one padding lane
+    be = backend()
+
+    def one(x, th, aa):
+        return solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), {}, {}
+
+    xs, ths = be.place(plan, x0), be.place(plan, theta0)
+    batched = be.gather(plan, be.prepare(plan, one, (xs, ths), (a,))((xs, ths), (a,))[0])
     # one agent alone, compiled once for all agents (its x0 and controls are arguments); measured: equal to
     # 1e-13 in controls of magnitude 69
     alone = jax.jit(lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th))
@@ -152,7 +156,9 @@ def test_primal_dual_and_coupled_agree_at_small_N(alpha1):
     """
     problem = _small_double_integrator(alpha1=alpha1)
     x0 = problem.initial.sample(5, seed=6)
-    pd = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=40), gamma=10.0, tol=1e-4, max_outer=300).solve(problem, x0)
+    pd = mfcx.PrimalDual(
+        primal=mfcx.LBFGS(iterations=40), outer=mfcx.ProximalDual(gamma=10.0), tol=1e-4, max_outer=300
+    ).solve(problem, x0)
     assert pd.converged, pd.final
     co = mfcx.Coupled(form="expanded", tol=1e-5, max_iterations=3000).solve(problem, x0)
     assert co.converged, co.final
@@ -172,7 +178,7 @@ def test_mfc_criterion_is_the_gradient_of_J_r():
     problem = _small_quadrotor()
     x0 = problem.initial.sample(6, seed=7)
     rec = Recorder()
-    sol = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0, checkpoint=rec)
+    sol = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0, checkpoint=rec)
     assert len(sol.history) == 2 and [s.iteration for s in rec.states] == [1, 2]
     grad = jax.jit(jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded")))
     for h, state in zip(sol.history, rec.states, strict=True):  # history[k] is measured at theta_{k+1}
@@ -181,12 +187,12 @@ def test_mfc_criterion_is_the_gradient_of_J_r():
         assert h["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=5e-15)
 
 
-def test_fixed_dual_reproduces_controls_of_a_converged_solve():
+def test_reuse_reproduces_controls_of_a_converged_solve():
     problem = _small_quadrotor()
     x0 = problem.initial.sample(5, seed=8)
-    solver = mfcx.PrimalDual(solver=mfcx.LBFGS(iterations=40), tol=1e-3, max_outer=300)
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=40), tol=1e-3, max_outer=300)
     sol = solver.solve(problem, x0)
     assert sol.converged
-    again = solver.solve(problem, x0, a0=sol.a, fixed_dual=True)
+    again = replace(solver, outer=mfcx.Reuse()).solve(problem, x0, a0=sol.a)
     rel = np.linalg.norm(again.theta - sol.theta) / np.linalg.norm(sol.theta)
     assert rel < 1e-4, rel

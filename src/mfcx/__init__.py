@@ -8,7 +8,7 @@ from ._agent import agent_cost as agent_cost
 from ._agent import private_cost as private_cost
 from ._agent import rollout as rollout
 from ._checkpoint import Checkpointer as Checkpointer
-from ._checkpoint import SolverState as SolverState
+from ._checkpoint import Snapshot as Snapshot
 from ._config import RunConfig as RunConfig
 from ._costs import BoxGaussian as BoxGaussian
 from ._costs import ControlEnergy as ControlEnergy
@@ -22,6 +22,7 @@ from ._costs import paper_obstacles as paper_obstacles
 from ._coupled import Coupled as Coupled
 from ._coupled import coupled_objective as coupled_objective
 from ._coupled import exact_objective as exact_objective
+from ._driver import RESULTS as RESULTS
 from ._dual import dual_residual as dual_residual
 from ._dual import dual_update as dual_update
 from ._dynamics import CustomDynamics as CustomDynamics
@@ -50,8 +51,6 @@ from ._presets import PRESETS as PRESETS
 from ._presets import build_problem as build_problem
 from ._presets import build_solver as build_solver
 from ._presets import preset as preset
-from ._primal import LBFGS as LBFGS
-from ._primal import ZoomLBFGS as ZoomLBFGS
 from ._primal_dual import PrimalDual as PrimalDual
 from ._primal_dual import Solution as Solution
 from ._problem import Problem as Problem
@@ -62,5 +61,14 @@ from ._run import summarise as summarise
 from ._run import write_run as write_run
 from ._rundir import load_dual as load_dual
 from ._rundir import save_dual as save_dual
+from .backends import Backend as Backend
+from .backends import InProcessShards as InProcessShards
+from .backends import LocalBackend as LocalBackend
+from .outer import OuterLoop as OuterLoop
+from .outer import ProximalDual as ProximalDual
+from .outer import Reuse as Reuse
+from .primal import LBFGS as LBFGS
+from .primal import PrimalSolver as PrimalSolver
+from .primal import ZoomLBFGS as ZoomLBFGS
 
 __version__ = "0.1.0"

@@ -1,9 +1,11 @@
 """Checkpoints of the primal-dual loop: everything needed to continue a solve exactly where it stopped.
 
-A checkpoint holds the loop state after ``iteration`` completed outer iterations: the controls ``theta``, the
-dual variables ``a``, the primal solver's carried state (the agents' L-BFGS curvature memory, one leaf per
-array, agent axis first), the initial states ``x0`` (drawn once from the seed: the only randomness of a
-solve), the history so far, and the fingerprints of the problem and of the solver settings. Resuming from it
+A checkpoint (a :class:`Snapshot` on disk) holds the loop state after ``iteration`` completed outer iterations:
+the controls ``theta``, the prices ``a`` the next iteration sees, the leaves of the primal solver's state (for
+L-BFGS the agents' curvature memory; agent axis first) and of the outer loop's state, whatever solver and loop
+they are (their shapes are checked against templates from ``jax.eval_shape``), the initial states ``x0`` (drawn
+once from the seed: the only randomness of a solve), the history so far, and the fingerprints of the problem
+and of the solver settings. Resuming from it
 feeds the same arrays to the same compiled step, so the iterates that follow are the ones an uninterrupted run
 computes (bit for bit on the same machine).
 
@@ -25,17 +27,29 @@ from . import _io
 from . import _validate as v
 
 CHECKPOINT_FORMAT = "mfcx.checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: generic primal and outer state leaves
+
+
+Leaves = tuple[tuple[tuple[int, ...], str], ...]  # (shape, dtype kind) of each leaf of a state pytree
 
 
 @dataclass(frozen=True)
-class SolverState:
+class Template:
+    """The expected leaves of a snapshot's states: per agent (primal) and global (outer)."""
+
+    primal: Leaves
+    outer: Leaves
+
+
+@dataclass(frozen=True)
+class Snapshot:
     """The primal-dual loop after ``iteration`` outer iterations (numpy arrays, agent axis first)."""
 
     iteration: int
     theta: np.ndarray  # (N, n, q)
-    a: np.ndarray  # (n, r): the dual variables the next iteration starts from
-    memory: tuple[np.ndarray, ...]  # leaves of the primal solver's carried state, each (N, ...)
+    a: np.ndarray  # (n, r): the prices the next iteration sees
+    primal: tuple[np.ndarray, ...]  # leaves of the primal solver's state, each (N, ...)
+    outer: tuple[np.ndarray, ...]  # leaves of the outer loop's state
     x0: np.ndarray  # (N, d)
     history: list[dict] = field(default_factory=list)
 
@@ -46,15 +60,16 @@ def settings_fingerprint(solver_description: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def save(path: str | Path, state: SolverState, *, problem_fingerprint: str, settings: str) -> None:
+def save(path: str | Path, state: Snapshot, *, problem_fingerprint: str, settings: str) -> None:
     """Write ``state`` to ``path`` atomically."""
     arrays = {
         "theta": np.asarray(state.theta),
         "a": np.asarray(state.a),
         "x0": np.asarray(state.x0),
     }
-    for i, leaf in enumerate(state.memory):
-        arrays[f"memory.{i}"] = np.asarray(leaf)
+    for part in ("primal", "outer"):
+        for i, leaf in enumerate(getattr(state, part)):
+            arrays[f"{part}.{i}"] = np.asarray(leaf)
     meta = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -66,14 +81,12 @@ def save(path: str | Path, state: SolverState, *, problem_fingerprint: str, sett
     _io.write_npz(path, arrays, meta)
 
 
-def load(
-    path: str | Path, *, problem_fingerprint: str, settings: str, memory: tuple[tuple[tuple[int, ...], str], ...]
-) -> SolverState:
+def load(path: str | Path, *, problem_fingerprint: str, settings: str, template: Template) -> Snapshot:
     """Read a checkpoint, refusing one written for another problem or other solver settings.
 
     Args:
-        memory: the expected per-agent (shape, dtype kind) of each leaf of the primal solver's carried state
-            (:meth:`mfcx.PrimalDual.memory_template`); every entry is checked against it.
+        template: the expected leaves of the primal state (per agent) and the outer state
+            (:meth:`mfcx.PrimalDual.snapshot_template`); every entry is checked against it.
     """
     path = Path(path)
     schema: dict = {
@@ -81,8 +94,10 @@ def load(
         "a": (("n", "r"), "f"),
         "x0": (("N", "d"), "f"),
     }
-    for i, (shape, kind) in enumerate(memory):
-        schema[f"memory.{i}"] = (("N", *shape), kind)
+    for i, (shape, kind) in enumerate(template.primal):
+        schema[f"primal.{i}"] = (("N", *shape), kind)
+    for i, (shape, kind) in enumerate(template.outer):
+        schema[f"outer.{i}"] = (shape, kind)
     arrays, meta = _io.read_npz(path, CHECKPOINT_FORMAT, schema, versions=(CHECKPOINT_VERSION,))
     if meta.get("fingerprint") != problem_fingerprint:
         raise ValueError(
@@ -97,11 +112,12 @@ def load(
     history = meta.get("history")
     if not isinstance(history, list) or len(history) != iteration or not all(isinstance(h, dict) for h in history):
         raise ValueError(f"{path}: history: expected {iteration} records")
-    return SolverState(
+    return Snapshot(
         iteration=iteration,
         theta=arrays["theta"],
         a=arrays["a"],
-        memory=tuple(arrays[f"memory.{i}"] for i in range(len(memory))),
+        primal=tuple(arrays[f"primal.{i}"] for i in range(len(template.primal))),
+        outer=tuple(arrays[f"outer.{i}"] for i in range(len(template.outer))),
         x0=arrays["x0"],
         history=history,
     )
@@ -143,15 +159,15 @@ class Checkpointer:
     def due(self, iteration: int) -> bool:
         return iteration % self.every == 0
 
-    def write(self, state: SolverState) -> None:
+    def write(self, state: Snapshot) -> None:
         save(self.path, state, problem_fingerprint=self.problem_fingerprint, settings=self.settings)
         if self.on_write is not None:
             self.on_write(state.iteration)
 
-    def load(self, memory: tuple[tuple[tuple[int, ...], str], ...]) -> SolverState:
+    def load(self, template: Template) -> Snapshot:
         if self.identity_gaps:  # the fingerprint could not tell this problem from another: no blind resume
             raise ValueError(
                 f"{self.path}: cannot resume: the problem's identity cannot be established ({self.identity_gaps[0]}); "
                 'name the callable with identity="..."'
             )
-        return load(self.path, problem_fingerprint=self.problem_fingerprint, settings=self.settings, memory=memory)
+        return load(self.path, problem_fingerprint=self.problem_fingerprint, settings=self.settings, template=template)

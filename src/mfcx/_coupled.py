@@ -1,5 +1,7 @@
 """The coupled baseline: all agents' controls optimised jointly by one L-BFGS (paper §V-D, Fig. 7).
 
+Its iterations run in the same host driver as the primal-dual solver (:func:`mfcx._driver.drive`).
+
 Two objectives, both agent averages over controls of shape (N, n, q):
 
 * ``"exact"``: ``J = (1/N) sum_l private_l + h sum_{k=1}^n F_k`` with the exact O(N^2) interaction
@@ -29,6 +31,7 @@ from jax import Array
 
 from . import _validate as v
 from ._agent import positions, private_cost_from_states, rollout, step_features
+from ._driver import RESULTS, Outcome, drive
 from ._interaction import Pairs, check_pairs, exact_interaction, expanded_pair_sum
 from ._primal_dual import Solution, initial_controls
 from ._problem import Problem
@@ -135,30 +138,20 @@ class Coupled:
         value_grad = jax.jit(jax.value_and_grad(fun)).lower(theta).compile()
         compile_time = time.perf_counter() - t_compile
 
-        history: list[dict] = []
-        converged, reason = False, "max_iterations"
-        t0 = time.perf_counter()
-        for it in range(1, self.max_iterations + 1):
-            new_theta, new_state, value, gnorm = step_c(theta, state)
+        def iterate(state, it: int) -> Outcome:
+            theta, opt_state = state
+            new_theta, new_state, value, gnorm = step_c(theta, opt_state)
             gnorm = float(gnorm)
-            # the norm is measured at theta (before the step): record it, then stop or take the step
-            rec = {
-                "iteration": it,
-                "objective": float(value),
-                "grad_norm": gnorm,
-                "wall_time_s": time.perf_counter() - t0,
-            }
-            history.append(rec)
-            if callback is not None:
-                callback(rec)
-            if not np.isfinite(gnorm):
-                reason = "nonfinite"
-                break
-            if gnorm < self.tol:
-                converged, reason = True, "tolerance"
-                break
-            theta, state = new_theta, new_state
-        wall = time.perf_counter() - t0
+            # the norm is measured at theta (before the step): on convergence theta is kept, else the step taken
+            fault = None if np.isfinite(gnorm) else f"numerical fault at iteration {it}: non-finite gradient norm"
+            converged = fault is None and gnorm < self.tol
+            nxt = state if converged else (new_theta, new_state)
+            return Outcome({"objective": float(value), "grad_norm": gnorm}, nxt, fault, converged)
+
+        driven = drive(
+            iterate, (theta, state), max_steps=self.max_iterations, exhausted=RESULTS.max_iterations, callback=callback
+        )
+        theta = driven.state[0]
         value, grad = value_grad(theta)
         states = jax.vmap(lambda xx, th: rollout(problem, xx, th))(x, theta)
         c = jnp.mean(jax.vmap(lambda z: step_features(problem, z))(states), axis=0)
@@ -167,10 +160,11 @@ class Coupled:
             a=np.asarray(c @ problem.expansion.K_r),
             states=np.asarray(states),
             x0=np.asarray(x0),
-            history=history,
-            converged=converged,
-            stop_reason=reason,
-            wall_time_s=wall,
+            history=driven.history,
+            converged=driven.result == RESULTS.converged,
+            stop_reason=driven.result,
+            wall_time_s=driven.wall_time_s,
             compile_time_s=compile_time,
             final={"objective": float(value), "grad_norm": float(optax.tree.norm(grad))},
+            fault=driven.fault,
         )

@@ -239,3 +239,13 @@ def check_identity_name(name: str, identity: object) -> None:
     """``identity`` of a ``Custom*`` model: None or a non-empty string."""
     if identity is not None and (not isinstance(identity, str) or not identity.strip()):
         raise ValueError(f"{name}: expected None or a non-empty string naming the callable, got {identity!r}")
+
+
+def settings_of(obj: object) -> dict:
+    """A solver's or outer loop's type and EVERY field (dataclass or equinox module), generated so that no setting
+    can drop out of a checkpoint's settings fingerprint; tuples become lists (JSON)."""
+    out: dict = {"type": type(obj).__name__}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out

@@ -17,9 +17,10 @@ from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourie
 from ._grid import TimeGrid
 from ._initial import GaussianInitial, GivenStates, InitialDistribution
 from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
-from ._primal import LBFGS
 from ._primal_dual import PrimalDual
 from ._problem import Problem
+from .outer import ProximalDual
+from .primal import LBFGS
 
 SHIPPED_WEIGHTS = {True: "gaussian-centred.npz", False: "gaussian-workspace.npz"}
 
@@ -149,7 +150,8 @@ def build_solver(cfg: SolverConfig) -> PrimalDual:
         gd_iterations=cfg.gd_iterations,
         gd_learning_rate=cfg.gd_learning_rate,
     )
-    return PrimalDual(solver=primal, gamma=cfg.gamma, tol=cfg.tol, max_outer=cfg.max_outer, chunk=cfg.chunk)
+    outer = ProximalDual(gamma=cfg.gamma)
+    return PrimalDual(primal=primal, outer=outer, tol=cfg.tol, max_outer=cfg.max_outer, chunk=cfg.chunk)
 
 
 def with_agents(cfg: RunConfig, agents: int | None = None, seed: int | None = None) -> RunConfig:

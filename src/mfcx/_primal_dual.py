@@ -1,12 +1,14 @@
 """The primal-dual method (paper §III-B, eqs. primal_update and dual_update) and its stopping rules.
 
-Each outer iteration k:
-  1. primal: every agent, on its own, approximately minimises ``agent_cost(theta; a^k)`` (warm start);
-  2. criteria at ``(theta^{k+1}, a^k)``: primal ``||grad_theta Lagrangian||``, dual ``max_k ||a_k - K_r c_k||``,
-     MFC ``||grad_theta J_r||``, and the worst per-agent gradient (PROBLEMS.md, "Stopping");
-  3. dual: ``a^{k+1} = (I + h_a K_r^-1)^-1 (a^k + h_a c)`` with ``h_a = h gamma``.
-It stops when all three criteria are below ``tol`` and returns ``(theta^{k+1}, a^k)``: the controls are then
-optimal for the returned ``a``, so reusing ``a`` reproduces them.
+Each outer iteration k, with the prices ``a^k`` of the outer loop (:mod:`mfcx.outer`):
+  1. primal: every agent, on its own, approximately minimises ``agent_cost(theta; a^k)`` (warm start) with the
+     primal solver (:mod:`mfcx.primal`);
+  2. criteria at ``(theta^{k+1}, a^k)`` from the swarm's one reduction (:mod:`mfcx.backends`): primal
+     ``||grad_theta Lagrangian||``, dual ``max_k ||a_k - K_r c_k||``, MFC ``||grad_theta J_r||``, and the worst
+     per-agent gradient (PROBLEMS.md, "Stopping");
+  3. the outer loop stops (its criteria below ``tol``) or steps: for :class:`mfcx.ProximalDual`, the paper's
+     ``a^{k+1} = (I + h_a K_r^-1)^-1 (a^k + h_a c)`` with ``h_a = h gamma``.
+The host loop around this is :func:`mfcx._driver.drive`, shared with the coupled solver.
 
 Norms follow the paper: the Lagrangian and ``J_r`` are agent AVERAGES, so their gradients with respect to
 all N x n x q controls are ``(1/N)`` times the per-agent gradients, and their norms shrink like 1/sqrt(N);
@@ -21,7 +23,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,11 +30,13 @@ from jax import Array
 
 from . import _validate as v
 from ._agent import agent_cost, agent_cost_and_features, rollout
-from ._checkpoint import Checkpointer, SolverState
-from ._dual import dual_residual, dual_update
-from ._primal import LBFGS, PrimalSolver
+from ._checkpoint import Checkpointer, Snapshot, Template
+from ._driver import RESULTS, Outcome, drive
+from ._dual import dual_residual
 from ._problem import Problem
-from ._swarm import AgentLayout, per_agent
+from .backends import Backend, BlockPlan, LocalBackend, combine
+from .outer import Measures, OuterLoop, ProximalDual
+from .primal import LBFGS, PrimalSolver
 
 
 @dataclass(frozen=True)
@@ -46,7 +49,7 @@ class Solution:
     x0: np.ndarray  # (N, d) initial states
     history: list[dict]
     converged: bool
-    stop_reason: str
+    stop_reason: RESULTS
     wall_time_s: float
     compile_time_s: float
     final: dict = field(default_factory=dict)
@@ -65,68 +68,7 @@ def initial_controls(problem: Problem, n_agents: int) -> np.ndarray:
     return np.broadcast_to(u0, (n_agents, problem.n, q)).copy()
 
 
-class Evaluation(eqx.Module):
-    """Per-iteration quantities computed over the whole swarm."""
-
-    c: Array  # (n, r) mean features
-    primal: Array
-    dual: Array
-    mfc: Array
-    worst_agent: Array
-    objective_Jr: Array
-    lagrangian: Array
-    unconverged_agents: Array  # agents whose own gradient norm exceeds tol
-    nonfinite: Array  # (len(FAULT_QUANTITIES),) agents with non-finite values, per quantity
-    nonfinite_agents: Array  # agents with any non-finite per-agent quantity
-
-
 FAULT_QUANTITIES = ("states", "cost", "gradient", "features")
-
-
-def _evaluate(
-    problem: Problem, layout: AgentLayout, x0: Array, theta: Array, a: Array, mask: Array, tol: float
-) -> Evaluation:
-    """All criteria at ``(theta, a)``: two batched value-and-gradient passes over the agents."""
-    h, K_r = problem.grid.h, problem.expansion.K_r
-
-    def cost_grad_feats(x, th, aa):
-        (cost, (feats, states_ok)), g = jax.value_and_grad(
-            lambda t: agent_cost_and_features(problem, x, t, aa), has_aux=True
-        )(th)
-        return cost, g, feats, states_ok
-
-    cost, grad, feats, states_ok = per_agent(cost_grad_feats, x0, theta, shared=(a,))
-    c = layout.mean(feats, mask)
-    kc = c @ K_r
-    _, grad_mfc, _, _ = per_agent(cost_grad_feats, x0, theta, shared=(kc,))
-    sq = jnp.sum(grad**2, axis=(2, 3))
-    sq_mfc = jnp.sum(grad_mfc**2, axis=(2, 3))
-    n = layout.n_agents
-    private = cost - h * jnp.sum(a * feats, axis=(2, 3))
-    objective = layout.mean(private, mask) + h * 0.5 * jnp.sum(c * kc)
-    lagr = layout.mean(cost, mask) - 0.5 * h * jnp.sum(a * jnp.linalg.solve(K_r, a.T).T)
-    bad = jnp.stack(
-        [
-            ~states_ok,
-            ~jnp.isfinite(cost),
-            ~jnp.all(jnp.isfinite(grad), axis=(2, 3)),
-            ~jnp.all(jnp.isfinite(feats), axis=(2, 3)),
-        ],
-        axis=-1,
-    )
-    count = lambda b: layout.sum(b.astype(jnp.int32), mask)  # noqa: E731
-    return Evaluation(
-        c=c,
-        primal=jnp.sqrt(layout.sum(sq, mask)) / n,
-        dual=dual_residual(a, c, K_r),
-        mfc=jnp.sqrt(layout.sum(sq_mfc, mask)) / n,
-        worst_agent=jnp.sqrt(layout.max(sq, mask)),
-        objective_Jr=objective,
-        lagrangian=lagr,
-        unconverged_agents=count(~(sq <= tol**2)),
-        nonfinite=count(bad),
-        nonfinite_agents=count(jnp.any(bad, axis=-1)),
-    )
 
 
 def fault_message(rec: dict, counts: dict[str, int], n_agents: int) -> str | None:
@@ -153,45 +95,95 @@ def fault_message(rec: dict, counts: dict[str, int], n_agents: int) -> str | Non
     return None
 
 
+def _agent_measures(problem: Problem, x: Array, theta: Array, a: Array, tol: float) -> tuple[dict, dict]:
+    """ONE agent's contributions to the swarm's criteria at (theta, a): values to sum and values to max."""
+    (cost, (feats, states_ok)), g = jax.value_and_grad(
+        lambda t: agent_cost_and_features(problem, x, t, a), has_aux=True
+    )(theta)
+    sq = jnp.sum(g**2)
+    bad = jnp.stack([~states_ok, ~jnp.isfinite(cost), ~jnp.all(jnp.isfinite(g)), ~jnp.all(jnp.isfinite(feats))])
+    summed = {
+        "feats": feats,
+        "cost": cost,
+        "private": cost - problem.grid.h * jnp.sum(a * feats),
+        "sq": sq,
+        "unconverged": (~(sq <= tol**2)).astype(jnp.int32),
+        "nonfinite": bad.astype(jnp.int32),
+        "nonfinite_agents": jnp.any(bad).astype(jnp.int32),
+    }
+    return summed, {"sq": sq}
+
+
+def _measures(problem: Problem, n_agents: int, tot: dict, sq_mfc: Array, a: Array, c: Array, kc: Array) -> Measures:
+    """The criteria from the swarm's totals (:func:`mfcx.backends.combine`); norms as in the paper."""
+    h, K_r = problem.grid.h, problem.expansion.K_r.astype(a.dtype)
+    return Measures(
+        c=c,
+        primal=jnp.sqrt(tot["sq"]) / n_agents,
+        dual=dual_residual(a, c, K_r),
+        mfc=jnp.sqrt(sq_mfc) / n_agents,
+        worst_agent=jnp.sqrt(tot["max_sq"]),
+        objective_Jr=tot["private"] / n_agents + h * 0.5 * jnp.sum(c * kc),
+        lagrangian=tot["cost"] / n_agents - 0.5 * h * jnp.sum(a * jnp.linalg.solve(K_r, a.T).T),
+        unconverged_agents=tot["unconverged"],
+        nonfinite=tot["nonfinite"],
+        nonfinite_agents=tot["nonfinite_agents"],
+    )
+
+
 @dataclass(frozen=True)
 class PrimalDual:
-    """The primal-dual solver.
+    """The primal-dual solver: a primal solver for every agent, an outer loop for the prices, a backend for where
+    the agents run.
 
     Attributes:
-        solver: the per-agent primal solver (paper: L-BFGS, 20 iterations per dual update for the quadrotor).
-        gamma: proximal parameter of the dual step; ``h_a = h * gamma``. With ``K_r = I`` the step moves ``a``
-            a fraction ``h_a / (1 + h_a)`` of the way to ``K_r c``. The default 10 (``h_a = 0.2`` at h = 0.02)
-            was chosen by a sweep on the quadrotor: ``h_a = 1`` oscillates (the dual residual stalls near 100),
-            ``h_a = 0.04`` converges steadily but five times slower (README, "Choosing gamma").
-        tol: tolerance of all three stopping criteria (paper: 0.5).
+        primal: the per-agent primal solver (paper: L-BFGS, 20 iterations per dual update for the quadrotor).
+        outer: the outer loop (default :class:`mfcx.ProximalDual`, the paper's proximal dual step;
+            :class:`mfcx.Reuse` keeps given prices fixed).
+        tol: tolerance of the stopping criteria (paper: 0.5).
         max_outer: maximum number of outer (dual) iterations.
-        chunk: agents per device per vmapped batch.
+        chunk: agents per block (:class:`mfcx.backends.BlockPlan`); blocks are the unit of work and of the
+            reduction order, so the iterates depend on it (and on nothing about the machine).
+        backend: where the blocks run (default the local devices); it never changes the iterates.
     """
 
-    solver: PrimalSolver = field(default_factory=LBFGS)
-    gamma: float = 10.0
+    primal: PrimalSolver = field(default_factory=LBFGS)
+    outer: OuterLoop = field(default_factory=ProximalDual)
     tol: float = 0.5
     max_outer: int = 200
     chunk: int = 256
+    backend: Backend = field(default_factory=LocalBackend)
 
     def __post_init__(self) -> None:
-        v.positive("solver.gamma", self.gamma)
+        if not isinstance(self.primal, PrimalSolver):
+            raise ValueError(f"solver.primal: expected a primal solver (e.g. mfcx.LBFGS()), got {self.primal!r}")
+        if not isinstance(self.outer, OuterLoop):
+            raise ValueError(f"solver.outer: expected an outer loop (e.g. mfcx.ProximalDual()), got {self.outer!r}")
+        if not isinstance(self.backend, Backend):
+            raise ValueError(f"solver.backend: expected a backend (e.g. mfcx.LocalBackend()), got {self.backend!r}")
         v.positive("solver.tol", self.tol)
         v.positive_int("solver.max_outer", self.max_outer)
         v.positive_int("solver.chunk", self.chunk)
 
-    def h_a(self, problem: Problem) -> float:
-        return problem.grid.h * self.gamma
-
     def settings(self) -> dict:
-        """The settings that determine the iterates (recorded in, and checked against, checkpoints)."""
-        return {"primal": self.solver.describe(), "gamma": self.gamma, "tol": self.tol, "chunk": self.chunk}
+        """The settings that determine the iterates (recorded in, and checked against, checkpoints): the backend
+        is not one of them."""
+        return {"primal": self.primal.describe(), "outer": self.outer.describe(), "tol": self.tol, "chunk": self.chunk}
 
-    def memory_template(self, problem: Problem) -> tuple[tuple[tuple[int, ...], str], ...]:
-        """Per-agent (shape, dtype kind) of each leaf of the primal solver's carried state."""
-        theta = jax.ShapeDtypeStruct((problem.n, problem.dynamics.control_dim), jnp.result_type(float))
-        leaves = jax.tree.leaves(jax.eval_shape(self.solver.init, theta))
-        return tuple((tuple(leaf.shape), np.dtype(leaf.dtype).kind) for leaf in leaves)
+    def snapshot_template(self, problem: Problem) -> Template:
+        """The leaves (shape, dtype kind) of the primal state (per agent) and of the outer state, from
+        ``jax.eval_shape``: what a checkpoint of this solver must hold."""
+        dtype = jnp.result_type(float)
+        theta = jax.ShapeDtypeStruct((problem.n, problem.dynamics.control_dim), dtype)
+        a = jax.ShapeDtypeStruct((problem.n, problem.r), dtype)
+
+        def leaves(tree) -> tuple:
+            return tuple((tuple(x.shape), np.dtype(x.dtype).kind) for x in jax.tree.leaves(tree))
+
+        return Template(
+            primal=leaves(jax.eval_shape(self.primal.init, theta)),
+            outer=leaves(jax.eval_shape(lambda a: self.outer.init(problem, a), a)),
+        )
 
     def solve(
         self,
@@ -200,9 +192,8 @@ class PrimalDual:
         *,
         theta0: np.ndarray | None = None,
         a0: np.ndarray | None = None,
-        fixed_dual: bool = False,
         callback: Callable[[dict], None] | None = None,
-        resume: SolverState | None = None,
+        resume: Snapshot | None = None,
         checkpoint: Checkpointer | None = None,
         should_stop: Callable[[], bool] | None = None,
     ) -> Solution:
@@ -210,9 +201,7 @@ class PrimalDual:
 
         Args:
             theta0: initial controls (N, n, q); default ``initial_controls(problem, N)``.
-            a0: initial dual variables (n, r); default ``K_r c`` of the initial rollout.
-            fixed_dual: keep ``a = a0`` (the reuse of a saved ``a``): primal iterations only, stopping on the
-                primal criterion alone.
+            a0: initial prices (n, r); default ``K_r c`` of the initial rollout. Required by :class:`mfcx.Reuse`.
             callback: called with each iteration's record (for progress display and logs).
             resume: continue from this checkpointed state (``x0`` must be the state's own initial states);
                 the iterates that follow are those of the uninterrupted run.
@@ -225,122 +214,117 @@ class PrimalDual:
         returned iterate and the checkpoint are the last good ones.
         """
         x0 = np.asarray(x0, dtype=np.float64)
-        n_agents = x0.shape[0]
         if x0.ndim != 2 or x0.shape[1] != problem.dynamics.state_dim:
             raise ValueError(f"initial.states: expected shape (N, {problem.dynamics.state_dim}), got {x0.shape}")
-        if fixed_dual and a0 is None:
-            raise ValueError("a: a fixed-dual (reuse) solve needs the dual variables a")
+        n_agents = x0.shape[0]
+        outer, primal, be, tol = self.outer, self.primal, self.backend, self.tol
+        if outer.needs_prices and a0 is None:
+            raise ValueError(f"a: the outer loop {type(outer).__name__} (a reuse) needs the prices a")
         if resume is not None:
             if resume.x0.shape != x0.shape or not np.array_equal(resume.x0, x0):
                 raise ValueError("resume: the checkpoint's initial states differ from x0")
             theta0 = resume.theta
-            if not fixed_dual:
-                a0 = resume.a  # a reuse keeps its fixed a
         dtype = jnp.result_type(float)
-        layout = AgentLayout.plan(n_agents, self.chunk)
-        mask = layout.mask()
-        xs = layout.pack(x0, dtype)
-        theta = layout.pack(initial_controls(problem, n_agents) if theta0 is None else np.asarray(theta0), dtype)
-        h_a = self.h_a(problem)
+        plan = BlockPlan.plan(n_agents, self.chunk)
         K_r = problem.expansion.K_r.astype(dtype)
-        solver = self.solver
-        tol = self.tol
+        xs = be.place(plan, x0, dtype)
+        theta = be.place(plan, initial_controls(problem, n_agents) if theta0 is None else np.asarray(theta0), dtype)
 
-        def primal(xs, theta, memory, a):
-            def one(x, th, mem, aa):
-                return solver.step(lambda t: agent_cost(problem, x, t, aa), th, mem)
+        def primal_step(x, th, mem, a):
+            th, mem = primal.step(lambda t: agent_cost(problem, x, t, a), th, mem)
+            return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
-            return per_agent(one, xs, theta, memory, shared=(a,))
+        def mfc_pass(x, th, kc):
+            return None, {"sq_mfc": _agent_measures(problem, x, th, kc, tol)[1]["sq"]}, {}
 
-        def step(xs, theta, memory, a, mask):
-            theta, memory = primal(xs, theta, memory, a)
-            ev = _evaluate(problem, layout, xs, theta, a, mask, tol)
-            a_next = a if fixed_dual else dual_update(a, ev.c, K_r, h_a)
-            return theta, memory, a_next, ev
+        feature_mean = jax.jit(lambda feats: (feats / n_agents, (feats / n_agents) @ K_r))
+        measures = jax.jit(lambda tot, sq_mfc, a, c, kc: _measures(problem, n_agents, tot, sq_mfc, a, c, kc))
+        outer_step = jax.jit(lambda state, m: outer.step(problem, state, m))
 
-        evaluate = jax.jit(lambda xs, theta, a, mask: _evaluate(problem, layout, xs, theta, a, mask, tol))
         t_compile = time.perf_counter()
-        if a0 is None:
-            zero = jnp.zeros((problem.n, problem.r), dtype)
-            a = evaluate(xs, theta, zero, mask).c @ K_r
-        else:
-            a = jnp.asarray(v.finite_array("a", a0, (problem.n, problem.r)), dtype)
+        zero = jnp.zeros((problem.n, problem.r), dtype)
         if resume is None:
-            memory = jax.jit(lambda th: per_agent(solver.init, th))(theta)
+            memory = be.prepare(plan, lambda th: (primal.init(th), {}, {}), (theta,), ())((theta,), ())[0]
+            if a0 is None:
+                run = be.prepare(
+                    plan, lambda x, th, a: (None, *_agent_measures(problem, x, th, a, tol)), (xs, theta), (zero,)
+                )
+                a0 = np.asarray(feature_mean(combine(run((xs, theta), (zero,))[1])["feats"])[1])
+            a0 = jnp.asarray(v.finite_array("a", a0, (problem.n, problem.r)), dtype)
+            ostate = outer.init(problem, a0)
         else:
-            treedef = jax.tree.structure(jax.eval_shape(lambda th: per_agent(solver.init, th), theta))
-            memory = jax.tree.unflatten(treedef, [layout.pack(leaf) for leaf in resume.memory])
-        step_c = jax.jit(step, donate_argnums=(2,)).lower(xs, theta, memory, a, mask).compile()
+            unit = jax.ShapeDtypeStruct((problem.n, problem.dynamics.control_dim), dtype)
+            mem_def = jax.tree.structure(jax.eval_shape(primal.init, unit))
+            memory = be.place(plan, jax.tree.unflatten(mem_def, list(resume.primal)), dtype)
+            out_def = jax.tree.structure(jax.eval_shape(lambda a: outer.init(problem, a), zero))
+            ostate = jax.tree.unflatten(
+                out_def, [jnp.asarray(x, dtype if x.dtype.kind == "f" else None) for x in resume.outer]
+            )
+        run_primal = be.prepare(plan, primal_step, (xs, theta, memory), (outer.prices(ostate),), donate=(2,))
+        run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
 
-        def state(it, theta, memory, a, history) -> SolverState:
-            return SolverState(
+        def iterate(state, it: int) -> Outcome:
+            theta, memory, ostate = state
+            a = outer.prices(ostate)
+            (theta, memory), parts = run_primal((xs, theta, memory), (a,))
+            tot = combine(parts)
+            c, kc = feature_mean(tot["feats"])
+            sq_mfc = combine(run_mfc((xs, theta), (kc,))[1])["sq_mfc"]
+            m = measures(tot, sq_mfc, a, c, kc)
+            rec = {
+                "primal_grad_norm": float(m.primal),
+                "dual_residual": float(m.dual),
+                "mfc_grad_norm": float(m.mfc),
+                "worst_agent_grad_norm": float(m.worst_agent),
+                "objective_Jr": float(m.objective_Jr),
+                "lagrangian": float(m.lagrangian),
+                "unconverged_agents": int(m.unconverged_agents),
+                "nonfinite_agents": int(m.nonfinite_agents),
+            }
+            counts = dict(zip(FAULT_QUANTITIES, np.asarray(m.nonfinite).tolist(), strict=True))
+            fault = fault_message({"iteration": it, **rec}, counts, n_agents)
+            converged = fault is None and outer.terminate(rec, tol)
+            if fault is None and not converged:
+                ostate = outer_step(ostate, m)
+            return Outcome(rec, (theta, memory, ostate), fault, converged)
+
+        def snapshot(it: int, state, history: list[dict]) -> Snapshot:
+            theta, memory, ostate = state
+            return Snapshot(
                 iteration=it,
-                theta=layout.unpack(theta),
-                a=np.asarray(a),
-                memory=tuple(layout.unpack(leaf) for leaf in jax.tree.leaves(memory)),
+                theta=be.gather(plan, theta),
+                a=np.asarray(outer.prices(ostate)),
+                primal=tuple(jax.tree.leaves(be.gather(plan, memory))),
+                outer=tuple(np.asarray(x) for x in jax.tree.leaves(ostate)),
                 x0=x0,
                 history=list(history),
             )
 
-        history: list[dict] = [] if resume is None else [dict(h) for h in resume.history]
-        start = len(history)
-        t_offset = history[-1]["wall_time_s"] if history else 0.0
-        converged, reason, fault = False, "max_outer", None
-        last_saved = start
-        t0 = time.perf_counter()
-        for it in range(start + 1, self.max_outer + 1):
-            new_theta, new_memory, a_next, ev = step_c(xs, theta, memory, a, mask)
-            rec = {
-                "iteration": it,
-                "primal_grad_norm": float(ev.primal),
-                "dual_residual": float(ev.dual),
-                "mfc_grad_norm": float(ev.mfc),
-                "worst_agent_grad_norm": float(ev.worst_agent),
-                "objective_Jr": float(ev.objective_Jr),
-                "lagrangian": float(ev.lagrangian),
-                "unconverged_agents": int(ev.unconverged_agents),
-                "nonfinite_agents": int(ev.nonfinite_agents),
-                "wall_time_s": t_offset + time.perf_counter() - t0,
-            }
-            counts = dict(zip(FAULT_QUANTITIES, np.asarray(ev.nonfinite).tolist(), strict=True))
-            fault = fault_message(rec, counts, n_agents)
-            history.append(rec)
-            if callback is not None:
-                callback(rec)
-            if fault is not None:
-                # the step that produced the fault is dropped; theta, a and the last checkpoint are the last
-                # good ones (the donated memory is not: a resume starts from the checkpoint)
-                reason = "nonfinite"
-                break
-            theta, memory = new_theta, new_memory
-            done = rec["primal_grad_norm"] <= self.tol
-            if not fixed_dual:
-                done = done and rec["dual_residual"] < self.tol and rec["mfc_grad_norm"] < self.tol
-            if done:
-                converged, reason = True, "tolerance"
-                break
-            a = a_next
-            stop = should_stop is not None and should_stop()
-            if checkpoint is not None and (stop or checkpoint.due(it) or it == self.max_outer):
-                checkpoint.write(state(it, theta, memory, a, history))
-                last_saved = it
-            if stop:
-                reason = "interrupted"
-                break
-        wall = time.perf_counter() - t0
-        states = jax.jit(lambda xs, th: per_agent(lambda x, t: rollout(problem, x, t), xs, th))(xs, theta)
+        driven = drive(
+            iterate,
+            (theta, memory, ostate),
+            max_steps=self.max_outer,
+            history=None if resume is None else resume.history,
+            callback=callback,
+            should_stop=should_stop,
+            checkpoint=checkpoint,
+            snapshot=snapshot,
+        )
+        theta, _, ostate = driven.state
+        states = be.prepare(plan, lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
+        history = driven.history
         return Solution(
-            theta=layout.unpack(theta),
-            a=np.asarray(a),
-            states=layout.unpack(states),
+            theta=be.gather(plan, theta),
+            a=np.asarray(outer.prices(ostate)),
+            states=be.gather(plan, states),
             x0=x0,
             history=history,
-            converged=converged,
-            stop_reason=reason,
-            wall_time_s=wall,
+            converged=driven.result == RESULTS.converged,
+            stop_reason=driven.result,
+            wall_time_s=driven.wall_time_s,
             compile_time_s=compile_time,
             final=history[-1] if history else {},
-            fault=fault,
-            checkpoint_iteration=last_saved if checkpoint is not None else None,
+            fault=driven.fault,
+            checkpoint_iteration=driven.checkpoint_iteration,
         )

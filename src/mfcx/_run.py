@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from ._metrics import swarm_metrics
 from ._presets import PRESETS, build_initial, build_problem, build_solver
 from ._primal_dual import Solution
 from ._problem import Problem
+from .outer import Reuse
 
 SUMMARY_KEYS = (
     "converged",
@@ -183,6 +185,8 @@ def solve_in_dir(
     initial = problem.initial if initial is None else initial
     x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = build_solver(cfg.solver)
+    if reuse_a is not None:
+        solver = replace(solver, outer=Reuse())
     ck = Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=checkpoint_every, on_write=on_checkpoint)
     state = None
     extra = None
@@ -190,7 +194,7 @@ def solve_in_dir(
         from . import _io
 
         _io.remove_stale_temporaries(out)  # what a kill mid-write left: the resume owns the folder now
-        state = ck.load(solver.memory_template(problem))
+        state = ck.load(solver.snapshot_template(problem))
         if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
             raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
         from . import _io
@@ -208,7 +212,6 @@ def solve_in_dir(
         problem,
         x0,
         a0=reuse_a,
-        fixed_dual=reuse_a is not None,
         callback=progress,
         resume=state,
         checkpoint=ck,
@@ -255,10 +258,10 @@ def reuse(
     problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progress: Callable[[dict], None] | None = None
 ) -> Solution:
     """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E)."""
-    solver = build_solver(cfg.solver)
+    solver = replace(build_solver(cfg.solver), outer=Reuse())
     if a.shape != (problem.n, problem.r):
         raise ValueError(f"a: expected shape ({problem.n}, {problem.r}) (time steps x features), got {a.shape}")
-    return solver.solve(problem, x0, a0=a, fixed_dual=True, callback=progress)
+    return solver.solve(problem, x0, a0=a, callback=progress)
 
 
 def coupled_solve(

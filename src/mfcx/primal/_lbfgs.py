@@ -1,101 +1,19 @@
-"""Primal solvers: each agent minimises its own decoupled cost (paper eq. primal_update).
-
-A primal solver (:class:`PrimalSolver`) is an object with ``init(theta) -> state`` and ``step(fun, theta,
-state) -> (theta, state)`` for ONE agent (one inner budget per call); the caller batches it with ``vmap`` so
-that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the stacked sum of all agents). Inner iteration counts are fixed, so a
-vmapped batch costs the same whatever the agents do; an agent whose gradient norm is already at or below
-``tol`` takes no further steps.
-"""
+"""Per-agent L-BFGS with a parallel candidate line search (the paper's primal solver), and gradient descent."""
 
 from __future__ import annotations
 
-import abc
-import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optax
 from jax import Array
 
-from . import _validate as v
-from ._config import LINE_SEARCH_STEPS
-
-
-class PrimalSolver(eqx.Module):
-    """The primal-solver protocol: ONE agent's approximate minimiser of a smooth scalar function of its controls.
-
-    ``init(theta)`` makes the solver's state (a pytree; None when nothing is carried), and ``step(fun, theta,
-    state)`` spends one inner budget (a fixed number of iterations, so that a vmapped batch costs the same for
-    every agent) and returns the new controls and state. The primal-dual loop calls ``step`` once per dual update
-    and carries the state from one to the next; the checkpoint stores its leaves. ``minimise`` is one ``step``
-    from a fresh state.
-    """
-
-    @abc.abstractmethod
-    def init(self, theta: Array) -> object:
-        """The state carried from one inner budget to the next, for controls shaped like ``theta``."""
-
-    @abc.abstractmethod
-    def step(self, fun: Callable[[Array], Array], theta: Array, state: object) -> tuple[Array, object]:
-        """One inner budget on ``fun`` from ``theta`` with ``state``: (new controls, new state)."""
-
-    def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
-        """One inner budget from a fresh state; the new controls."""
-        return self.step(fun, theta0, self.init(theta0))[0]
-
-    def describe(self) -> dict:
-        """The solver's type and EVERY field (generated, so that no setting can drop out of the checkpoint's
-        settings fingerprint); tuples become lists (JSON)."""
-        out: dict = {"type": type(self).__name__}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
-
-
-def _guarded_loop(
-    opt: optax.GradientTransformationExtraArgs,
-    fun: Callable[[Array], Array],
-    theta0: Array,
-    iterations: int,
-    tol: float,
-) -> Array:
-    """Run ``iterations`` steps of an optax line-search optimiser on ``fun``.
-
-    Steps that would produce a non-finite value are rejected (the agent keeps its controls), and an agent
-    whose gradient norm is at most ``tol`` stops moving.
-    """
-    value_and_grad = optax.value_and_grad_from_state(fun)
-
-    def body(_, carry):
-        theta, state = carry
-        value, grad = value_and_grad(theta, state=state)
-        updates, new_state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=fun)
-        new_theta = optax.apply_updates(theta, updates)
-        gnorm = optax.tree.norm(grad)
-        new_value = optax.tree.get(new_state, "value")
-        ok = jnp.isfinite(new_value) & jnp.all(jnp.isfinite(new_theta)) & (gnorm > tol)
-        theta = jnp.where(ok, new_theta, theta)
-        state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, state)
-        return theta, state
-
-    theta, _ = jax.lax.fori_loop(0, iterations, body, (theta0, opt.init(theta0)))
-    return theta
-
+from .._config import LINE_SEARCH_STEPS
+from ._protocol import PrimalSolver, check_budget
 
 DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
-
-
-def _check_budget(solver) -> None:
-    """The fields every L-BFGS + gradient-descent solver shares."""
-    v.positive_int("primal.iterations", solver.iterations, minimum=0)
-    v.positive_int("primal.memory", solver.memory)
-    v.positive_int("primal.gd_iterations", solver.gd_iterations, minimum=0)
-    v.positive("primal.gd_learning_rate", solver.gd_learning_rate)
-    v.nonnegative("primal.tol", solver.tol)
 
 
 def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array) -> Array:
@@ -230,7 +148,7 @@ class LBFGS(PrimalSolver):
     tol: float = eqx.field(default=0.0, static=True)
 
     def __check_init__(self) -> None:
-        _check_budget(self)
+        check_budget(self)
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
@@ -252,55 +170,3 @@ class LBFGS(PrimalSolver):
                 fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate
             )
         return theta, mem
-
-
-class ZoomLBFGS(PrimalSolver):
-    """optax's L-BFGS with its zoom (strong Wolfe) line search, optionally followed by gradient descent.
-
-    The paper uses 20 L-BFGS iterations per dual update for the quadrotor, and 250 L-BFGS then 750
-    gradient-descent iterations for the double integrator. Gradient descent here uses a backtracking
-    (Armijo) line search starting from ``gd_learning_rate``.
-
-    Attributes:
-        iterations: L-BFGS iterations per call.
-        memory: number of stored curvature pairs.
-        linesearch_steps: maximum zoom line-search steps per iteration.
-        gd_iterations: gradient-descent iterations after the L-BFGS ones.
-        gd_learning_rate: initial step of each gradient-descent line search.
-        tol: per-agent gradient norm at which the agent stops moving.
-    """
-
-    iterations: int = eqx.field(default=20, static=True)
-    memory: int = eqx.field(default=10, static=True)
-    linesearch_steps: int = eqx.field(default=20, static=True)
-    gd_iterations: int = eqx.field(default=0, static=True)
-    gd_learning_rate: float = eqx.field(default=1e-2, static=True)
-    tol: float = eqx.field(default=0.0, static=True)
-
-    def __check_init__(self) -> None:
-        _check_budget(self)
-        v.positive_int("primal.linesearch_steps", self.linesearch_steps)
-
-    def init(self, theta: Array) -> None:
-        """Nothing is carried: optax's L-BFGS state starts afresh at every inner budget."""
-        return None
-
-    def step(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, None]:
-        theta = theta0
-        if self.iterations:
-            opt = optax.lbfgs(
-                memory_size=self.memory,
-                linesearch=optax.scale_by_zoom_linesearch(
-                    max_linesearch_steps=self.linesearch_steps, initial_guess_strategy="one", verbose=False
-                ),
-            )
-            theta = _guarded_loop(opt, fun, theta, self.iterations, self.tol)
-        if self.gd_iterations:
-            gd = optax.chain(
-                optax.sgd(learning_rate=self.gd_learning_rate),
-                optax.scale_by_backtracking_linesearch(
-                    max_backtracking_steps=30, decrease_factor=0.5, increase_factor=2.0, store_grad=True
-                ),
-            )
-            theta = _guarded_loop(gd, fun, theta, self.gd_iterations, self.tol)
-        return theta, None

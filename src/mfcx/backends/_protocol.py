@@ -1,0 +1,44 @@
+"""The backend protocol: where the agents' blocks live and run.
+
+A backend places per-agent arrays (agent axis first) as blocks of a :class:`BlockPlan`, runs a per-agent function
+over every block, and returns, besides the per-agent results it keeps resident, the per-block partial sums of
+:func:`mfcx.backends.block_partials`, gathered to the host in block order; :func:`mfcx.backends.combine` turns
+them into totals. A per-agent function is ``fn(*agent_args, *shared) -> (kept, summed, maxed)``: ``kept`` a
+pytree of per-agent outputs (or None), ``summed`` and ``maxed`` dicts of per-agent values to reduce. Agents meet
+nowhere else, which is what lets a backend run blocks on other devices, processes or hosts.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import numpy as np
+
+from ._blocks import BlockPlan
+
+PerAgent = Callable[..., tuple[object, dict, dict]]
+Run = Callable[[tuple, tuple], tuple[object, dict[str, np.ndarray]]]
+
+
+class Backend(abc.ABC):
+    """Places agents, maps a per-agent function over them, returns partial sums, gathers results."""
+
+    @abc.abstractmethod
+    def place(self, plan: BlockPlan, tree: object, dtype=None) -> object:
+        """A pytree of per-agent arrays (leaves (N, ...)) -> the backend's resident blocks of it."""
+
+    @abc.abstractmethod
+    def gather(self, plan: BlockPlan, placed: object) -> object:
+        """Resident blocks -> the pytree of (N, ...) numpy arrays (padding dropped)."""
+
+    @abc.abstractmethod
+    def prepare(
+        self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()
+    ) -> Run:
+        """Compile ``fn`` over the swarm for resident ``args`` and broadcast ``shared`` shaped like these.
+
+        Returns ``run(args, shared) -> (kept, partials)``: ``kept`` resident like ``args``, ``partials`` the
+        per-block partial sums as numpy arrays (C, ...) in block order. ``donate``: indices of ``args`` whose
+        buffers the run may reuse (the caller does not read them afterwards).
+        """

@@ -1,0 +1,6 @@
+"""Outer loops: how the prices ``a`` move between primal steps (one protocol, one module per loop)."""
+
+from ._protocol import Measures as Measures
+from ._protocol import OuterLoop as OuterLoop
+from ._proximal import ProximalDual as ProximalDual
+from ._reuse import Reuse as Reuse

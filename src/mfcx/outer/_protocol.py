@@ -1,0 +1,65 @@
+"""The outer-loop protocol: how the prices ``a`` that every agent sees move from one outer iteration to the next.
+
+Each outer iteration k of :class:`mfcx.PrimalDual`: the agents take one primal step against the prices
+``prices(state)``; the swarm's one reduction gives :class:`Measures` at the new controls; ``terminate`` says
+whether the loop has converged; if not, ``step`` makes the next state. The state is a pytree (its leaves are
+checkpointed like any other), so a loop with momentum, a step size or a penalty resumes bit for bit.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+from jax import Array
+
+from .._identity import settings_of
+from .._problem import Problem
+
+
+class Measures(eqx.Module):
+    """What one reduction over the swarm gives at ``(theta^{k+1}, a^k)`` (agent averages; norms as in the paper)."""
+
+    c: Array  # (n, r) mean features
+    primal: Array  # ||grad_theta Lagrangian||
+    dual: Array  # max_k ||a_k - K_r c_k||
+    mfc: Array  # ||grad_theta J_r||
+    worst_agent: Array  # the largest per-agent gradient norm
+    objective_Jr: Array
+    lagrangian: Array  # the dual function's value at a^k when every agent is at its best response
+    unconverged_agents: Array  # agents whose own gradient norm exceeds tol
+    nonfinite: Array  # (len(FAULT_QUANTITIES),) agents with non-finite values, per quantity
+    nonfinite_agents: Array  # agents with any non-finite per-agent quantity
+
+
+class OuterLoop(eqx.Module):
+    """An outer loop: ``init`` (its state from the first prices), ``prices`` (the ``a`` agents see), ``step``
+    (the next state from the measures) and ``terminate`` (converged yet, from one iteration's record).
+
+    ``criteria`` names the record entries that must all be below the tolerance; the progress display's time
+    estimate uses the same tuple.
+    """
+
+    criteria: ClassVar[tuple[str, ...]] = ("primal_grad_norm", "dual_residual", "mfc_grad_norm")
+    needs_prices: ClassVar[bool] = False  # True: the solve must be given the prices a0
+
+    @abc.abstractmethod
+    def init(self, problem: Problem, a0: Array) -> object:
+        """The state from the first prices ``a0`` (n, r): given, or ``K_r c`` of the initial rollout."""
+
+    @abc.abstractmethod
+    def prices(self, state: object) -> Array:
+        """The prices ``a`` (n, r) the agents see in the next primal step."""
+
+    @abc.abstractmethod
+    def step(self, problem: Problem, state: object, measures: Measures) -> object:
+        """The next state, from the measures at the agents' new controls."""
+
+    def terminate(self, record: dict, tol: float) -> bool:
+        """Converged: every entry of :attr:`criteria` of the iteration's record is below ``tol``."""
+        return all(record[key] < tol for key in self.criteria)
+
+    def describe(self) -> dict:
+        """The loop's type and every field (:func:`mfcx._identity.settings_of`)."""
+        return settings_of(self)

@@ -1,0 +1,9 @@
+"""Primal solvers: each agent minimises its own decoupled cost (paper eq. primal_update).
+
+One protocol (:class:`PrimalSolver`: ``init`` / ``step`` over one inner budget) and one module per solver.
+"""
+
+from ._lbfgs import LBFGS as LBFGS
+from ._lbfgs import CurvatureMemory as CurvatureMemory
+from ._protocol import PrimalSolver as PrimalSolver
+from ._zoom import ZoomLBFGS as ZoomLBFGS

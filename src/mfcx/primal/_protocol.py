@@ -1,0 +1,55 @@
+"""Primal solvers: each agent minimises its own decoupled cost (paper eq. primal_update).
+
+A primal solver (:class:`PrimalSolver`) is an object with ``init(theta) -> state`` and ``step(fun, theta,
+state) -> (theta, state)`` for ONE agent (one inner budget per call); the caller batches it with ``vmap`` so
+that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the stacked sum of all agents). Inner iteration counts are fixed, so a
+vmapped batch costs the same whatever the agents do; an agent whose gradient norm is already at or below
+``tol`` takes no further steps.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+from jax import Array
+
+from .. import _validate as v
+from .._identity import settings_of
+
+
+class PrimalSolver(eqx.Module):
+    """The primal-solver protocol: ONE agent's approximate minimiser of a smooth scalar function of its controls.
+
+    ``init(theta)`` makes the solver's state (a pytree; None when nothing is carried), and ``step(fun, theta,
+    state)`` spends one inner budget (a fixed number of iterations, so that a vmapped batch costs the same for
+    every agent) and returns the new controls and state. The primal-dual loop calls ``step`` once per dual update
+    and carries the state from one to the next; the checkpoint stores its leaves. ``minimise`` is one ``step``
+    from a fresh state.
+    """
+
+    @abc.abstractmethod
+    def init(self, theta: Array) -> object:
+        """The state carried from one inner budget to the next, for controls shaped like ``theta``."""
+
+    @abc.abstractmethod
+    def step(self, fun: Callable[[Array], Array], theta: Array, state: object) -> tuple[Array, object]:
+        """One inner budget on ``fun`` from ``theta`` with ``state``: (new controls, new state)."""
+
+    def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
+        """One inner budget from a fresh state; the new controls."""
+        return self.step(fun, theta0, self.init(theta0))[0]
+
+    def describe(self) -> dict:
+        """The solver's type and every field (:func:`mfcx._identity.settings_of`)."""
+        return settings_of(self)
+
+
+def check_budget(solver) -> None:
+    """The fields every L-BFGS + gradient-descent solver shares."""
+    v.positive_int("primal.iterations", solver.iterations, minimum=0)
+    v.positive_int("primal.memory", solver.memory)
+    v.positive_int("primal.gd_iterations", solver.gd_iterations, minimum=0)
+    v.positive("primal.gd_learning_rate", solver.gd_learning_rate)
+    v.nonnegative("primal.tol", solver.tol)
