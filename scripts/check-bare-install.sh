@@ -13,7 +13,7 @@ trap 'rm -rf "$WORK"' EXIT
 "$WORK/venv/bin/pip" install --quiet -e .
 "$WORK/venv/bin/mfcx" presets >/dev/null
 "$WORK/venv/bin/mfcx" solve quadrotor --agents 4 --out "$WORK/run" --quiet --no-exact \
-    --set solver.max_outer=2 --set solver.iterations=3 --set problem.n=8 2>"$WORK/stderr" || {
+    --set solver.max_outer=2 --set solver.lbfgs.iterations=3 --set problem.n=8 2>"$WORK/stderr" || {
     echo "check-bare-install: mfcx solve failed in a venv without extras:" >&2
     cat "$WORK/stderr" >&2
     exit 1

@@ -23,9 +23,9 @@ TOY = [
     "--set",
     "solver.max_outer=2",
     "--set",
-    "solver.iterations=3",
+    "solver.lbfgs.iterations=3",
     "--set",
-    "solver.gd_iterations=2",
+    "solver.lbfgs.gd_iterations=2",
     "--set",
     "problem.n=8",
 ]

@@ -40,7 +40,7 @@ LONG = [
     "--set",
     "solver.max_outer=100",
     "--set",
-    "solver.iterations=4",
+    "solver.lbfgs.iterations=4",
     "--set",
     "solver.tol=1e-9",
     "--set",
@@ -246,7 +246,7 @@ def test_sigterm_stop_then_resume_refusals(tmp_path, reference):
     assert json.loads((out / "summary.json").read_text())["stopped"] == "interrupted"
     res = mfcx_cli("solve", "quadrotor", "--resume", str(out), "--agents", "25")
     assert res.returncode == 2 and "differs from the run's config" in res.stderr, res.stderr
-    res = mfcx_cli("solve", "--resume", str(out), "--set", "solver.gamma=3")
+    res = mfcx_cli("solve", "--resume", str(out), "--set", "solver.proximal.gamma=3")
     assert res.returncode == 2 and "would change the run's config" in res.stderr, res.stderr
     # the iteration budget alone may change: the run continues to the new max_outer
     done = json.loads((out / "summary.json").read_text())["outer_iterations"]
@@ -477,8 +477,8 @@ def test_cli_numerical_fault_exits_3_keeps_the_last_good_checkpoint(tmp_path, mo
     monkeypatch.setattr(mfcx._run, "build_problem", lambda cfg, **kw: bad)
     out = tmp_path / "run"
     argv = ["solve", "quadrotor", "--agents", "8", "--out", str(out), "--quiet", "--no-plots", "--no-exact"]
-    argv += ["--set", "solver.precision=float64", "--set", "solver.iterations=1", "--set", "solver.tol=1e-9"]
-    argv += ["--set", "solver.gamma=10", "--checkpoint-every", "1"]
+    argv += ["--set", "solver.precision=float64", "--set", "solver.lbfgs.iterations=1", "--set", "solver.tol=1e-9"]
+    argv += ["--set", "solver.proximal.gamma=10", "--checkpoint-every", "1"]
     assert cli.main(argv) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mfcx: error: numerical fault at outer iteration"), err

@@ -52,7 +52,7 @@ def test_solve_writes_its_figures_and_log_by_default(quad_run):
 def test_presets_lists_both():
     rc, err, out = cli_in_process(["presets", "--keys"])
     assert rc == 0 and err == "", err
-    assert "quadrotor" in out and "double-integrator" in out and "solver.gamma" in out
+    assert "quadrotor" in out and "double-integrator" in out and "solver.proximal.gamma" in out
 
 
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
@@ -197,7 +197,7 @@ def test_out_dir_holding_a_run_is_refused_unless_forced(quad_run, tmp_path):
 def test_config_file_with_preset_base(tmp_path):
     cfg = tmp_path / "my.toml"
     cfg.write_text(
-        'preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 6\nn = 8\n[solver]\nmax_outer = 2\niterations = 3\ngd_iterations = 2\n'
+        'preset = "double-integrator"\nname = "mine"\n[problem]\nagents = 6\nn = 8\n[solver]\nmax_outer = 2\n[solver.lbfgs]\niterations = 3\ngd_iterations = 2\n'
     )
     # accepted, resolved onto the preset (in this process, stopped where JAX would start: the same solve from a
     # preset is test_solve_every_preset_writes_a_run[double-integrator])
@@ -213,7 +213,7 @@ def test_config_file_with_preset_base(tmp_path):
             di,
             name="mine",
             problem=replace(di.problem, agents=6, n=8),
-            solver=replace(di.solver, max_outer=2, iterations=3, gd_iterations=2),
+            solver=replace(di.solver, max_outer=2, lbfgs=replace(di.solver.lbfgs, iterations=3, gd_iterations=2)),
         )
     ]
     assert 'dynamics = "double-integrator"' in resolved[0].to_toml() and not out.exists()

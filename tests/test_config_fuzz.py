@@ -19,7 +19,7 @@ import math
 import os
 import tempfile
 from collections import Counter
-from dataclasses import fields
+from dataclasses import fields, is_dataclass, replace
 from pathlib import Path
 from unittest import mock
 
@@ -31,8 +31,8 @@ from hypothesis import strategies as st
 
 from helpers import JaxReached, assert_one_line_refusal, cli_in_process, mfcx
 from mfcx import cli
-from mfcx._config import NAME_PATTERN, SECTIONS, RunConfig, apply_overrides, from_dict, load_toml
-from mfcx._presets import PRESETS
+from mfcx._config import NAME_PATTERN, OUTERS, PRIMALS, SECTIONS, RunConfig, apply_overrides, from_dict, load_toml
+from mfcx._presets import PRESETS, build_solver
 
 SEED = int(os.environ.get("MFCX_FUZZ_SEED", "20250613"))
 SETTINGS = {
@@ -52,8 +52,11 @@ def _log_seed():
 
 # ---------------------------------------------------------------- the schema, as documented
 
+# the tables inside a section (a primal solver's or an outer loop's settings, named by solver.primal / solver.outer)
+TABLES = ("solver.lbfgs", "solver.zoom_lbfgs", "solver.proximal")
+L_BFGS_TABLES = ("solver.lbfgs", "solver.zoom_lbfgs")  # at least one primal iteration in each
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
-POSITIVE += ["kernel.beta", "solver.gd_learning_rate", "solver.gamma", "solver.tol"]
+POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1"]
 INTS = {
     "problem.n": (1, 100_000),
@@ -61,11 +64,12 @@ INTS = {
     "problem.seed": (0, 2**31 - 1),
     "features.r": (2, 100_000),
     "features.seed": (0, 2**31 - 1),
-    "solver.memory": (1, 1000),
     "solver.max_outer": (1, 10_000_000),
     "solver.chunk": (1, 10_000_000),
-    "solver.iterations": (0, 1_000_000),
-    "solver.gd_iterations": (0, 10_000_000),
+    **{f"{t}.memory": (1, 1000) for t in L_BFGS_TABLES},
+    **{f"{t}.iterations": (0, 1_000_000) for t in L_BFGS_TABLES},
+    **{f"{t}.gd_iterations": (0, 10_000_000) for t in L_BFGS_TABLES},
+    "solver.zoom_lbfgs.linesearch_steps": (1, 1000),
 }
 DYNAMICS = ("double-integrator", "quadrotor")
 CHOICES = {
@@ -75,12 +79,40 @@ CHOICES = {
     "kernel.type": ("gaussian", "imq"),
     "features.type": ("neural", "rff"),
     "solver.precision": ("float32", "float64"),
+    "solver.primal": ("lbfgs", "zoom_lbfgs"),
+    "solver.outer": ("proximal",),
 }
 VECTORS = ("problem.x_mean", "problem.target")  # one number per state dimension
-SCHEMA = {f"{s}.{f.name}" for s, cls in SECTIONS.items() for f in fields(cls)}
+STEPS = "solver.lbfgs.steps"  # 1 to 64 positive step lengths
+# the flat [solver] keys before each solver had its own table: refused, naming the new key
+MOVED = {
+    "solver.iterations": "solver.lbfgs.iterations",
+    "solver.memory": "solver.lbfgs.memory",
+    "solver.steps": "solver.lbfgs.steps",
+    "solver.gd_iterations": "solver.lbfgs.gd_iterations",
+    "solver.gd_learning_rate": "solver.lbfgs.gd_learning_rate",
+    "solver.gamma": "solver.proximal.gamma",
+}
+
+
+def _walk(prefix: str, cls: type) -> dict[str, type]:
+    """``{dotted table: its class}`` of ``cls`` and the tables inside it (found from a default instance's values)."""
+    out = {prefix: cls}
+    for f in fields(cls):
+        value = getattr(cls(), f.name)
+        if is_dataclass(value):
+            out |= _walk(f"{prefix}.{f.name}", type(value))
+    return out
+
+
+TABLE_CLASSES = {k: v for s, cls in SECTIONS.items() for k, v in _walk(s, cls).items()}  # sections and tables
+SCHEMA = {
+    f"{t}.{f.name}" for t, cls in TABLE_CLASSES.items() for f in fields(cls) if f"{t}.{f.name}" not in TABLE_CLASSES
+}
 # file paths (strings without NUL); problem.x0_file, given initial states, comes with `solve --x0` (test_x0.py)
 PATHS = tuple(k for k in ("features.file", "problem.x0_file") if k == "features.file" or k in SCHEMA)
-OTHER = ("solver.steps", "features.centred", *PATHS)
+SCHEMA_KEYS = sorted(k for k in SCHEMA if k.count(".") == 2)  # the keys of tables: section.table.key
+OTHER = (STEPS, "features.centred", *PATHS)
 FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *INTS, *CHOICES, *VECTORS, *OTHER]
 STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
 PRESET_LIST = ", ".join(PRESETS)
@@ -88,6 +120,26 @@ PRESET_LIST = ", ".join(PRESETS)
 
 def test_the_fuzz_knows_every_config_field():
     assert sorted(FIELD_KEYS) == sorted(SCHEMA)  # a new field needs its ranges here
+    assert sorted(TABLES) == sorted(set(TABLE_CLASSES) - set(SECTIONS))  # and a new table its name
+    assert sorted(CHOICES["solver.primal"]) == sorted(PRIMALS) and sorted(CHOICES["solver.outer"]) == sorted(OUTERS)
+
+
+def _nest(key: str, value: object) -> dict:
+    """``{"a": {"b": value}}`` for the dotted key ``a.b`` (a TOML table per part but the last)."""
+    *tables, name = key.split(".")
+    out: dict = {name: value}
+    for table in reversed(tables):
+        out = {table: out}
+    return out
+
+
+def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """(dotted key, value) of every value of nested tables ``d`` that is not a table itself."""
+    out = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out += _flatten(v, f"{key}.") if isinstance(v, dict) else [(key, v)]
+    return out
 
 
 def _is_number(v: object) -> bool:
@@ -112,12 +164,12 @@ def expected_message(key: str, value: object, dim: int) -> str:
             if isinstance(value, str)
             else f"{key}: expected a string, got"
         )
-    if key in VECTORS or key == "solver.steps":
+    if key in VECTORS or key == STEPS:
         if not isinstance(value, list) or not all(_is_number(x) for x in value):
             return f"{key}: expected a list of numbers, got"
-        if key == "solver.steps" and all(math.isfinite(x) for x in value):
+        if key == STEPS and all(math.isfinite(x) for x in value):
             return f"{key}: expected a list of 1 to 64 positive step lengths, got"
-        if key != "solver.steps" and len(value) != dim:
+        if key != STEPS and len(value) != dim:
             return f"{key}: expected {dim} numbers (the state dimension of problem.dynamics"
         return f"{key}: expected finite numbers, got"
     if key == "features.centred":
@@ -173,7 +225,7 @@ def bad_value(key: str):
         return st.one_of(st.text(max_size=12).filter(lambda s: s not in CHOICES[key]), st.integers())
     if key in VECTORS:
         return _vector_bad()
-    if key == "solver.steps":
+    if key == STEPS:
         return st.one_of(
             st.just([]),
             st.lists(st.floats(0.01, 1), min_size=0, max_size=4).map(lambda xs: [*xs, -0.5]),
@@ -195,21 +247,29 @@ def _bad_field():
 
 
 def _unknown_key():
-    """(section, key, value, expected message) of a key no section has."""
-    section = st.sampled_from(list(SECTIONS))
+    """(section or table, key, value, expected message) of a key no section or table has (and that never was one)."""
+    section = st.sampled_from(list(TABLE_CLASSES))
     return section.flatmap(
         lambda s: st.tuples(
             st.just(s),
             st.from_regex(r"[a-z_][a-z0-9_]{0,10}", fullmatch=True).filter(
-                lambda k, s=s: k not in {f.name for f in fields(SECTIONS[s])}
+                lambda k, s=s: k not in {f.name for f in fields(TABLE_CLASSES[s])} and f"{s}.{k}" not in MOVED
             ),
             st.integers(0, 5),
         ).map(
             lambda t: (
                 *t,
-                f"{t[0]}.{t[1]}: unknown key (expected one of {', '.join(f.name for f in fields(SECTIONS[t[0]]))})",
+                f"{t[0]}.{t[1]}: unknown key "
+                f"(expected one of {', '.join(f.name for f in fields(TABLE_CLASSES[t[0]]))})",
             )
         )
+    )
+
+
+def _moved_key():
+    """(old key, value, expected message): a key of the flat [solver] section, refused naming its new key."""
+    return st.sampled_from(sorted(MOVED)).flatmap(
+        lambda k: st.tuples(st.just(k), st.integers(0, 5), st.just(f"{k}: moved to {MOVED[k]}"))
     )
 
 
@@ -231,8 +291,11 @@ INCONSISTENT = st.one_of(
             'problem.alpha2: expected 0 with problem.obstacles = "none"',
         )
     ),
-    st.just(
-        ({"solver": {"iterations": 0, "gd_iterations": 0}}, "solver.iterations: expected at least one primal iteration")
+    st.sampled_from(L_BFGS_TABLES).map(
+        lambda t: (
+            _nest(t, {"iterations": 0, "gd_iterations": 0}),
+            f"{t}.iterations: expected at least one primal iteration",
+        )
     ),
     st.integers(1, 500).map(
         lambda k: ({"features": {"type": "rff", "r": 2 * k + 1}}, "features.r: expected an even number")
@@ -254,16 +317,13 @@ def _bad_name():
 
 
 def _merge(base: dict, extra: dict) -> dict:
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    out = dict(base)
     for k, v in extra.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = out[k] | v
-        else:
-            out[k] = v
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
-KINDS = ("field", "unknown", "top", "section", "cross", "name", "preset")
+KINDS = ("field", "unknown", "moved", "top", "section", "cross", "name", "preset")
 
 
 @st.composite
@@ -278,11 +338,13 @@ def invalid_config(draw) -> tuple[dict, str, str]:
     kind = draw(st.sampled_from(["field", "field", *KINDS]))
     if kind == "field":
         key, value = draw(_bad_field())
-        section, name = key.split(".")
-        return _merge(base, {section: {name: value}}), expected_message(key, value, 12), kind
+        return _merge(base, _nest(key, value)), expected_message(key, value, 12), kind
     if kind == "unknown":
         section, key, value, msg = draw(_unknown_key())
-        return _merge(base, {section: {key: value}}), msg, kind
+        return _merge(base, _nest(f"{section}.{key}", value)), msg, kind
+    if kind == "moved":
+        key, value, msg = draw(_moved_key())
+        return _merge(base, _nest(key, value)), msg, kind
     if kind == "top":
         key = draw(
             st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True).filter(
@@ -291,10 +353,11 @@ def invalid_config(draw) -> tuple[dict, str, str]:
         )
         msg = f"{key}: unknown key (expected one of preset, name, {', '.join(SECTIONS)})"
         return base | {key: draw(st.integers() | st.text(max_size=4) | st.just({"a": 1}))}, msg, kind
-    if kind == "section":
-        section = draw(st.sampled_from(list(SECTIONS)))
+    if kind == "section":  # a section, or a table inside one, that is not a table
+        section = draw(st.sampled_from(list(TABLE_CLASSES)))
         value = draw(st.integers() | st.text(max_size=4) | st.lists(st.integers(), max_size=2))
-        return base | {section: value}, f"{section}: expected a table of keys ([{section}] in TOML)", kind
+        cfg = base | {section: value} if section in SECTIONS else _merge(base, _nest(section, value))
+        return cfg, f"{section}: expected a table of keys ([{section}] in TOML)", kind
     if kind == "cross":
         cfg, msg = draw(INCONSISTENT)
         return _merge(base, cfg), msg, kind
@@ -378,10 +441,12 @@ def _bad_items(dim: int):
     """(``--set`` items, the last one bad, how the message must start) on a base with ``dim`` state dimensions."""
     field = _bad_field().map(lambda kv: ([f"{kv[0]}={_literal(kv[1])}"], expected_message(kv[0], kv[1], dim)))
     unknown = _unknown_key().map(lambda t: ([f"{t[0]}.{t[1]}={t[2]}"], t[3]))
-    cross = INCONSISTENT.map(
-        lambda t: ([f"{s}.{k}={_literal(v)}" for s, kv in t[0].items() for k, v in kv.items()], t[1])
+    moved = _moved_key().map(lambda t: ([f"{t[0]}={t[1]}"], t[2]))
+    cross = INCONSISTENT.map(lambda t: ([f"{k}={_literal(v)}" for k, v in _flatten(t[0])], t[1]))
+    not_set = (
+        "--set {}: unknown key (expected name, section.key or section.table.key with section one of "
+        f"{', '.join(SECTIONS)})"
     )
-    not_set = f"--set {{}}: unknown key (expected name or section.key with section one of {', '.join(SECTIONS)})"
     malformed = st.one_of(
         st.text(max_size=12)
         .filter(lambda s: "=" not in s and not s.startswith("-"))
@@ -390,6 +455,10 @@ def _bad_items(dim: int):
         .filter(lambda k: k.split(".")[0] not in SECTIONS and k != "name")
         .map(lambda k: (f"{k}=1", not_set.format(k))),
         st.sampled_from(list(SECTIONS)).map(lambda s: (f"{s}=1", not_set.format(s))),
+        st.sampled_from(SCHEMA_KEYS).map(lambda k: (f"{k}.x=1", not_set.format(f"{k}.x"))),  # 4 parts
+        st.sampled_from(TABLES).map(
+            lambda t: (f"{t}=1", f"{t}: expected a table of keys ([{t}] in TOML), got 1")  # a table, not a value
+        ),
         st.sampled_from(
             [
                 ("solver.tol=abc", "solver.tol: expected a number, got 'abc'"),  # not TOML: the bare string
@@ -401,7 +470,7 @@ def _bad_items(dim: int):
         _bad_name().map(lambda n: (f"name={_literal(n)}", expected_name_message(n))),
     ).map(lambda t: ([t[0]], t[1]))
     valid = st.lists(st.sampled_from(["problem.agents=5", "solver.tol=0.3", "problem.n=8"]), max_size=2)
-    return st.tuples(valid, st.one_of(field, unknown, cross, malformed)).map(
+    return st.tuples(valid, st.one_of(field, unknown, moved, cross, malformed)).map(
         lambda t: (t[0] + t[1][0], t[1][1])
     )  # bad last: it wins
 
@@ -445,8 +514,7 @@ def test_every_field_refuses_its_bad_values(key):
         with _tmp() as d:
             _assert_refused(["solve", preset, "--quiet", "--set", f"{key}={_literal(value)}"], Path(d), set(), start)
         with pytest.raises(ValueError) as info:  # the same through a parsed TOML table
-            section, name = key.split(".")
-            from_dict({section: {name: value}}, PRESETS[preset])
+            from_dict(_nest(key, value), PRESETS[preset])
         assert str(info.value).startswith(start), (str(info.value), start)
 
     check()
@@ -566,30 +634,43 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     over: dict = {s: {} for s in SECTIONS}
     touched = set()
 
+    def table(d: dict, key: str) -> tuple[dict, str]:
+        """The table of ``d`` that holds the dotted ``key`` (made when missing), and the key's last part."""
+        *parts, name = key.split(".")
+        for part in parts:
+            d = d.setdefault(part, {})
+        return d, name
+
+    def value(key: str) -> object:
+        d, k = table(expected, key)
+        return d[k]
+
     def field(key: str, strategy, keep: bool = True):
         touched.add(key)
-        s, k = key.split(".")
         if not (keep and draw(st.booleans())):
             v = draw(strategy)
-            over[s][k] = v
-            old = expected[s][k]
-            expected[s][k] = (
-                tuple(map(float, v)) if isinstance(old, tuple) else float(v) if isinstance(old, float) else v
-            )
-        return expected[s][k]
+            o, k = table(over, key)
+            o[k] = v
+            e, _ = table(expected, key)
+            old = e[k]
+            e[k] = tuple(map(float, v)) if isinstance(old, tuple) else float(v) if isinstance(old, float) else v
+        return value(key)
 
     d = STATE_DIM[field("problem.dynamics", st.sampled_from(DYNAMICS))]
     for key in VECTORS:
-        field(key, _vector(d), keep=len(expected["problem"][key.split(".")[1]]) == d)
+        field(key, _vector(d), keep=len(value(key)) == d)
     for key in POSITIVE:
         field(key, POSITIVE_VALUE)
     for key in NONNEGATIVE:
         if key != "problem.alpha2":
             field(key, NONNEGATIVE_VALUE)
+    budgets = [f"{t}.{k}" for t in L_BFGS_TABLES for k in ("iterations", "gd_iterations")]
     for key, (lo, hi) in INTS.items():
-        if key not in ("features.r", "solver.iterations", "solver.gd_iterations"):
+        if key != "features.r" and key not in budgets:
             field(key, _int_in(lo, hi))
     for key in ("problem.scheme", "solver.precision", "problem.obstacles", "kernel.type"):
+        field(key, st.sampled_from(CHOICES[key]))
+    for key in ("solver.primal", "solver.outer"):  # the tables of the names not chosen are validated all the same
         field(key, st.sampled_from(CHOICES[key]))
     # the cross-field rules, on the values chosen so far
     if expected["problem"]["obstacles"] == "none":
@@ -611,13 +692,14 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     field("features.centred", st.booleans())
     if "problem.x0_file" in PATHS:  # "" (draw from rho_0): given states are read and counted, see test_x0.py
         field("problem.x0_file", st.just(""))
-    iterations = field("solver.iterations", _int_in(0, 1_000_000))
-    field(
-        "solver.gd_iterations",
-        _int_in(int(iterations == 0), 10_000_000),
-        keep=iterations + expected["solver"]["gd_iterations"] >= 1,
-    )
-    field("solver.steps", st.lists(POSITIVE_VALUE, min_size=1, max_size=64))
+    for t in L_BFGS_TABLES:
+        iterations = field(f"{t}.iterations", _int_in(0, 1_000_000))
+        field(
+            f"{t}.gd_iterations",
+            _int_in(int(iterations == 0), 10_000_000),
+            keep=iterations + value(f"{t}.gd_iterations") >= 1,
+        )
+    field(STEPS, st.lists(POSITIVE_VALUE, min_size=1, max_size=64))
     if draw(st.booleans()):
         over["name"] = expected["name"] = draw(st.from_regex(NAME_PATTERN, fullmatch=True))
     assert touched == set(FIELD_KEYS), set(FIELD_KEYS) ^ touched  # a new field needs its valid values here
@@ -700,12 +782,8 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
             for key in ("agents", "seed"):
                 if key in problem:
                     argv += [f"--{key}", str(problem.pop(key))]
-        items = [
-            f"{s}.{k}={_literal(v)}"
-            for s, kv in (over | {"problem": problem}).items()
-            if s in SECTIONS
-            for k, v in kv.items()
-        ]
+        sections = {s: kv for s, kv in (over | {"problem": problem}).items() if s in SECTIONS}
+        items = [f"{k}={_literal(v)}" for k, v in _flatten(sections)]  # section.key and section.table.key
         if "name" in over:
             items.append(f"name={_literal(over['name'])}")
         order.shuffle(items)
@@ -741,8 +819,16 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ({"name": "../../etc"}, "name: expected 1 to 100 letters"),
         ({"kernel": {"type": "imq"}, "features": {"type": "rff"}}, 'needs kernel.type = "gaussian"'),
         ({"problem": {"alpha2": 5.0}}, 'problem.alpha2: expected 0 with problem.obstacles = "none"'),
-        ({"solver": {"iterations": 0}}, "solver.iterations: expected at least one primal iteration"),
-        ({"solver": {"steps": []}}, "solver.steps: expected a list of 1 to 64 positive"),
+        ({"solver": {"lbfgs": {"iterations": 0}}}, "solver.lbfgs.iterations: expected at least one primal iteration"),
+        (
+            {"solver": {"zoom_lbfgs": {"iterations": 0}}},
+            "solver.zoom_lbfgs.iterations: expected at least one primal iteration",
+        ),
+        ({"solver": {"lbfgs": {"steps": []}}}, "solver.lbfgs.steps: expected a list of 1 to 64 positive"),
+        ({"solver": {"primal": "newton"}}, "solver.primal: expected one of lbfgs, zoom_lbfgs, got 'newton'"),
+        ({"solver": {"outer": "reuse"}}, "solver.outer: expected one of proximal, got 'reuse'"),  # not by config
+        ({"solver": {"gamma": 3.0}}, "solver.gamma: moved to solver.proximal.gamma"),
+        ({"solver": {"lbfgs": 3}}, "solver.lbfgs: expected a table of keys ([solver.lbfgs] in TOML), got 3"),
         ({"features": {"centred": 1}}, "features.centred: expected true or false, got 1"),
         ({"preset": 3}, "preset: expected a preset name"),
     ],
@@ -768,6 +854,62 @@ def test_presets_and_their_toml_round_trip(tmp_path):
         path = tmp_path / f"{name}.toml"
         path.write_text(cfg.to_toml())
         assert load_toml(path, PRESETS) == cfg
+
+
+@pytest.mark.parametrize("name", [*PRIMALS, *OUTERS])
+def test_config_tables_have_the_fields_of_their_solvers(name):
+    """A solver's table holds the solver's own fields, in its order and with its defaults, but the per-agent primal
+    ``tol`` (0 from a config: every agent spends its budget): the two cannot drift apart."""
+    choice = (PRIMALS | OUTERS)[name]
+    cls = choice.build.target()
+    mine = [(f.name, f.default) for f in fields(choice.config)]
+    theirs = [(f.name, f.default) for f in fields(cls) if f.name != "tol"]
+    assert mine == theirs, (name, cls)
+
+
+@pytest.mark.parametrize("primal", list(PRIMALS))
+def test_build_solver_builds_the_chosen_solver_from_its_table(primal):
+    import mfcx
+
+    table = {"lbfgs": "steps=[1.0, 0.3]", "zoom_lbfgs": "linesearch_steps=7"}[primal]
+    mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", f"solver.{primal}.{table}"]
+    common = ["solver.proximal.gamma=3", "solver.tol=0.25", "solver.max_outer=7", "solver.chunk=8"]
+    cfg = apply_overrides(PRESETS["quadrotor"], [*mine, *common])
+    solver = build_solver(cfg.solver)
+    want = {
+        "lbfgs": mfcx.LBFGS(iterations=4, steps=(1.0, 0.3)),
+        "zoom_lbfgs": mfcx.ZoomLBFGS(iterations=4, linesearch_steps=7),
+    }
+    assert solver.primal.describe() == want[primal].describe()
+    assert solver.outer.describe() == mfcx.ProximalDual(gamma=3.0).describe()
+    assert (solver.tol, solver.max_outer, solver.chunk) == (0.25, 7, 8)
+    # the presets build the solvers they always did
+    di = build_solver(PRESETS["double-integrator"].solver)
+    assert di.primal.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
+    assert build_solver(PRESETS["quadrotor"].solver).primal.describe() == mfcx.LBFGS(iterations=20).describe()
+
+
+def test_a_table_given_in_part_keeps_the_base_values(tmp_path):
+    path = tmp_path / "cfg.toml"
+    path.write_text('preset = "double-integrator"\n[solver.lbfgs]\niterations = 3\n')
+    di = PRESETS["double-integrator"]
+    want = replace(di, solver=replace(di.solver, lbfgs=replace(di.solver.lbfgs, iterations=3)))
+    assert load_toml(path, PRESETS) == want
+    assert apply_overrides(di, ["solver.lbfgs.iterations=3"]) == want
+    assert apply_overrides(di, ["solver.lbfgs={iterations = 3}"]) == want  # an inline table, in part too
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_moved_keys_name_their_new_key(old, tmp_path):
+    """The flat [solver] keys of older configs: one line naming the new key, in TOML and in --set."""
+    start = f"{old}: moved to {MOVED[old]}"
+    path = tmp_path / "old.toml"
+    path.write_text(tomli_w.dumps(_nest(old, 1)))
+    with pytest.raises(ValueError) as info:
+        load_toml(path, PRESETS)
+    assert str(info.value).startswith(start) and "\n" not in str(info.value), str(info.value)
+    rc, err, _ = cli_in_process(["solve", "quadrotor", "--set", f"{old}=1", "--out", str(tmp_path / "out")])
+    assert_one_line_refusal(rc, err, start)
 
 
 def test_config_file_refusals(tmp_path):
@@ -803,7 +945,8 @@ def _named_cases(tmp_path: Path) -> list[tuple[list[str], str]]:
         (["solve", str(tmp_path / "dir.toml")], "not a config file"),
         (["solve", str(wrong)], "problem.x_mean: expected 12 numbers"),
         (["solve", "quadrotor", "--set", "problem.cov=-0.8"], "problem.cov: expected a finite number > 0"),
-        (["solve", "quadrotor", "--set", "solver.steps=[]"], "solver.steps: expected a list of 1 to 64"),
+        (["solve", "quadrotor", "--set", "solver.lbfgs.steps=[]"], "solver.lbfgs.steps: expected a list of 1 to 64"),
+        (["solve", "quadrotor", "--set", "solver.gamma=3"], "solver.gamma: moved to solver.proximal.gamma"),
         (["solve", "quadrotor", "--set", "kernel.type=imq"], "features.file: expected a weights file"),
         (["solve", "quadrotor", "--agents", "-5"], "problem.agents: expected an integer from 1"),
         (["coupled", "quadrotor", "--set", "problem.n=0"], "problem.n: expected an integer from 1"),

@@ -41,7 +41,9 @@ def toy_config(preset: str = "quadrotor", agents: int = AGENTS):
     cfg = dataclasses.replace(
         cfg,
         problem=dataclasses.replace(cfg.problem, n=N_STEPS),
-        solver=dataclasses.replace(cfg.solver, max_outer=2, iterations=3, gd_iterations=2),
+        solver=dataclasses.replace(
+            cfg.solver, max_outer=2, lbfgs=dataclasses.replace(cfg.solver.lbfgs, iterations=3, gd_iterations=2)
+        ),
     )
     return with_agents(cfg, agents)
 

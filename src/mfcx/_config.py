@@ -2,19 +2,24 @@
 
 A :class:`RunConfig` has four sections, ``problem``, ``kernel``, ``features`` and ``solver``; each field has
 a docstring-style comment and is validated on construction, so an invalid value is refused before any work
-starts, with the dotted key, the value and what was expected.
+starts, with the dotted key, the value and what was expected. ``solver.primal`` and ``solver.outer`` name the
+primal solver and the outer loop (:data:`PRIMALS`, :data:`OUTERS`); each has its settings in a table of its own
+(``[solver.lbfgs]``, ``[solver.proximal]``: ``--set solver.lbfgs.iterations=3``).
+
+No JAX here (the command line reads configs before configuring JAX): the solvers are imported when built.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import numbers
 import re
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_origin
+from typing import Any, ClassVar, NamedTuple, get_origin
 
 import tomli_w
 
@@ -156,38 +161,171 @@ class FeaturesConfig:
             raise ValueError(f"features.r: expected an even number for random Fourier features, got {self.r}")
 
 
+def _budget(key: str, c: LBFGSConfig | ZoomLBFGSConfig) -> None:
+    """The fields both L-BFGS tables share."""
+    _int(f"{key}.iterations", c.iterations, 0, 1_000_000)
+    _int(f"{key}.memory", c.memory, 1, 1000)
+    _int(f"{key}.gd_iterations", c.gd_iterations, 0, 10_000_000)
+    _number(f"{key}.gd_learning_rate", c.gd_learning_rate)
+
+
+def _at_least_one_iteration(key: str, c: LBFGSConfig | ZoomLBFGSConfig) -> None:
+    """An inner budget of at least one iteration, L-BFGS or gradient descent."""
+    if c.iterations + c.gd_iterations == 0:
+        raise ValueError(
+            f"{key}.iterations: expected at least one primal iteration ({key}.iterations + "
+            f"{key}.gd_iterations >= 1), got 0 and 0"
+        )
+
+
 @dataclass(frozen=True)
-class SolverConfig:
+class LBFGSConfig:
+    """``[solver.lbfgs]``: :class:`mfcx.primal.LBFGS` (per-agent L-BFGS, parallel candidate line search)."""
+
+    KEY: ClassVar[str] = "solver.lbfgs"
     iterations: int = 20  # L-BFGS iterations per dual update
-    memory: int = 10  # L-BFGS memory
+    memory: int = 10  # L-BFGS memory (stored curvature pairs)
     steps: tuple[float, ...] = LINE_SEARCH_STEPS  # candidate step lengths tried at once by the line search
     gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
-    gd_learning_rate: float = 1e-2  # initial step of the gradient-descent line search
+    gd_learning_rate: float = 1e-2  # base step of gradient descent (scaled by the candidate steps)
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        _budget(key, self)
+        steps = _vector(f"{key}.steps", self.steps, None)
+        if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
+            raise ValueError(f"{key}.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")
+        object.__setattr__(self, "steps", steps)
+        _at_least_one_iteration(key, self)
+
+
+@dataclass(frozen=True)
+class ZoomLBFGSConfig:
+    """``[solver.zoom_lbfgs]``: :class:`mfcx.primal.ZoomLBFGS` (optax's L-BFGS, zoom line search)."""
+
+    KEY: ClassVar[str] = "solver.zoom_lbfgs"
+    iterations: int = 20  # L-BFGS iterations per dual update
+    memory: int = 10  # L-BFGS memory (stored curvature pairs)
+    linesearch_steps: int = 20  # maximum zoom (strong Wolfe) line-search steps per L-BFGS iteration
+    gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
+    gd_learning_rate: float = 1e-2  # initial step of each gradient-descent (backtracking) line search
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        _budget(key, self)
+        _int(f"{key}.linesearch_steps", self.linesearch_steps, 1, 1000)
+        _at_least_one_iteration(key, self)
+
+
+@dataclass(frozen=True)
+class ProximalConfig:
+    """``[solver.proximal]``: :class:`mfcx.outer.ProximalDual` (the paper's proximal dual step)."""
+
+    KEY: ClassVar[str] = "solver.proximal"
     gamma: float = 10.0  # dual proximal parameter (h_a = h gamma; 10 gives h_a = 0.2 at h = 0.02)
+
+    def __post_init__(self) -> None:
+        _number(f"{self.KEY}.gamma", self.gamma)
+
+
+@dataclass(frozen=True)
+class Builder:
+    """The class ``name`` of the mfcx module ``module``, imported when first used (this module imports no JAX)."""
+
+    module: str  # relative to the mfcx package, e.g. ".primal"
+    name: str
+
+    def target(self) -> type:
+        return getattr(importlib.import_module(self.module, __package__), self.name)
+
+    def __call__(self, settings: object) -> object:
+        """The object a table describes: every field of the table, by name (the class's other fields keep their
+        defaults)."""
+        return self.target()(**{f.name: getattr(settings, f.name) for f in fields(settings)})
+
+
+class Choice(NamedTuple):
+    """A primal solver or outer loop that ``solver.primal`` / ``solver.outer`` may name."""
+
+    config: type  # its settings: the table [solver.NAME], a field NAME of SolverConfig
+    build: Builder  # settings -> the object
+
+
+# Adding a primal solver or an outer loop: its settings class above, an entry here and its table in SolverConfig
+# (checked below). The outer loop Reuse is not here: `mfcx reuse` builds it from a stored run.
+PRIMALS: dict[str, Choice] = {
+    "lbfgs": Choice(LBFGSConfig, Builder(".primal", "LBFGS")),
+    "zoom_lbfgs": Choice(ZoomLBFGSConfig, Builder(".primal", "ZoomLBFGS")),
+}
+OUTERS: dict[str, Choice] = {
+    "proximal": Choice(ProximalConfig, Builder(".outer", "ProximalDual")),
+}
+
+# keys of the flat [solver] section before each solver had its own table: refused, naming where each went
+MOVED = {
+    "solver.iterations": "solver.lbfgs.iterations",
+    "solver.memory": "solver.lbfgs.memory",
+    "solver.steps": "solver.lbfgs.steps",
+    "solver.gd_iterations": "solver.lbfgs.gd_iterations",
+    "solver.gd_learning_rate": "solver.lbfgs.gd_learning_rate",
+    "solver.gamma": "solver.proximal.gamma",
+}
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """``[solver]``: the primal solver and outer loop by name (their settings in the tables of those names), the
+    stopping rule and the batching."""
+
+    primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search) or "zoom_lbfgs" (optax L-BFGS, zoom line search); settings in [solver.NAME]
+    outer: str = "proximal"  # "proximal" (the paper's proximal dual step); settings in [solver.NAME]
     tol: float = 0.5  # tolerance of the three stopping criteria
     max_outer: int = 200  # maximum number of dual updates
     chunk: int = 256  # agents per device per vmapped batch
     precision: str = "float32"  # "float32" or "float64"
+    lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
+    zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
+    proximal: ProximalConfig = field(default_factory=ProximalConfig)  # settings of outer = "proximal"
 
     def __post_init__(self) -> None:
-        _int("solver.iterations", self.iterations, 0, 1_000_000)
-        _int("solver.memory", self.memory, 1, 1000)
-        steps = _vector("solver.steps", self.steps, None)
-        if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
-            raise ValueError(f"solver.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")
-        object.__setattr__(self, "steps", steps)
-        _int("solver.gd_iterations", self.gd_iterations, 0, 10_000_000)
-        _number("solver.gd_learning_rate", self.gd_learning_rate)
-        _number("solver.gamma", self.gamma)
+        _choice("solver.primal", self.primal, tuple(PRIMALS))
+        _choice("solver.outer", self.outer, tuple(OUTERS))
         _number("solver.tol", self.tol)
         _int("solver.max_outer", self.max_outer, 1, 10_000_000)
         _int("solver.chunk", self.chunk, 1, 10_000_000)
         _choice("solver.precision", self.precision, PRECISIONS)
-        if self.iterations + self.gd_iterations == 0:
-            raise ValueError(
-                "solver.iterations: expected at least one primal iteration (solver.iterations + "
-                "solver.gd_iterations >= 1), got 0 and 0"
-            )
+        for name, choice in (PRIMALS | OUTERS).items():
+            if not isinstance(getattr(self, name), choice.config):
+                raise ValueError(
+                    f"solver.{name}: expected a {choice.config.__name__}, got {_show(getattr(self, name))}"
+                )
+
+    @property
+    def primal_settings(self) -> LBFGSConfig | ZoomLBFGSConfig:
+        """The table of the chosen primal solver."""
+        return getattr(self, self.primal)
+
+    @property
+    def outer_settings(self) -> ProximalConfig:
+        """The table of the chosen outer loop."""
+        return getattr(self, self.outer)
+
+
+def _table(f: dataclasses.Field) -> type | None:
+    """The settings class of a field that is a table of its own (``[solver.lbfgs]``), else None."""
+    factory = f.default_factory
+    return factory if isinstance(factory, type) and dataclasses.is_dataclass(factory) else None
+
+
+def _check_registry() -> None:
+    """Each registered name has its table in SolverConfig, of its settings class, which knows its own key."""
+    tables = {f.name: _table(f) for f in fields(SolverConfig) if _table(f)}
+    registered = {name: c.config for name, c in (PRIMALS | OUTERS).items()}
+    if tables != registered or any(cls.KEY != f"solver.{name}" for name, cls in tables.items()):
+        raise TypeError(f"SolverConfig's tables {tables} are not the registered ones {registered}")
+
+
+_check_registry()
 
 
 @dataclass(frozen=True)
@@ -261,15 +399,36 @@ def _coerce(key: str, typ: Any, value: object) -> object:
     raise ValueError(f"{key}: unsupported type {typ!r}")
 
 
-def _section_values(key: str, cls: type, data: object) -> dict:
-    """The type-checked values of one section's table (unknown keys refused, listing the known ones)."""
+def _table_values(key: str, cls: type, data: object, base: dict) -> dict:
+    """``base`` (a table's values, ``dataclasses.asdict`` form) updated by the type-checked values of ``data``, a
+    parsed table; a sub-table updates its own values the same way, so keys not given keep ``base``'s. Unknown
+    keys are refused listing the known ones, and keys that moved name where they went."""
     if not isinstance(data, dict):
         raise ValueError(f"{key}: expected a table of keys ([{key}] in TOML), got {_show(data)}")
     known = {f.name: f for f in fields(cls)}
     for name in data:
         if name not in known:
+            if isinstance(name, str) and f"{key}.{name}" in MOVED:
+                raise ValueError(
+                    f"{key}.{name}: moved to {MOVED[f'{key}.{name}']} (each primal solver and outer loop has its "
+                    "own table)"
+                )
             raise ValueError(f"{key}.{_name(name)}: unknown key (expected one of {', '.join(known)})")
-    return {name: _coerce(f"{key}.{name}", known[name].type, val) for name, val in data.items()}
+    out = dict(base)
+    for name, val in data.items():
+        sub = _table(known[name])
+        dotted = f"{key}.{name}"
+        out[name] = _table_values(dotted, sub, val, base[name]) if sub else _coerce(dotted, known[name].type, val)
+    return out
+
+
+def _construct(cls: type, values: dict) -> object:
+    """``cls`` from its values, its sub-tables first (each validated on construction)."""
+    kw = {}
+    for f in fields(cls):
+        sub = _table(f)
+        kw[f.name] = _construct(sub, values[f.name]) if sub else values[f.name]
+    return cls(**kw)
 
 
 def _name(key: object) -> str:
@@ -295,10 +454,10 @@ def from_dict(data: dict, base: RunConfig | None = None) -> RunConfig:
             if not isinstance(val, str):
                 raise ValueError(f"preset: expected a preset name (a string), got {_show(val)}")
         elif key in SECTIONS:
-            values[key] |= _section_values(key, SECTIONS[key], val)
+            values[key] = _table_values(key, SECTIONS[key], val, values[key])
         else:
             raise ValueError(f"{_name(key)}: unknown key (expected one of preset, name, {', '.join(SECTIONS)})")
-    sections = {key: cls(**values[key]) for key, cls in SECTIONS.items()}
+    sections = {key: _construct(cls, values[key]) for key, cls in SECTIONS.items()}
     return RunConfig(name=name, **sections)
 
 
@@ -354,7 +513,8 @@ def parse_value(text: str) -> object:
 
 
 def apply_overrides(cfg: RunConfig, items: list[str]) -> RunConfig:
-    """Apply ``section.key=value`` (or ``name=value``) overrides, all at once (the last of a repeated key wins)."""
+    """Apply ``section.key=value``, ``section.table.key=value`` (``solver.lbfgs.iterations=3``) or ``name=value``
+    overrides, all at once (the last of a repeated key wins)."""
     data: dict[str, object] = {}
     for item in items:
         if not isinstance(item, str) or "=" not in item:
@@ -365,15 +525,37 @@ def apply_overrides(cfg: RunConfig, items: list[str]) -> RunConfig:
         if key == "name":
             data["name"] = parse_value(text.strip())
             continue
-        if len(parts) != 2 or parts[0] not in SECTIONS:
+        if len(parts) not in (2, 3) or parts[0] not in SECTIONS:
             raise ValueError(
-                f"--set {_name(key)}: unknown key (expected name or section.key with section one of "
-                f"{', '.join(SECTIONS)})"
+                f"--set {_name(key)}: unknown key (expected name, section.key or section.table.key with section one "
+                f"of {', '.join(SECTIONS)})"
             )
-        section = data.setdefault(parts[0], {})
-        assert isinstance(section, dict)
-        section[parts[1]] = parse_value(text.strip())
+        table = data
+        for part in parts[:-1]:  # a later key of a table replaces an earlier value that is not one
+            if not isinstance(table.get(part), dict):
+                table[part] = {}
+            table = table[part]
+        table[parts[-1]] = parse_value(text.strip())
     return from_dict(data, cfg) if data else cfg
+
+
+def config_keys() -> list[tuple[str, str]]:
+    """Every key a config may set, dotted (a table's keys under its table: ``solver.lbfgs.iterations``), with its
+    help: ``mfcx presets --keys``."""
+    out: list[tuple[str, str]] = []
+
+    def walk(prefix: str, cls: type) -> None:
+        docs = field_help(cls)
+        for f in fields(cls):
+            sub = _table(f)
+            if sub:
+                walk(f"{prefix}.{f.name}", sub)
+            else:
+                out.append((f"{prefix}.{f.name}", docs.get(f.name, "")))
+
+    for section, cls in SECTIONS.items():
+        walk(section, cls)
+    return out
 
 
 def field_help(cls: type) -> dict[str, str]:

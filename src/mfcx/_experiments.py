@@ -38,12 +38,13 @@ QUICK_STEPS = 10  # --quick: time steps (the presets have 50)
 
 def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
     """A toy size of the same code path: few agents, ``QUICK_STEPS`` steps, a few outer and inner iterations."""
-    s = cfg.solver
+    s, p = cfg.solver, cfg.solver.primal_settings
+    budget = replace(p, iterations=min(p.iterations, 5), gd_iterations=min(p.gd_iterations, 5))
     return with_agents(
         replace(
             cfg,
             problem=replace(cfg.problem, n=min(cfg.problem.n, QUICK_STEPS)),
-            solver=replace(s, max_outer=outer, iterations=min(s.iterations, 5), gd_iterations=min(s.gd_iterations, 5)),
+            solver=replace(s, max_outer=outer, **{s.primal: budget}),
         ),
         agents,
     )

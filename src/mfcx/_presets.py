@@ -10,7 +10,16 @@ import jax
 import numpy as np
 
 from . import _io
-from ._config import FeaturesConfig, KernelConfig, ProblemConfig, RunConfig, SolverConfig
+from ._config import (
+    OUTERS,
+    PRIMALS,
+    FeaturesConfig,
+    KernelConfig,
+    LBFGSConfig,
+    ProblemConfig,
+    RunConfig,
+    SolverConfig,
+)
 from ._costs import ControlEnergy, Obstacles, QuadraticTerminal, ZeroStateCost, paper_obstacles
 from ._dynamics import DoubleIntegrator, Quadrotor
 from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourierFeatures
@@ -19,8 +28,6 @@ from ._initial import GaussianInitial, GivenStates, InitialDistribution
 from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
 from ._primal_dual import PrimalDual
 from ._problem import Problem
-from .outer import ProximalDual
-from .primal import LBFGS
 
 SHIPPED_WEIGHTS = {True: "gaussian-centred.npz", False: "gaussian-workspace.npz"}
 
@@ -30,7 +37,7 @@ PRESETS: dict[str, RunConfig] = {
         problem=ProblemConfig(),
         kernel=KernelConfig(alpha1=5e4),
         features=FeaturesConfig(),
-        solver=SolverConfig(iterations=20),
+        solver=SolverConfig(primal="lbfgs", lbfgs=LBFGSConfig(iterations=20)),
     ),
     "double-integrator": RunConfig(
         name="double-integrator",
@@ -44,7 +51,7 @@ PRESETS: dict[str, RunConfig] = {
         ),
         kernel=KernelConfig(alpha1=2e5),
         features=FeaturesConfig(),
-        solver=SolverConfig(iterations=250, gd_iterations=750),
+        solver=SolverConfig(primal="lbfgs", lbfgs=LBFGSConfig(iterations=250, gd_iterations=750)),
     ),
 }
 
@@ -142,15 +149,12 @@ def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: ob
 
 
 def build_solver(cfg: SolverConfig) -> PrimalDual:
-    """The :class:`PrimalDual` solver a config describes."""
-    primal = LBFGS(
-        iterations=cfg.iterations,
-        memory=cfg.memory,
-        steps=tuple(cfg.steps),
-        gd_iterations=cfg.gd_iterations,
-        gd_learning_rate=cfg.gd_learning_rate,
-    )
-    outer = ProximalDual(gamma=cfg.gamma)
+    """The :class:`PrimalDual` solver a config describes: the primal solver and the outer loop it names
+    (:data:`mfcx._config.PRIMALS`, :data:`mfcx._config.OUTERS`), each from its own table; the tables of the
+    names not chosen play no part. The per-agent primal ``tol`` keeps its default (0: every agent spends its budget).
+    """
+    primal = PRIMALS[cfg.primal].build(cfg.primal_settings)
+    outer = OUTERS[cfg.outer].build(cfg.outer_settings)
     return PrimalDual(primal=primal, outer=outer, tol=cfg.tol, max_outer=cfg.max_outer, chunk=cfg.chunk)
 
 

@@ -6,15 +6,16 @@ import argparse
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
-    from .._config import SECTIONS, field_help
+    from .._config import config_keys
     from .._presets import PRESET_NOTES, PRESETS
 
     print(f"{'preset':20s} description")
     for name in PRESETS:
         print(f"{name:20s} {PRESET_NOTES.get(name, '')}")
     if args.keys:
-        print("\nconfig keys (TOML sections or --set section.key=value):")
-        for section, cls in SECTIONS.items():
-            for key, doc in field_help(cls).items():
-                print(f"  {section}.{key:18s} {doc}")
+        keys = config_keys()
+        width = max(len(key) for key, _ in keys)
+        print("\nconfig keys (TOML [section] and [section.table] keys, or --set key=value):")
+        for key, doc in keys:
+            print(f"  {key:{width}s}  {doc}")
     return 0
