@@ -1,23 +1,27 @@
 """The catalogues that solver tests run over: adding a primal solver, an outer loop or a backend here adds it to
-every parametrised test (batched equals alone, the linear-quadratic optimum, bit-exact checkpoints)."""
+every parametrised test (batched equals alone, the linear-quadratic optimum, bit-exact resume).
+
+Entries are classes; a test makes one with its own budget (``iterations=...`` for primal solvers) and, for an
+outer loop, with the settings the test names for that class (none: the loop's defaults).
+"""
 
 import pytest
 
 import mfcx
 
-# primal solvers at a budget that the small test problems converge with; ids name them in test reports
-PRIMAL_SOLVERS = [
-    pytest.param(lambda iterations: mfcx.LBFGS(iterations=iterations), id="lbfgs"),
-    pytest.param(lambda iterations: mfcx.ZoomLBFGS(iterations=iterations), id="zoom-lbfgs"),
-]
+PRIMAL_SOLVERS = [pytest.param(mfcx.LBFGS, id="lbfgs"), pytest.param(mfcx.ZoomLBFGS, id="zoom-lbfgs")]
 
-# outer loops that estimate a (Reuse does not: it is tested wherever a saved a is reused)
-OUTER_LOOPS = [
-    pytest.param(lambda: mfcx.ProximalDual(), id="proximal-default"),
-]
+# outer loops that estimate a; mfcx.Reuse (fixed a) is in REUSE_TOO
+OUTER_LOOPS = [pytest.param(mfcx.ProximalDual, id="proximal")]
+REUSE_TOO = [*OUTER_LOOPS, pytest.param(mfcx.Reuse, id="reuse")]
 
 BACKENDS = [
     pytest.param(lambda: mfcx.LocalBackend(devices=1), id="local-1-device"),
     pytest.param(lambda: mfcx.LocalBackend(), id="local-all-devices"),
     pytest.param(lambda: mfcx.InProcessShards(shards=3), id="3-shards"),
 ]
+
+
+def outer_loop(cls: type, settings: dict | None = None) -> mfcx.OuterLoop:
+    """``cls`` with the settings a test names for it (``{cls: {...}}``), else its defaults."""
+    return cls(**(settings or {}).get(cls, {}))

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -23,6 +24,7 @@ import numpy as np
 import pytest
 
 import mfcx
+from catalogue import PRIMAL_SOLVERS, REUSE_TOO, outer_loop
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
 from mfcx._agent import agent_cost
@@ -281,18 +283,23 @@ def _checkpointer(problem, solver, path, every=1):
     return mfcx.Checkpointer.for_solve(path, problem, solver, every=every)
 
 
-def test_api_resume_continues_with_the_same_iterates(tmp_path):
+@pytest.mark.parametrize("outer", REUSE_TOO)
+@pytest.mark.parametrize("primal", PRIMAL_SOLVERS)
+def test_api_resume_continues_with_the_same_iterates(tmp_path, primal, outer):
+    """Every primal solver with every outer loop: interrupted, checkpointed and resumed (on another backend: the
+    backend is not a setting), it goes on with the iterates of the uninterrupted solve, to the last bit."""
     problem = _point_mass_problem()
     x0 = problem.initial.sample(10, 0)
-    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
-    full = solver.solve(problem, x0)
+    a0 = np.random.default_rng(2).normal(size=(problem.n, problem.r)) if outer.needs_prices else None
+    solver = mfcx.PrimalDual(primal=primal(iterations=3), outer=outer_loop(outer), tol=1e-9, max_outer=9, chunk=4)
+    full = solver.solve(problem, x0, a0=a0)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz", every=4)
     calls = iter(range(100))
-    part = solver.solve(problem, x0, checkpoint=ck, should_stop=lambda: next(calls) >= 5)  # stop after iteration 6
+    part = solver.solve(problem, x0, a0=a0, checkpoint=ck, should_stop=lambda: next(calls) >= 5)  # stop after it. 6
     assert part.stop_reason == "interrupted" and part.outer_iterations == 6 and part.checkpoint_iteration == 6
     state = ck.load(solver.snapshot_template(problem))
     assert state.iteration == 6 and len(state.history) == 6
-    rest = solver.solve(problem, x0, resume=state)
+    rest = replace(solver, backend=mfcx.InProcessShards(shards=2)).solve(problem, x0, resume=state, a0=a0)
     assert rest.outer_iterations == 9
     np.testing.assert_array_equal(rest.theta, full.theta)
     np.testing.assert_array_equal(rest.a, full.a)
@@ -351,7 +358,7 @@ def test_checkpoint_refuses_another_problem_or_other_settings(tmp_path):
     )
     with pytest.raises(ValueError, match="other solver settings"):
         _checkpointer(problem, faster, tmp_path / "ck.npz").load(solver.snapshot_template(problem))
-    with pytest.raises(ValueError, match="entry 'primal.0'"):  # another primal state (4 curvature pairs, not 10)
+    with pytest.raises(ValueError, match=r"entry 'primal\.0'"):  # another primal state (4 curvature pairs, not 10)
         ck.load(mfcx.PrimalDual(primal=mfcx.LBFGS(memory=4)).snapshot_template(problem))
 
 

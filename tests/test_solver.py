@@ -107,7 +107,7 @@ def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     x0 = problem.initial.sample(n_agents, seed=4)
     a = jnp.asarray(np.random.default_rng(5).normal(size=(problem.n, problem.r)))
     theta0 = np.broadcast_to(np.array([9.81, 0, 0, 0]), (n_agents, problem.n, 4)).copy()
-    solver = make_primal(15)
+    solver = make_primal(iterations=15)
     plan = BlockPlan.plan(n_agents, chunk=2)
     assert (plan.blocks, plan.block, plan.padded) == (4, 2, 8)  # 4 blocks of 2, one padding lane
     be = backend()

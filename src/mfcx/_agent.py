@@ -66,13 +66,16 @@ def agent_cost(problem: Problem, x: Array, theta: Array, a: Array) -> Array:
     return private_cost_from_states(problem, states, theta) + inter
 
 
-def agent_cost_and_features(problem: Problem, x: Array, theta: Array, a: Array) -> tuple[Array, tuple[Array, Array]]:
-    """``agent_cost`` and, as auxiliary output, the features ``zeta_k(p(z_k))`` (n, r) of the same rollout and
-    whether all its states are finite (for the numerical-fault report)."""
+def agent_cost_and_features(
+    problem: Problem, x: Array, theta: Array, a: Array
+) -> tuple[Array, tuple[Array, Array, Array]]:
+    """``agent_cost`` and, as auxiliary output, the features ``zeta_k(p(z_k))`` (n, r) of the same rollout,
+    whether all its states are finite (for the numerical-fault report) and the private cost."""
     states = rollout(problem, x, theta)
     feats = step_features(problem, states)
-    cost = private_cost_from_states(problem, states, theta) + problem.grid.h * jnp.sum(a * feats)
-    return cost, (feats, jnp.all(jnp.isfinite(states)))
+    private = private_cost_from_states(problem, states, theta)
+    cost = private + problem.grid.h * jnp.sum(a * feats)
+    return cost, (feats, jnp.all(jnp.isfinite(states)), private)
 
 
 class AgentProblem(eqx.Module):

@@ -97,7 +97,7 @@ def fault_message(rec: dict, counts: dict[str, int], n_agents: int) -> str | Non
 
 def _agent_measures(problem: Problem, x: Array, theta: Array, a: Array, tol: float) -> tuple[dict, dict]:
     """ONE agent's contributions to the swarm's criteria at (theta, a): values to sum and values to max."""
-    (cost, (feats, states_ok)), g = jax.value_and_grad(
+    (cost, (feats, states_ok, private)), g = jax.value_and_grad(
         lambda t: agent_cost_and_features(problem, x, t, a), has_aux=True
     )(theta)
     sq = jnp.sum(g**2)
@@ -105,7 +105,7 @@ def _agent_measures(problem: Problem, x: Array, theta: Array, a: Array, tol: flo
     summed = {
         "feats": feats,
         "cost": cost,
-        "private": cost - problem.grid.h * jnp.sum(a * feats),
+        "private": private,
         "sq": sq,
         "unconverged": (~(sq <= tol**2)).astype(jnp.int32),
         "nonfinite": bad.astype(jnp.int32),

@@ -20,7 +20,7 @@ from ._config import RunConfig, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
 from ._presets import PRESETS, build_initial, build_problem, build_solver
-from ._primal_dual import Solution
+from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
 from .outer import Reuse
 
@@ -61,6 +61,12 @@ def resolve_config(spec: str) -> RunConfig:
     if spec.endswith(".toml") or Path(spec).exists():
         return load_toml(spec, PRESETS)
     raise ValueError(f"preset: unknown preset or config file {spec!r} (presets: {', '.join(PRESETS)})")
+
+
+def solver_for(cfg: RunConfig, *, reuse: bool = False) -> PrimalDual:
+    """The solver of a config's solve, or (``reuse``) of a reuse of a saved ``a``: the same with :class:`mfcx.Reuse`."""
+    solver = build_solver(cfg.solver)
+    return replace(solver, outer=Reuse()) if reuse else solver
 
 
 def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int = 0) -> dict:
@@ -184,9 +190,7 @@ def solve_in_dir(
     problem = build_problem(cfg) if problem is None else problem
     initial = problem.initial if initial is None else initial
     x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
-    solver = build_solver(cfg.solver)
-    if reuse_a is not None:
-        solver = replace(solver, outer=Reuse())
+    solver = solver_for(cfg, reuse=reuse_a is not None)
     ck = Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=checkpoint_every, on_write=on_checkpoint)
     state = None
     extra = None
@@ -258,7 +262,7 @@ def reuse(
     problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progress: Callable[[dict], None] | None = None
 ) -> Solution:
     """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E)."""
-    solver = replace(build_solver(cfg.solver), outer=Reuse())
+    solver = solver_for(cfg, reuse=True)
     if a.shape != (problem.n, problem.r):
         raise ValueError(f"a: expected shape ({problem.n}, {problem.r}) (time steps x features), got {a.shape}")
     return solver.solve(problem, x0, a0=a, callback=progress)

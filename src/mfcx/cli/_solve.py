@@ -70,10 +70,10 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     """
     from .._interrupt import GracefulStop
     from .._progress import Progress, RunLog
-    from .._run import LOG_FILE, solve_in_dir
+    from .._run import LOG_FILE, solve_in_dir, solver_for
 
     log = RunLog(out / LOG_FILE)
-    criteria = ("primal_grad_norm",) if kw.get("reuse_a") is not None else None  # a reuse stops on the primal
+    criteria = solver_for(cfg, reuse=kw.get("reuse_a") is not None).outer.criteria  # a reuse: the primal alone
     with Progress(
         cfg.solver.max_outer, cfg.solver.tol, mode=_mode(args), log=log, label=cfg.name, criteria=criteria
     ) as progress:
