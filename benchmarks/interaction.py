@@ -25,7 +25,7 @@ def main() -> int:
 
     jax.config.update("jax_enable_x64", False)
     from mfcx._presets import PRESETS, build_problem
-    from mfcx._rundir import device_info
+    from mfcx._run_files import device_info
     from mfcx._timing import growth_exponents, interaction_timing
 
     problem = build_problem(PRESETS["quadrotor"])

@@ -28,9 +28,9 @@ def main() -> int:
     from mfcx.cli import configure_jax
 
     configure_jax("float32")
+    from mfcx._pipeline import coupled_solve, solve_config
     from mfcx._presets import PRESETS, with_agents
-    from mfcx._run import coupled_solve, solve_config
-    from mfcx._rundir import device_info
+    from mfcx._run_files import device_info
 
     results: dict = {"device": device_info(), "cases": {}}
     out = Path(args.out)

@@ -36,9 +36,7 @@ PRELUDE = textwrap.dedent(
 def _run_hidden(*commands: list[str]) -> subprocess.CompletedProcess:
     """Run ``mfcx.cli.main`` on each argument list in ONE fresh process whose drawing packages are hidden."""
     calls = "".join(f"rc = main({argv!r})\nprint('rc', rc, file=sys.stderr)\nassert rc == 0, rc\n" for argv in commands)
-    return subprocess.run(
-        [sys.executable, "-c", PRELUDE + calls], capture_output=True, text=True, env=ENV, timeout=600
-    )
+    return subprocess.run([sys.executable, "-c", PRELUDE + calls], capture_output=True, text=True, env=ENV, timeout=600)
 
 
 def test_solve_resume_and_reuse_without_matplotlib_write_results_and_say_so_in_one_line(tmp_path):
@@ -81,7 +79,11 @@ def hidden_in_process(monkeypatch):
 
 @pytest.mark.parametrize(
     "command,what,packages",
-    [("report", "report", "matplotlib pillow"), ("animate", "animate", "matplotlib pillow"), ("view", "view", "plotly")],
+    [
+        ("report", "report", "matplotlib pillow"),
+        ("animate", "animate", "matplotlib pillow"),
+        ("view", "view", "plotly"),
+    ],
 )
 def test_commands_that_only_draw_refuse_in_one_line(hidden_in_process, toy_quad_run, command, what, packages):
     rc, err, _ = cli_in_process([command, str(toy_quad_run)])

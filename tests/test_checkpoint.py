@@ -31,7 +31,7 @@ from mfcx._agent import agent_cost
 from mfcx._config import load_toml
 from mfcx._presets import PRESETS
 from mfcx._progress import Progress, RunLog, estimate_remaining
-from mfcx._rundir import load_solution
+from mfcx._run_files import load_solution
 
 # a float64 quadrotor solve long enough (tol unreachable) to be killed in the middle
 LONG = [
@@ -477,11 +477,11 @@ def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path,
 
 def test_cli_numerical_fault_exits_3_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
     """The command line with a model that blows up (swapped in for the preset's: configs cannot hold code)."""
-    import mfcx._run
+    import mfcx._pipeline
     from mfcx import cli
 
     bad = _point_mass_problem(mfcx.CustomDynamics(fn=_speed_limited, d=6, q=3))
-    monkeypatch.setattr(mfcx._run, "build_problem", lambda cfg, **kw: bad)
+    monkeypatch.setattr(mfcx._pipeline, "build_problem", lambda cfg, **kw: bad)
     out = tmp_path / "run"
     argv = ["solve", "quadrotor", "--agents", "8", "--out", str(out), "--quiet", "--no-plots", "--no-exact"]
     argv += ["--set", "solver.precision=float64", "--set", "solver.lbfgs.iterations=1", "--set", "solver.tol=1e-9"]

@@ -23,7 +23,7 @@ from scipy.spatial.distance import cdist
 import mfcx
 from helpers import TOY
 from helpers import mfcx as mfcx_process
-from mfcx._rundir import load_solution
+from mfcx._run_files import load_solution
 from mfcx.cli import main
 from test_metrics import check_summary_against_solution, read_csv
 

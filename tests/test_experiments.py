@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from helpers import mfcx
-from mfcx._rundir import load_solution
+from mfcx._run_files import load_solution
 from test_commands import check_fit_report, check_timing
 from test_metrics import check_summary_against_history, check_summary_against_solution, read_csv
 

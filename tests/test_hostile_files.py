@@ -23,8 +23,8 @@ import pytest
 
 from helpers import assert_one_line_refusal, cli_in_process, mfcx
 from mfcx import _io
-from mfcx import _rundir as rd
-from mfcx._run import load_run
+from mfcx import _run_files as rd
+from mfcx._pipeline import load_run
 
 
 @pytest.fixture(scope="module")

@@ -160,7 +160,9 @@ def test_reuse_and_resume_refuse_a_problem_without_identity(tmp_path):
     with pytest.raises(ValueError, match="a was computed for another problem") as exc:
         mfcx.load_dual(tmp_path / "a.npz", _problem(features=rff, dyn_gain=2.0))
     assert "\n" not in str(exc.value)
-    blind = _problem(features=rff, dynamics=mfcx.CustomDynamics(fn=lambda t, z, u: -z if LOCK.locked() else z, d=6, q=3))
+    blind = _problem(
+        features=rff, dynamics=mfcx.CustomDynamics(fn=lambda t, z, u: -z if LOCK.locked() else z, d=6, q=3)
+    )
     with pytest.raises(ValueError, match=r"cannot reuse the a of .*identity cannot be established \(dynamics.fn"):
         mfcx.load_dual(tmp_path / "a.npz", blind)
     # an a saved from an unidentifiable problem cannot be matched to any problem later

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 import mfcx
+from catalogue import OUTER_LOOPS, PRIMAL_SOLVERS, outer_loop
 from helpers import Recorder
 from mfcx.backends import BlockPlan
 
@@ -131,6 +132,26 @@ def test_primal_dual_matches_linear_solve(reference):
     states = np.asarray(jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(jnp.asarray(x0), theta))
     c = np.mean(np.asarray(jax.vmap(jax.vmap(problem.expansion.features))(jnp.asarray(states[:, 1:, :3]))), axis=0)
     np.testing.assert_allclose(reference["a"], c @ np.asarray(problem.expansion.K_r), rtol=1e-6, atol=1e-8)
+
+
+# the outer-loop settings this problem was swept for (a loop not named here runs with its defaults)
+SWEPT_OUTER = {mfcx.ProximalDual: {"gamma": 50.0}}
+
+
+@pytest.mark.parametrize("outer", OUTER_LOOPS)
+@pytest.mark.parametrize("primal", PRIMAL_SOLVERS)
+def test_every_primal_solver_and_outer_loop_reaches_the_lq_optimum(primal, outer):
+    """Each primal solver of the catalogue (60 inner iterations: the agents' problems are 24-dimensional convex
+    quadratics) with each outer loop reaches the independent linear solve's optimum to 1e-6 (relative)."""
+    problem = _lq_problem()
+    x0 = problem.initial.sample(N, seed=1)
+    solver = mfcx.PrimalDual(
+        primal=primal(iterations=60), outer=outer_loop(outer, SWEPT_OUTER), tol=1e-6, max_outer=400
+    )
+    sol = solver.solve(problem, x0)
+    assert sol.converged, sol.final
+    theta_star = _exact_optimum(problem, x0)
+    assert np.linalg.norm(sol.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)
 
 
 @pytest.mark.xfail(

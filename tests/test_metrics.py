@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 import mfcx
 from mfcx import _metrics
-from mfcx._rundir import load_solution
+from mfcx._run_files import load_solution
 
 TARGET = np.array([0.0, 0.0, 7.0])
 # PROBLEMS.md, double-integrator: A = [-2,2]x[-0.5,0.5]x[0,7], B = [2,4]x[-1,1]x[0,4] (closed boxes)

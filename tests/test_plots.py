@@ -20,8 +20,8 @@ from PIL import Image
 
 import mfcx.animation
 from mfcx import plots
+from mfcx._pipeline import coupled_solve, load_run, reuse, solve_config, summarise, write_run
 from mfcx._presets import PRESETS, with_agents
-from mfcx._run import coupled_solve, load_run, reuse, solve_config, summarise, write_run
 from test_metrics import TARGET, kd_min_pair_per_step
 
 N_STEPS = 8
@@ -343,7 +343,7 @@ def test_figures_without_dual_file(tmp_path, drawn):
 
 
 def test_pdf_format_and_bad_format(tmp_path):
-    from mfcx._rundir import load_solution
+    from mfcx._run_files import load_solution
 
     states = load_solution(toy_runs()["pd"] / "solution.npz")[0]["states"]
     out = plots.save_all(plots.trajectories(states, (0, 0, 7)), tmp_path, "t", ("pdf",))
@@ -424,7 +424,7 @@ def test_timing_figure_from_the_experiment(tmp_path, drawn):
 def test_reuse_figures_from_real_estimates(tmp_path):
     """Paper Fig. 6, 8: the same fresh agents solved primal-only with two real a* (the toy primal-dual run's and
     the toy coupled run's), as the reuse experiment draws them (``run_reuse`` itself: test_experiments)."""
-    from mfcx._rundir import load_solution
+    from mfcx._run_files import load_solution
 
     runs = toy_runs()
     cfg, problem, a_pd, _ = load_run(runs["pd"])
@@ -461,7 +461,7 @@ def test_numerics_never_import_plotting():
     import sys
 
     code = (
-        "import sys, mfcx, mfcx._run, mfcx._experiments, mfcx.cli; "
+        "import sys, mfcx, mfcx._pipeline, mfcx._experiments, mfcx.cli; "
         "bad = [m for m in ('matplotlib', 'mfcx.plots', 'mfcx.animation', 'mfcx.report') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )

@@ -67,7 +67,7 @@ def quad_page(quad_run) -> Path:
 
 def synthetic_run(root: Path, N: int, n: int = 50) -> Path:
     """A run directory with a quadrotor config and made-up trajectories (no solve): N agents, n + 1 steps."""
-    from mfcx import _presets, _rundir
+    from mfcx import _presets, _run_files
 
     cfg = _presets.preset("quadrotor")
     cfg = replace(cfg, problem=replace(cfg.problem, n=n, agents=N))
@@ -81,7 +81,7 @@ def synthetic_run(root: Path, N: int, n: int = 50) -> Path:
     pos = start * (1 - s) + end * s + 0.5 * np.sin(np.pi * s) * rng.normal(size=(N, 1, 3))
     states = np.concatenate([pos, np.zeros((N, n + 1, 9))], axis=2)
     fake = types.SimpleNamespace(fingerprint=lambda: "0" * 64)
-    _rundir.save_solution(run / "solution.npz", fake, states[:, 0], np.zeros((N, n, 4)), states, np.zeros((n, 2)))
+    _run_files.save_solution(run / "solution.npz", fake, states[:, 0], np.zeros((N, n, 4)), states, np.zeros((n, 2)))
     return run
 
 
@@ -117,7 +117,7 @@ def quantisation_bound(values: np.ndarray, axis=None) -> np.ndarray:
 def test_embedded_positions_and_metrics_decode_to_the_solution(quad_run, quad_page):
     from scipy.spatial import cKDTree
 
-    from mfcx._rundir import load_solution
+    from mfcx._run_files import load_solution
 
     states = load_solution(quad_run / "solution.npz")[0]["states"]
     data = page_data(quad_page.read_text())
@@ -174,7 +174,7 @@ def test_view_command_out_trails_color_and_max_agents(tmp_path, toy_quad_run, cl
     shows 4 evenly spaced agents of 6 with their nearest-neighbour distances and the trails of 2 of them."""
     from scipy.spatial import cKDTree
 
-    from mfcx._rundir import load_solution
+    from mfcx._run_files import load_solution
 
     run = tmp_path / "run"
     shutil.copytree(toy_quad_run, run, ignore=shutil.ignore_patterns("viewer.html"))
@@ -326,7 +326,7 @@ def test_page_draws_and_the_slider_redraws(browser, quad_run, quad_page):
     drawn = np.mean(np.any(img < 250, axis=-1))
     assert colours > 50 and drawn > 0.01, (colours, drawn)  # axes, grid, agents, trails: not a blank canvas
 
-    from mfcx._rundir import load_solution
+    from mfcx._run_files import load_solution
 
     P = load_solution(quad_run / "solution.npz")[0]["states"][:, :, :3]
     check_trace(agent_trace(browser), P, 0)  # the page opens at step 0
@@ -363,7 +363,7 @@ def test_page_draws_and_the_slider_redraws(browser, quad_run, quad_page):
 def test_5000_agents_51_steps_load_and_redraw(browser, tmp_path):
     """At 5,000 agents x 51 steps the page loads and each slider move redraws once, to that step's positions and
     colours (how fast is benchmarks/viewer.py's business: 0.44 s median there, 0.5-0.9 s beside other tests)."""
-    from mfcx._rundir import load_solution
+    from mfcx._run_files import load_solution
 
     run = synthetic_run(tmp_path, N=5000, n=50)
     P = load_solution(run / "solution.npz")[0]["states"][:, :, :3]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from helpers import TOY, assert_one_line_refusal, cli_in_process, mfcx
-from mfcx._rundir import load_solution
+from mfcx._run_files import load_solution
 
 
 @pytest.fixture(scope="module")

@@ -47,6 +47,11 @@ from ._interrupt import GracefulStop as GracefulStop
 from ._kernels import CustomKernel as CustomKernel
 from ._kernels import GaussianKernel as GaussianKernel
 from ._kernels import InverseMultiquadricKernel as InverseMultiquadricKernel
+from ._pipeline import load_run as load_run
+from ._pipeline import reuse as reuse
+from ._pipeline import solve_in_dir as solve_in_dir
+from ._pipeline import summarise as summarise
+from ._pipeline import write_run as write_run
 from ._presets import PRESETS as PRESETS
 from ._presets import build_problem as build_problem
 from ._presets import build_solver as build_solver
@@ -54,13 +59,8 @@ from ._presets import preset as preset
 from ._primal_dual import PrimalDual as PrimalDual
 from ._primal_dual import Solution as Solution
 from ._problem import Problem as Problem
-from ._run import load_run as load_run
-from ._run import reuse as reuse
-from ._run import solve_in_dir as solve_in_dir
-from ._run import summarise as summarise
-from ._run import write_run as write_run
-from ._rundir import load_dual as load_dual
-from ._rundir import save_dual as save_dual
+from ._run_files import load_dual as load_dual
+from ._run_files import save_dual as save_dual
 from .backends import Backend as Backend
 from .backends import InProcessShards as InProcessShards
 from .backends import LocalBackend as LocalBackend

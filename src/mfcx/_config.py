@@ -281,7 +281,7 @@ class SolverConfig:
     outer: str = "proximal"  # "proximal" (the paper's proximal dual step); settings in [solver.NAME]
     tol: float = 0.5  # tolerance of the three stopping criteria
     max_outer: int = 200  # maximum number of dual updates
-    chunk: int = 256  # agents per device per vmapped batch
+    chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
     precision: str = "float32"  # "float32" or "float64"
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from . import _io
-from . import _rundir as rd
+from . import _run_files as rd
 from ._config import RunConfig
 from ._fit import FitConfig, fit_features
 from ._kernels import GaussianKernel, InverseMultiquadricKernel
+from ._pipeline import coupled_solve, reuse, solve_config, solve_in_dir
 from ._presets import PRESETS, build_problem, with_agents
 from ._progress import describe_record
-from ._run import coupled_solve, reuse, solve_config, solve_in_dir
 from ._timing import growth_exponents, interaction_timing
 
 EXPERIMENTS = ("di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit")
@@ -295,6 +295,6 @@ def run_experiment(
 
 
 def _clean(obj):
-    from ._run import _jsonable
+    from ._pipeline import _jsonable
 
     return _jsonable(obj)

@@ -96,14 +96,14 @@ def check_run_dir(run_dir: str | Path) -> Path:
 def load_for_figures(run_dir: Path):
     """(config, problem, a, states or None, whether the problem carries the run's own stored expansion).
 
-    With ``dual.npz`` the problem is :func:`mfcx._run.load_run`'s (fingerprint checked); without it (a run
+    With ``dual.npz`` the problem is :func:`mfcx._pipeline.load_run`'s (fingerprint checked); without it (a run
     stopped by a numerical fault keeps no ``dual.npz``) the problem is rebuilt from the config alone and ``a``
     comes from ``solution.npz``.
     """
-    from . import _rundir as rd
+    from . import _run_files as rd
     from ._config import load_toml
+    from ._pipeline import load_run
     from ._presets import PRESETS, build_problem
-    from ._run import load_run
 
     solution = rd.load_solution(run_dir / "solution.npz")[0] if (run_dir / "solution.npz").is_file() else None
     states = None if solution is None else solution["states"]
@@ -168,7 +168,7 @@ def write_figures(
 ) -> list[Path]:
     """Write every figure that applies to the finished run ``run_dir`` into ``run_dir/figures/``.
 
-    Reads only the run's files (the problem is rebuilt by :func:`mfcx._run.load_run`, which checks the
+    Reads only the run's files (the problem is rebuilt by :func:`mfcx._pipeline.load_run`, which checks the
     fingerprint). Each file is written under a temporary name and renamed. Returns the written paths; a
     skipped MP4 (no ffmpeg) is said on stderr unless ``quiet``.
     """
@@ -272,7 +272,7 @@ def _fmt(v) -> str:
 
 def summary_rows(summary: dict) -> list[tuple[str, str]]:
     """summary.json as (key, value) rows: the standard keys first, nested dicts flattened, long lists summarised."""
-    from ._run import SUMMARY_KEYS
+    from ._pipeline import SUMMARY_KEYS
 
     keys = [k for k in SUMMARY_KEYS if k in summary] + [k for k in summary if k not in SUMMARY_KEYS]
     rows: list[tuple[str, str]] = []

@@ -264,7 +264,7 @@ def write_viewer(
     from . import _io
     from ._config import load_toml
     from ._presets import PRESETS
-    from ._rundir import load_solution
+    from ._run_files import load_solution
 
     if color not in METRICS:
         raise ValueError(f"color: unknown metric {color!r} (expected one of {', '.join(METRICS)})")

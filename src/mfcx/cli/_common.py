@@ -44,7 +44,7 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
 
 def _out_dir(args: argparse.Namespace, kind: str) -> Path:
     """``--out``, or ``runs/KIND-TIMESTAMP``; refused (before any work) if it already holds a run."""
-    from .._rundir import check_out_dir
+    from .._run_files import check_out_dir
 
     out = Path(args.out) if args.out else Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
     check_out_dir(out, args.force)
@@ -52,7 +52,7 @@ def _out_dir(args: argparse.Namespace, kind: str) -> Path:
 
 
 def _print_summary(summary: dict, path: Path) -> None:
-    from .._run import SUMMARY_KEYS
+    from .._pipeline import SUMMARY_KEYS
 
     keys = [k for k in SUMMARY_KEYS if k != "kernel_rel_error"]
     for k in keys:
@@ -125,7 +125,7 @@ def _require(modules: dict[str, str], what: str) -> None:
 def _write_meta(out: Path, seed: int | None) -> None:
     """``meta.json`` (versions, device, seed, command) in a results folder that has none of its own."""
     from .. import _io
-    from .._rundir import run_meta
+    from .._run_files import run_meta
 
     if out.is_dir() and not (out / "meta.json").exists():
         _io.write_json(out / "meta.json", run_meta(None, seed, ["mfcx", *sys.argv[1:]]))

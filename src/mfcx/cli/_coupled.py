@@ -19,8 +19,8 @@ from ._common import (
 
 def cmd_coupled(args: argparse.Namespace) -> int:
     from .._config import apply_overrides
+    from .._pipeline import resolve_config
     from .._presets import with_agents
-    from .._run import resolve_config
 
     mode = _mode(args)
     if args.max_iterations < 1:
@@ -30,8 +30,8 @@ def cmd_coupled(args: argparse.Namespace) -> int:
     _cli._check_features_file(cfg)
     out = _out_dir(args, f"coupled-{cfg.name}")
     _cli.configure_jax(cfg.solver.precision)
+    from .._pipeline import coupled_solve, summarise, write_run
     from .._progress import Progress
-    from .._run import coupled_solve, summarise, write_run
 
     with Progress(args.max_iterations, cfg.solver.tol, mode=mode, label=f"coupled {cfg.name}") as progress:
         progress.note(

@@ -36,13 +36,13 @@ def cmd_reuse(args: argparse.Namespace) -> int:
     else:
         out = run
         _given_states(cfg)
-    from .._rundir import read_dual
+    from .._run_files import read_dual
 
     if not (run / "dual.npz").is_file():
         raise ValueError(f"{run}: not a run directory (no dual.npz)")
     read_dual(run / "dual.npz")  # damaged or hostile files are refused before JAX starts
     _cli.configure_jax(cfg.solver.precision)
-    from .._run import load_run
+    from .._pipeline import load_run
 
     _, problem, a, _ = load_run(run)
     meta = None if args.resume else {"reused_from": str(run)}

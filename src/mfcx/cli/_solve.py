@@ -24,7 +24,7 @@ def _resume_dir(path: str) -> Path:
     """The run directory of ``--resume``: a config, a checkpoint, and not already converged."""
     import json
 
-    from .._run import CHECKPOINT_FILE
+    from .._pipeline import CHECKPOINT_FILE
 
     run = Path(path)
     if not (run / "config.toml").is_file():
@@ -46,8 +46,8 @@ def _resume_config(args: argparse.Namespace):
     from dataclasses import replace
 
     from .._config import apply_overrides, load_toml
+    from .._pipeline import resolve_config
     from .._presets import PRESETS, with_agents
-    from .._run import resolve_config
 
     run = _resume_dir(args.resume)
     stored = load_toml(run / "config.toml", PRESETS)
@@ -69,8 +69,8 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     130/143 after SIGINT/SIGTERM (checkpoint and summary written), 3 after a numerical fault.
     """
     from .._interrupt import GracefulStop
+    from .._pipeline import LOG_FILE, solve_in_dir, solver_for
     from .._progress import Progress, RunLog
-    from .._run import LOG_FILE, solve_in_dir, solver_for
 
     log = RunLog(out / LOG_FILE)
     criteria = solver_for(cfg, reuse=kw.get("reuse_a") is not None).outer.criteria  # a reuse: the primal alone
@@ -126,7 +126,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
 
 def cmd_solve(args: argparse.Namespace) -> int:
     from .._config import apply_overrides
-    from .._run import resolve_config
+    from .._pipeline import resolve_config
 
     _check_run_flags(args)
     if args.resume:

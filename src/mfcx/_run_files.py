@@ -4,7 +4,7 @@ A run directory holds ``config.toml`` (the resolved config), ``meta.json`` (pack
 device, seed, command, problem fingerprint), ``summary.json``, ``history.csv``, ``solution.npz`` (initial
 states, controls, trajectories, a) and ``dual.npz`` (a, K_r and the feature map's own arrays, with the problem
 fingerprint), so that ``a`` can be reused on any machine without the original weights file.
-Checkpointed runs (``mfcx solve``, ``mfcx reuse``: :func:`mfcx._run.solve_in_dir`) write into the directory as
+Checkpointed runs (``mfcx solve``, ``mfcx reuse``: :func:`mfcx._pipeline.solve_in_dir`) write into the directory as
 they go, every file atomically, with ``summary.json`` last, so a directory without it is a run in progress or a
 killed one (resume it from its ``checkpoint.npz``). Other runs (:class:`RunWriter`: coupled, kernel fits) are
 written into a temporary sibling folder and renamed into place at the end: a crash leaves nothing half-written

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _rundir as rd
+from . import _run_files as rd
 from ._checkpoint import Checkpointer
 from ._config import RunConfig, load_toml
 from ._coupled import Coupled
