@@ -131,6 +131,10 @@ class AgentProblem(eqx.Module):
         _, zs = jax.lax.scan(step, self.x0, (ks, theta))
         return jnp.concatenate([self.x0[None], zs])
 
+    def __call__(self, theta: Array) -> Array:
+        """The agent's objective :func:`agent_cost` (one fused rollout): what objective-only solvers minimise."""
+        return agent_cost(self.problem, self.x0, theta, self.a)
+
     def objective(self, theta: Array) -> Array:
         """The sum of the stage costs along the rollout and the terminal cost: equals :func:`agent_cost`."""
         states = self.rollout(theta)

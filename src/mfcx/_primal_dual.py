@@ -29,7 +29,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._agent import agent_cost, agent_cost_and_features, rollout
+from ._agent import AgentProblem, agent_cost_and_features, rollout
 from ._checkpoint import Checkpointer, Snapshot, Template
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
@@ -231,7 +231,7 @@ class PrimalDual:
         theta = be.place(plan, initial_controls(problem, n_agents) if theta0 is None else np.asarray(theta0), dtype)
 
         def primal_step(x, th, mem, a):
-            th, mem = primal.step(lambda t: agent_cost(problem, x, t, a), th, mem)
+            th, mem = primal.step(AgentProblem(problem, x, a), th, mem)
             return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
         def mfc_pass(x, th, kc):

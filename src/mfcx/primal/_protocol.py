@@ -27,6 +27,10 @@ class PrimalSolver(eqx.Module):
     every agent) and returns the new controls and state. The primal-dual loop calls ``step`` once per dual update
     and carries the state from one to the next; the checkpoint stores its leaves. ``minimise`` is one ``step``
     from a fresh state.
+
+    ``fun`` is the agent's objective, a callable of its controls (n, q). In a solve it is an
+    :class:`mfcx.AgentProblem`, which is also that agent's problem in stages (``dynamics``, ``stage_cost``,
+    ``terminal_cost``): objective-only solvers call it, stage-wise solvers (iLQR) use its stages.
     """
 
     @abc.abstractmethod
