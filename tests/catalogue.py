@@ -9,7 +9,16 @@ import pytest
 
 import mfcx
 
-PRIMAL_SOLVERS = [pytest.param(mfcx.LBFGS, id="lbfgs"), pytest.param(mfcx.ZoomLBFGS, id="zoom-lbfgs")]
+PRIMAL_SOLVERS = [
+    pytest.param(mfcx.LBFGS, id="lbfgs"),
+    pytest.param(mfcx.ZoomLBFGS, id="zoom-lbfgs"),
+    pytest.param(mfcx.ILQR, id="ilqr"),
+]
+# the solvers whose iterates are the same bits on every backend. Every solver gives the same bits on one device
+# and on in-process shards (the same single-device program); across device counts (the SPMD program over two
+# devices) optax's zoom L-BFGS and iLQR agree only to round-off (7.7e-13 and 4e-17 in controls of magnitude 10
+# and 0.05, measured): XLA's CPU kernels for their vector products and Cholesky solves differ between the two
+BIT_REPRODUCIBLE = (mfcx.LBFGS,)
 
 # outer loops that estimate a; mfcx.Reuse (fixed a) is in REUSE_TOO
 OUTER_LOOPS = [pytest.param(mfcx.ProximalDual, id="proximal")]

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from catalogue import PRIMAL_SOLVERS, REUSE_TOO, outer_loop
+from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
 from mfcx._agent import agent_cost
@@ -286,12 +286,13 @@ def _checkpointer(problem, solver, path, every=1):
 @pytest.mark.parametrize("outer", REUSE_TOO)
 @pytest.mark.parametrize("primal", PRIMAL_SOLVERS)
 def test_api_resume_continues_with_the_same_iterates(tmp_path, primal, outer):
-    """Every primal solver with every outer loop: interrupted, checkpointed and resumed (on another backend: the
-    backend is not a setting), it goes on with the iterates of the uninterrupted solve, to the last bit."""
+    """Every primal solver with every outer loop: interrupted, checkpointed and resumed, it goes on with the
+    iterates of the uninterrupted solve, to the last bit (the solve runs on the 2 devices; the resume of the
+    bit-reproducible solvers on in-process shards: the backend is not a setting)."""
     problem = _point_mass_problem()
     x0 = problem.initial.sample(10, 0)
     a0 = np.random.default_rng(2).normal(size=(problem.n, problem.r)) if outer.needs_prices else None
-    solver = mfcx.PrimalDual(primal=primal(iterations=3), outer=outer_loop(outer), tol=1e-9, max_outer=9, chunk=4)
+    solver = mfcx.PrimalDual(primal=primal(iterations=3), outer=outer_loop(outer), tol=1e-300, max_outer=9, chunk=4)
     full = solver.solve(problem, x0, a0=a0)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz", every=4)
     calls = iter(range(100))
@@ -299,7 +300,9 @@ def test_api_resume_continues_with_the_same_iterates(tmp_path, primal, outer):
     assert part.stop_reason == "interrupted" and part.outer_iterations == 6 and part.checkpoint_iteration == 6
     state = ck.load(solver.snapshot_template(problem))
     assert state.iteration == 6 and len(state.history) == 6
-    rest = replace(solver, backend=mfcx.InProcessShards(shards=2)).solve(problem, x0, resume=state, a0=a0)
+    if primal in BIT_REPRODUCIBLE:
+        solver = replace(solver, backend=mfcx.InProcessShards(shards=2))
+    rest = solver.solve(problem, x0, resume=state, a0=a0)
     assert rest.outer_iterations == 9
     np.testing.assert_array_equal(rest.theta, full.theta)
     np.testing.assert_array_equal(rest.a, full.a)

@@ -11,7 +11,6 @@ import scipy.optimize
 import mfcx
 from catalogue import BACKENDS, PRIMAL_SOLVERS
 from helpers import Recorder
-from mfcx._agent import agent_cost
 from mfcx._dual import dual_matrix
 from mfcx.backends import BlockPlan
 
@@ -113,16 +112,16 @@ def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     be = backend()
 
     def one(x, th, aa):
-        return solver.minimise(lambda t: agent_cost(problem, x, t, aa), th), {}, {}
+        return solver.minimise(mfcx.AgentProblem(problem, x, aa), th), {}, {}
 
     xs, ths = be.place(plan, x0), be.place(plan, theta0)
     batched = be.gather(plan, be.prepare(plan, one, (xs, ths), (a,))((xs, ths), (a,))[0])
     # one agent alone, compiled once for all agents (its x0 and controls are arguments); measured: equal to
-    # 1e-13 in controls of magnitude 69
-    alone = jax.jit(lambda x, th, aa: solver.minimise(lambda t: agent_cost(problem, x, t, aa), th))
+    # 1e-13 in controls of magnitude 69 (L-BFGS), 5e-12 (iLQR: its Cholesky solves and Hessians batched)
+    alone = jax.jit(lambda x, th, aa: solver.minimise(mfcx.AgentProblem(problem, x, aa), th))
     for i in range(n_agents):
         theta_i = np.asarray(alone(jnp.asarray(x0[i]), jnp.asarray(theta0[i]), a))
-        np.testing.assert_allclose(batched[i], theta_i, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(batched[i], theta_i, rtol=0, atol=5e-11 if make_primal is mfcx.ILQR else 1e-12)
 
 
 def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):

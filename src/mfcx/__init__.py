@@ -67,6 +67,7 @@ from .backends import LocalBackend as LocalBackend
 from .outer import OuterLoop as OuterLoop
 from .outer import ProximalDual as ProximalDual
 from .outer import Reuse as Reuse
+from .primal import ILQR as ILQR
 from .primal import LBFGS as LBFGS
 from .primal import PrimalSolver as PrimalSolver
 from .primal import ZoomLBFGS as ZoomLBFGS

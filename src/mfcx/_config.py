@@ -30,6 +30,7 @@ FEATURE_TYPES = ("neural", "rff")
 PRECISIONS = ("float32", "float64")
 PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an interaction sums (mfcx._interaction)
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
+ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forward-pass step lengths, tried at once
 
 
 MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
@@ -218,6 +219,35 @@ class ZoomLBFGSConfig:
 
 
 @dataclass(frozen=True)
+class ILQRConfig:
+    """``[solver.ilqr]``: :class:`mfcx.primal.ILQR` (per-agent iLQR, parallel line search, adaptive regularisation)."""
+
+    KEY: ClassVar[str] = "solver.ilqr"
+    iterations: int = 5  # iLQR iterations per dual update
+    steps: tuple[float, ...] = ILQR_STEPS  # forward-pass step lengths tried at once by the line search
+    mu_min: float = 1e-6  # smallest non-zero Levenberg-Marquardt term (below it: the pure Gauss-Newton step)
+    mu_max: float = 1e8  # largest Levenberg-Marquardt term
+    mu_factor: float = 10.0  # growth of the term after a rejected step (and shrinking after an accepted one)
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        _int(f"{key}.iterations", self.iterations, 1, 1_000_000)
+        steps = _vector(f"{key}.steps", self.steps, None)
+        if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
+            raise ValueError(f"{key}.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")
+        object.__setattr__(self, "steps", steps)
+        _number(f"{key}.mu_min", self.mu_min)
+        _number(f"{key}.mu_max", self.mu_max)
+        if self.mu_max < self.mu_min:
+            raise ValueError(
+                f"{key}.mu_max: expected at least {key}.mu_min = {self.mu_min!r}, got {_show(self.mu_max)}"
+            )
+        _number(f"{key}.mu_factor", self.mu_factor)
+        if not self.mu_factor > 1:
+            raise ValueError(f"{key}.mu_factor: expected a number above 1, got {_show(self.mu_factor)}")
+
+
+@dataclass(frozen=True)
 class ProximalConfig:
     """``[solver.proximal]``: :class:`mfcx.outer.ProximalDual` (the paper's proximal dual step)."""
 
@@ -256,6 +286,7 @@ class Choice(NamedTuple):
 PRIMALS: dict[str, Choice] = {
     "lbfgs": Choice(LBFGSConfig, Builder(".primal", "LBFGS")),
     "zoom_lbfgs": Choice(ZoomLBFGSConfig, Builder(".primal", "ZoomLBFGS")),
+    "ilqr": Choice(ILQRConfig, Builder(".primal", "ILQR")),
 }
 OUTERS: dict[str, Choice] = {
     "proximal": Choice(ProximalConfig, Builder(".outer", "ProximalDual")),
@@ -277,7 +308,7 @@ class SolverConfig:
     """``[solver]``: the primal solver and outer loop by name (their settings in the tables of those names), the
     stopping rule and the batching."""
 
-    primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search) or "zoom_lbfgs" (optax L-BFGS, zoom line search); settings in [solver.NAME]
+    primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search) or "ilqr" (per-agent iLQR); settings in [solver.NAME]
     outer: str = "proximal"  # "proximal" (the paper's proximal dual step); settings in [solver.NAME]
     tol: float = 0.5  # tolerance of the three stopping criteria
     max_outer: int = 200  # maximum number of dual updates
@@ -285,6 +316,7 @@ class SolverConfig:
     precision: str = "float32"  # "float32" or "float64"
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
+    ilqr: ILQRConfig = field(default_factory=ILQRConfig)  # settings of primal = "ilqr"
     proximal: ProximalConfig = field(default_factory=ProximalConfig)  # settings of outer = "proximal"
 
     def __post_init__(self) -> None:
@@ -301,7 +333,7 @@ class SolverConfig:
                 )
 
     @property
-    def primal_settings(self) -> LBFGSConfig | ZoomLBFGSConfig:
+    def primal_settings(self) -> LBFGSConfig | ZoomLBFGSConfig | ILQRConfig:
         """The table of the chosen primal solver."""
         return getattr(self, self.primal)
 

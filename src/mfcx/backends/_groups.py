@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import itertools
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -36,6 +37,30 @@ def even_ranges(blocks: int, groups: int) -> list[tuple[int, int]]:
 
 def _group(tree: object, i: int) -> object:
     return jax.tree.map(lambda p: p.parts[i], tree, is_leaf=lambda x: isinstance(x, Parts))
+
+
+def block_program(fn: PerAgent, n_args: int) -> Callable:
+    """``program(count, mask, *agent_args, *shared)``: the first ``count`` blocks of (c, B, ...) arrays, one after
+    another, each ``vmap``-ed over its agents; per block the kept outputs and the partial sums. The SAME program
+    for every backend: the block count is a runtime argument, so that no compiler simplifies a loop of one
+    block, and every block runs the same loop body whatever the number of blocks around it."""
+
+    def program(count, mask, *rest):
+        agent_args, shared_args = rest[:n_args], rest[n_args:]
+
+        def block(i):
+            m = jax.lax.dynamic_index_in_dim(mask, i, keepdims=False)
+            one = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), agent_args)
+            kept, summed, maxed = jax.vmap(lambda *ag: fn(*ag, *shared_args))(*one)
+            return kept, block_partials(summed, maxed, m)
+
+        def body(i, out):
+            return jax.tree.map(lambda o, r: jax.lax.dynamic_update_index_in_dim(o, r, i, 0), out, block(i))
+
+        blank = jax.tree.map(lambda s: jnp.zeros((mask.shape[0], *s.shape), s.dtype), jax.eval_shape(block, 0))
+        return jax.lax.fori_loop(0, count, body, blank)
+
+    return program
 
 
 class GroupedBackend(Backend):
@@ -74,23 +99,7 @@ class GroupedBackend(Backend):
         ranges = self.ranges(plan)
         n_args = len(args)
 
-        def program(count, mask, *rest):
-            agent_args, shared_args = rest[:n_args], rest[n_args:]
-
-            def block(i):
-                m = jax.lax.dynamic_index_in_dim(mask, i, keepdims=False)
-                one = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), agent_args)
-                kept, summed, maxed = jax.vmap(lambda *ag: fn(*ag, *shared_args))(*one)
-                return kept, block_partials(summed, maxed, m)
-
-            def body(i, out):
-                return jax.tree.map(lambda o, r: jax.lax.dynamic_update_index_in_dim(o, r, i, 0), out, block(i))
-
-            blank = jax.tree.map(lambda s: jnp.zeros((mask.shape[0], *s.shape), s.dtype), jax.eval_shape(block, 0))
-            # the block count is a runtime argument, so that no compiler simplifies a loop of one block: every group
-            # runs the same loop body, whatever its number of blocks
-            return jax.lax.fori_loop(0, count, body, blank)
-
+        program = block_program(fn, n_args)
         jitted = jax.jit(program, donate_argnums=tuple(2 + i for i in donate))
         masks = [jax.device_put(plan.mask()[a:b], self.device(i)) for i, (a, b) in enumerate(ranges)]
         counts = [jax.device_put(np.int32(b - a), self.device(i)) for i, (a, b) in enumerate(ranges)]

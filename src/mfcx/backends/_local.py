@@ -1,7 +1,10 @@
 """The local backend: the blocks on this process's devices (one CPU, ``jax_num_cpu_devices`` CPUs, or GPUs).
 
-The blocks are split into one contiguous group per device (at most one device per block); each device runs its
-group as the same single-device program (:mod:`._groups`), all devices at once.
+The blocks are split into D contiguous groups of ``m = ceil(C / D)`` slots, one group per device, and run as ONE
+program over a one-axis mesh (``jax.shard_map``: XLA runs the devices' parts at the same time, which separately
+dispatched single-device programs on a CPU do not). Each device runs :func:`block_program` over its slots, with
+its own count of real blocks (the slots past the last block are never computed), so every block is computed by
+the same loop body as on one device, and the partial sums, and with them the iterates, are the same bits.
 """
 
 from __future__ import annotations
@@ -9,13 +12,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from ._blocks import BlockPlan
-from ._groups import GroupedBackend, even_ranges
+from ._groups import block_program
+from ._protocol import Backend, PerAgent, Run
+
+AGENTS = "agents"
 
 
 @dataclass(frozen=True)
-class LocalBackend(GroupedBackend):
+class LocalBackend(Backend):
     """Blocks on the local devices.
 
     Attributes:
@@ -34,8 +43,51 @@ class LocalBackend(GroupedBackend):
         d = len(jax.devices()) if self.devices is None else min(self.devices, len(jax.devices()))
         return max(1, min(d, blocks))
 
-    def ranges(self, plan: BlockPlan) -> list[tuple[int, int]]:
-        return even_ranges(plan.blocks, self.device_count(plan.blocks))
+    def _layout(self, plan: BlockPlan) -> tuple[int, int, NamedSharding]:
+        """(devices D, slots per device m, the sharding of the slot axis)."""
+        d = self.device_count(plan.blocks)
+        mesh = jax.make_mesh((d,), (AGENTS,), axis_types=(jax.sharding.AxisType.Explicit,), devices=jax.devices()[:d])
+        return d, -(-plan.blocks // d), NamedSharding(mesh, PartitionSpec(AGENTS))
 
-    def device(self, group: int) -> jax.Device:
-        return jax.devices()[group]
+    def place(self, plan: BlockPlan, tree: object, dtype=None) -> object:
+        d, m, sharding = self._layout(plan)
+        pad = d * m - plan.blocks
+
+        def put(x):
+            blocks = plan.split(x)
+            if pad:  # slots past the last block: never computed (copies of block 0, to keep the arrays valid)
+                blocks = np.concatenate([blocks, np.repeat(blocks[:1], pad, axis=0)])
+            return jax.device_put(jnp.asarray(blocks, dtype if blocks.dtype.kind == "f" else None), sharding)
+
+        return jax.tree.map(put, tree)
+
+    def gather(self, plan: BlockPlan, placed: object) -> object:
+        return jax.tree.map(lambda x: plan.join(np.asarray(x)[: plan.blocks]), placed)
+
+    def prepare(
+        self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()
+    ) -> Run:
+        d, m, sharding = self._layout(plan)
+        mask = np.zeros((d * m, plan.block), bool)
+        mask[: plan.blocks] = plan.mask()
+        mask = jax.device_put(mask, sharding)
+        counts = jax.device_put(np.clip(plan.blocks - m * np.arange(d), 0, m).astype(np.int32), sharding)
+        replicated = NamedSharding(sharding.mesh, PartitionSpec())
+        program = block_program(fn, len(args))
+
+        def local(count, mask, *rest):
+            return program(count[0], mask, *rest)
+
+        specs = (PartitionSpec(AGENTS),) * (2 + len(args)) + (PartitionSpec(),) * len(shared)
+        mapped = jax.shard_map(
+            local, mesh=sharding.mesh, in_specs=specs, out_specs=PartitionSpec(AGENTS), check_vma=False
+        )
+        on_all = lambda tree: tuple(jax.device_put(x, replicated) for x in tree)  # noqa: E731
+        jitted = jax.jit(mapped, donate_argnums=tuple(2 + i for i in donate))
+        compiled = jitted.lower(counts, mask, *args, *on_all(shared)).compile()
+
+        def run(args: tuple, shared: tuple):
+            kept, partials = compiled(counts, mask, *args, *on_all(shared))
+            return kept, {k: np.asarray(x)[: plan.blocks] for k, x in partials.items()}
+
+        return run

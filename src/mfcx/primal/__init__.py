@@ -3,6 +3,8 @@
 One protocol (:class:`PrimalSolver`: ``init`` / ``step`` over one inner budget) and one module per solver.
 """
 
+from ._ilqr import ILQR as ILQR
+from ._ilqr import ILQRState as ILQRState
 from ._lbfgs import LBFGS as LBFGS
 from ._lbfgs import CurvatureMemory as CurvatureMemory
 from ._protocol import PrimalSolver as PrimalSolver
