@@ -14,7 +14,7 @@ One iteration for ONE agent (:class:`mfcx.AgentProblem`: ``z_{k+1} = f_k(z_k, u_
        k = -Q_uu^-1 Q_u         K = -Q_uu^-1 Q_uz
 
    where ``mu >= 0`` is the agent's own Levenberg-Marquardt term; the interaction and obstacle terms can make the
-   model indefinite. The pass runs for a ladder of terms at once (``mu, mu f, ..., mu f^7``, or ``0, mu_min,
+   model indefinite. The pass runs for a ladder of terms at once (``mu, mu f, mu f^2, mu f^3``, or ``0, mu_min,
    ...`` when ``mu`` is 0) and the smallest for which every ``Q_uu`` has a Cholesky factor is used;
 4. the forward pass ``u_k = u_k + alpha k_k + K_k (z_k' - z_k)`` for every candidate ``alpha`` of ``steps`` AT
    ONCE (no agent waits for another's line search), keeping the lowest cost among the candidates that pass an
@@ -48,7 +48,7 @@ from .._config import ILQR_STEPS
 from ._protocol import PrimalSolver
 
 ARMIJO = 1e-4
-LADDER = 8  # regularisation terms tried at once in one backward pass: mu, mu f, ..., mu f^7
+LADDER = 4  # regularisation terms tried at once in one backward pass: mu, mu f, mu f^2, mu f^3
 
 
 class ILQRState(NamedTuple):
@@ -108,6 +108,40 @@ def linearise(agent, zs: Array, us: Array) -> _Model:
     return _Model(A, B, grads[0], grads[1], lzz, luz, luu, jax.grad(cost_n)(zs[-1]), jax.hessian(cost_n)(zs[-1]))
 
 
+UNROLL_Q = 12  # controls up to this size: Cholesky written out (elementwise, vectorised over agents); else LAPACK
+
+
+def _cholesky_solver(a: Array) -> tuple[Callable[[Array], Array], Array]:
+    """``solve(rhs) = a^-1 rhs`` by a Cholesky factor of the symmetric ``a`` (q, q), and whether ``a`` is positive
+    definite. For small q the factorisation is written out as elementwise arithmetic, which ``vmap`` turns into
+    array operations across agents (LAPACK's batched calls cost a call per agent and stage on a CPU)."""
+    q = a.shape[-1]
+    if q > UNROLL_Q:
+        chol = jnp.linalg.cholesky(a)
+        ok = jnp.all(jnp.isfinite(chol))
+        return (lambda rhs: jax.scipy.linalg.cho_solve((chol, True), rhs)), ok
+    L = [[None] * q for _ in range(q)]
+    ok = jnp.asarray(True)
+    for j in range(q):
+        s = a[j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros((), a.dtype))
+        ok = ok & (s > 0)
+        d = jnp.sqrt(jnp.where(s > 0, s, 1.0))
+        L[j][j] = d
+        for i in range(j + 1, q):
+            L[i][j] = (a[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), a.dtype))) / d
+
+    def solve(rhs: Array) -> Array:
+        y = []
+        for i in range(q):  # L y = rhs
+            y.append((rhs[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(rhs[i]))) / L[i][i])
+        x = [None] * q
+        for i in reversed(range(q)):  # L^T x = y
+            x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, q)), jnp.zeros_like(rhs[i]))) / L[i][i]
+        return jnp.stack(x)
+
+    return solve, ok & jnp.all(jnp.isfinite(a))
+
+
 def backward(m: _Model, mu: Array) -> tuple[Array, Array, Array, Array, Array]:
     """The Riccati pass with the Levenberg-Marquardt term ``mu``.
 
@@ -127,9 +161,7 @@ def backward(m: _Model, mu: Array) -> tuple[Array, Array, Array, Array, Array]:
         quz = luz + B.T @ vzz @ A
         quu = luu + B.T @ vzz @ B
         quu = 0.5 * (quu + quu.T) + mu * eye
-        chol = jnp.linalg.cholesky(quu)
-        ok = jnp.all(jnp.isfinite(chol))
-        solve = lambda rhs: jax.scipy.linalg.cho_solve((chol, True), rhs)  # noqa: E731
+        solve, ok = _cholesky_solver(quu)
         kff = -solve(qu)
         K = -solve(quz)
         vz_new = qz + K.T @ quu @ kff + K.T @ qu + quz.T @ kff
