@@ -53,10 +53,13 @@ def _log_seed():
 # ---------------------------------------------------------------- the schema, as documented
 
 # the tables inside a section (a primal solver's or an outer loop's settings, named by solver.primal / solver.outer)
-TABLES = ("solver.lbfgs", "solver.zoom_lbfgs", "solver.proximal")
+TABLES = ("solver.lbfgs", "solver.zoom_lbfgs", "solver.ilqr", "solver.proximal")
 L_BFGS_TABLES = ("solver.lbfgs", "solver.zoom_lbfgs")  # at least one primal iteration in each
+ILQR = "solver.ilqr"  # iterations >= 1; mu_max >= mu_min
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
+POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max"]
+ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1"]
 INTS = {
     "problem.n": (1, 100_000),
@@ -70,6 +73,7 @@ INTS = {
     **{f"{t}.iterations": (0, 1_000_000) for t in L_BFGS_TABLES},
     **{f"{t}.gd_iterations": (0, 10_000_000) for t in L_BFGS_TABLES},
     "solver.zoom_lbfgs.linesearch_steps": (1, 1000),
+    f"{ILQR}.iterations": (1, 1_000_000),
 }
 DYNAMICS = ("double-integrator", "quadrotor")
 CHOICES = {
@@ -79,11 +83,11 @@ CHOICES = {
     "kernel.type": ("gaussian", "imq"),
     "features.type": ("neural", "rff"),
     "solver.precision": ("float32", "float64"),
-    "solver.primal": ("lbfgs", "zoom_lbfgs"),
+    "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
     "solver.outer": ("proximal",),
 }
 VECTORS = ("problem.x_mean", "problem.target")  # one number per state dimension
-STEPS = "solver.lbfgs.steps"  # 1 to 64 positive step lengths
+STEPS = ("solver.lbfgs.steps", f"{ILQR}.steps")  # 1 to 64 positive step lengths
 # the flat [solver] keys before each solver had its own table: refused, naming the new key
 MOVED = {
     "solver.iterations": "solver.lbfgs.iterations",
@@ -112,8 +116,8 @@ SCHEMA = {
 # file paths (strings without NUL); problem.x0_file, given initial states, comes with `solve --x0` (test_x0.py)
 PATHS = tuple(k for k in ("features.file", "problem.x0_file") if k == "features.file" or k in SCHEMA)
 SCHEMA_KEYS = sorted(k for k in SCHEMA if k.count(".") == 2)  # the keys of tables: section.table.key
-OTHER = (STEPS, "features.centred", *PATHS)
-FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *INTS, *CHOICES, *VECTORS, *OTHER]
+OTHER = (*STEPS, "features.centred", *PATHS)
+FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *ABOVE, *INTS, *CHOICES, *VECTORS, *OTHER]
 STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
 PRESET_LIST = ", ".join(PRESETS)
 
@@ -148,12 +152,12 @@ def _is_number(v: object) -> bool:
 
 def expected_message(key: str, value: object, dim: int) -> str:
     """How the message for ``value`` at ``key`` must start (``dim``: the state dimension of the config)."""
-    if key in POSITIVE or key in NONNEGATIVE:
+    if key in POSITIVE or key in NONNEGATIVE or key in ABOVE:
         if not _is_number(value):
             return f"{key}: expected a number, got"
         if not math.isfinite(value):
             return f"{key}: expected a finite number, got"
-        return f"{key}: expected a finite number {'>' if key in POSITIVE else '>='} 0, got"
+        return f"{key}: expected a finite number {'>=' if key in NONNEGATIVE else '>'} {ABOVE.get(key, 0)}, got"
     if key in INTS:
         if isinstance(value, bool) or not isinstance(value, int):
             return f"{key}: expected an integer, got"
@@ -164,12 +168,12 @@ def expected_message(key: str, value: object, dim: int) -> str:
             if isinstance(value, str)
             else f"{key}: expected a string, got"
         )
-    if key in VECTORS or key == STEPS:
+    if key in VECTORS or key in STEPS:
         if not isinstance(value, list) or not all(_is_number(x) for x in value):
             return f"{key}: expected a list of numbers, got"
-        if key == STEPS and all(math.isfinite(x) for x in value):
+        if key in STEPS and all(math.isfinite(x) for x in value):
             return f"{key}: expected a list of 1 to 64 positive step lengths, got"
-        if key != STEPS and len(value) != dim:
+        if key not in STEPS and len(value) != dim:
             return f"{key}: expected {dim} numbers (the state dimension of problem.dynamics"
         return f"{key}: expected finite numbers, got"
     if key == "features.centred":
@@ -219,13 +223,16 @@ def bad_value(key: str):
         return st.one_of(st.floats(max_value=0.0), NON_FINITE, NOT_A_NUMBER)
     if key in NONNEGATIVE:
         return st.one_of(TINY_NEG, NON_FINITE, NOT_A_NUMBER)
+    if key in ABOVE:
+        bound = ABOVE[key]
+        return st.one_of(st.floats(max_value=float(bound)), st.integers(max_value=bound), NON_FINITE, NOT_A_NUMBER)
     if key in INTS:
         return _int_bad(*INTS[key])
     if key in CHOICES:
         return st.one_of(st.text(max_size=12).filter(lambda s: s not in CHOICES[key]), st.integers())
     if key in VECTORS:
         return _vector_bad()
-    if key == STEPS:
+    if key in STEPS:
         return st.one_of(
             st.just([]),
             st.lists(st.floats(0.01, 1), min_size=0, max_size=4).map(lambda xs: [*xs, -0.5]),
@@ -295,6 +302,14 @@ INCONSISTENT = st.one_of(
         lambda t: (
             _nest(t, {"iterations": 0, "gd_iterations": 0}),
             f"{t}.iterations: expected at least one primal iteration",
+        )
+    ),
+    st.lists(st.floats(1e-300, 1e300), min_size=2, max_size=2, unique=True)
+    .map(sorted)
+    .map(
+        lambda lo_hi: (
+            _nest(ILQR, {"mu_min": lo_hi[1], "mu_max": lo_hi[0]}),
+            f"{ILQR}.mu_max: expected at least {ILQR}.mu_min = {lo_hi[1]!r}, got {lo_hi[0]!r}",
         )
     ),
     st.integers(1, 500).map(
@@ -616,6 +631,21 @@ POSITIVE_VALUE = st.one_of(  # floats > 0 from the smallest subnormal up, and in
 NONNEGATIVE_VALUE = st.one_of(st.floats(min_value=0.0, **FINITE), st.integers(0, 2**63 - 1), st.sampled_from([0, -0.0]))
 
 
+def _above(bound: float):
+    """Numbers > ``bound`` (finite floats from the next one up, and integers)."""
+    return st.one_of(
+        st.floats(min_value=bound, exclude_min=True, **FINITE),
+        st.integers(math.floor(bound) + 1, 2**63 - 1),
+        st.sampled_from([math.nextafter(bound, math.inf), 1e300]),
+    )
+
+
+def _at_least(bound: float):
+    """Numbers >= ``bound`` > 0 (``bound`` itself, finite floats above it, and integers when one fits)."""
+    ints = st.integers(math.ceil(bound), 2**63 - 1) if bound <= 2**63 - 1 else st.nothing()
+    return st.one_of(st.just(bound), st.floats(min_value=bound, **FINITE), ints)
+
+
 def _int_in(lo: int, hi: int):
     return st.one_of(st.sampled_from([lo, hi]), st.integers(lo, hi))
 
@@ -660,7 +690,10 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     for key in VECTORS:
         field(key, _vector(d), keep=len(value(key)) == d)
     for key in POSITIVE:
-        field(key, POSITIVE_VALUE)
+        if key != f"{ILQR}.mu_max":
+            field(key, POSITIVE_VALUE)
+    for key, bound in ABOVE.items():
+        field(key, _above(bound))
     for key in NONNEGATIVE:
         if key != "problem.alpha2":
             field(key, NONNEGATIVE_VALUE)
@@ -677,6 +710,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
         field("problem.alpha2", st.sampled_from([0, 0.0]), keep=expected["problem"]["alpha2"] == 0)
     else:
         field("problem.alpha2", NONNEGATIVE_VALUE)
+    mu_min = value(f"{ILQR}.mu_min")
+    field(f"{ILQR}.mu_max", _at_least(mu_min), keep=value(f"{ILQR}.mu_max") >= mu_min)
     gaussian = expected["kernel"]["type"] == "gaussian"
     kinds = ("neural", "rff") if gaussian else ("neural",)
     rff = field("features.type", st.sampled_from(kinds), keep=expected["features"]["type"] in kinds) == "rff"
@@ -699,7 +734,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
             _int_in(int(iterations == 0), 10_000_000),
             keep=iterations + value(f"{t}.gd_iterations") >= 1,
         )
-    field(STEPS, st.lists(POSITIVE_VALUE, min_size=1, max_size=64))
+    for key in STEPS:
+        field(key, st.lists(POSITIVE_VALUE, min_size=1, max_size=64))
     if draw(st.booleans()):
         over["name"] = expected["name"] = draw(st.from_regex(NAME_PATTERN, fullmatch=True))
     assert touched == set(FIELD_KEYS), set(FIELD_KEYS) ^ touched  # a new field needs its valid values here
@@ -825,7 +861,18 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
             "solver.zoom_lbfgs.iterations: expected at least one primal iteration",
         ),
         ({"solver": {"lbfgs": {"steps": []}}}, "solver.lbfgs.steps: expected a list of 1 to 64 positive"),
-        ({"solver": {"primal": "newton"}}, "solver.primal: expected one of lbfgs, zoom_lbfgs, got 'newton'"),
+        ({"solver": {"primal": "newton"}}, "solver.primal: expected one of lbfgs, zoom_lbfgs, ilqr, got 'newton'"),
+        (
+            {"solver": {"ilqr": {"iterations": 0}}},
+            "solver.ilqr.iterations: expected an integer from 1 to 1000000, got 0",
+        ),
+        ({"solver": {"ilqr": {"steps": []}}}, "solver.ilqr.steps: expected a list of 1 to 64 positive"),
+        (
+            {"solver": {"ilqr": {"mu_min": 1.0, "mu_max": 0.5}}},
+            "solver.ilqr.mu_max: expected at least solver.ilqr.mu_min = 1.0, got 0.5",
+        ),
+        ({"solver": {"ilqr": {"mu_factor": 1}}}, "solver.ilqr.mu_factor: expected a finite number > 1, got 1.0"),
+        ({"solver": {"ilqr": {"mu_factor": -2.0}}}, "solver.ilqr.mu_factor: expected a finite number > 1, got -2.0"),
         ({"solver": {"outer": "reuse"}}, "solver.outer: expected one of proximal, got 'reuse'"),  # not by config
         ({"solver": {"gamma": 3.0}}, "solver.gamma: moved to solver.proximal.gamma"),
         ({"solver": {"lbfgs": 3}}, "solver.lbfgs: expected a table of keys ([solver.lbfgs] in TOML), got 3"),
@@ -871,14 +918,19 @@ def test_config_tables_have_the_fields_of_their_solvers(name):
 def test_build_solver_builds_the_chosen_solver_from_its_table(primal):
     import mfcx
 
-    table = {"lbfgs": "steps=[1.0, 0.3]", "zoom_lbfgs": "linesearch_steps=7"}[primal]
-    mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", f"solver.{primal}.{table}"]
+    table = {
+        "lbfgs": ["steps=[1.0, 0.3]"],
+        "zoom_lbfgs": ["linesearch_steps=7"],
+        "ilqr": ["steps=[1.0, 0.1]", "mu_min=1e-4", "mu_max=1e4", "mu_factor=4"],
+    }[primal]
+    mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", *(f"solver.{primal}.{t}" for t in table)]
     common = ["solver.proximal.gamma=3", "solver.tol=0.25", "solver.max_outer=7", "solver.chunk=8"]
     cfg = apply_overrides(PRESETS["quadrotor"], [*mine, *common])
     solver = build_solver(cfg.solver)
     want = {
         "lbfgs": mfcx.LBFGS(iterations=4, steps=(1.0, 0.3)),
         "zoom_lbfgs": mfcx.ZoomLBFGS(iterations=4, linesearch_steps=7),
+        "ilqr": mfcx.ILQR(iterations=4, steps=(1.0, 0.1), mu_min=1e-4, mu_max=1e4, mu_factor=4.0, tol=0.0),
     }
     assert solver.primal.describe() == want[primal].describe()
     assert solver.outer.describe() == mfcx.ProximalDual(gamma=3.0).describe()

@@ -242,9 +242,7 @@ class ILQRConfig:
             raise ValueError(
                 f"{key}.mu_max: expected at least {key}.mu_min = {self.mu_min!r}, got {_show(self.mu_max)}"
             )
-        _number(f"{key}.mu_factor", self.mu_factor)
-        if not self.mu_factor > 1:
-            raise ValueError(f"{key}.mu_factor: expected a number above 1, got {_show(self.mu_factor)}")
+        _number(f"{key}.mu_factor", self.mu_factor, minimum=1.0)  # > 1: one message for every value refused
 
 
 @dataclass(frozen=True)
