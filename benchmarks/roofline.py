@@ -1,0 +1,128 @@
+"""The roofline of one evaluation: FLOPs (XLA's own count) and time of each piece of quad-1k's per-agent work,
+against this machine's matmul rate measured in the same run.
+
+Pieces, for all N agents at once (vmap, jitted, float32 by default, one CPU device unless --devices):
+  features fwd        zeta_k(p) for every agent and step (the 3 -> 100 -> 50 network, the bulk of the FLOPs)
+  features fwd+bwd    the same with its vector-Jacobian product
+  rollout             the scan over the n steps of the dynamics
+  value+grad          one agent_cost value and gradient (what an L-BFGS iteration needs once, plus 5 values)
+  lbfgs iteration     one L-BFGS iteration of the primal step (the parallel line search included)
+  ilqr linearise      Jacobians of the dynamics and Hessians of every stage cost
+  ilqr backward       the Riccati pass (one regularisation term)
+  ilqr iteration      one whole iLQR iteration (ladder of 4 backward passes, 6 forward passes)
+Each row: GFLOP (XLA cost analysis of the compiled program), median time of --repeats, the GFLOP/s reached and
+that rate as a fraction of the measured matmul rate (a 1024 x 1024 float32 matmul, the best this machine does).
+
+    python benchmarks/roofline.py [--agents 1000] [--repeats 5] [--precision float32] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "roofline.json"))
+    args = ap.parse_args()
+    import jax
+
+    jax.config.update("jax_enable_x64", args.precision == "float64")
+    import jax.numpy as jnp
+    import numpy as np
+
+    import mfcx
+    from mfcx._agent import positions, rollout
+    from mfcx._presets import PRESETS, build_problem, with_agents
+    from mfcx._run_files import device_info
+    from mfcx.primal import _ilqr as il
+
+    dtype = jnp.result_type(float)
+    cfg = with_agents(PRESETS["quadrotor"], args.agents)
+    problem = build_problem(cfg)
+    n_agents, n = args.agents, problem.n
+    x0 = jnp.asarray(problem.initial.sample(n_agents, 0), dtype)
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, problem.r)), dtype)
+    theta = jnp.broadcast_to(jnp.asarray([9.81, 0.0, 0.0, 0.0], dtype), (n_agents, n, 4))
+    states = jax.jit(jax.vmap(lambda x, th: rollout(problem, x, th)))(x0, theta)
+    pos = positions(problem, states[:, 1:])
+    ks = jnp.arange(1, n + 1)
+
+    def agent(x):
+        return mfcx.AgentProblem(problem, x, a)
+
+    def zeta_all(p):
+        return jax.vmap(lambda pp: jax.vmap(problem.expansion.zeta)(pp, ks))(p)
+
+    def measure(name, fn, *xs):
+        compiled = jax.jit(fn).lower(*xs).compile()
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        flops = float(cost.get("flops", 0.0)) if cost else 0.0
+        jax.block_until_ready(compiled(*xs))
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(compiled(*xs))
+            times.append(time.perf_counter() - t)
+        return name, flops, statistics.median(times)
+
+    # the machine's own matmul rate, in the same run
+    m = jnp.ones((1024, 1024), dtype)
+    _, _, mm_time = measure("matmul 1024", lambda u, w: u @ w, m, m)
+    peak = 2 * 1024**3 / mm_time
+
+    rows = [
+        measure("features fwd", zeta_all, pos),
+        measure("features fwd+bwd", lambda p: jax.vjp(zeta_all, p)[1](jnp.ones((n_agents, n, problem.r), dtype)), pos),
+        measure("rollout", jax.vmap(lambda x, th: rollout(problem, x, th)), x0, theta),
+        measure("value+grad", jax.vmap(lambda x, th: jax.value_and_grad(agent(x))(th)), x0, theta),
+        measure(
+            "lbfgs iteration", jax.vmap(lambda x, th: mfcx.LBFGS(iterations=1).minimise(agent(x), th)), x0, theta
+        ),
+        measure("ilqr linearise", jax.vmap(lambda x, z, th: il.linearise(agent(x), z, th)), x0, states, theta),
+    ]
+    model = jax.jit(jax.vmap(lambda x, z, th: il.linearise(agent(x), z, th)))(x0, states, theta)
+    rows.append(measure("ilqr backward", jax.vmap(lambda mm: il.backward(mm, jnp.zeros((), dtype))), model))
+    rows.append(
+        measure("ilqr iteration", jax.vmap(lambda x, th: mfcx.ILQR(iterations=1).minimise(agent(x), th)), x0, theta)
+    )
+    out = {
+        "device": device_info(),
+        "agents": n_agents,
+        "precision": args.precision,
+        "matmul_gflops_per_s": peak / 1e9,
+        "rows": [
+            {
+                "piece": name,
+                "gflop": flops / 1e9,
+                "time_s": t,
+                "gflops_per_s": flops / t / 1e9,
+                "fraction_of_matmul": flops / t / peak,
+            }
+            for name, flops, t in rows
+        ],
+    }
+    print(f"matmul rate (1024 x 1024, {args.precision}): {peak / 1e9:.1f} GFLOP/s; {n_agents} agents, n = {n}")
+    print(f"{'piece':<20} {'GFLOP':>9} {'time s':>9} {'GFLOP/s':>9} {'of matmul':>10}")
+    for r in out["rows"]:
+        print(
+            f"{r['piece']:<20} {r['gflop']:9.3f} {r['time_s']:9.4f} {r['gflops_per_s']:9.2f} "
+            f"{100 * r['fraction_of_matmul']:9.1f}%"
+        )
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
