@@ -55,6 +55,8 @@ def main() -> int:
     states = jax.jit(jax.vmap(lambda x, th: rollout(problem, x, th)))(x0, theta)
     pos = positions(problem, states[:, 1:])
     ks = jnp.arange(1, n + 1)
+    # a random cotangent (with ones, XLA folds the backward pass's first product into a constant)
+    cotangent = jnp.asarray(np.random.default_rng(1).normal(size=(n_agents, n, problem.r)), dtype)
 
     def agent(x):
         return mfcx.AgentProblem(problem, x, a)
@@ -82,12 +84,10 @@ def main() -> int:
 
     rows = [
         measure("features fwd", zeta_all, pos),
-        measure("features fwd+bwd", lambda p: jax.vjp(zeta_all, p)[1](jnp.ones((n_agents, n, problem.r), dtype)), pos),
+        measure("features fwd+bwd", lambda p, w: jax.vjp(zeta_all, p)[1](w), pos, cotangent),
         measure("rollout", jax.vmap(lambda x, th: rollout(problem, x, th)), x0, theta),
         measure("value+grad", jax.vmap(lambda x, th: jax.value_and_grad(agent(x))(th)), x0, theta),
-        measure(
-            "lbfgs iteration", jax.vmap(lambda x, th: mfcx.LBFGS(iterations=1).minimise(agent(x), th)), x0, theta
-        ),
+        measure("lbfgs iteration", jax.vmap(lambda x, th: mfcx.LBFGS(iterations=1).minimise(agent(x), th)), x0, theta),
         measure("ilqr linearise", jax.vmap(lambda x, z, th: il.linearise(agent(x), z, th)), x0, states, theta),
     ]
     model = jax.jit(jax.vmap(lambda x, z, th: il.linearise(agent(x), z, th)))(x0, states, theta)
