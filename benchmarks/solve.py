@@ -5,6 +5,8 @@ Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance), and coupled-vs-pd (qu
 --coupled-sizes). Targets on the 2-core CPU: quad-1k < 60 s, quad-5k < 5 min.
 
     python benchmarks/solve.py [--cases quad-1k,di-1k,quad-5k,coupled-vs-pd] [--repeats 3] [--out FILE]
+        [--primal lbfgs,ilqr]   (the primal-dual cases once per primal solver, in the same run: a ratio on
+                                 the same machine; iLQR with its [solver.ilqr] defaults)
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ def main() -> int:
     ap.add_argument("--coupled-sizes", default="20,50,100,200,500,1000")
     ap.add_argument("--exact-max", type=int, default=1000, help="largest N for the exact coupled form")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "solve.json"))
+    ap.add_argument("--primal", default="lbfgs", help="comma-separated primal solvers (config names) to run")
     args = ap.parse_args()
     from mfcx.cli import configure_jax
 
@@ -40,9 +43,15 @@ def main() -> int:
         out.write_text(json.dumps(results, indent=2, default=float))
 
     def pd_case(name, preset, n, repeats):
+        for primal in args.primal.split(","):
+            cfg = with_agents(PRESETS[preset], n)
+            cfg = replace(cfg, solver=replace(cfg.solver, primal=primal))
+            pd_runs(name if primal == "lbfgs" else f"{name} ({primal})", cfg, repeats)
+
+    def pd_runs(name, cfg, repeats):
         runs = []
         for _ in range(repeats):
-            _, sol, summary = solve_config(with_agents(PRESETS[preset], n), exact=False)
+            _, sol, summary = solve_config(cfg, exact=False)
             runs.append(
                 {
                     "converged": sol.converged,
@@ -52,6 +61,8 @@ def main() -> int:
                     "primal": summary["primal_grad_norm"],
                     "dual": summary["dual_residual"],
                     "mfc": summary["mfc_grad_norm"],
+                    "objective_Jr": summary["objective_Jr"],
+                    "unconverged_agents": summary["unconverged_agents"],
                 }
             )
             print(f"  {name}: {runs[-1]}", file=sys.stderr, flush=True)
