@@ -21,7 +21,7 @@ PRIMAL_SOLVERS = [
 BIT_REPRODUCIBLE = (mfcx.LBFGS,)
 
 # outer loops that estimate a; mfcx.Reuse (fixed a) is in REUSE_TOO
-OUTER_LOOPS = [pytest.param(mfcx.ProximalDual, id="proximal")]
+OUTER_LOOPS = [pytest.param(mfcx.ProximalDual, id="proximal"), pytest.param(mfcx.AndersonDual, id="anderson")]
 REUSE_TOO = [*OUTER_LOOPS, pytest.param(mfcx.Reuse, id="reuse")]
 
 BACKENDS = [

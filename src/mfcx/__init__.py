@@ -64,6 +64,7 @@ from ._run_files import save_dual as save_dual
 from .backends import Backend as Backend
 from .backends import InProcessShards as InProcessShards
 from .backends import LocalBackend as LocalBackend
+from .outer import AndersonDual as AndersonDual
 from .outer import OuterLoop as OuterLoop
 from .outer import ProximalDual as ProximalDual
 from .outer import Reuse as Reuse

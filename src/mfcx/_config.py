@@ -257,6 +257,24 @@ class ProximalConfig:
 
 
 @dataclass(frozen=True)
+class AndersonConfig:
+    """``[solver.anderson]``: :class:`mfcx.outer.AndersonDual` (the proximal step, Anderson-accelerated)."""
+
+    KEY: ClassVar[str] = "solver.anderson"
+    gamma: float = 10.0  # proximal parameter of the plain step it accelerates (h_a = h gamma)
+    memory: int = 5  # pairs (a, T(a)) kept for the secant model
+    restart: float = 1.2  # clear the memory when the fixed-point residual grows above this multiple of the previous
+    regularisation: float = 1e-8  # Tikhonov term of the weights' least squares (relative)
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        _number(f"{key}.gamma", self.gamma)
+        _int(f"{key}.memory", self.memory, 1, 100)
+        _number(f"{key}.restart", self.restart, minimum=1.0, strict=False)
+        _number(f"{key}.regularisation", self.regularisation)
+
+
+@dataclass(frozen=True)
 class Builder:
     """The class ``name`` of the mfcx module ``module``, imported when first used (this module imports no JAX)."""
 
@@ -287,6 +305,7 @@ PRIMALS: dict[str, Choice] = {
     "ilqr": Choice(ILQRConfig, Builder(".primal", "ILQR")),
 }
 OUTERS: dict[str, Choice] = {
+    "anderson": Choice(AndersonConfig, Builder(".outer", "AndersonDual")),
     "proximal": Choice(ProximalConfig, Builder(".outer", "ProximalDual")),
 }
 
@@ -307,7 +326,7 @@ class SolverConfig:
     stopping rule and the batching."""
 
     primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search) or "ilqr" (per-agent iLQR); settings in [solver.NAME]
-    outer: str = "proximal"  # "proximal" (the paper's proximal dual step); settings in [solver.NAME]
+    outer: str = "anderson"  # "anderson" (the proximal step, Anderson-accelerated) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
     tol: float = 0.5  # tolerance of the three stopping criteria
     max_outer: int = 200  # maximum number of dual updates
     chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
@@ -315,6 +334,7 @@ class SolverConfig:
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
     ilqr: ILQRConfig = field(default_factory=ILQRConfig)  # settings of primal = "ilqr"
+    anderson: AndersonConfig = field(default_factory=AndersonConfig)  # settings of outer = "anderson"
     proximal: ProximalConfig = field(default_factory=ProximalConfig)  # settings of outer = "proximal"
 
     def __post_init__(self) -> None:
@@ -336,7 +356,7 @@ class SolverConfig:
         return getattr(self, self.primal)
 
     @property
-    def outer_settings(self) -> ProximalConfig:
+    def outer_settings(self) -> AndersonConfig | ProximalConfig:
         """The table of the chosen outer loop."""
         return getattr(self, self.outer)
 

@@ -35,7 +35,7 @@ from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
 from .backends import Backend, BlockPlan, LocalBackend, combine
-from .outer import Measures, OuterLoop, ProximalDual
+from .outer import AndersonDual, Measures, OuterLoop
 from .primal import LBFGS, PrimalSolver
 
 
@@ -138,8 +138,9 @@ class PrimalDual:
 
     Attributes:
         primal: the per-agent primal solver (paper: L-BFGS, 20 iterations per dual update for the quadrotor).
-        outer: the outer loop (default :class:`mfcx.ProximalDual`, the paper's proximal dual step;
-            :class:`mfcx.Reuse` keeps given prices fixed).
+        outer: the outer loop (default :class:`mfcx.AndersonDual`, the paper's proximal dual step
+            Anderson-accelerated; :class:`mfcx.ProximalDual` is the paper's plain step; :class:`mfcx.Reuse` keeps
+            given prices fixed).
         tol: tolerance of the stopping criteria (paper: 0.5).
         max_outer: maximum number of outer (dual) iterations.
         chunk: agents per block (:class:`mfcx.backends.BlockPlan`); blocks are the unit of work and of the
@@ -148,7 +149,7 @@ class PrimalDual:
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
-    outer: OuterLoop = field(default_factory=ProximalDual)
+    outer: OuterLoop = field(default_factory=AndersonDual)
     tol: float = 0.5
     max_outer: int = 200
     chunk: int = 256

@@ -1,5 +1,7 @@
 """Outer loops: how the prices ``a`` move between primal steps (one protocol, one module per loop)."""
 
+from ._anderson import AndersonDual as AndersonDual
+from ._anderson import AndersonState as AndersonState
 from ._protocol import Measures as Measures
 from ._protocol import OuterLoop as OuterLoop
 from ._proximal import ProximalDual as ProximalDual
