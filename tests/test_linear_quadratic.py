@@ -154,17 +154,11 @@ def test_every_primal_solver_and_outer_loop_reaches_the_lq_optimum(primal, outer
     assert np.linalg.norm(sol.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="issue 9: the fixed dual step (shipped gamma = 10, h_a = 1.25 here) contracts the dual residual by only "
-    "2.5 % per outer iteration on this LQ problem (no divergence): after the default 200 outer iterations it is "
-    "still 0.31 and the controls are 6.7e-4 (relative) from the optimum (measured)",
-)
 def test_default_settings_reach_the_lq_optimum():
-    """The DEFAULT PrimalDual (gamma, primal solver, max_outer) reaches the optimum; only tol is ours, set to
-    what a 1e-6 accuracy needs (the default 0.5 stops after 179 iterations at a relative error of 1.1e-3,
-    measured)."""
+    """The DEFAULT PrimalDual (outer loop, primal solver, max_outer: nothing swept) reaches the optimum; only tol
+    is ours, set to what a 1e-6 accuracy needs. Measured: the default Anderson-accelerated loop converges in 66
+    outer iterations to 1.3e-9 (relative); the paper's fixed step (mfcx.ProximalDual, gamma = 10) contracts the
+    dual residual by only 2.5 % per iteration here and is still 6.7e-4 from the optimum after 200."""
     problem = _lq_problem()
     x0 = problem.initial.sample(N, seed=1)
     sol = mfcx.PrimalDual(tol=1e-6).solve(problem, x0)
