@@ -68,7 +68,7 @@ class AndersonDual(OuterLoop):
             gs=jnp.zeros((m, size), a0.dtype),
             valid=jnp.zeros(m, bool),
             k=jnp.zeros((), jnp.int32),
-            best=jnp.asarray(jnp.inf, a0.dtype),
+            best=jnp.asarray(jnp.finfo(a0.dtype).max, a0.dtype),  # finite: checkpoints hold finite numbers only
         )
 
     def prices(self, state: AndersonState) -> Array:
