@@ -53,13 +53,15 @@ def _log_seed():
 # ---------------------------------------------------------------- the schema, as documented
 
 # the tables inside a section (a primal solver's or an outer loop's settings, named by solver.primal / solver.outer)
-TABLES = ("solver.lbfgs", "solver.zoom_lbfgs", "solver.ilqr", "solver.proximal")
+TABLES = ("solver.lbfgs", "solver.zoom_lbfgs", "solver.ilqr", "solver.anderson", "solver.proximal")
 L_BFGS_TABLES = ("solver.lbfgs", "solver.zoom_lbfgs")  # at least one primal iteration in each
 ILQR = "solver.ilqr"  # iterations >= 1; mu_max >= mu_min
+ANDERSON = "solver.anderson"  # memory 1 to 100; restart >= 1 (1 itself allowed)
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
-POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max"]
+POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSON}.regularisation"]
 ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
+AT_LEAST = {f"{ANDERSON}.restart": 1}  # finite numbers >= a bound other than 0
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1"]
 INTS = {
     "problem.n": (1, 100_000),
@@ -74,6 +76,7 @@ INTS = {
     **{f"{t}.gd_iterations": (0, 10_000_000) for t in L_BFGS_TABLES},
     "solver.zoom_lbfgs.linesearch_steps": (1, 1000),
     f"{ILQR}.iterations": (1, 1_000_000),
+    f"{ANDERSON}.memory": (1, 100),
 }
 DYNAMICS = ("double-integrator", "quadrotor")
 CHOICES = {
@@ -84,7 +87,7 @@ CHOICES = {
     "features.type": ("neural", "rff"),
     "solver.precision": ("float32", "float64"),
     "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
-    "solver.outer": ("proximal",),
+    "solver.outer": ("anderson", "proximal"),
 }
 VECTORS = ("problem.x_mean", "problem.target")  # one number per state dimension
 STEPS = ("solver.lbfgs.steps", f"{ILQR}.steps")  # 1 to 64 positive step lengths
@@ -117,7 +120,7 @@ SCHEMA = {
 PATHS = tuple(k for k in ("features.file", "problem.x0_file") if k == "features.file" or k in SCHEMA)
 SCHEMA_KEYS = sorted(k for k in SCHEMA if k.count(".") == 2)  # the keys of tables: section.table.key
 OTHER = (*STEPS, "features.centred", *PATHS)
-FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *ABOVE, *INTS, *CHOICES, *VECTORS, *OTHER]
+FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *ABOVE, *AT_LEAST, *INTS, *CHOICES, *VECTORS, *OTHER]
 STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
 PRESET_LIST = ", ".join(PRESETS)
 
@@ -152,12 +155,13 @@ def _is_number(v: object) -> bool:
 
 def expected_message(key: str, value: object, dim: int) -> str:
     """How the message for ``value`` at ``key`` must start (``dim``: the state dimension of the config)."""
-    if key in POSITIVE or key in NONNEGATIVE or key in ABOVE:
+    if key in POSITIVE or key in NONNEGATIVE or key in ABOVE or key in AT_LEAST:
         if not _is_number(value):
             return f"{key}: expected a number, got"
         if not math.isfinite(value):
             return f"{key}: expected a finite number, got"
-        return f"{key}: expected a finite number {'>=' if key in NONNEGATIVE else '>'} {ABOVE.get(key, 0)}, got"
+        relation = ">=" if key in NONNEGATIVE or key in AT_LEAST else ">"
+        return f"{key}: expected a finite number {relation} {ABOVE.get(key, AT_LEAST.get(key, 0))}, got"
     if key in INTS:
         if isinstance(value, bool) or not isinstance(value, int):
             return f"{key}: expected an integer, got"
@@ -226,6 +230,10 @@ def bad_value(key: str):
     if key in ABOVE:
         bound = ABOVE[key]
         return st.one_of(st.floats(max_value=float(bound)), st.integers(max_value=bound), NON_FINITE, NOT_A_NUMBER)
+    if key in AT_LEAST:  # the bound itself is allowed: everything below it
+        bound = AT_LEAST[key]
+        below = st.floats(max_value=float(bound), exclude_max=True)
+        return st.one_of(below, st.integers(max_value=bound - 1), NON_FINITE, NOT_A_NUMBER)
     if key in INTS:
         return _int_bad(*INTS[key])
     if key in CHOICES:
@@ -694,6 +702,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
             field(key, POSITIVE_VALUE)
     for key, bound in ABOVE.items():
         field(key, _above(bound))
+    for key, bound in AT_LEAST.items():
+        field(key, _at_least(bound))
     for key in NONNEGATIVE:
         if key != "problem.alpha2":
             field(key, NONNEGATIVE_VALUE)
@@ -873,7 +883,30 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ),
         ({"solver": {"ilqr": {"mu_factor": 1}}}, "solver.ilqr.mu_factor: expected a finite number > 1, got 1.0"),
         ({"solver": {"ilqr": {"mu_factor": -2.0}}}, "solver.ilqr.mu_factor: expected a finite number > 1, got -2.0"),
-        ({"solver": {"outer": "reuse"}}, "solver.outer: expected one of proximal, got 'reuse'"),  # not by config
+        (
+            {"solver": {"outer": "reuse"}},  # not by config
+            "solver.outer: expected one of anderson, proximal, got 'reuse'",
+        ),
+        ({"solver": {"anderson": {"gamma": 0.0}}}, "solver.anderson.gamma: expected a finite number > 0, got 0.0"),
+        ({"solver": {"anderson": {"memory": 0}}}, "solver.anderson.memory: expected an integer from 1 to 100, got 0"),
+        (
+            {"solver": {"anderson": {"memory": 101}}},
+            "solver.anderson.memory: expected an integer from 1 to 100, got 101",
+        ),
+        ({"solver": {"anderson": {"memory": 2.0}}}, "solver.anderson.memory: expected an integer, got 2.0"),
+        (
+            {"solver": {"anderson": {"restart": 0.99}}},
+            "solver.anderson.restart: expected a finite number >= 1, got 0.99",
+        ),
+        ({"solver": {"anderson": {"restart": 0}}}, "solver.anderson.restart: expected a finite number >= 1, got 0.0"),
+        (
+            {"solver": {"anderson": {"regularisation": -1e-8}}},
+            "solver.anderson.regularisation: expected a finite number > 0, got -1e-08",
+        ),
+        (
+            {"solver": {"anderson": "x"}},
+            "solver.anderson: expected a table of keys ([solver.anderson] in TOML), got 'x'",
+        ),
         ({"solver": {"gamma": 3.0}}, "solver.gamma: moved to solver.proximal.gamma"),
         ({"solver": {"lbfgs": 3}}, "solver.lbfgs: expected a table of keys ([solver.lbfgs] in TOML), got 3"),
         ({"features": {"centred": 1}}, "features.centred: expected true or false, got 1"),
@@ -914,8 +947,9 @@ def test_config_tables_have_the_fields_of_their_solvers(name):
     assert mine == theirs, (name, cls)
 
 
+@pytest.mark.parametrize("outer", list(OUTERS))
 @pytest.mark.parametrize("primal", list(PRIMALS))
-def test_build_solver_builds_the_chosen_solver_from_its_table(primal):
+def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     import mfcx
 
     table = {
@@ -924,21 +958,35 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal):
         "ilqr": ["steps=[1.0, 0.1]", "mu_min=1e-4", "mu_max=1e4", "mu_factor=4"],
     }[primal]
     mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", *(f"solver.{primal}.{t}" for t in table)]
-    common = ["solver.proximal.gamma=3", "solver.tol=0.25", "solver.max_outer=7", "solver.chunk=8"]
-    cfg = apply_overrides(PRESETS["quadrotor"], [*mine, *common])
+    # both outer tables set, with different values: the chosen one is built from its own table only
+    anderson = ["gamma=4", "memory=7", "restart=1", "regularisation=1e-6"]  # restart = 1: the bound itself
+    outers = ["solver.proximal.gamma=3", *(f"solver.anderson.{t}" for t in anderson)]
+    common = ["solver.tol=0.25", "solver.max_outer=7", "solver.chunk=8"]
+    cfg = apply_overrides(PRESETS["quadrotor"], [*mine, f"solver.outer={outer}", *outers, *common])
     solver = build_solver(cfg.solver)
     want = {
         "lbfgs": mfcx.LBFGS(iterations=4, steps=(1.0, 0.3)),
         "zoom_lbfgs": mfcx.ZoomLBFGS(iterations=4, linesearch_steps=7),
         "ilqr": mfcx.ILQR(iterations=4, steps=(1.0, 0.1), mu_min=1e-4, mu_max=1e4, mu_factor=4.0, tol=0.0),
     }
+    want_outer = {
+        "proximal": mfcx.ProximalDual(gamma=3.0),
+        "anderson": mfcx.AndersonDual(gamma=4.0, memory=7, restart=1.0, regularisation=1e-6),
+    }
+    assert type(solver.outer) is type(want_outer[outer])
     assert solver.primal.describe() == want[primal].describe()
-    assert solver.outer.describe() == mfcx.ProximalDual(gamma=3.0).describe()
+    assert solver.outer.describe() == want_outer[outer].describe()
     assert (solver.tol, solver.max_outer, solver.chunk) == (0.25, 7, 8)
-    # the presets build the solvers they always did
+    # solver.outer not given: the default outer loop, "anderson", from its table
+    cfg = apply_overrides(PRESETS["quadrotor"], [*mine, *outers])
+    assert cfg.solver.outer == "anderson"
+    assert build_solver(cfg.solver).outer.describe() == want_outer["anderson"].describe()
+    # the presets build the solvers they always did, and the default outer loop with its defaults
     di = build_solver(PRESETS["double-integrator"].solver)
     assert di.primal.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
     assert build_solver(PRESETS["quadrotor"].solver).primal.describe() == mfcx.LBFGS(iterations=20).describe()
+    for preset in PRESETS.values():
+        assert build_solver(preset.solver).outer.describe() == mfcx.AndersonDual().describe()
 
 
 def test_a_table_given_in_part_keeps_the_base_values(tmp_path):
