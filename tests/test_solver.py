@@ -195,3 +195,22 @@ def test_reuse_reproduces_controls_of_a_converged_solve():
     again = replace(solver, outer=mfcx.Reuse()).solve(problem, x0, a0=sol.a)
     rel = np.linalg.norm(again.theta - sol.theta) / np.linalg.norm(sol.theta)
     assert rel < 1e-4, rel
+
+
+def test_an_unconverged_coupled_solve_returns_the_best_iterate_it_saw():
+    """Issue 9 item 3. On four double integrators with the paper's box-gated obstacles, 300 joint L-BFGS
+    iterations accept increases of the objective (38, measured; the last value 30,422 against a best of 29,373):
+    the returned controls are those of the lowest recorded objective, recomputed independently."""
+    cfg = mfcx.preset("double-integrator")
+    cfg = replace(cfg, problem=replace(cfg.problem, n=12))
+    problem = mfcx.build_problem(cfg)
+    x0 = problem.initial.sample(4, 0)
+    sol = mfcx.Coupled(form="expanded", max_iterations=300).solve(problem, x0)
+    objective = np.array([h["objective"] for h in sol.history])
+    assert not sol.converged and np.sum(np.diff(objective) > 0) > 0  # the situation this test is about
+    assert objective[-1] > objective.min()
+    best = int(np.argmin(objective))
+    assert sol.final["best_iteration"] == sol.history[best]["iteration"]
+    again = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(sol.theta), "expanded"))
+    assert again == pytest.approx(objective.min(), rel=1e-12)
+    assert sol.final["objective"] == pytest.approx(objective.min(), rel=1e-12)

@@ -88,6 +88,10 @@ def exact_objective(
 class Coupled:
     """Joint L-BFGS over all agents' controls.
 
+    L-BFGS may accept increases of a non-convex objective (the paper's obstacle cost); a solve that does not reach
+    ``tol`` returns the iterate with the lowest objective it saw (``final["best_iteration"]`` says which, when it
+    is not the last).
+
     Attributes:
         form: ``"exact"`` (original problem, O(N^2) per evaluation) or ``"expanded"`` (``J_r``).
         tol: stop when the gradient norm of the objective is below this (paper: 0.5).
@@ -138,21 +142,33 @@ class Coupled:
         value_grad = jax.jit(jax.value_and_grad(fun)).lower(theta).compile()
         compile_time = time.perf_counter() - t_compile
 
-        def iterate(state, it: int) -> Outcome:
-            theta, opt_state = state
+        def iterate(carry, it: int) -> Outcome:
+            (theta, opt_state), best = carry
             new_theta, new_state, value, gnorm = step_c(theta, opt_state)
-            gnorm = float(gnorm)
-            # the norm is measured at theta (before the step): on convergence theta is kept, else the step taken
+            value, gnorm = float(value), float(gnorm)
+            # the value and norm are measured at theta (before the step): on convergence theta is kept, else the
+            # step taken; the best iterate seen (lowest objective) is kept aside
             fault = None if np.isfinite(gnorm) else f"numerical fault at iteration {it}: non-finite gradient norm"
             converged = fault is None and gnorm < self.tol
-            nxt = state if converged else (new_theta, new_state)
-            return Outcome({"objective": float(value), "grad_norm": gnorm}, nxt, fault, converged)
+            if np.isfinite(value) and value < best[1]:
+                best = (theta, value, it)
+            nxt = (theta, opt_state) if converged else (new_theta, new_state)
+            return Outcome({"objective": value, "grad_norm": gnorm}, (nxt, best), fault, converged)
 
         driven = drive(
-            iterate, (theta, state), max_steps=self.max_iterations, exhausted=RESULTS.max_iterations, callback=callback
+            iterate,
+            ((theta, state), (theta, np.inf, 0)),
+            max_steps=self.max_iterations,
+            exhausted=RESULTS.max_iterations,
+            callback=callback,
         )
-        theta = driven.state[0]
+        (theta, _), (best_theta, best_value, best_it) = driven.state
         value, grad = value_grad(theta)
+        returned_best = driven.result != RESULTS.converged and best_it > 0 and best_value < float(value)
+        if returned_best:
+            # L-BFGS may accept increases of a non-convex objective: an unconverged solve returns the best iterate
+            theta = best_theta
+            value, grad = value_grad(theta)
         states = jax.vmap(lambda xx, th: rollout(problem, xx, th))(x, theta)
         c = jnp.mean(jax.vmap(lambda z: step_features(problem, z))(states), axis=0)
         return Solution(
@@ -165,6 +181,7 @@ class Coupled:
             stop_reason=driven.result,
             wall_time_s=driven.wall_time_s,
             compile_time_s=compile_time,
-            final={"objective": float(value), "grad_norm": float(optax.tree.norm(grad))},
+            final={"objective": float(value), "grad_norm": float(optax.tree.norm(grad))}
+            | ({"best_iteration": best_it} if returned_best else {}),
             fault=driven.fault,
         )
