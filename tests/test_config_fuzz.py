@@ -62,7 +62,7 @@ POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_le
 POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSON}.regularisation"]
 ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
 AT_LEAST = {f"{ANDERSON}.restart": 1}  # finite numbers >= a bound other than 0
-NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1"]
+NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol"]
 INTS = {
     "problem.n": (1, 100_000),
     "problem.agents": (1, 100_000_000),

@@ -246,3 +246,27 @@ def test_in_process_shards_give_the_same_iterates_to_the_last_bit(reference):
     sol = _recorded_solve(chunk=N, backend=mfcx.InProcessShards(shards=2))
     for key in reference:
         np.testing.assert_array_equal(sol[key], reference[key], err_msg=key)
+
+
+def test_relative_tolerance_stops_where_its_thresholds_say():
+    """rtol (issue 9 item 4): with a negligible absolute tol, the solve stops at the first iteration whose dual
+    residual is below rtol * max_k |a_k| and whose gradient criteria are below rtol times their first values,
+    recomputed here from the history and the returned a; and it is then near the closed-form optimum."""
+    problem = _lq_problem()
+    x0 = problem.initial.sample(N, seed=1)
+    rtol = 1e-7
+    sol = mfcx.PrimalDual(tol=1e-12, rtol=rtol).solve(problem, x0)
+    assert sol.converged, sol.final
+    first, last = sol.history[0], sol.history[-1]
+    scale_a = float(np.max(np.linalg.norm(sol.a, axis=-1)))  # the returned a is the one measured last
+    assert scale_a > 10  # a relative tolerance means something here: |a| is far from 1
+    assert last["dual_residual"] < 1e-12 + rtol * scale_a
+    for key in ("primal_grad_norm", "mfc_grad_norm"):
+        assert last[key] < 1e-12 + rtol * first[key]
+    before = sol.history[-2]
+    assert not (
+        before["dual_residual"] < 1e-12 + rtol * scale_a * 1.01
+        and all(before[k] < 1e-12 + rtol * first[k] for k in ("primal_grad_norm", "mfc_grad_norm"))
+    )
+    theta_star = _exact_optimum(problem, x0)
+    assert np.linalg.norm(sol.theta - theta_star) <= 1e-5 * np.linalg.norm(theta_star)

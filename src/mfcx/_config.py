@@ -327,7 +327,8 @@ class SolverConfig:
 
     primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search) or "ilqr" (per-agent iLQR); settings in [solver.NAME]
     outer: str = "anderson"  # "anderson" (the proximal step, Anderson-accelerated) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
-    tol: float = 0.5  # tolerance of the three stopping criteria
+    tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
+    rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
     chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
     precision: str = "float32"  # "float32" or "float64"
@@ -341,6 +342,7 @@ class SolverConfig:
         _choice("solver.primal", self.primal, tuple(PRIMALS))
         _choice("solver.outer", self.outer, tuple(OUTERS))
         _number("solver.tol", self.tol)
+        _number("solver.rtol", self.rtol, strict=False)
         _int("solver.max_outer", self.max_outer, 1, 10_000_000)
         _int("solver.chunk", self.chunk, 1, 10_000_000)
         _choice("solver.precision", self.precision, PRECISIONS)

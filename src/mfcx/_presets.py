@@ -155,7 +155,7 @@ def build_solver(cfg: SolverConfig) -> PrimalDual:
     """
     primal = PRIMALS[cfg.primal].build(cfg.primal_settings)
     outer = OUTERS[cfg.outer].build(cfg.outer_settings)
-    return PrimalDual(primal=primal, outer=outer, tol=cfg.tol, max_outer=cfg.max_outer, chunk=cfg.chunk)
+    return PrimalDual(primal=primal, outer=outer, tol=cfg.tol, rtol=cfg.rtol, max_outer=cfg.max_outer, chunk=cfg.chunk)
 
 
 def with_agents(cfg: RunConfig, agents: int | None = None, seed: int | None = None) -> RunConfig:

@@ -141,7 +141,10 @@ class PrimalDual:
         outer: the outer loop (default :class:`mfcx.AndersonDual`, the paper's proximal dual step
             Anderson-accelerated; :class:`mfcx.ProximalDual` is the paper's plain step; :class:`mfcx.Reuse` keeps
             given prices fixed).
-        tol: tolerance of the stopping criteria (paper: 0.5).
+        tol: absolute tolerance of the stopping criteria (paper: 0.5).
+        rtol: relative tolerance (default 0: the paper's absolute criteria): the dual residual is also allowed
+            ``rtol * max_k ||a_k||`` and each gradient criterion ``rtol`` times its value at the first iteration
+            (see :meth:`thresholds`), so that a problem whose ``a`` is of size 1e3 can ask for 1e-6 relative.
         max_outer: maximum number of outer (dual) iterations.
         chunk: agents per block (:class:`mfcx.backends.BlockPlan`); blocks are the unit of work and of the
             reduction order, so the iterates depend on it (and on nothing about the machine).
@@ -151,6 +154,7 @@ class PrimalDual:
     primal: PrimalSolver = field(default_factory=LBFGS)
     outer: OuterLoop = field(default_factory=AndersonDual)
     tol: float = 0.5
+    rtol: float = 0.0
     max_outer: int = 200
     chunk: int = 256
     backend: Backend = field(default_factory=LocalBackend)
@@ -163,13 +167,30 @@ class PrimalDual:
         if not isinstance(self.backend, Backend):
             raise ValueError(f"solver.backend: expected a backend (e.g. mfcx.LocalBackend()), got {self.backend!r}")
         v.positive("solver.tol", self.tol)
+        v.nonnegative("solver.rtol", self.rtol)
         v.positive_int("solver.max_outer", self.max_outer)
         v.positive_int("solver.chunk", self.chunk)
 
     def settings(self) -> dict:
         """The settings that determine the iterates (recorded in, and checked against, checkpoints): the backend
         is not one of them."""
-        return {"primal": self.primal.describe(), "outer": self.outer.describe(), "tol": self.tol, "chunk": self.chunk}
+        return {
+            "primal": self.primal.describe(),
+            "outer": self.outer.describe(),
+            "tol": self.tol,
+            "rtol": self.rtol,
+            "chunk": self.chunk,
+        }
+
+    def thresholds(self, first: dict, prices_norm: float) -> dict[str, float]:
+        """What each criterion must fall below: ``tol + rtol * scale``, the scale of the dual residual being
+        ``prices_norm = max_k ||a_k||`` at the measured iterate and that of each gradient criterion its value in the
+        first iteration's record ``first``."""
+        return {
+            "primal_grad_norm": self.tol + self.rtol * first["primal_grad_norm"],
+            "mfc_grad_norm": self.tol + self.rtol * first["mfc_grad_norm"],
+            "dual_residual": self.tol + self.rtol * prices_norm,
+        }
 
     def snapshot_template(self, problem: Problem) -> Template:
         """The leaves (shape, dtype kind) of the primal state (per agent) and of the outer state, from
@@ -265,6 +286,8 @@ class PrimalDual:
         run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
 
+        history0 = [] if resume is None else resume.history[:1]  # the first record: the relative criteria's scale
+
         def iterate(state, it: int) -> Outcome:
             theta, memory, ostate = state
             a = outer.prices(ostate)
@@ -285,9 +308,13 @@ class PrimalDual:
             }
             counts = dict(zip(FAULT_QUANTITIES, np.asarray(m.nonfinite).tolist(), strict=True))
             fault = fault_message({"iteration": it, **rec}, counts, n_agents)
-            converged = fault is None and outer.terminate(rec, tol)
+            first = rec if it == 1 else history0[0]
+            prices_norm = float(jnp.max(jnp.linalg.norm(a, axis=-1))) if self.rtol else 0.0
+            converged = fault is None and outer.terminate(rec, self.thresholds(first, prices_norm))
             if fault is None and not converged:
                 ostate = outer_step(ostate, m)
+            if it == 1:
+                history0.append(rec)
             return Outcome(rec, (theta, memory, ostate), fault, converged)
 
         def snapshot(it: int, state, history: list[dict]) -> Snapshot:

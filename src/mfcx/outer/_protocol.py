@@ -37,7 +37,7 @@ class OuterLoop(eqx.Module):
     """An outer loop: ``init`` (its state from the first prices), ``prices`` (the ``a`` agents see), ``step``
     (the next state from the measures) and ``terminate`` (converged yet, from one iteration's record).
 
-    ``criteria`` names the record entries that must all be below the tolerance; the progress display's time
+    ``criteria`` names the record entries that must all be below their thresholds; the progress display's time
     estimate uses the same tuple.
     """
 
@@ -56,9 +56,10 @@ class OuterLoop(eqx.Module):
     def step(self, problem: Problem, state: object, measures: Measures) -> object:
         """The next state, from the measures at the agents' new controls."""
 
-    def terminate(self, record: dict, tol: float) -> bool:
-        """Converged: every entry of :attr:`criteria` of the iteration's record is below ``tol``."""
-        return all(record[key] < tol for key in self.criteria)
+    def terminate(self, record: dict, thresholds: dict[str, float]) -> bool:
+        """Converged: every entry of :attr:`criteria` of the iteration's record is below its threshold
+        (:meth:`mfcx.PrimalDual.thresholds`: the tolerance, plus the relative allowance)."""
+        return all(record[key] < thresholds[key] for key in self.criteria)
 
     def describe(self) -> dict:
         """The loop's type and every field (:func:`mfcx._identity.settings_of`)."""
