@@ -270,3 +270,40 @@ def test_relative_tolerance_stops_where_its_thresholds_say():
     )
     theta_star = _exact_optimum(problem, x0)
     assert np.linalg.norm(sol.theta - theta_star) <= 1e-5 * np.linalg.norm(theta_star)
+
+
+def test_the_dual_function_and_its_gradient_against_finite_differences():
+    """Issue 9's dual function D(a) = (1/N) sum_l min_theta agent_cost_l(theta; a) - (h/2) sum_k a_k^T K_r^-1 a_k
+    on the LQ problem, where one iLQR iteration is each agent's exact best response: its gradient by Danskin,
+    h (c_k - K_r^-1 a_k), agrees with central finite differences; and the loop's recorded "lagrangian" at exact
+    best responses is D(a)."""
+    problem = _lq_problem()
+    x0 = jnp.asarray(problem.initial.sample(N, seed=1))
+    h, K_r = problem.grid.h, jnp.asarray(problem.expansion.K_r)
+    zero = jnp.zeros((problem.n, problem.dynamics.control_dim))
+    best = mfcx.ILQR(iterations=1)
+
+    @jax.jit
+    def dual(a):
+        def one(x):
+            agent = mfcx.AgentProblem(problem, x, a)
+            theta = best.minimise(agent, zero)
+            feats = jax.vmap(problem.expansion.zeta)(
+                mfcx.rollout(problem, x, theta)[1:, :3], jnp.arange(1, problem.n + 1)
+            )
+            return agent(theta), feats
+
+        costs, feats = jax.vmap(one)(x0)
+        value = jnp.mean(costs) - 0.5 * h * jnp.sum(a * jnp.linalg.solve(K_r, a.T).T)
+        return value, h * (jnp.mean(feats, axis=0) - jnp.linalg.solve(K_r, a.T).T)
+
+    rng = np.random.default_rng(4)
+    a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 20)
+    value, grad = dual(a)
+    for _ in range(3):
+        v = jnp.asarray(rng.normal(size=a.shape))
+        eps = 1e-4
+        fd = (dual(a + eps * v)[0] - dual(a - eps * v)[0]) / (2 * eps)
+        assert float(fd) == pytest.approx(float(jnp.sum(grad * v)), rel=1e-7, abs=1e-9)
+    sol = mfcx.PrimalDual(primal=best, outer=mfcx.Reuse(), max_outer=1).solve(problem, np.asarray(x0), a0=np.asarray(a))
+    assert sol.history[0]["lagrangian"] == pytest.approx(float(value), rel=1e-12)
