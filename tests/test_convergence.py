@@ -73,10 +73,12 @@ def test_quadrotor_preset_converges_with_its_default_settings():
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="issues 9 and 10 (the fixed dual step; the paper's L-BFGS + GD budget): the double-integrator preset "
-    "with its default solver settings does not converge: with 10 agents the "
-    "primal criterion stalls between 125 and 145 from the 10th to the 200th dual update, the dual residual "
-    "between 13 and 120 (measured in float32 at every 10th update; 265 and 719 at the first)",
+    reason="issues 9 and 10: the double-integrator preset with its default solver settings does not converge. "
+    "Measured with the paper's plain dual step and L-BFGS + GD budget, 10 agents: the primal criterion stalls "
+    "between 125 and 145 from the 10th to the 200th dual update, the dual residual between 13 and 120; it still "
+    "fails with the Anderson-accelerated default loop. Agents whose best path runs along a box face of the "
+    "paper's indicator-gated obstacles sit on a jump of their cost, where the gradient cannot vanish (README, "
+    "known limits)",
 )
 def test_double_integrator_preset_converges_with_its_default_settings():
     solver, sol = _solve_preset_float32("double-integrator", 10)

@@ -4,7 +4,6 @@ from ._blocks import MIN_BLOCKS as MIN_BLOCKS
 from ._blocks import BlockPlan as BlockPlan
 from ._blocks import block_partials as block_partials
 from ._blocks import combine as combine
-from ._blocks import per_block as per_block
 from ._local import LocalBackend as LocalBackend
 from ._protocol import Backend as Backend
 from ._shards import InProcessShards as InProcessShards

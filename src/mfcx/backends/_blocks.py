@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -100,9 +99,3 @@ def combine(partials: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         x = np.asarray(x)
         out[name if kind == "sum" else f"max_{name}"] = np.sum(x, axis=0) if kind == "sum" else np.max(x, axis=0)
     return out
-
-
-def per_block(fn, *blocks: Array, shared: tuple = ()) -> object:
-    """``fn(*agent_args, *shared)`` for every agent of blocks shaped (C, B, ...): ``vmap`` in a block, ``lax.map``
-    over blocks (memory bounded by one block)."""
-    return jax.lax.map(lambda args: jax.vmap(lambda *a: fn(*a, *shared))(*args), blocks)

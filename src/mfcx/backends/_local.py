@@ -17,7 +17,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from ._blocks import BlockPlan
-from ._groups import block_program
+from ._program import block_program
 from ._protocol import Backend, PerAgent, Run
 
 AGENTS = "agents"

@@ -22,9 +22,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from .. import _validate as v
-from .._dual import dual_update
 from .._problem import Problem
 from ._protocol import Measures, OuterLoop
+from ._proximal import ProximalDual
 
 
 class AndersonState(NamedTuple):
@@ -76,7 +76,7 @@ class AndersonDual(OuterLoop):
 
     def step(self, problem: Problem, state: AndersonState, measures: Measures) -> AndersonState:
         a = state.a
-        g = dual_update(a, measures.c, problem.expansion.K_r.astype(a.dtype), problem.grid.h * self.gamma)
+        g = ProximalDual(gamma=self.gamma).step(problem, a, measures)  # the plain step T(a)
         res = jnp.linalg.norm(g - a)
         restart = res > self.restart * state.best
         valid = jnp.where(restart, jnp.zeros_like(state.valid), state.valid)

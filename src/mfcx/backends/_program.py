@@ -1,0 +1,39 @@
+"""THE per-device program of every backend: a loop over a group of blocks, each block ``vmap``-ed over its agents.
+
+Every backend runs its blocks through :func:`block_program`, so a block's outputs and partial sums are computed by
+the same loop body whatever backend, device or group holds it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from ._blocks import block_partials
+from ._protocol import PerAgent
+
+
+def block_program(fn: PerAgent, n_args: int) -> Callable:
+    """``program(count, mask, *agent_args, *shared)``: the first ``count`` blocks of (c, B, ...) arrays, one after
+    another, each ``vmap``-ed over its agents; per block the kept outputs and the partial sums. The SAME program
+    for every backend: the block count is a runtime argument, so that no compiler simplifies a loop of one
+    block, and every block runs the same loop body whatever the number of blocks around it."""
+
+    def program(count, mask, *rest):
+        agent_args, shared_args = rest[:n_args], rest[n_args:]
+
+        def block(i):
+            m = jax.lax.dynamic_index_in_dim(mask, i, keepdims=False)
+            one = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), agent_args)
+            kept, summed, maxed = jax.vmap(lambda *ag: fn(*ag, *shared_args))(*one)
+            return kept, block_partials(summed, maxed, m)
+
+        def body(i, out):
+            return jax.tree.map(lambda o, r: jax.lax.dynamic_update_index_in_dim(o, r, i, 0), out, block(i))
+
+        blank = jax.tree.map(lambda s: jnp.zeros((mask.shape[0], *s.shape), s.dtype), jax.eval_shape(block, 0))
+        return jax.lax.fori_loop(0, count, body, blank)
+
+    return program
