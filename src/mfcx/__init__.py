@@ -31,6 +31,7 @@ from ._dynamics import Quadrotor as Quadrotor
 from ._features import CustomFeatures as CustomFeatures
 from ._features import KernelExpansion as KernelExpansion
 from ._features import NeuralFeatures as NeuralFeatures
+from ._features import PricedFeatures as PricedFeatures
 from ._features import RandomFourierFeatures as RandomFourierFeatures
 from ._fit import FitConfig as FitConfig
 from ._fit import fit_features as fit_features
@@ -67,6 +68,7 @@ from .backends import LocalBackend as LocalBackend
 from .outer import AndersonDual as AndersonDual
 from .outer import OuterLoop as OuterLoop
 from .outer import ProximalDual as ProximalDual
+from .outer import ProximalJacobi as ProximalJacobi
 from .outer import Reuse as Reuse
 from .primal import ILQR as ILQR
 from .primal import LBFGS as LBFGS

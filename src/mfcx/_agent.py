@@ -45,6 +45,12 @@ def step_features(problem: Problem, states: Array) -> Array:
     return jax.vmap(problem.expansion.zeta)(positions(problem, states[1:]), ks)
 
 
+def step_interaction(problem: Problem, states: Array, a: Array) -> Array:
+    """``sum_{k=1}^{n} a_k^T zeta_k(p(z_k))`` from states ``z_0 .. z_n``, by the priced features (one scalar field
+    per step: see :meth:`mfcx.KernelExpansion.priced`)."""
+    return jnp.sum(problem.expansion.priced(a).along(positions(problem, states[1:])))
+
+
 def private_cost_from_states(problem: Problem, states: Array, theta: Array) -> Array:
     """The agent's own cost given its states ``z_0 .. z_n`` and controls."""
     h = problem.grid.h
@@ -59,22 +65,36 @@ def private_cost(problem: Problem, x: Array, theta: Array) -> Array:
     return private_cost_from_states(problem, rollout(problem, x, theta), theta)
 
 
-def agent_cost(problem: Problem, x: Array, theta: Array, a: Array) -> Array:
-    """The decoupled primal objective of one agent for dual variables ``a`` (shape (n, r))."""
+def feature_proximity(problem: Problem, feats: Array, anchor: Array) -> Array:
+    """``(h/2) sum_k (zeta_k - anchor_k)^T K_r (zeta_k - anchor_k)`` for an agent's features (n, r) and the
+    features ``anchor`` (n, r) it had at the previous outer iterate (:class:`mfcx.ProximalJacobi`)."""
+    d = feats - anchor
+    return 0.5 * problem.grid.h * jnp.sum(d * (d @ problem.expansion.K_r.astype(d.dtype)))
+
+
+def agent_cost(
+    problem: Problem, x: Array, theta: Array, a: Array, anchor: Array | None = None, weight: float = 1.0
+) -> Array:
+    """The decoupled primal objective of one agent for dual variables ``a`` (shape (n, r)); with an ``anchor``
+    (n, r), plus ``weight`` times :func:`feature_proximity` to it."""
     states = rollout(problem, x, theta)
-    inter = problem.grid.h * jnp.sum(a * step_features(problem, states))
-    return private_cost_from_states(problem, states, theta) + inter
+    inter = problem.grid.h * step_interaction(problem, states, a)
+    cost = private_cost_from_states(problem, states, theta) + inter
+    if anchor is None:
+        return cost
+    return cost + weight * feature_proximity(problem, step_features(problem, states), anchor)
 
 
 def agent_cost_and_features(
     problem: Problem, x: Array, theta: Array, a: Array
 ) -> tuple[Array, tuple[Array, Array, Array]]:
     """``agent_cost`` and, as auxiliary output, the features ``zeta_k(p(z_k))`` (n, r) of the same rollout,
-    whether all its states are finite (for the numerical-fault report) and the private cost."""
+    whether all its states are finite (for the numerical-fault report) and the private cost. The cost (and so its
+    gradient) goes through the priced features, as in :func:`agent_cost`; the features are an output only."""
     states = rollout(problem, x, theta)
     feats = step_features(problem, states)
     private = private_cost_from_states(problem, states, theta)
-    cost = private + problem.grid.h * jnp.sum(a * feats)
+    cost = private + problem.grid.h * step_interaction(problem, states, a)
     return cost, (feats, jnp.all(jnp.isfinite(states)), private)
 
 
@@ -89,11 +109,16 @@ class AgentProblem(eqx.Module):
 
     (``a`` has one row per step 1..n: ``a_k`` is ``a[k - 1]``). It is a pytree of ``x0`` and ``a``, so a batch of
     agents is a ``vmap`` over ``x0`` with ``a`` shared.
+
+    With an ``anchor`` (n, r), the agent's own features at the previous outer iterate, every state term also
+    holds ``weight (h/2) (zeta_k - anchor_k)^T K_r (zeta_k - anchor_k)`` (:class:`mfcx.ProximalJacobi`).
     """
 
     problem: Problem = eqx.field(static=True)
     x0: Array  # (d,) initial state
     a: Array  # (n, r) prices: the dual variables the agent sees
+    anchor: Array | None = None  # (n, r) the agent's own features at the previous iterate, or None
+    weight: Array | float = 1.0  # the anchor term's weight (broadcast, like a)
 
     def dynamics(self, z: Array, u: Array, k: Array | int) -> Array:
         """The discrete step ``z_{k+1}`` from ``z_k`` under control ``u`` held on ``[t_k, t_{k+1})``."""
@@ -104,8 +129,12 @@ class AgentProblem(eqx.Module):
         """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` for k in 1..n."""
         p, h = self.problem, self.problem.grid.h
         t = jnp.asarray(k, z.dtype) * h
-        feats = p.expansion.zeta(z[: p.dynamics.position_dim], k)
-        return h * (p.state_cost(t, z) + jnp.dot(self.a[k - 1], feats))
+        pos = z[: p.dynamics.position_dim]
+        terms = h * (p.state_cost(t, z) + p.expansion.priced(self.a)(pos, k))
+        if self.anchor is None:
+            return terms
+        d = p.expansion.zeta(pos, k) - self.anchor[k - 1]
+        return terms + self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
 
     def stage_cost(self, z: Array, u: Array, k: Array | int) -> Array:
         """The cost of stage k = 0..n-1 (see the class docstring)."""
@@ -133,7 +162,7 @@ class AgentProblem(eqx.Module):
 
     def __call__(self, theta: Array) -> Array:
         """The agent's objective :func:`agent_cost` (one fused rollout): what objective-only solvers minimise."""
-        return agent_cost(self.problem, self.x0, theta, self.a)
+        return agent_cost(self.problem, self.x0, theta, self.a, self.anchor, self.weight)
 
     def objective(self, theta: Array) -> Array:
         """The sum of the stage costs along the rollout and the terminal cost: equals :func:`agent_cost`."""

@@ -44,8 +44,59 @@ class FeatureMap(eqx.Module):
     def __call__(self, x: Array) -> Array:
         """``zeta(x)``."""
 
+    def priced(self, a: Array) -> PricedFeatures:
+        """The interaction term of prices ``a`` (n, r) as one scalar field per step: ``(x, k) -> a_k^T zeta(x)``
+        (``k`` 1-based). Maps with a linear output layer override it to fold ``a`` into that layer."""
+        return DotPrices(self, a)
+
     def describe(self) -> dict:
         return {"type": type(self).__name__, "r": self.r, "dim": self.dim}
+
+
+class PricedFeatures(eqx.Module):
+    """``(x, k) -> a_k^T zeta(x)``: what one agent's cost needs of the features, given the broadcast prices ``a``.
+
+    The primal solvers evaluate the features only through this scalar, so it is computed from what ``a`` and the
+    map share before any agent is evaluated (see :meth:`NeuralFeatures.priced`)."""
+
+    @abc.abstractmethod
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        """``a_k^T zeta(x)`` at step ``k`` (1..n)."""
+
+    def along(self, xs: Array) -> Array:
+        """``a_k^T zeta(x_k)`` for positions ``xs`` (n, dim) at the steps k = 1..n: shape (n,)."""
+        return jax.vmap(self)(xs, jnp.arange(1, xs.shape[0] + 1))
+
+
+class DotPrices(PricedFeatures):
+    """The plain form: the r features, then their dot product with ``a_k``."""
+
+    features: FeatureMap
+    a: Array
+
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        return jnp.dot(self.a[k - 1], self.features(x))
+
+
+class NetworkPrices(PricedFeatures):
+    """``a_k^T scale (W2 act(W1 x + b1) + b2) = v_k^T act(W1 x + b1) + c_k`` with ``v = scale a W2`` (n, hidden) and
+    ``c = scale a b2``: the output layer (hidden x r multiply-adds per position, forward and backward) is applied
+    once to the prices instead of to every agent's positions."""
+
+    w1: Array
+    b1: Array
+    v: Array
+    c: Array
+    activation: str = eqx.field(static=True)
+
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        hidden = ACTIVATIONS[self.activation](self.w1 @ x + self.b1)
+        return jnp.dot(self.v[k - 1], hidden) + self.c[k - 1]
+
+    def along(self, xs: Array) -> Array:
+        # the steps' rows of v line up with the positions: an elementwise product, no gather of v per step
+        hidden = ACTIVATIONS[self.activation](xs @ self.w1.T + self.b1)
+        return jnp.sum(hidden * self.v, axis=-1) + self.c
 
 
 class NeuralFeatures(FeatureMap):
@@ -89,6 +140,12 @@ class NeuralFeatures(FeatureMap):
     def __call__(self, x: Array) -> Array:
         act = ACTIVATIONS[self.activation]
         return self.scale * (self.w2 @ act(self.w1 @ x + self.b1) + self.b2)
+
+    def priced(self, a: Array) -> NetworkPrices:
+        a = jnp.asarray(a)
+        return NetworkPrices(
+            self.w1, self.b1, self.scale * (a @ self.w2), self.scale * (a @ self.b2), activation=self.activation
+        )
 
     def with_scale(self, scale: float) -> NeuralFeatures:
         """The same network with another output scale (e.g. ``sqrt(alpha1)``)."""
@@ -283,6 +340,11 @@ class KernelExpansion(eqx.Module):
             return self.features(x)
         return self.features(x - self.centers[k - 1])
 
+    def priced(self, a: Array) -> PricedFeatures:
+        """``(x, k) -> a_k^T zeta_k(x)`` for prices ``a`` (n, r), centres included (see :meth:`FeatureMap.priced`)."""
+        inner = self.features.priced(a)
+        return inner if self.centers is None else CentredPrices(inner, self.centers)
+
     def kernel(self, x: Array, y: Array, k: Array | int | None = None) -> Array:
         """``zeta_k(x)^T K_r zeta_k(y)``."""
         return self.zeta(x, k) @ (self.K_r @ self.zeta(y, k))
@@ -293,6 +355,19 @@ class KernelExpansion(eqx.Module):
             "K_r_sha256": _array_digest(self.K_r),
             "centers_sha256": None if self.centers is None else _array_digest(self.centers),
         }
+
+
+class CentredPrices(PricedFeatures):
+    """``a_k^T zeta(x - m_k)``: priced features on a reference path ``m``."""
+
+    inner: PricedFeatures
+    centers: Array
+
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        return self.inner(x - self.centers[k - 1], k)
+
+    def along(self, xs: Array) -> Array:
+        return self.inner.along(xs - self.centers)
 
 
 def _array_digest(*arrays: Array) -> str:

@@ -29,7 +29,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._agent import AgentProblem, agent_cost_and_features, rollout
+from ._agent import AgentProblem, agent_cost_and_features, rollout, step_features
 from ._checkpoint import Checkpointer, Snapshot, Template
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
@@ -252,8 +252,9 @@ class PrimalDual:
         xs = be.place(plan, x0, dtype)
         theta = be.place(plan, initial_controls(problem, n_agents) if theta0 is None else np.asarray(theta0), dtype)
 
-        def primal_step(x, th, mem, a):
-            th, mem = primal.step(AgentProblem(problem, x, a), th, mem)
+        def primal_step(x, th, mem, a, weight):
+            anchor = None if weight is None else step_features(problem, rollout(problem, x, th))
+            th, mem = primal.step(AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight), th, mem)
             return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
         def mfc_pass(x, th, kc):
@@ -282,7 +283,8 @@ class PrimalDual:
             ostate = jax.tree.unflatten(
                 out_def, [jnp.asarray(x, dtype if x.dtype.kind == "f" else None) for x in resume.outer]
             )
-        run_primal = be.prepare(plan, primal_step, (xs, theta, memory), (outer.prices(ostate),), donate=(2,))
+        shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
+        run_primal = be.prepare(plan, primal_step, (xs, theta, memory), shared(ostate), donate=(2,))
         run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
 
@@ -291,7 +293,7 @@ class PrimalDual:
         def iterate(state, it: int) -> Outcome:
             theta, memory, ostate = state
             a = outer.prices(ostate)
-            (theta, memory), parts = run_primal((xs, theta, memory), (a,))
+            (theta, memory), parts = run_primal((xs, theta, memory), shared(ostate))
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
             sq_mfc = combine(run_mfc((xs, theta), (kc,))[1])["sq_mfc"]

@@ -2,6 +2,8 @@
 
 from ._anderson import AndersonDual as AndersonDual
 from ._anderson import AndersonState as AndersonState
+from ._jacobi import JacobiState as JacobiState
+from ._jacobi import ProximalJacobi as ProximalJacobi
 from ._protocol import Measures as Measures
 from ._protocol import OuterLoop as OuterLoop
 from ._proximal import ProximalDual as ProximalDual

@@ -56,6 +56,12 @@ class OuterLoop(eqx.Module):
     def step(self, problem: Problem, state: object, measures: Measures) -> object:
         """The next state, from the measures at the agents' new controls."""
 
+    def anchor_weight(self, state: object) -> Array | None:
+        """None, or the weight (a scalar array, broadcast to the agents with the prices) of the term that holds each agent near its own features at the previous iterate
+        (:class:`mfcx.ProximalJacobi`): the solver then gives every agent its features at the controls it starts
+        its primal step from (:class:`mfcx.AgentProblem`'s ``anchor``)."""
+        return None
+
     def terminate(self, record: dict, thresholds: dict[str, float]) -> bool:
         """Converged: every entry of :attr:`criteria` of the iteration's record is below its threshold
         (:meth:`mfcx.PrimalDual.thresholds`: the tolerance, plus the relative allowance)."""

@@ -1,0 +1,94 @@
+"""A decoupled majorise-minimise loop on J_r itself: the prices of the current iterate and, for every agent, a
+proximal term on its own features (a proximal-Jacobi step).
+
+Write ``J_r(theta) = (1/N) sum_i P_i(theta_i) + (h/2) sum_k c_k^T K_r c_k`` with ``c_k`` the mean of the agents'
+features ``zeta_k(theta_i)``. At the current iterate ``theta^0`` (features ``zeta^0_i``, mean ``c^0``) the
+interaction is, exactly,
+
+    (h/2) ||c||^2 = (h/2) ||c^0||^2 + h (K_r c^0)^T (c - c^0) + (h/2) ||c - c^0||^2        (norms in K_r)
+
+and by Jensen's inequality ``||c - c^0||^2 = ||(1/N) sum_i (zeta_i - zeta^0_i)||^2 <= (1/N) sum_i ||zeta_i - zeta^0_i||^2``.
+So, up to a constant, ``J_r(theta) <= (1/N) sum_i [ P_i(theta_i) + h a^T zeta(theta_i) + (h/2) ||zeta(theta_i) -
+zeta^0_i||^2 ]`` with ``a = K_r c^0``, with equality at ``theta^0``. The bound is a sum of one problem per agent,
+each needing only the broadcast ``a`` and the agent's own ``zeta^0_i``: the agents stay independent. Every agent's
+primal solver starts at ``theta^0_i`` and never increases its own objective, so **J_r never increases** from one
+outer iterate to the next, with no step size, whatever N and however non-convex the agents' problems are. At a
+fixed point the proximal term and its gradient vanish and the agent's stationarity is that of J_r (the MFC
+criterion), with ``a = K_r c`` (the dual criterion).
+
+With many agents the bound is loose (one agent's change moves ``c`` by 1/N of it, the bound charges it fully), so
+the plain or accelerated dual loop is faster there; with few agents, where the dual loop can stall on a duality
+gap, this loop still descends.
+
+The weight adapts: the bound with weight 1 is safe but slow (its steps are short), so the loop starts at
+``weight`` and halves it after every iterate at which J_r fell, and multiplies it by ``grow`` (never above 1,
+where descent is guaranteed again) after one at which J_r rose. Its state (prices, weight, last J_r) is
+checkpointed like any loop's.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+
+from .. import _validate as v
+from .._problem import Problem
+from ._protocol import Measures, OuterLoop
+
+
+class JacobiState(NamedTuple):
+    """The prices, the weight of the agents' proximal term, and J_r at the iterate they start from."""
+
+    a: Array  # (n, r)
+    weight: Array  # ()
+    last: Array  # () J_r measured at the previous iterate (inf before the first)
+
+
+class ProximalJacobi(OuterLoop):
+    """Prices ``a = K_r c`` of the current iterate, and for every agent ``w (h/2) ||zeta_i - zeta^0_i||^2_{K_r}``
+    (see the module docstring: with ``w = 1`` J_r never increases).
+
+    It stops on the paper's three criteria, as the other loops do.
+
+    Attributes:
+        weight: the first weight ``w`` (1: the majorisation bound).
+        shrink: ``w`` is multiplied by this after an iterate at which J_r fell (1: a fixed weight).
+        grow: ``w`` is multiplied by this, up to 1, after an iterate at which J_r rose.
+        min_weight: the smallest ``w`` (with no proximal term the loop is the undamped ``a = K_r c``).
+    """
+
+    weight: float = eqx.field(default=1.0, static=True)
+    shrink: float = eqx.field(default=0.5, static=True)
+    grow: float = eqx.field(default=4.0, static=True)
+    min_weight: float = eqx.field(default=1e-3, static=True)
+
+    def __check_init__(self) -> None:
+        v.positive("outer.weight", self.weight)
+        v.positive("outer.min_weight", self.min_weight)
+        if not 0 < self.shrink <= 1:
+            raise ValueError(f"outer.shrink: expected a number in (0, 1], got {self.shrink!r}")
+        if not self.grow >= 1:
+            raise ValueError(f"outer.grow: expected a number of at least 1, got {self.grow!r}")
+
+    def anchor_weight(self, state: JacobiState) -> Array:
+        return state.weight
+
+    def init(self, problem: Problem, a0: Array) -> JacobiState:
+        return JacobiState(a0, jnp.asarray(self.weight, a0.dtype), jnp.asarray(jnp.inf, a0.dtype))
+
+    def prices(self, state: JacobiState) -> Array:
+        return state.a
+
+    def step(self, problem: Problem, state: JacobiState, measures: Measures) -> JacobiState:
+        jr = measures.objective_Jr.astype(state.a.dtype)
+        rose = jr > state.last
+        ceiling = max(1.0, self.weight)  # 1: descent is guaranteed again
+        weight = jnp.where(
+            rose,
+            jnp.minimum(state.weight * self.grow, ceiling),
+            jnp.maximum(state.weight * self.shrink, self.min_weight),
+        )
+        return JacobiState(measures.c @ problem.expansion.K_r.astype(state.a.dtype), weight, jr)
