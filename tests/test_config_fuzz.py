@@ -53,15 +53,28 @@ def _log_seed():
 # ---------------------------------------------------------------- the schema, as documented
 
 # the tables inside a section (a primal solver's or an outer loop's settings, named by solver.primal / solver.outer)
-TABLES = ("solver.lbfgs", "solver.zoom_lbfgs", "solver.ilqr", "solver.anderson", "solver.proximal")
+TABLES = (
+    "solver.lbfgs",
+    "solver.zoom_lbfgs",
+    "solver.ilqr",
+    "solver.fallback",
+    "solver.anderson",
+    "solver.jacobi",
+    "solver.proximal",
+)
 L_BFGS_TABLES = ("solver.lbfgs", "solver.zoom_lbfgs")  # at least one primal iteration in each
 ILQR = "solver.ilqr"  # iterations >= 1; mu_max >= mu_min
 ANDERSON = "solver.anderson"  # memory 1 to 100; restart >= 1 (1 itself allowed)
+JACOBI = "solver.jacobi"  # shrink in (0, 1]; grow, restart >= 1 (1 itself allowed)
+FALLBACK = "solver.fallback"  # first, then: a loop other than fallback; patience 1 to 10^6; progress in (0, 1]
+LOOPS = ("anderson", "jacobi", "proximal")  # the outer loops a fallback may run (not itself)
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
 POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSON}.regularisation"]
+POSITIVE += [f"{JACOBI}.weight", f"{JACOBI}.min_weight"]
 ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
-AT_LEAST = {f"{ANDERSON}.restart": 1}  # finite numbers >= a bound other than 0
+AT_LEAST = {f"{ANDERSON}.restart": 1, f"{JACOBI}.grow": 1, f"{JACOBI}.restart": 1}  # >= a bound other than 0
+AT_MOST = {f"{JACOBI}.shrink": 1, f"{FALLBACK}.progress": 1}  # finite numbers > 0 and <= a bound (the bound allowed)
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol"]
 INTS = {
     "problem.n": (1, 100_000),
@@ -77,6 +90,7 @@ INTS = {
     "solver.zoom_lbfgs.linesearch_steps": (1, 1000),
     f"{ILQR}.iterations": (1, 1_000_000),
     f"{ANDERSON}.memory": (1, 100),
+    f"{FALLBACK}.patience": (1, 1_000_000),
 }
 DYNAMICS = ("double-integrator", "quadrotor")
 CHOICES = {
@@ -87,10 +101,13 @@ CHOICES = {
     "features.type": ("neural", "rff"),
     "solver.precision": ("float32", "float64"),
     "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
-    "solver.outer": ("anderson", "proximal"),
+    "solver.outer": ("fallback", *LOOPS),
+    f"{FALLBACK}.first": LOOPS,
+    f"{FALLBACK}.then": LOOPS,
 }
 VECTORS = ("problem.x_mean", "problem.target")  # one number per state dimension
 STEPS = ("solver.lbfgs.steps", f"{ILQR}.steps")  # 1 to 64 positive step lengths
+BOOLS = ("features.centred", f"{FALLBACK}.restart")  # true or false (no other value read as one)
 # the flat [solver] keys before each solver had its own table: refused, naming the new key
 MOVED = {
     "solver.iterations": "solver.lbfgs.iterations",
@@ -119,8 +136,8 @@ SCHEMA = {
 # file paths (strings without NUL); problem.x0_file, given initial states, comes with `solve --x0` (test_x0.py)
 PATHS = tuple(k for k in ("features.file", "problem.x0_file") if k == "features.file" or k in SCHEMA)
 SCHEMA_KEYS = sorted(k for k in SCHEMA if k.count(".") == 2)  # the keys of tables: section.table.key
-OTHER = (*STEPS, "features.centred", *PATHS)
-FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *ABOVE, *AT_LEAST, *INTS, *CHOICES, *VECTORS, *OTHER]
+OTHER = (*STEPS, *BOOLS, *PATHS)
+FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *ABOVE, *AT_LEAST, *AT_MOST, *INTS, *CHOICES, *VECTORS, *OTHER]
 STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
 PRESET_LIST = ", ".join(PRESETS)
 
@@ -129,6 +146,7 @@ def test_the_fuzz_knows_every_config_field():
     assert sorted(FIELD_KEYS) == sorted(SCHEMA)  # a new field needs its ranges here
     assert sorted(TABLES) == sorted(set(TABLE_CLASSES) - set(SECTIONS))  # and a new table its name
     assert sorted(CHOICES["solver.primal"]) == sorted(PRIMALS) and sorted(CHOICES["solver.outer"]) == sorted(OUTERS)
+    assert sorted(LOOPS) == sorted(set(OUTERS) - {"fallback"})  # a fallback runs any loop but itself
 
 
 def _nest(key: str, value: object) -> dict:
@@ -162,6 +180,12 @@ def expected_message(key: str, value: object, dim: int) -> str:
             return f"{key}: expected a finite number, got"
         relation = ">=" if key in NONNEGATIVE or key in AT_LEAST else ">"
         return f"{key}: expected a finite number {relation} {ABOVE.get(key, AT_LEAST.get(key, 0))}, got"
+    if key in AT_MOST:
+        if not _is_number(value):
+            return f"{key}: expected a number, got"
+        if not math.isfinite(value):
+            return f"{key}: expected a finite number, got"
+        return f"{key}: expected a finite number > 0 and <= {AT_MOST[key]}, got"
     if key in INTS:
         if isinstance(value, bool) or not isinstance(value, int):
             return f"{key}: expected an integer, got"
@@ -180,7 +204,7 @@ def expected_message(key: str, value: object, dim: int) -> str:
         if key not in STEPS and len(value) != dim:
             return f"{key}: expected {dim} numbers (the state dimension of problem.dynamics"
         return f"{key}: expected finite numbers, got"
-    if key == "features.centred":
+    if key in BOOLS:
         return f"{key}: expected true or false, got"
     if key in PATHS:
         return f"{key}: expected {'a file path (a string)' if isinstance(value, str) else 'a string'}, got"
@@ -234,10 +258,26 @@ def bad_value(key: str):
         bound = AT_LEAST[key]
         below = st.floats(max_value=float(bound), exclude_max=True)
         return st.one_of(below, st.integers(max_value=bound - 1), NON_FINITE, NOT_A_NUMBER)
+    if key in AT_MOST:  # > 0 and <= the bound: 0 and below, and above the bound
+        bound = AT_MOST[key]
+        return st.one_of(
+            st.floats(max_value=0.0),
+            st.floats(min_value=float(bound), exclude_min=True),
+            st.integers(-(2**63), 0),
+            st.integers(bound + 1, 2**63 - 1),
+            st.sampled_from([math.nextafter(float(bound), math.inf), -5e-324]),
+            NON_FINITE,
+            NOT_A_NUMBER,
+        )
     if key in INTS:
         return _int_bad(*INTS[key])
-    if key in CHOICES:
-        return st.one_of(st.text(max_size=12).filter(lambda s: s not in CHOICES[key]), st.integers())
+    if key in CHOICES:  # and outer-loop names: "fallback" (a fallback may not run itself), "reuse" (not by config)
+        near = sorted({*CHOICES["solver.outer"], "reuse"} - set(CHOICES[key])) if key.startswith("solver.") else []
+        return st.one_of(
+            st.text(max_size=12).filter(lambda s: s not in CHOICES[key]),
+            st.integers(),
+            *([st.sampled_from(near)] if near else []),
+        )
     if key in VECTORS:
         return _vector_bad()
     if key in STEPS:
@@ -248,8 +288,8 @@ def bad_value(key: str):
             st.just([1.0, math.nan]),
             st.floats(0.1, 1),
         )
-    if key == "features.centred":
-        return st.one_of(st.integers(), st.text(max_size=4), st.floats())
+    if key in BOOLS:
+        return st.one_of(st.integers(), st.text(max_size=4), st.floats(), st.sampled_from(["true", "false", 0, 1]))
     assert key in PATHS
     return st.one_of(
         st.integers(), st.lists(st.text(max_size=2), max_size=2), st.text(max_size=5).map(lambda s: s + "\0")
@@ -654,6 +694,13 @@ def _at_least(bound: float):
     return st.one_of(st.just(bound), st.floats(min_value=bound, **FINITE), ints)
 
 
+def _at_most(bound: float):
+    """Numbers > 0 and <= ``bound`` (``bound`` itself, finite floats between, and integers when one fits)."""
+    ints = st.integers(1, math.floor(bound)) if bound >= 1 else st.nothing()
+    edges = st.sampled_from([bound, 5e-324, math.nextafter(bound, 0.0)])
+    return st.one_of(edges, st.floats(min_value=0.0, max_value=bound, exclude_min=True), ints)
+
+
 def _int_in(lo: int, hi: int):
     return st.one_of(st.sampled_from([lo, hi]), st.integers(lo, hi))
 
@@ -704,6 +751,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
         field(key, _above(bound))
     for key, bound in AT_LEAST.items():
         field(key, _at_least(bound))
+    for key, bound in AT_MOST.items():
+        field(key, _at_most(bound))
     for key in NONNEGATIVE:
         if key != "problem.alpha2":
             field(key, NONNEGATIVE_VALUE)
@@ -714,6 +763,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     for key in ("problem.scheme", "solver.precision", "problem.obstacles", "kernel.type"):
         field(key, st.sampled_from(CHOICES[key]))
     for key in ("solver.primal", "solver.outer"):  # the tables of the names not chosen are validated all the same
+        field(key, st.sampled_from(CHOICES[key]))
+    for key in (f"{FALLBACK}.first", f"{FALLBACK}.then"):  # the same loop twice is allowed
         field(key, st.sampled_from(CHOICES[key]))
     # the cross-field rules, on the values chosen so far
     if expected["problem"]["obstacles"] == "none":
@@ -734,7 +785,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
             field("features.file", st.sampled_from(["", weights]))
         else:
             field("features.file", st.just(weights), keep=bool(expected["features"]["file"]))
-    field("features.centred", st.booleans())
+    for key in BOOLS:
+        field(key, st.booleans())
     if "problem.x0_file" in PATHS:  # "" (draw from rho_0): given states are read and counted, see test_x0.py
         field("problem.x0_file", st.just(""))
     for t in L_BFGS_TABLES:
@@ -885,7 +937,7 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ({"solver": {"ilqr": {"mu_factor": -2.0}}}, "solver.ilqr.mu_factor: expected a finite number > 1, got -2.0"),
         (
             {"solver": {"outer": "reuse"}},  # not by config
-            "solver.outer: expected one of anderson, proximal, got 'reuse'",
+            "solver.outer: expected one of fallback, anderson, jacobi, proximal, got 'reuse'",
         ),
         ({"solver": {"anderson": {"gamma": 0.0}}}, "solver.anderson.gamma: expected a finite number > 0, got 0.0"),
         ({"solver": {"anderson": {"memory": 0}}}, "solver.anderson.memory: expected an integer from 1 to 100, got 0"),
@@ -907,6 +959,52 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
             {"solver": {"anderson": "x"}},
             "solver.anderson: expected a table of keys ([solver.anderson] in TOML), got 'x'",
         ),
+        ({"solver": {"jacobi": {"weight": 0}}}, "solver.jacobi.weight: expected a finite number > 0, got 0.0"),
+        (
+            {"solver": {"jacobi": {"shrink": 1.5}}},
+            "solver.jacobi.shrink: expected a finite number > 0 and <= 1, got 1.5",
+        ),
+        ({"solver": {"jacobi": {"shrink": 0}}}, "solver.jacobi.shrink: expected a finite number > 0 and <= 1, got 0.0"),
+        ({"solver": {"jacobi": {"shrink": math.inf}}}, "solver.jacobi.shrink: expected a finite number, got inf"),
+        ({"solver": {"jacobi": {"grow": 0.5}}}, "solver.jacobi.grow: expected a finite number >= 1, got 0.5"),
+        ({"solver": {"jacobi": {"restart": 0.9}}}, "solver.jacobi.restart: expected a finite number >= 1, got 0.9"),
+        ({"solver": {"jacobi": {"restart": True}}}, "solver.jacobi.restart: expected a number, got True"),
+        (
+            {"solver": {"jacobi": {"min_weight": -1e-3}}},
+            "solver.jacobi.min_weight: expected a finite number > 0, got -0.001",
+        ),
+        (
+            {"solver": {"jacobi": {"step": 1}}},
+            "solver.jacobi.step: unknown key (expected one of weight, shrink, grow, restart, min_weight)",
+        ),
+        (
+            {"solver": {"fallback": {"first": "fallback"}}},  # not itself
+            "solver.fallback.first: expected one of anderson, jacobi, proximal, got 'fallback'",
+        ),
+        (
+            {"solver": {"fallback": {"then": "reuse"}}},
+            "solver.fallback.then: expected one of anderson, jacobi, proximal, got 'reuse'",
+        ),
+        ({"solver": {"fallback": {"then": 2}}}, "solver.fallback.then: expected a string, got 2"),
+        (
+            {"solver": {"fallback": {"patience": 0}}},
+            "solver.fallback.patience: expected an integer from 1 to 1000000, got 0",
+        ),
+        ({"solver": {"fallback": {"patience": 2.0}}}, "solver.fallback.patience: expected an integer, got 2.0"),
+        (
+            {"solver": {"fallback": {"progress": 1.5}}},
+            "solver.fallback.progress: expected a finite number > 0 and <= 1, got 1.5",
+        ),
+        (
+            {"solver": {"fallback": {"progress": -0.5}}},
+            "solver.fallback.progress: expected a finite number > 0 and <= 1, got -0.5",
+        ),
+        ({"solver": {"fallback": {"restart": 1}}}, "solver.fallback.restart: expected true or false, got 1"),
+        ({"solver": {"fallback": {"restart": "yes"}}}, "solver.fallback.restart: expected true or false, got 'yes'"),
+        (
+            {"solver": {"fallback": []}},
+            "solver.fallback: expected a table of keys ([solver.fallback] in TOML), got ()",
+        ),
         ({"solver": {"gamma": 3.0}}, "solver.gamma: moved to solver.proximal.gamma"),
         ({"solver": {"lbfgs": 3}}, "solver.lbfgs: expected a table of keys ([solver.lbfgs] in TOML), got 3"),
         ({"features": {"centred": 1}}, "features.centred: expected true or false, got 1"),
@@ -917,6 +1015,29 @@ def test_schema_messages(data, fragment):
     with pytest.raises(ValueError) as info:
         from_dict(data, PRESETS["quadrotor"])
     assert fragment in str(info.value) and "\n" not in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize(
+    "table,values,fragment",
+    [
+        ("jacobi", {"shrink": 2.0}, "solver.jacobi.shrink: expected a finite number > 0 and <= 1, got 2.0"),
+        ("jacobi", {"grow": True}, "solver.jacobi.grow: expected a finite number >= 1, got True"),
+        ("jacobi", {"weight": math.nan}, "solver.jacobi.weight: expected a finite number > 0, got nan"),
+        ("fallback", {"first": "fallback"}, "solver.fallback.first: expected one of anderson, jacobi, proximal"),
+        ("fallback", {"patience": True}, "solver.fallback.patience: expected an integer from 1 to 1000000, got True"),
+        ("fallback", {"progress": 0.0}, "solver.fallback.progress: expected a finite number > 0 and <= 1, got 0.0"),
+        ("fallback", {"restart": 1}, "solver.fallback.restart: expected true or false, got 1"),
+        ("fallback", {"restart": None}, "solver.fallback.restart: expected true or false, got None"),
+    ],
+)
+def test_outer_tables_built_in_python_refuse_the_same_way(table, values, fragment):
+    """The settings classes themselves (built in Python, no TOML type check before them) name the field too."""
+    cls = OUTERS[table].config
+    with pytest.raises(ValueError) as info:
+        cls(**values)
+    assert str(info.value).startswith(fragment) and "\n" not in str(info.value), str(info.value)
+    edge = {"jacobi": {"shrink": 1, "grow": 1, "restart": 1}, "fallback": {"progress": 1, "patience": 1}}[table]
+    assert all(getattr(cls(**edge), k) == v for k, v in edge.items())  # the bounds themselves are allowed
 
 
 def test_fields_that_change_together_may_be_set_together():
@@ -942,9 +1063,13 @@ def test_config_tables_have_the_fields_of_their_solvers(name):
     ``tol`` (0 from a config: every agent spends its budget): the two cannot drift apart."""
     choice = (PRIMALS | OUTERS)[name]
     cls = choice.build.target()
-    mine = [(f.name, f.default) for f in fields(choice.config)]
-    theirs = [(f.name, f.default) for f in fields(cls) if f.name != "tol"]
+    nested = getattr(choice.build, "nested", ())  # fields naming another outer loop: its class, built from its table
+    mine = [
+        (f.name, OUTERS[f.default].build.target() if f.name in nested else f.default) for f in fields(choice.config)
+    ]
+    theirs = [(f.name, f.default_factory if f.name in nested else f.default) for f in fields(cls) if f.name != "tol"]
     assert mine == theirs, (name, cls)
+    assert choice.build(choice.config()).describe() == cls().describe()  # the table's defaults: the class's
 
 
 @pytest.mark.parametrize("outer", list(OUTERS))
@@ -958,9 +1083,17 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
         "ilqr": ["steps=[1.0, 0.1]", "mu_min=1e-4", "mu_max=1e4", "mu_factor=4"],
     }[primal]
     mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", *(f"solver.{primal}.{t}" for t in table)]
-    # both outer tables set, with different values: the chosen one is built from its own table only
+    # every outer table set, with different values: the chosen one is built from its own table only (a fallback's
+    # two loops from theirs)
     anderson = ["gamma=4", "memory=7", "restart=1", "regularisation=1e-6"]  # restart = 1: the bound itself
-    outers = ["solver.proximal.gamma=3", *(f"solver.anderson.{t}" for t in anderson)]
+    jacobi = ["weight=0.8", "shrink=1", "grow=1", "restart=1", "min_weight=1e-4"]  # shrink, grow, restart: bounds
+    fallback = ["first=proximal", "then=jacobi", "patience=3", "progress=1", "restart=false"]  # progress: the bound
+    outers = [
+        "solver.proximal.gamma=3",
+        *(f"solver.anderson.{t}" for t in anderson),
+        *(f"solver.jacobi.{t}" for t in jacobi),
+        *(f"solver.fallback.{t}" for t in fallback),
+    ]
     common = ["solver.tol=0.25", "solver.max_outer=7", "solver.chunk=8"]
     cfg = apply_overrides(PRESETS["quadrotor"], [*mine, f"solver.outer={outer}", *outers, *common])
     solver = build_solver(cfg.solver)
@@ -972,21 +1105,35 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     want_outer = {
         "proximal": mfcx.ProximalDual(gamma=3.0),
         "anderson": mfcx.AndersonDual(gamma=4.0, memory=7, restart=1.0, regularisation=1e-6),
+        "jacobi": mfcx.ProximalJacobi(weight=0.8, shrink=1.0, grow=1.0, restart=1.0, min_weight=1e-4),
     }
+    want_outer["fallback"] = mfcx.Fallback(
+        first=want_outer["proximal"], then=want_outer["jacobi"], patience=3, progress=1.0, restart=False
+    )
     assert type(solver.outer) is type(want_outer[outer])
     assert solver.primal.describe() == want[primal].describe()
     assert solver.outer.describe() == want_outer[outer].describe()
     assert (solver.tol, solver.max_outer, solver.chunk) == (0.25, 7, 8)
-    # solver.outer not given: the default outer loop, "anderson", from its table
+    # solver.outer not given: the default outer loop, "fallback", from its table (its loops from theirs)
     cfg = apply_overrides(PRESETS["quadrotor"], [*mine, *outers])
-    assert cfg.solver.outer == "anderson"
-    assert build_solver(cfg.solver).outer.describe() == want_outer["anderson"].describe()
+    assert cfg.solver.outer == "fallback"
+    assert build_solver(cfg.solver).outer.describe() == want_outer["fallback"].describe()
+    # the fallback's own defaults, anderson then jacobi, each from its table
+    cfg = apply_overrides(
+        PRESETS["quadrotor"], [*mine, *outers, *(f"solver.fallback.{t}" for t in ("first=anderson", "then=jacobi"))]
+    )
+    want = mfcx.Fallback(
+        first=want_outer["anderson"], then=want_outer["jacobi"], patience=3, progress=1.0, restart=False
+    )
+    assert build_solver(cfg.solver).outer.describe() == want.describe()
     # the presets build the solvers they always did, and the default outer loop with its defaults
     di = build_solver(PRESETS["double-integrator"].solver)
     assert di.primal.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
     assert build_solver(PRESETS["quadrotor"].solver).primal.describe() == mfcx.LBFGS(iterations=20).describe()
     for preset in PRESETS.values():
-        assert build_solver(preset.solver).outer.describe() == mfcx.AndersonDual().describe()
+        assert build_solver(preset.solver).outer.describe() == mfcx.Fallback().describe()
+        assert mfcx.Fallback().describe()["first"] == mfcx.AndersonDual().describe()
+        assert mfcx.Fallback().describe()["then"] == mfcx.ProximalJacobi().describe()
 
 
 def test_a_table_given_in_part_keeps_the_base_values(tmp_path):
