@@ -21,7 +21,12 @@ PRIMAL_SOLVERS = [
 BIT_REPRODUCIBLE = (mfcx.LBFGS,)
 
 # outer loops that estimate a; mfcx.Reuse (fixed a) is in REUSE_TOO
-OUTER_LOOPS = [pytest.param(mfcx.ProximalDual, id="proximal"), pytest.param(mfcx.AndersonDual, id="anderson")]
+OUTER_LOOPS = [
+    pytest.param(mfcx.ProximalDual, id="proximal"),
+    pytest.param(mfcx.AndersonDual, id="anderson"),
+    pytest.param(mfcx.ProximalJacobi, id="jacobi"),
+    pytest.param(mfcx.Fallback, id="fallback"),
+]
 REUSE_TOO = [*OUTER_LOOPS, pytest.param(mfcx.Reuse, id="reuse")]
 
 BACKENDS = [

@@ -283,6 +283,11 @@ def _checkpointer(problem, solver, path, every=1):
     return mfcx.Checkpointer.for_solve(path, problem, solver, every=every)
 
 
+# the fallback switches at update 7 (every update counts as no progress), after the resume at 6: the resumed
+# solve must restart from the start controls the checkpoint holds
+SWITCH_AFTER_RESUME = {mfcx.Fallback: {"patience": 6, "progress": 1e-9}}
+
+
 @pytest.mark.parametrize("outer", REUSE_TOO)
 @pytest.mark.parametrize("primal", PRIMAL_SOLVERS)
 def test_api_resume_continues_with_the_same_iterates(tmp_path, primal, outer):
@@ -292,8 +297,12 @@ def test_api_resume_continues_with_the_same_iterates(tmp_path, primal, outer):
     problem = _point_mass_problem()
     x0 = problem.initial.sample(10, 0)
     a0 = np.random.default_rng(2).normal(size=(problem.n, problem.r)) if outer.needs_prices else None
-    solver = mfcx.PrimalDual(primal=primal(iterations=3), outer=outer_loop(outer), tol=1e-300, max_outer=9, chunk=4)
+    solver = mfcx.PrimalDual(
+        primal=primal(iterations=3), outer=outer_loop(outer, SWITCH_AFTER_RESUME), tol=1e-300, max_outer=9, chunk=4
+    )
     full = solver.solve(problem, x0, a0=a0)
+    if outer is mfcx.Fallback:  # the switch, with its restart from the start controls, comes after the resume
+        assert [h["outer_stage"] for h in full.history] == [1] * 7 + [2] * 2
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz", every=4)
     calls = iter(range(100))
     part = solver.solve(problem, x0, a0=a0, checkpoint=ck, should_stop=lambda: next(calls) >= 5)  # stop after it. 6

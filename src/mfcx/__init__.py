@@ -68,6 +68,7 @@ from .backends import LocalBackend as LocalBackend
 from .outer import AndersonDual as AndersonDual
 from .outer import OuterLoop as OuterLoop
 from .outer import ProximalDual as ProximalDual
+from .outer import Fallback as Fallback
 from .outer import ProximalJacobi as ProximalJacobi
 from .outer import Reuse as Reuse
 from .primal import ILQR as ILQR

@@ -27,7 +27,7 @@ from . import _io
 from . import _validate as v
 
 CHECKPOINT_FORMAT = "mfcx.checkpoint"
-CHECKPOINT_VERSION = 2  # 2: generic primal and outer state leaves
+CHECKPOINT_VERSION = 2  # 2: generic primal and outer state leaves (and, optionally, the start controls)
 
 
 Leaves = tuple[tuple[tuple[int, ...], str], ...]  # (shape, dtype kind) of each leaf of a state pytree
@@ -39,6 +39,7 @@ class Template:
 
     primal: Leaves
     outer: Leaves
+    start: bool = False  # the snapshot holds the controls the solve started from (an outer loop that restarts)
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class Snapshot:
     outer: tuple[np.ndarray, ...]  # leaves of the outer loop's state
     x0: np.ndarray  # (N, d)
     history: list[dict] = field(default_factory=list)
+    start: np.ndarray | None = None  # (N, n, q) the controls the solve started from, for a loop that restarts
 
 
 def settings_fingerprint(solver_description: dict) -> str:
@@ -67,6 +69,8 @@ def save(path: str | Path, state: Snapshot, *, problem_fingerprint: str, setting
         "a": np.asarray(state.a),
         "x0": np.asarray(state.x0),
     }
+    if state.start is not None:
+        arrays["start"] = np.asarray(state.start)
     for part in ("primal", "outer"):
         for i, leaf in enumerate(getattr(state, part)):
             arrays[f"{part}.{i}"] = np.asarray(leaf)
@@ -94,6 +98,8 @@ def load(path: str | Path, *, problem_fingerprint: str, settings: str, template:
         "a": (("n", "r"), "f"),
         "x0": (("N", "d"), "f"),
     }
+    if template.start:
+        schema["start"] = (("N", "n", "q"), "f")
     for i, (shape, kind) in enumerate(template.primal):
         schema[f"primal.{i}"] = (("N", *shape), kind)
     for i, (shape, kind) in enumerate(template.outer):
@@ -120,6 +126,7 @@ def load(path: str | Path, *, problem_fingerprint: str, settings: str, template:
         outer=tuple(arrays[f"outer.{i}"] for i in range(len(template.outer))),
         x0=arrays["x0"],
         history=history,
+        start=arrays.get("start"),
     )
 
 

@@ -55,12 +55,13 @@ def _int(key: str, value: object, lo: int, hi: int) -> None:
         raise ValueError(f"{key}: expected an integer from {lo} to {hi}, got {_show(value)}")
 
 
-def _number(key: str, value: object, *, minimum: float = 0.0, strict: bool = True) -> None:
-    """A finite number above ``minimum`` (``>= minimum`` unless ``strict``)."""
+def _number(key: str, value: object, *, minimum: float = 0.0, strict: bool = True, maximum: float | None = None) -> None:
+    """A finite number above ``minimum`` (``>= minimum`` unless ``strict``) and at most ``maximum`` (if given)."""
     ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value)
-    if ok and (value > minimum if strict else value >= minimum):
+    if ok and (value > minimum if strict else value >= minimum) and (maximum is None or value <= maximum):
         return
-    raise ValueError(f"{key}: expected a finite number {'>' if strict else '>='} {minimum:g}, got {_show(value)}")
+    bound = f"{'>' if strict else '>='} {minimum:g}" + ("" if maximum is None else f" and <= {maximum:g}")
+    raise ValueError(f"{key}: expected a finite number {bound}, got {_show(value)}")
 
 
 def _vector(key: str, value: object, length: int | None, what: str = "") -> tuple[float, ...]:
@@ -275,6 +276,50 @@ class AndersonConfig:
 
 
 @dataclass(frozen=True)
+class JacobiConfig:
+    """``[solver.jacobi]``: :class:`mfcx.outer.ProximalJacobi` (descent on J_r: the current prices and a proximal
+    term on each agent's own features)."""
+
+    KEY: ClassVar[str] = "solver.jacobi"
+    weight: float = 1.0  # first weight of the agents' proximal term (1: the majorisation bound, J_r never rises)
+    shrink: float = 0.5  # weight factor after a step at which J_r fell and the dual residual did not jump
+    grow: float = 4.0  # weight factor (up to 1) after any other step
+    restart: float = 1.2  # dual-residual growth that counts as a failed step
+    min_weight: float = 1e-3  # the smallest weight
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        _number(f"{key}.weight", self.weight)
+        _number(f"{key}.shrink", self.shrink, maximum=1.0)
+        _number(f"{key}.grow", self.grow, minimum=1.0, strict=False)
+        _number(f"{key}.restart", self.restart, minimum=1.0, strict=False)
+        _number(f"{key}.min_weight", self.min_weight)
+
+
+@dataclass(frozen=True)
+class FallbackConfig:
+    """``[solver.fallback]``: :class:`mfcx.outer.Fallback`: the loop ``first`` until its dual residual stalls, then
+    ``then`` (each with the settings of its own table)."""
+
+    KEY: ClassVar[str] = "solver.fallback"
+    first: str = "anderson"  # the loop to start with
+    then: str = "jacobi"  # the loop to finish with after a stall
+    patience: int = 10  # dual updates without progress before the switch
+    progress: float = 0.7  # progress: the best dual residual falls below this multiple of its mark
+    restart: bool = True  # at the switch, the agents go back to their start controls
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        loops = tuple(name for name in OUTERS if name != "fallback")
+        _choice(f"{key}.first", self.first, loops)
+        _choice(f"{key}.then", self.then, loops)
+        _int(f"{key}.patience", self.patience, 1, 1_000_000)
+        _number(f"{key}.progress", self.progress, maximum=1.0)
+        if not isinstance(self.restart, bool):
+            raise ValueError(f"{key}.restart: expected true or false, got {_show(self.restart)}")
+
+
+@dataclass(frozen=True)
 class Builder:
     """The class ``name`` of the mfcx module ``module``, imported when first used (this module imports no JAX)."""
 
@@ -284,10 +329,24 @@ class Builder:
     def target(self) -> type:
         return getattr(importlib.import_module(self.module, __package__), self.name)
 
-    def __call__(self, settings: object) -> object:
+    def __call__(self, settings: object, solver: SolverConfig | None = None) -> object:
         """The object a table describes: every field of the table, by name (the class's other fields keep their
         defaults)."""
         return self.target()(**{f.name: getattr(settings, f.name) for f in fields(settings)})
+
+
+@dataclass(frozen=True)
+class NestedBuilder(Builder):
+    """A loop whose fields ``nested`` name other outer loops: each built from its own table of the solver config."""
+
+    nested: tuple[str, ...] = ()
+
+    def __call__(self, settings: object, solver: SolverConfig | None = None) -> object:
+        solver = SolverConfig() if solver is None else solver
+        kwargs = {f.name: getattr(settings, f.name) for f in fields(settings)}
+        for name in self.nested:
+            kwargs[name] = OUTERS[kwargs[name]].build(getattr(solver, kwargs[name]), solver)
+        return self.target()(**kwargs)
 
 
 class Choice(NamedTuple):
@@ -305,7 +364,9 @@ PRIMALS: dict[str, Choice] = {
     "ilqr": Choice(ILQRConfig, Builder(".primal", "ILQR")),
 }
 OUTERS: dict[str, Choice] = {
+    "fallback": Choice(FallbackConfig, NestedBuilder(".outer", "Fallback", nested=("first", "then"))),
     "anderson": Choice(AndersonConfig, Builder(".outer", "AndersonDual")),
+    "jacobi": Choice(JacobiConfig, Builder(".outer", "ProximalJacobi")),
     "proximal": Choice(ProximalConfig, Builder(".outer", "ProximalDual")),
 }
 
@@ -326,7 +387,7 @@ class SolverConfig:
     stopping rule and the batching."""
 
     primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search) or "ilqr" (per-agent iLQR); settings in [solver.NAME]
-    outer: str = "anderson"  # "anderson" (the proximal step, Anderson-accelerated) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
+    outer: str = "fallback"  # "fallback" (anderson, then jacobi if its dual residual stalls), "anderson" (the proximal step, Anderson-accelerated), "jacobi" (descent on J_r, a proximal term on each agent's features) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
     tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
@@ -335,7 +396,9 @@ class SolverConfig:
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
     ilqr: ILQRConfig = field(default_factory=ILQRConfig)  # settings of primal = "ilqr"
+    fallback: FallbackConfig = field(default_factory=FallbackConfig)  # settings of outer = "fallback"
     anderson: AndersonConfig = field(default_factory=AndersonConfig)  # settings of outer = "anderson"
+    jacobi: JacobiConfig = field(default_factory=JacobiConfig)  # settings of outer = "jacobi"
     proximal: ProximalConfig = field(default_factory=ProximalConfig)  # settings of outer = "proximal"
 
     def __post_init__(self) -> None:
@@ -358,7 +421,7 @@ class SolverConfig:
         return getattr(self, self.primal)
 
     @property
-    def outer_settings(self) -> AndersonConfig | ProximalConfig:
+    def outer_settings(self) -> FallbackConfig | AndersonConfig | JacobiConfig | ProximalConfig:
         """The table of the chosen outer loop."""
         return getattr(self, self.outer)
 

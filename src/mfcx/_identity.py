@@ -243,9 +243,14 @@ def check_identity_name(name: str, identity: object) -> None:
 
 def settings_of(obj: object) -> dict:
     """A solver's or outer loop's type and EVERY field (dataclass or equinox module), generated so that no setting
-    can drop out of a checkpoint's settings fingerprint; tuples become lists (JSON)."""
+    can drop out of a checkpoint's settings fingerprint; tuples become lists (JSON), nested solvers or loops
+    their own settings."""
     out: dict = {"type": type(obj).__name__}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        out[f.name] = list(value) if isinstance(value, tuple) else value
+        if isinstance(value, tuple):
+            value = list(value)
+        elif dataclasses.is_dataclass(value) and hasattr(value, "describe"):
+            value = value.describe()
+        out[f.name] = value
     return out

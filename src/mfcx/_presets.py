@@ -154,7 +154,7 @@ def build_solver(cfg: SolverConfig) -> PrimalDual:
     names not chosen play no part. The per-agent primal ``tol`` keeps its default (0: every agent spends its budget).
     """
     primal = PRIMALS[cfg.primal].build(cfg.primal_settings)
-    outer = OUTERS[cfg.outer].build(cfg.outer_settings)
+    outer = OUTERS[cfg.outer].build(cfg.outer_settings, cfg)
     return PrimalDual(primal=primal, outer=outer, tol=cfg.tol, rtol=cfg.rtol, max_outer=cfg.max_outer, chunk=cfg.chunk)
 
 

@@ -35,7 +35,7 @@ from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
 from .backends import Backend, BlockPlan, LocalBackend, combine
-from .outer import AndersonDual, Measures, OuterLoop
+from .outer import Fallback, Measures, OuterLoop
 from .primal import LBFGS, PrimalSolver
 
 
@@ -138,9 +138,10 @@ class PrimalDual:
 
     Attributes:
         primal: the per-agent primal solver (paper: L-BFGS, 20 iterations per dual update for the quadrotor).
-        outer: the outer loop (default :class:`mfcx.AndersonDual`, the paper's proximal dual step
-            Anderson-accelerated; :class:`mfcx.ProximalDual` is the paper's plain step; :class:`mfcx.Reuse` keeps
-            given prices fixed).
+        outer: the outer loop (default :class:`mfcx.Fallback`: :class:`mfcx.AndersonDual`, the paper's proximal
+            dual step Anderson-accelerated, and :class:`mfcx.ProximalJacobi` from the start controls if its dual
+            residual stalls; :class:`mfcx.ProximalDual` is the paper's plain step; :class:`mfcx.Reuse` keeps given
+            prices fixed).
         tol: absolute tolerance of the stopping criteria (paper: 0.5).
         rtol: relative tolerance (default 0: the paper's absolute criteria): the dual residual is also allowed
             ``rtol * max_k ||a_k||`` and each gradient criterion ``rtol`` times its value at the first iteration
@@ -152,7 +153,7 @@ class PrimalDual:
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
-    outer: OuterLoop = field(default_factory=AndersonDual)
+    outer: OuterLoop = field(default_factory=Fallback)
     tol: float = 0.5
     rtol: float = 0.0
     max_outer: int = 200
@@ -205,6 +206,7 @@ class PrimalDual:
         return Template(
             primal=leaves(jax.eval_shape(self.primal.init, theta)),
             outer=leaves(jax.eval_shape(lambda a: self.outer.init(problem, a), a)),
+            start=self.outer.may_restart,
         )
 
     def solve(
@@ -266,8 +268,14 @@ class PrimalDual:
 
         t_compile = time.perf_counter()
         zero = jnp.zeros((problem.n, problem.r), dtype)
+        if outer.may_restart and resume is not None and resume.start is None:
+            raise ValueError("resume: the checkpoint lacks the start controls that this outer loop restarts from")
+        start = None
+        if outer.may_restart:  # the controls a restart goes back to (theta itself is never donated)
+            start = theta if resume is None else be.place(plan, np.asarray(resume.start), dtype)
+        init_memory = be.prepare(plan, lambda th: (primal.init(th), {}, {}), (theta,), ())
         if resume is None:
-            memory = be.prepare(plan, lambda th: (primal.init(th), {}, {}), (theta,), ())((theta,), ())[0]
+            memory = init_memory((theta,), ())[0]
             if a0 is None:
                 run = be.prepare(
                     plan, lambda x, th, a: (None, *_agent_measures(problem, x, th, a, tol)), (xs, theta), (zero,)
@@ -284,7 +292,15 @@ class PrimalDual:
                 out_def, [jnp.asarray(x, dtype if x.dtype.kind == "f" else None) for x in resume.outer]
             )
         shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
-        run_primal = be.prepare(plan, primal_step, (xs, theta, memory), shared(ostate), donate=(2,))
+        programs: dict[bool, Callable] = {}  # with and without the agents' proximal term (ProximalJacobi)
+
+        def primal_program(args: tuple, shared_args: tuple) -> Callable:
+            anchored = shared_args[1] is not None
+            if anchored not in programs:  # a later stage's program compiles when the stage starts
+                programs[anchored] = be.prepare(plan, primal_step, args, shared_args, donate=(2,))
+            return programs[anchored]
+
+        primal_program((xs, theta, memory), shared(ostate))
         run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
 
@@ -292,8 +308,9 @@ class PrimalDual:
 
         def iterate(state, it: int) -> Outcome:
             theta, memory, ostate = state
-            a = outer.prices(ostate)
-            (theta, memory), parts = run_primal((xs, theta, memory), shared(ostate))
+            a, weight = shared(ostate)
+            args = (xs, theta, memory)
+            (theta, memory), parts = primal_program(args, (a, weight))(args, (a, weight))
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
             sq_mfc = combine(run_mfc((xs, theta), (kc,))[1])["sq_mfc"]
@@ -306,6 +323,8 @@ class PrimalDual:
                 "objective_Jr": float(m.objective_Jr),
                 "lagrangian": float(m.lagrangian),
                 "unconverged_agents": int(m.unconverged_agents),
+                "anchor_weight": 0.0 if weight is None else float(weight),
+                "outer_stage": outer.stage(ostate),
                 "nonfinite_agents": int(m.nonfinite_agents),
             }
             counts = dict(zip(FAULT_QUANTITIES, np.asarray(m.nonfinite).tolist(), strict=True))
@@ -314,7 +333,9 @@ class PrimalDual:
             prices_norm = float(jnp.max(jnp.linalg.norm(a, axis=-1))) if self.rtol else 0.0
             converged = fault is None and outer.terminate(rec, self.thresholds(first, prices_norm))
             if fault is None and not converged:
-                ostate = outer_step(ostate, m)
+                before, ostate = ostate, outer_step(ostate, m)
+                if outer.restarts(before, ostate):  # back to the start controls, with a fresh primal state
+                    theta, memory = start, init_memory((start,), ())[0]
             if it == 1:
                 history0.append(rec)
             return Outcome(rec, (theta, memory, ostate), fault, converged)
@@ -329,6 +350,7 @@ class PrimalDual:
                 outer=tuple(np.asarray(x) for x in jax.tree.leaves(ostate)),
                 x0=x0,
                 history=list(history),
+                start=None if start is None else be.gather(plan, start),
             )
 
         driven = drive(

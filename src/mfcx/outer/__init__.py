@@ -2,6 +2,8 @@
 
 from ._anderson import AndersonDual as AndersonDual
 from ._anderson import AndersonState as AndersonState
+from ._fallback import Fallback as Fallback
+from ._fallback import FallbackState as FallbackState
 from ._jacobi import JacobiState as JacobiState
 from ._jacobi import ProximalJacobi as ProximalJacobi
 from ._protocol import Measures as Measures

@@ -20,10 +20,14 @@ With many agents the bound is loose (one agent's change moves ``c`` by 1/N of it
 the plain or accelerated dual loop is faster there; with few agents, where the dual loop can stall on a duality
 gap, this loop still descends.
 
-The weight adapts: the bound with weight 1 is safe but slow (its steps are short), so the loop starts at
-``weight`` and halves it after every iterate at which J_r fell, and multiplies it by ``grow`` (never above 1,
-where descent is guaranteed again) after one at which J_r rose. Its state (prices, weight, last J_r) is
-checkpointed like any loop's.
+The weight adapts: the bound with weight 1 is safe but slow (its steps are short: quad-20 needed more than 200
+updates), and with no proximal term the loop is the undamped ``a = K_r c``, which oscillates. So the loop starts
+at ``weight`` and multiplies it by ``shrink`` after every iterate at which J_r fell and the dual residual did
+not grow by more than ``restart`` times, and by ``grow`` (never above 1, where descent is guaranteed again) after
+any other. Measured (three settings tried, on quad-20 and quad-50, float64): growing only when J_r rose took
+52 and 77 updates, (shrink, grow) = (0.7, 2) took 78 and 117, the defaults (0.5, 4) with the dual-residual test
+72 and 68, at the lowest exact J of the three. Its state (prices, weight, last J_r and dual
+residual) is checkpointed like any loop's.
 """
 
 from __future__ import annotations
@@ -44,7 +48,8 @@ class JacobiState(NamedTuple):
 
     a: Array  # (n, r)
     weight: Array  # ()
-    last: Array  # () J_r measured at the previous iterate (inf before the first)
+    last: Array  # () J_r measured at the previous iterate (the largest float before the first)
+    last_dual: Array  # () the dual residual measured there
 
 
 class ProximalJacobi(OuterLoop):
@@ -55,14 +60,17 @@ class ProximalJacobi(OuterLoop):
 
     Attributes:
         weight: the first weight ``w`` (1: the majorisation bound).
-        shrink: ``w`` is multiplied by this after an iterate at which J_r fell (1: a fixed weight).
-        grow: ``w`` is multiplied by this, up to 1, after an iterate at which J_r rose.
+        shrink: ``w`` is multiplied by this after an iterate at which J_r fell and the dual residual did not
+            grow by more than ``restart`` times (1: a fixed weight).
+        grow: ``w`` is multiplied by this, up to 1, after any other iterate.
+        restart: the dual residual's growth factor that counts as a failed step.
         min_weight: the smallest ``w`` (with no proximal term the loop is the undamped ``a = K_r c``).
     """
 
     weight: float = eqx.field(default=1.0, static=True)
     shrink: float = eqx.field(default=0.5, static=True)
     grow: float = eqx.field(default=4.0, static=True)
+    restart: float = eqx.field(default=1.2, static=True)
     min_weight: float = eqx.field(default=1e-3, static=True)
 
     def __check_init__(self) -> None:
@@ -72,23 +80,27 @@ class ProximalJacobi(OuterLoop):
             raise ValueError(f"outer.shrink: expected a number in (0, 1], got {self.shrink!r}")
         if not self.grow >= 1:
             raise ValueError(f"outer.grow: expected a number of at least 1, got {self.grow!r}")
+        if not self.restart >= 1:
+            raise ValueError(f"outer.restart: expected a number of at least 1, got {self.restart!r}")
 
     def anchor_weight(self, state: JacobiState) -> Array:
         return state.weight
 
     def init(self, problem: Problem, a0: Array) -> JacobiState:
-        return JacobiState(a0, jnp.asarray(self.weight, a0.dtype), jnp.asarray(jnp.inf, a0.dtype))
+        huge = jnp.asarray(jnp.finfo(a0.dtype).max, a0.dtype)  # finite: checkpoints refuse infinities
+        return JacobiState(a0, jnp.asarray(self.weight, a0.dtype), huge, huge)
 
     def prices(self, state: JacobiState) -> Array:
         return state.a
 
     def step(self, problem: Problem, state: JacobiState, measures: Measures) -> JacobiState:
         jr = measures.objective_Jr.astype(state.a.dtype)
-        rose = jr > state.last
+        dual = measures.dual.astype(state.a.dtype)
+        rose = (jr > state.last) | (dual > self.restart * state.last_dual)
         ceiling = max(1.0, self.weight)  # 1: descent is guaranteed again
         weight = jnp.where(
             rose,
             jnp.minimum(state.weight * self.grow, ceiling),
             jnp.maximum(state.weight * self.shrink, self.min_weight),
         )
-        return JacobiState(measures.c @ problem.expansion.K_r.astype(state.a.dtype), weight, jr)
+        return JacobiState(measures.c @ problem.expansion.K_r.astype(state.a.dtype), weight, jr, dual)

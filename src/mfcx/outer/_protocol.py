@@ -43,6 +43,7 @@ class OuterLoop(eqx.Module):
 
     criteria: ClassVar[tuple[str, ...]] = ("primal_grad_norm", "dual_residual", "mfc_grad_norm")
     needs_prices: ClassVar[bool] = False  # True: the solve must be given the prices a0
+    may_restart: ClassVar[bool] = False  # True: ``restarts`` may send the agents back to their start controls
 
     @abc.abstractmethod
     def init(self, problem: Problem, a0: Array) -> object:
@@ -61,6 +62,15 @@ class OuterLoop(eqx.Module):
         (:class:`mfcx.ProximalJacobi`): the solver then gives every agent its features at the controls it starts
         its primal step from (:class:`mfcx.AgentProblem`'s ``anchor``)."""
         return None
+
+    def stage(self, state: object) -> int:
+        """Which stage of the loop produced the prices of ``state`` (1 for a loop of one stage; recorded)."""
+        return 1
+
+    def restarts(self, before: object, after: object) -> bool:
+        """True: the step from ``before`` to ``after`` sends every agent back to the controls the solve started
+        from (with a fresh primal state). Read on the host; only loops with :attr:`may_restart` do."""
+        return False
 
     def terminate(self, record: dict, thresholds: dict[str, float]) -> bool:
         """Converged: every entry of :attr:`criteria` of the iteration's record is below its threshold

@@ -1,0 +1,122 @@
+"""One loop until it stalls, then another: the fast dual loop where it converges, a descent loop where it cannot.
+
+The accelerated dual loop (:class:`mfcx.AndersonDual`) is the fastest at large N, where the agents' best responses
+are smooth in ``a``; with few agents they jump, the dual function has a gap, and its residual stops falling
+(quad-20: near 28 for 200 updates). :class:`mfcx.ProximalJacobi` descends J_r at any N but its steps are
+shorter and each costs more (every evaluation needs all r features). ``Fallback`` runs ``first`` and watches its
+dual residual: when the best residual seen has not fallen below ``progress`` times its value ``patience`` updates
+earlier, it hands over to ``then`` for the rest of the solve. With ``restart`` (the default) the agents go back
+to the controls the solve started from and ``then`` starts from the first prices: measured on quad-20, the
+dual loop's early price jumps had led the agents into a worse basin (exact J 5.6 % above the coupled optimum
+when the descent continued from there, 0.8 % when it started afresh). Without it, ``then`` continues from the
+current controls with the prices ``K_r c`` of the current iterate. The criteria are the same in both stages; the whole state (both loops', the stage and the watch) is
+checkpointed.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from .. import _validate as v
+from .._problem import Problem
+from ._anderson import AndersonDual
+from ._jacobi import ProximalJacobi
+from ._protocol import Measures, OuterLoop
+
+
+class FallbackState(NamedTuple):
+    """Both loops' states, which one runs, and the stall watch."""
+
+    first: object
+    then: object
+    a0: Array  # (n, r) the first prices (``then`` restarts from them)
+    switched: Array  # () bool: ``then`` runs
+    best: Array  # () the lowest dual residual seen
+    mark: Array  # () the best residual when the watch last saw progress
+    since: Array  # () updates since then
+    switched_at: Array  # () the outer iteration of the switch (0: not switched)
+    count: Array  # () outer updates so far
+
+
+class Fallback(OuterLoop):
+    """``first`` until its dual residual stalls, then ``then`` (see the module docstring).
+
+    Attributes:
+        first: the loop to start with (default the accelerated dual).
+        then: the loop to finish with (default the proximal-Jacobi descent on J_r).
+        patience: updates without progress before the switch.
+        progress: what counts as progress: the best dual residual falls below this multiple of the mark (0.5
+            switched a slowly converging Anderson loop on a linear-quadratic problem at tol 1e-8, measured).
+        restart: at the switch, send the agents back to their start controls (see the module docstring).
+    """
+
+    may_restart: ClassVar[bool] = True
+
+    first: OuterLoop = eqx.field(default_factory=AndersonDual, static=True)
+    then: OuterLoop = eqx.field(default_factory=ProximalJacobi, static=True)
+    patience: int = eqx.field(default=10, static=True)
+    progress: float = eqx.field(default=0.7, static=True)
+    restart: bool = eqx.field(default=True, static=True)
+
+    def __check_init__(self) -> None:
+        for name in ("first", "then"):
+            loop = getattr(self, name)
+            if not isinstance(loop, OuterLoop) or loop.needs_prices:
+                raise ValueError(f"outer.{name}: expected an outer loop that moves the prices, got {loop!r}")
+        v.positive_int("outer.patience", self.patience)
+        if not 0 < self.progress <= 1:
+            raise ValueError(f"outer.progress: expected a number in (0, 1], got {self.progress!r}")
+
+    def init(self, problem: Problem, a0: Array) -> FallbackState:
+        huge = jnp.asarray(jnp.finfo(a0.dtype).max, a0.dtype)  # finite: checkpoints refuse infinities
+        zero = jnp.zeros((), jnp.int32)
+        return FallbackState(
+            self.first.init(problem, a0), self.then.init(problem, a0), a0, jnp.asarray(False), huge, huge, zero, zero, zero
+        )
+
+    def prices(self, state: FallbackState) -> Array:
+        return jnp.where(state.switched, self.then.prices(state.then), self.first.prices(state.first))
+
+    def anchor_weight(self, state: FallbackState) -> Array | None:
+        # read on the host: the primal program with or without the agents' proximal term is chosen per stage
+        if bool(state.switched):
+            return self.then.anchor_weight(state.then)
+        return self.first.anchor_weight(state.first)
+
+    def stage(self, state: FallbackState) -> int:
+        """1 while ``first`` runs, 2 after the switch."""
+        return 2 if bool(state.switched) else 1
+
+    def restarts(self, before: FallbackState, after: FallbackState) -> bool:
+        return self.restart and bool(after.switched) and not bool(before.switched)
+
+    def step(self, problem: Problem, state: FallbackState, measures: Measures) -> FallbackState:
+        count = state.count + 1
+        best = jnp.minimum(state.best, measures.dual.astype(state.best.dtype))
+        moved = best < self.progress * state.mark
+        mark = jnp.where(moved, best, state.mark)
+        since = jnp.where(moved, 0, state.since + 1)
+        stall = ~state.switched & (since >= self.patience)
+
+        def running_first(_):
+            return self.first.step(problem, state.first, measures), state.then
+
+        def running_then(_):
+            current = measures.c @ problem.expansion.K_r.astype(measures.c.dtype)
+            restart = self.then.init(problem, state.a0 if self.restart else current)
+            then = jax.tree.map(
+                lambda fresh, old: jnp.where(stall, fresh, old),
+                restart,
+                self.then.step(problem, state.then, measures),
+            )
+            return state.first, then
+
+        first, then = jax.lax.cond(state.switched | stall, running_then, running_first, None)
+        switched = state.switched | stall
+        switched_at = jnp.where(stall, count + 1, state.switched_at)
+        return FallbackState(first, then, state.a0, switched, best, mark, since, switched_at, count)

@@ -1,0 +1,138 @@
+"""The descent loop (mfcx.ProximalJacobi) and the default loop (mfcx.Fallback) against independent truth.
+
+- The proximal-Jacobi bound is checked against J_r computed by the coupled objective (the N x N pair sum of
+  ``mfcx.coupled_objective``, which shares nothing with the per-agent costs): the bound holds, is exact at the
+  anchor, and its gap is the variance of the agents' feature changes, to round-off.
+- With weight 1 the loop never increases J_r (the history, and its last value recomputed by the coupled
+  objective).
+- The fallback's iterates after its switch are those of the loop it switches to, started afresh (bit for bit).
+- The small-swarm target: 20 quadrotors in float64 with the default solver, within 1 % of the coupled exact-kernel
+  optimum from the same start.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfcx
+from mfcx._agent import agent_cost, rollout, step_features
+from mfcx._presets import PRESETS, build_problem, with_agents
+
+
+def _quadrotors(n_agents: int, seed: int = 0, steps: int | None = None) -> tuple[mfcx.Problem, np.ndarray]:
+    cfg = with_agents(PRESETS["quadrotor"], n_agents, seed)
+    if steps is not None:
+        cfg = dataclasses.replace(cfg, problem=dataclasses.replace(cfg.problem, n=steps))
+    problem = build_problem(cfg)
+    return problem, np.asarray(problem.initial.sample(n_agents, seed))
+
+
+def test_the_agents_proximal_costs_majorise_j_r():
+    """J_r(theta) <= J_r(theta0) + mean_i [A_i(theta_i) - A_i(theta0_i)], A_i the agent's cost at the prices
+    K_r c(theta0) with the proximal term on its features at theta0, and the gap is (h/2) times the variance
+    (in K_r) of the agents' feature changes: Jensen's inequality, exactly. Measured: agreement to 2e-15 relative."""
+    problem, x0 = _quadrotors(6)
+    h = problem.grid.h
+    K_r = np.asarray(problem.expansion.K_r)
+    rng = np.random.default_rng(0)
+    theta0 = jnp.asarray(np.array([9.81, 0, 0, 0]) + 0.5 * rng.normal(size=(6, problem.n, 4)))
+    x = jnp.asarray(x0)
+    feats0 = jax.vmap(lambda xx, th: step_features(problem, rollout(problem, xx, th)))(x, theta0)
+    a = jnp.mean(feats0, axis=0) @ K_r
+    J_r = jax.jit(lambda th: mfcx.coupled_objective(problem, x, th, "expanded"))
+    A = jax.jit(jax.vmap(lambda xx, th, anchor: agent_cost(problem, xx, th, a, anchor, 1.0)))
+    for scale in (0.01, 0.3, 2.0):
+        theta = theta0 + scale * jnp.asarray(rng.normal(size=theta0.shape))
+        bound = float(J_r(theta0)) + float(jnp.mean(A(x, theta, feats0) - A(x, theta0, feats0)))
+        exact = float(J_r(theta))
+        d = jax.vmap(lambda xx, th: step_features(problem, rollout(problem, xx, th)))(x, theta) - feats0
+        mean_d = jnp.mean(d, axis=0)
+        variance = float(jnp.mean(jnp.sum(d * (d @ K_r), axis=(1, 2))) - jnp.sum(mean_d * (mean_d @ K_r)))
+        assert variance > 0 and bound >= exact
+        np.testing.assert_allclose(bound - exact, 0.5 * h * variance, rtol=1e-8, atol=1e-9 * abs(exact))
+
+
+def test_weight_one_never_increases_j_r():
+    """ProximalJacobi with the fixed weight 1 (the majorisation bound) on 5 quadrotors with the paper's features:
+    J_r falls at every update (up to the line search's round-off allowance) and the last recorded J_r is the
+    coupled objective of the returned controls."""
+    problem, x0 = _quadrotors(5, seed=1, steps=20)
+    solver = mfcx.PrimalDual(
+        primal=mfcx.LBFGS(iterations=5), outer=mfcx.ProximalJacobi(shrink=1.0), tol=1e-300, max_outer=12
+    )
+    sol = solver.solve(problem, x0)
+    jr = np.array([r["objective_Jr"] for r in sol.history])
+    assert len(jr) == 12 and jr[-1] < 0.5 * jr[0]
+    assert np.all(np.diff(jr) <= 1e-12 * np.abs(jr[1:])), np.diff(jr)
+    assert {r["anchor_weight"] for r in sol.history} == {1.0}
+    recomputed = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(sol.theta), "expanded"))
+    np.testing.assert_allclose(jr[-1], recomputed, rtol=1e-12)
+
+
+def test_fallback_after_its_switch_is_the_second_loop_from_the_start():
+    """A fallback that switches after 3 updates (every update counts as no progress) then runs exactly the
+    iterates of ProximalJacobi started afresh: the same bits, in the same order."""
+    problem, x0 = _quadrotors(4, seed=2, steps=10)
+    base = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-300, max_outer=11)
+    fallback = dataclasses.replace(base, outer=mfcx.Fallback(patience=3, progress=1e-9)).solve(problem, x0)
+    alone = dataclasses.replace(base, outer=mfcx.ProximalJacobi(), max_outer=7).solve(problem, x0)
+    stages = [r["outer_stage"] for r in fallback.history]
+    assert stages == [1] * 4 + [2] * 7
+    assert [r["anchor_weight"] for r in fallback.history[:4]] == [0.0] * 4
+    after = [
+        {k: v for k, v in r.items() if k not in ("iteration", "wall_time_s", "outer_stage")}
+        for r in fallback.history[4:]
+    ]
+    ref = [{k: v for k, v in r.items() if k not in ("iteration", "wall_time_s", "outer_stage")} for r in alone.history]
+    assert after == ref
+    np.testing.assert_array_equal(fallback.theta, alone.theta)
+    np.testing.assert_array_equal(fallback.a, alone.a)
+
+
+def test_fallback_without_restart_continues_from_the_current_iterate():
+    """``restart=False``: the second loop starts from the current controls, with the prices K_r c and the anchors
+    of the iterate the switch measured, and its first weight is 1: the majorisation bound, so J_r cannot rise
+    across the switch (it can with the restart, which goes back to the start controls)."""
+    problem, x0 = _quadrotors(4, seed=2, steps=10)
+    base = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-300, max_outer=6)
+    on = dataclasses.replace(base, outer=mfcx.Fallback(patience=3, progress=1e-9)).solve(problem, x0)
+    off = dataclasses.replace(base, outer=mfcx.Fallback(patience=3, progress=1e-9, restart=False)).solve(problem, x0)
+    jr_on = [r["objective_Jr"] for r in on.history]
+    jr_off = [r["objective_Jr"] for r in off.history]
+    assert jr_on[:4] == jr_off[:4]  # the same first stage
+    assert [r["outer_stage"] for r in off.history] == [1] * 4 + [2] * 2
+    assert off.history[4]["anchor_weight"] == 1.0
+    assert jr_off[4] <= jr_off[3] * (1 + 1e-12)
+    assert jr_on[4] != jr_off[4]
+
+
+@pytest.mark.parametrize("name", ["weight", "shrink", "grow", "restart", "min_weight"])
+def test_jacobi_settings_are_checked(name):
+    bad = {"weight": 0.0, "shrink": 1.5, "grow": 0.5, "restart": 0.9, "min_weight": -1.0}[name]
+    with pytest.raises(ValueError, match=f"outer.{name}"):
+        mfcx.ProximalJacobi(**{name: bad})
+
+
+def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
+    with pytest.raises(ValueError, match="outer.then"):
+        mfcx.Fallback(then=mfcx.Reuse())
+    with pytest.raises(ValueError, match="outer.patience"):
+        mfcx.Fallback(patience=0)
+
+
+def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
+    """The issue's small-swarm target, float64, default solver (nothing swept): the primal-dual solve converges and
+    its exact J (the exact kernel, no expansion) is within 1 % of the coupled exact-kernel L-BFGS solve from the
+    same start. Measured: the dual loop stalls, the fallback switches at update 28 and converges at 104; J is
+    0.79 % above the coupled optimum (7808.2 against 7747.2)."""
+    problem, x0 = _quadrotors(20)
+    sol = mfcx.PrimalDual().solve(problem, x0)
+    assert sol.converged, sol.final
+    coupled = mfcx.Coupled(form="exact").solve(problem, x0)
+    assert coupled.converged
+    J_pd = mfcx.exact_objective(problem, x0, sol.theta)
+    J_c = mfcx.exact_objective(problem, x0, coupled.theta)
+    assert J_pd <= 1.01 * J_c, (J_pd, J_c)
