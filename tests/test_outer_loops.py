@@ -112,14 +112,14 @@ def test_fallback_without_restart_continues_from_the_current_iterate():
 @pytest.mark.parametrize("name", ["weight", "shrink", "grow", "restart", "min_weight"])
 def test_jacobi_settings_are_checked(name):
     bad = {"weight": 0.0, "shrink": 1.5, "grow": 0.5, "restart": 0.9, "min_weight": -1.0}[name]
-    with pytest.raises(ValueError, match=f"outer.{name}"):
+    with pytest.raises(ValueError, match=rf"outer\.{name}"):
         mfcx.ProximalJacobi(**{name: bad})
 
 
 def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
-    with pytest.raises(ValueError, match="outer.then"):
+    with pytest.raises(ValueError, match=r"outer\.then"):
         mfcx.Fallback(then=mfcx.Reuse())
-    with pytest.raises(ValueError, match="outer.patience"):
+    with pytest.raises(ValueError, match=r"outer\.patience"):
         mfcx.Fallback(patience=0)
 
 

@@ -66,9 +66,9 @@ from .backends import Backend as Backend
 from .backends import InProcessShards as InProcessShards
 from .backends import LocalBackend as LocalBackend
 from .outer import AndersonDual as AndersonDual
+from .outer import Fallback as Fallback
 from .outer import OuterLoop as OuterLoop
 from .outer import ProximalDual as ProximalDual
-from .outer import Fallback as Fallback
 from .outer import ProximalJacobi as ProximalJacobi
 from .outer import Reuse as Reuse
 from .primal import ILQR as ILQR

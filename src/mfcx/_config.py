@@ -55,7 +55,9 @@ def _int(key: str, value: object, lo: int, hi: int) -> None:
         raise ValueError(f"{key}: expected an integer from {lo} to {hi}, got {_show(value)}")
 
 
-def _number(key: str, value: object, *, minimum: float = 0.0, strict: bool = True, maximum: float | None = None) -> None:
+def _number(
+    key: str, value: object, *, minimum: float = 0.0, strict: bool = True, maximum: float | None = None
+) -> None:
     """A finite number above ``minimum`` (``>= minimum`` unless ``strict``) and at most ``maximum`` (if given)."""
     ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value)
     if ok and (value > minimum if strict else value >= minimum) and (maximum is None or value <= maximum):

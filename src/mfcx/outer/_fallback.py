@@ -76,7 +76,15 @@ class Fallback(OuterLoop):
         huge = jnp.asarray(jnp.finfo(a0.dtype).max, a0.dtype)  # finite: checkpoints refuse infinities
         zero = jnp.zeros((), jnp.int32)
         return FallbackState(
-            self.first.init(problem, a0), self.then.init(problem, a0), a0, jnp.asarray(False), huge, huge, zero, zero, zero
+            self.first.init(problem, a0),
+            self.then.init(problem, a0),
+            a0,
+            jnp.asarray(False),
+            huge,
+            huge,
+            zero,
+            zero,
+            zero,
         )
 
     def prices(self, state: FallbackState) -> Array:
