@@ -136,3 +136,25 @@ def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
     J_pd = mfcx.exact_objective(problem, x0, sol.theta)
     J_c = mfcx.exact_objective(problem, x0, coupled.theta)
     assert J_pd <= 1.01 * J_c, (J_pd, J_c)
+
+
+def test_an_unconverged_solve_returns_its_best_iterate():
+    """Out of budget, the primal-dual returns the iterate with the lowest J_r: the plain step with a too large
+    gamma makes J_r go up and down (measured: the lowest at update 3 of 10). The returned controls are that
+    iterate's: the same bits as a solve stopped there, and their J_r recomputed by the coupled objective is the
+    lowest recorded."""
+    problem, x0 = _quadrotors(6, seed=4, steps=10)
+    solver = mfcx.PrimalDual(
+        primal=mfcx.LBFGS(iterations=20), outer=mfcx.ProximalDual(gamma=1000.0), tol=1e-300, max_outer=10
+    )
+    sol = solver.solve(problem, x0)
+    jr = [r["objective_Jr"] for r in sol.history]
+    best = int(np.argmin(jr)) + 1
+    assert sol.stop_reason == "max_outer" and len(jr) == 10 and best < 10, jr
+    assert sol.final["best_iteration"] == best and sol.final["objective_Jr"] == min(jr)
+    recomputed = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(sol.theta), "expanded"))
+    np.testing.assert_allclose(recomputed, min(jr), rtol=1e-12)
+    stopped = dataclasses.replace(solver, max_outer=best).solve(problem, x0)
+    np.testing.assert_array_equal(sol.theta, stopped.theta)
+    # the prices are those the best iterate answered (a stopped solve returns the next ones: K_r c moved on)
+    assert "best_iteration" not in stopped.final

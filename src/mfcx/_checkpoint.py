@@ -27,7 +27,7 @@ from . import _io
 from . import _validate as v
 
 CHECKPOINT_FORMAT = "mfcx.checkpoint"
-CHECKPOINT_VERSION = 2  # 2: generic primal and outer state leaves (and, optionally, the start controls)
+CHECKPOINT_VERSION = 3  # 2: generic primal and outer state leaves; 3: the best iterate (and the start controls)
 
 
 Leaves = tuple[tuple[tuple[int, ...], str], ...]  # (shape, dtype kind) of each leaf of a state pytree
@@ -54,6 +54,9 @@ class Snapshot:
     x0: np.ndarray  # (N, d)
     history: list[dict] = field(default_factory=list)
     start: np.ndarray | None = None  # (N, n, q) the controls the solve started from, for a loop that restarts
+    best_iteration: int = 0  # the iterate with the lowest J_r so far (0: none yet)
+    best_theta: np.ndarray | None = None  # (N, n, q) its controls
+    best_a: np.ndarray | None = None  # (n, r) the prices they answered
 
 
 def settings_fingerprint(solver_description: dict) -> str:
@@ -71,6 +74,9 @@ def save(path: str | Path, state: Snapshot, *, problem_fingerprint: str, setting
     }
     if state.start is not None:
         arrays["start"] = np.asarray(state.start)
+    if state.best_iteration:
+        arrays["best.theta"] = np.asarray(state.best_theta)
+        arrays["best.a"] = np.asarray(state.best_a)
     for part in ("primal", "outer"):
         for i, leaf in enumerate(getattr(state, part)):
             arrays[f"{part}.{i}"] = np.asarray(leaf)
@@ -81,6 +87,7 @@ def save(path: str | Path, state: Snapshot, *, problem_fingerprint: str, setting
         "fingerprint": problem_fingerprint,
         "settings": settings,
         "history": state.history,
+        "best_iteration": int(state.best_iteration),
     }
     _io.write_npz(path, arrays, meta)
 
@@ -100,6 +107,8 @@ def load(path: str | Path, *, problem_fingerprint: str, settings: str, template:
     }
     if template.start:
         schema["start"] = (("N", "n", "q"), "f")
+    schema["best.theta"] = (("N", "n", "q"), "f")  # every checkpoint is written after at least one iterate
+    schema["best.a"] = (("n", "r"), "f")
     for i, (shape, kind) in enumerate(template.primal):
         schema[f"primal.{i}"] = (("N", *shape), kind)
     for i, (shape, kind) in enumerate(template.outer):
@@ -118,6 +127,9 @@ def load(path: str | Path, *, problem_fingerprint: str, settings: str, template:
     history = meta.get("history")
     if not isinstance(history, list) or len(history) != iteration or not all(isinstance(h, dict) for h in history):
         raise ValueError(f"{path}: history: expected {iteration} records")
+    best = meta.get("best_iteration")
+    if not isinstance(best, int) or isinstance(best, bool) or not 1 <= best <= iteration:
+        raise ValueError(f"{path}: best_iteration: expected an integer from 1 to {iteration}, got {best!r}")
     return Snapshot(
         iteration=iteration,
         theta=arrays["theta"],
@@ -127,6 +139,9 @@ def load(path: str | Path, *, problem_fingerprint: str, settings: str, template:
         x0=arrays["x0"],
         history=history,
         start=arrays.get("start"),
+        best_iteration=best,
+        best_theta=arrays["best.theta"],
+        best_a=arrays["best.a"],
     )
 
 

@@ -50,7 +50,7 @@ class Solution:
     history: list[dict]
     converged: bool
     stop_reason: RESULTS
-    wall_time_s: float
+    wall_time_s: float  # the iterations, without compilation (the records' cumulative times include a late stage's)
     compile_time_s: float
     final: dict = field(default_factory=dict)
     fault: str | None = None  # the numerical-fault report when stop_reason == "nonfinite"
@@ -233,6 +233,10 @@ class PrimalDual:
             should_stop: polled after each iteration; True stops the solve there (``stop_reason``
                 ``"interrupted"``) after a final checkpoint.
 
+        A solve that reaches ``max_outer`` unconverged returns the iterate with the lowest J_r it saw, with the
+        prices that iterate answered (``final`` is that iterate's record plus ``"best_iteration"``, when it is not
+        the last); the history keeps every iterate.
+
         A non-finite state, cost, gradient or feature of any agent, or a non-finite criterion, stops the solve
         in the iteration it appears (``stop_reason`` ``"nonfinite"``, the report in ``Solution.fault``); the
         returned iterate and the checkpoint are the last good ones.
@@ -293,18 +297,31 @@ class PrimalDual:
             )
         shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
         programs: dict[bool, Callable] = {}  # with and without the agents' proximal term (ProximalJacobi)
+        late_compile = [0.0]  # a later stage's program compiles when the stage starts: its time, reported apart
 
         def primal_program(args: tuple, shared_args: tuple) -> Callable:
             anchored = shared_args[1] is not None
-            if anchored not in programs:  # a later stage's program compiles when the stage starts
+            if anchored not in programs:
+                t = time.perf_counter()
                 programs[anchored] = be.prepare(plan, primal_step, args, shared_args, donate=(2,))
+                late_compile[0] += time.perf_counter() - t
             return programs[anchored]
 
         primal_program((xs, theta, memory), shared(ostate))
+        late_compile[0] = 0.0  # that one is part of compile_time below
         run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
 
         history0 = [] if resume is None else resume.history[:1]  # the first record: the relative criteria's scale
+        # the iterate with the lowest J_r (returned if the budget runs out first): its controls, prices, iteration
+        best: dict = {"theta": None, "a": None, "iteration": 0, "value": np.inf}
+        if resume is not None and resume.best_iteration:
+            best = {
+                "theta": be.place(plan, np.asarray(resume.best_theta), dtype),
+                "a": jnp.asarray(resume.best_a, dtype),
+                "iteration": resume.best_iteration,
+                "value": resume.history[resume.best_iteration - 1]["objective_Jr"],
+            }
 
         def iterate(state, it: int) -> Outcome:
             theta, memory, ostate = state
@@ -332,6 +349,8 @@ class PrimalDual:
             first = rec if it == 1 else history0[0]
             prices_norm = float(jnp.max(jnp.linalg.norm(a, axis=-1))) if self.rtol else 0.0
             converged = fault is None and outer.terminate(rec, self.thresholds(first, prices_norm))
+            if fault is None and rec["objective_Jr"] < best["value"]:  # theta is never donated: no copy needed
+                best.update(theta=theta, a=a, iteration=it, value=rec["objective_Jr"])
             if fault is None and not converged:
                 before, ostate = ostate, outer_step(ostate, m)
                 if outer.restarts(before, ostate):  # back to the start controls, with a fresh primal state
@@ -351,6 +370,9 @@ class PrimalDual:
                 x0=x0,
                 history=list(history),
                 start=None if start is None else be.gather(plan, start),
+                best_iteration=best["iteration"],
+                best_theta=None if best["theta"] is None else be.gather(plan, best["theta"]),
+                best_a=None if best["a"] is None else np.asarray(best["a"]),
             )
 
         driven = drive(
@@ -364,19 +386,25 @@ class PrimalDual:
             snapshot=snapshot,
         )
         theta, _, ostate = driven.state
-        states = be.prepare(plan, lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
+        a = outer.prices(ostate)
         history = driven.history
+        final = history[-1] if history else {}
+        if driven.result == RESULTS.max_outer and 0 < best["iteration"] < len(history):
+            # out of budget: the iterate with the lowest J_r, with the prices it answered
+            theta, a = best["theta"], best["a"]
+            final = history[best["iteration"] - 1] | {"best_iteration": best["iteration"]}
+        states = be.prepare(plan, lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
         return Solution(
             theta=be.gather(plan, theta),
-            a=np.asarray(outer.prices(ostate)),
+            a=np.asarray(a),
             states=be.gather(plan, states),
             x0=x0,
             history=history,
             converged=driven.result == RESULTS.converged,
             stop_reason=driven.result,
-            wall_time_s=driven.wall_time_s,
-            compile_time_s=compile_time,
-            final=history[-1] if history else {},
+            wall_time_s=driven.wall_time_s - late_compile[0],
+            compile_time_s=compile_time + late_compile[0],
+            final=final,
             fault=driven.fault,
             checkpoint_iteration=driven.checkpoint_iteration,
         )
