@@ -74,7 +74,11 @@ POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSO
 POSITIVE += [f"{JACOBI}.weight", f"{JACOBI}.min_weight"]
 ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
 AT_LEAST = {f"{ANDERSON}.restart": 1, f"{JACOBI}.grow": 1, f"{JACOBI}.restart": 1}  # >= a bound other than 0
-AT_MOST = {f"{JACOBI}.shrink": 1, f"{FALLBACK}.progress": 1}  # finite numbers > 0 and <= a bound (the bound allowed)
+AT_MOST = {
+    f"{JACOBI}.shrink": 1,
+    f"{FALLBACK}.progress": 1,
+    f"{FALLBACK}.restart_above": 1,
+}  # finite numbers > 0 and <= a bound (the bound allowed)
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol"]
 INTS = {
     "problem.n": (1, 100_000),

@@ -308,7 +308,8 @@ class FallbackConfig:
     then: str = "jacobi"  # the loop to finish with after a stall
     patience: int = 10  # dual updates without progress before the switch
     progress: float = 0.7  # progress: the best dual residual falls below this multiple of its mark
-    restart: bool = True  # at the switch, the agents go back to their start controls
+    restart: bool = True  # at a switch far from a fixed point, the agents go back to their start controls
+    restart_above: float = 0.01  # "far": the best dual residual is above this fraction of the first
 
     def __post_init__(self) -> None:
         key = self.KEY
@@ -317,6 +318,7 @@ class FallbackConfig:
         _choice(f"{key}.then", self.then, loops)
         _int(f"{key}.patience", self.patience, 1, 1_000_000)
         _number(f"{key}.progress", self.progress, maximum=1.0)
+        _number(f"{key}.restart_above", self.restart_above, maximum=1.0)
         if not isinstance(self.restart, bool):
             raise ValueError(f"{key}.restart: expected true or false, got {_show(self.restart)}")
 

@@ -5,12 +5,17 @@ are smooth in ``a``; with few agents they jump, the dual function has a gap, and
 (quad-20: near 28 for 200 updates). :class:`mfcx.ProximalJacobi` descends J_r at any N but its steps are
 shorter and each costs more (every evaluation needs all r features). ``Fallback`` runs ``first`` and watches its
 dual residual: when the best residual seen has not fallen below ``progress`` times its value ``patience`` updates
-earlier, it hands over to ``then`` for the rest of the solve. With ``restart`` (the default) the agents go back
-to the controls the solve started from and ``then`` starts from the first prices: measured on quad-20, the
-dual loop's early price jumps had led the agents into a worse basin (exact J 5.6 % above the coupled optimum
-when the descent continued from there, 0.8 % when it started afresh). Without it, ``then`` continues from the
-current controls with the prices ``K_r c`` of the current iterate. The criteria are the same in both stages; the whole state (both loops', the stage and the watch) is
-checkpointed.
+earlier, it hands over to ``then`` for the rest of the solve.
+
+Where ``then`` starts: a dual loop that stalled FAR from a fixed point (its best residual still above
+``restart_above`` = 1 % of its first) has usually led a small swarm's agents into a worse basin with its early
+price jumps, so the agents go back to the controls the solve started from and ``then`` starts from the first
+prices (quad-20, float64: the best residual was 4.5 % of the first; continuing from there converged 5.6 % above
+the coupled optimum in exact J, restarting 0.8 %). A loop that stalled NEAR one continues from the current
+controls with the prices ``K_r c`` of the current iterate (quad-50: 0.7 %; 55 updates and 1.3 % above the
+coupled optimum, against 157 updates and 0.8 % with a restart; quad-5k, whose Anderson loop stalled near its
+end: a restart took 54 updates against 35 for the plain step). The criteria are the same in both stages; the
+whole state (both loops', the stage and the watch) is checkpointed.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ class FallbackState(NamedTuple):
     since: Array  # () updates since then
     switched_at: Array  # () the outer iteration of the switch (0: not switched)
     count: Array  # () outer updates so far
+    initial: Array  # () the first dual residual
+    restarted: Array  # () bool: the switch sent the agents back to their start controls
 
 
 class Fallback(OuterLoop):
@@ -52,7 +59,10 @@ class Fallback(OuterLoop):
         patience: updates without progress before the switch.
         progress: what counts as progress: the best dual residual falls below this multiple of the mark (0.5
             switched a slowly converging Anderson loop on a linear-quadratic problem at tol 1e-8, measured).
-        restart: at the switch, send the agents back to their start controls (see the module docstring).
+        restart: at the switch, send the agents back to their start controls if the dual loop stalled far from a
+            fixed point: its best residual still above ``restart_above`` times its first (see the module
+            docstring); otherwise ``then`` continues from the current iterate.
+        restart_above: see ``restart``.
     """
 
     may_restart: ClassVar[bool] = True
@@ -62,6 +72,7 @@ class Fallback(OuterLoop):
     patience: int = eqx.field(default=10, static=True)
     progress: float = eqx.field(default=0.7, static=True)
     restart: bool = eqx.field(default=True, static=True)
+    restart_above: float = eqx.field(default=0.01, static=True)
 
     def __check_init__(self) -> None:
         for name in ("first", "then"):
@@ -69,6 +80,8 @@ class Fallback(OuterLoop):
             if not isinstance(loop, OuterLoop) or loop.needs_prices:
                 raise ValueError(f"outer.{name}: expected an outer loop that moves the prices, got {loop!r}")
         v.positive_int("outer.patience", self.patience)
+        if not 0 < self.restart_above <= 1:
+            raise ValueError(f"outer.restart_above: expected a number in (0, 1], got {self.restart_above!r}")
         if not 0 < self.progress <= 1:
             raise ValueError(f"outer.progress: expected a number in (0, 1], got {self.progress!r}")
 
@@ -85,6 +98,8 @@ class Fallback(OuterLoop):
             zero,
             zero,
             zero,
+            huge,
+            jnp.asarray(False),
         )
 
     def prices(self, state: FallbackState) -> Array:
@@ -101,7 +116,7 @@ class Fallback(OuterLoop):
         return 2 if bool(state.switched) else 1
 
     def restarts(self, before: FallbackState, after: FallbackState) -> bool:
-        return self.restart and bool(after.switched) and not bool(before.switched)
+        return bool(after.restarted) and not bool(before.restarted)
 
     def step(self, problem: Problem, state: FallbackState, measures: Measures) -> FallbackState:
         count = state.count + 1
@@ -110,21 +125,23 @@ class Fallback(OuterLoop):
         mark = jnp.where(moved, best, state.mark)
         since = jnp.where(moved, 0, state.since + 1)
         stall = ~state.switched & (since >= self.patience)
+        initial = jnp.where(state.count == 0, measures.dual.astype(state.best.dtype), state.initial)
+        # far from a fixed point (the best residual still above restart_above of the first): start afresh
+        restart = stall & self.restart & (best > self.restart_above * initial)
 
         def running_first(_):
             return self.first.step(problem, state.first, measures), state.then
 
         def running_then(_):
             current = measures.c @ problem.expansion.K_r.astype(measures.c.dtype)
-            restart = self.then.init(problem, state.a0 if self.restart else current)
+            fresh = self.then.init(problem, jnp.where(restart, state.a0, current))
             then = jax.tree.map(
-                lambda fresh, old: jnp.where(stall, fresh, old),
-                restart,
-                self.then.step(problem, state.then, measures),
+                lambda new, old: jnp.where(stall, new, old), fresh, self.then.step(problem, state.then, measures)
             )
             return state.first, then
 
         first, then = jax.lax.cond(state.switched | stall, running_then, running_first, None)
         switched = state.switched | stall
         switched_at = jnp.where(stall, count + 1, state.switched_at)
-        return FallbackState(first, then, state.a0, switched, best, mark, since, switched_at, count)
+        restarted = state.restarted | restart
+        return FallbackState(first, then, state.a0, switched, best, mark, since, switched_at, count, initial, restarted)
