@@ -54,17 +54,19 @@ def _criteria_float64(name: str, sol: mfcx.Solution) -> dict[str, float]:
 
 @pytest.mark.slow  # 45 s on 2 busy cores (float32)
 def test_quadrotor_preset_converges_with_its_default_settings():
-    """The paper's quadrotor problem with the shipped solver settings, 200 agents (converges in 43 outer
-    iterations, measured; 50 agents do not converge in 200: their mean features are too noisy)."""
+    """The paper's quadrotor problem with the shipped solver settings, 200 agents (measured: the default loop's
+    Anderson stage stalls and its descent stage converges at update 35; with 0.1.0's plain step, 43 updates)."""
     solver, sol = _solve_preset_float32("quadrotor", 200)
     assert sol.converged and sol.stop_reason == "tolerance", sol.final
     ours = _criteria_float64("quadrotor", sol)
     print("float64 recomputation:", ours)
-    # the float32 loop's own values against float64, measured relative differences: primal 5.2e-4 and MFC 4.3e-4
-    # (norms of 0.1, float32 gradients), dual 2e-7, objective 7e-8
+    # the float32 loop's own values against float64, measured relative differences: primal 1.4e-4 and MFC 1.2e-4
+    # (float32 gradients), objective 2e-7; the dual residual ||a - K_r c|| is a difference of nearly equal (n, r)
+    # arrays of size ~1e2, so its float32 round-off is absolute: 9e-6 measured (4e-5 of a residual of 0.24)
     rel = {"primal_grad_norm": 5e-3, "mfc_grad_norm": 5e-3, "dual_residual": 2e-6, "objective_Jr": 1e-6}
     for key, tol in rel.items():
-        assert ours[key] == pytest.approx(sol.final[key], rel=tol), key
+        absolute = 1e-4 if key == "dual_residual" else 0.0
+        assert ours[key] == pytest.approx(sol.final[key], rel=tol, abs=absolute), key
     for key in ("primal_grad_norm", "dual_residual", "mfc_grad_norm"):
         assert ours[key] < solver.tol, (key, ours[key])
 
