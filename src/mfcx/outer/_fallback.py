@@ -39,14 +39,11 @@ class FallbackState(NamedTuple):
 
     first: object
     then: object
-    a0: Array  # (n, r) the first prices (``then`` restarts from them)
     switched: Array  # () bool: ``then`` runs
     best: Array  # () the lowest dual residual seen
     mark: Array  # () the best residual when the watch last saw progress
     since: Array  # () updates since then
-    switched_at: Array  # () the outer iteration of the switch (0: not switched)
-    count: Array  # () outer updates so far
-    initial: Array  # () the first dual residual
+    initial: Array  # () the first dual residual (the largest float before the first update)
     restarted: Array  # () bool: the switch sent the agents back to their start controls
 
 
@@ -87,17 +84,14 @@ class Fallback(OuterLoop):
 
     def init(self, problem: Problem, a0: Array) -> FallbackState:
         huge = jnp.asarray(jnp.finfo(a0.dtype).max, a0.dtype)  # finite: checkpoints refuse infinities
-        zero = jnp.zeros((), jnp.int32)
+        # ``then``'s state stays its init from a0 until the switch: what a restart starts from
         return FallbackState(
             self.first.init(problem, a0),
             self.then.init(problem, a0),
-            a0,
             jnp.asarray(False),
             huge,
             huge,
-            zero,
-            zero,
-            zero,
+            jnp.zeros((), jnp.int32),
             huge,
             jnp.asarray(False),
         )
@@ -119,13 +113,13 @@ class Fallback(OuterLoop):
         return bool(after.restarted) and not bool(before.restarted)
 
     def step(self, problem: Problem, state: FallbackState, measures: Measures) -> FallbackState:
-        count = state.count + 1
         best = jnp.minimum(state.best, measures.dual.astype(state.best.dtype))
         moved = best < self.progress * state.mark
         mark = jnp.where(moved, best, state.mark)
         since = jnp.where(moved, 0, state.since + 1)
         stall = ~state.switched & (since >= self.patience)
-        initial = jnp.where(state.count == 0, measures.dual.astype(state.best.dtype), state.initial)
+        first_update = state.initial == jnp.finfo(state.initial.dtype).max
+        initial = jnp.where(first_update, measures.dual.astype(state.best.dtype), state.initial)
         # far from a fixed point (the best residual still above restart_above of the first): start afresh
         restart = stall & self.restart & (best > self.restart_above * initial)
 
@@ -133,8 +127,8 @@ class Fallback(OuterLoop):
             return self.first.step(problem, state.first, measures), state.then
 
         def running_then(_):
-            current = measures.c @ problem.expansion.K_r.astype(measures.c.dtype)
-            fresh = self.then.init(problem, jnp.where(restart, state.a0, current))
+            current = self.then.init(problem, measures.c @ problem.expansion.K_r.astype(measures.c.dtype))
+            fresh = jax.tree.map(lambda kept, new: jnp.where(restart, kept, new), state.then, current)
             then = jax.tree.map(
                 lambda new, old: jnp.where(stall, new, old), fresh, self.then.step(problem, state.then, measures)
             )
@@ -142,6 +136,5 @@ class Fallback(OuterLoop):
 
         first, then = jax.lax.cond(state.switched | stall, running_then, running_first, None)
         switched = state.switched | stall
-        switched_at = jnp.where(stall, count + 1, state.switched_at)
         restarted = state.restarted | restart
-        return FallbackState(first, then, state.a0, switched, best, mark, since, switched_at, count, initial, restarted)
+        return FallbackState(first, then, switched, best, mark, since, initial, restarted)
