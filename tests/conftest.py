@@ -1,11 +1,15 @@
 """Test set-up: float64 everywhere accuracy is asserted, and two CPU devices so the sharded agent axis runs."""
 
 import os
+import shutil
 
 os.environ.setdefault("MFCX_COMPILATION_CACHE", "off")
+_OWN_CACHE = "MFCX_TEST_JAX_CACHE" not in os.environ  # helpers makes the session's cache folder, shared by workers
 
-import jax
-import pytest
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import helpers  # noqa: E402  (sets MFCX_TEST_JAX_CACHE before xdist starts its workers, which inherit it)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_num_cpu_devices", 2)
@@ -21,3 +25,9 @@ def toy_quad_run(tmp_path_factory):
     res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", *TOY)
     assert res.returncode == 0, res.stderr
     return out
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The session's compilation cache is removed at its end (the controller's, after the workers are done)."""
+    if _OWN_CACHE and not os.environ.get("PYTEST_XDIST_WORKER"):
+        shutil.rmtree(helpers.CACHE, ignore_errors=True)

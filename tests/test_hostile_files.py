@@ -289,7 +289,7 @@ def test_undamaged_run_loads(run):
     _, problem, a2, _ = load_run(run)
     assert problem.fingerprint() == meta["fingerprint"]
     np.testing.assert_array_equal(a, a2)
-    assert _io.entry_names(run / "dual.npz") >= {"a", "K_r", "features.w1"}
+    assert _io.entry_names(run / "dual.npz") >= {"a", "K_r", "features.landmarks", "features.W"}  # default: Nystrom
 
 
 @pytest.mark.parametrize("case", [c for c, (f, _, _) in CASES.items() if f == "dual.npz"])

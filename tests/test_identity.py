@@ -6,6 +6,7 @@ twice the same one; a problem whose identity cannot be established is refused fo
 
 import threading
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -114,7 +115,7 @@ def test_equinox_models_are_seen_through_their_fields():
         **{
             **_fields(base),
             "expansion": mfcx.KernelExpansion(
-                base.expansion.features.with_scale(base.expansion.features.scale * 1.01),
+                jax.tree_util.tree_map(lambda w: w * 1.01, base.expansion.features),  # every weight 1 % larger
                 base.expansion.K_r,
                 base.expansion.centers,
             ),

@@ -9,6 +9,7 @@ from ._agent import private_cost as private_cost
 from ._agent import rollout as rollout
 from ._checkpoint import Checkpointer as Checkpointer
 from ._checkpoint import Snapshot as Snapshot
+from ._config import ExpansionConfig as ExpansionConfig
 from ._config import RunConfig as RunConfig
 from ._costs import BoxGaussian as BoxGaussian
 from ._costs import ControlEnergy as ControlEnergy
@@ -48,6 +49,9 @@ from ._interrupt import GracefulStop as GracefulStop
 from ._kernels import CustomKernel as CustomKernel
 from ._kernels import GaussianKernel as GaussianKernel
 from ._kernels import InverseMultiquadricKernel as InverseMultiquadricKernel
+from ._nystrom import NystromFeatures as NystromFeatures
+from ._nystrom import fit_nystrom as fit_nystrom
+from ._nystrom import fit_nystrom_steps as fit_nystrom_steps
 from ._pipeline import load_run as load_run
 from ._pipeline import reuse as reuse
 from ._pipeline import solve_in_dir as solve_in_dir
@@ -60,6 +64,10 @@ from ._presets import preset as preset
 from ._primal_dual import PrimalDual as PrimalDual
 from ._primal_dual import Solution as Solution
 from ._problem import Problem as Problem
+from ._refine import expansion_error as expansion_error
+from ._refine import map_prices as map_prices
+from ._refine import refit_expansion as refit_expansion
+from ._refine import solve_with_target as solve_with_target
 from ._run_files import load_dual as load_dual
 from ._run_files import save_dual as save_dual
 from .backends import Backend as Backend

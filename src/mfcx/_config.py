@@ -1,6 +1,6 @@
 """Typed, immutable run configurations, their TOML form and ``--set key=value`` overrides.
 
-A :class:`RunConfig` has four sections, ``problem``, ``kernel``, ``features`` and ``solver``; each field has
+A :class:`RunConfig` has five sections, ``problem``, ``kernel``, ``features``, ``expansion`` and ``solver``; each field has
 a docstring-style comment and is validated on construction, so an invalid value is refused before any work
 starts, with the dotted key, the value and what was expected. ``solver.primal`` and ``solver.outer`` name the
 primal solver and the outer loop (:data:`PRIMALS`, :data:`OUTERS`); each has its settings in a table of its own
@@ -26,7 +26,7 @@ import tomli_w
 DYNAMICS = ("double-integrator", "quadrotor")
 OBSTACLES = ("none", "paper", "offset", "smooth")
 KERNEL_TYPES = ("gaussian", "imq")
-FEATURE_TYPES = ("neural", "rff")
+FEATURE_TYPES = ("nystrom", "neural", "rff")
 PRECISIONS = ("float32", "float64")
 PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an interaction sums (mfcx._interaction)
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
@@ -147,11 +147,16 @@ class KernelConfig:
 
 @dataclass(frozen=True)
 class FeaturesConfig:
-    type: str = "neural"  # "neural" (fitted network) or "rff" (random Fourier features, Gaussian kernel only)
+    # "nystrom" (the kernel at landmarks placed on the swarm), "neural" (the paper's fitted network) or "rff"
+    # (random Fourier features, Gaussian kernel only)
+    type: str = "nystrom"
     file: str = ""  # weights file of neural features; "" = the shipped weights for the Gaussian kernel
-    r: int = 50  # number of random Fourier features
+    r: int = 100  # number of Nystrom landmarks or random Fourier features (neural: the file's)
     centred: bool = True  # centre the features on the straight path from the start mean to the target
-    seed: int = 0  # seed of the random Fourier features
+    # Nystrom before any solve: landmarks on the initial cloud (centred on its mean) scaled by this factor, which
+    # anticipates the spreading of the swarm by the repulsion; a refinement ([expansion]) replaces them
+    spread: float = 1.5
+    seed: int = 0  # seed of the random Fourier features and of the Nystrom landmarks
 
     def __post_init__(self) -> None:
         _choice("features.type", self.type, FEATURE_TYPES)
@@ -160,9 +165,28 @@ class FeaturesConfig:
         _int("features.r", self.r, 2, 100_000)
         if not isinstance(self.centred, bool):
             raise ValueError(f"features.centred: expected true or false, got {_show(self.centred)}")
+        _number("features.spread", self.spread, maximum=1e3)
         _int("features.seed", self.seed, 0, MAX_SEED)
         if self.type == "rff" and self.r % 2:
             raise ValueError(f"features.r: expected an even number for random Fourier features, got {self.r}")
+
+
+@dataclass(frozen=True)
+class ExpansionConfig:
+    """``[expansion]``: the error target of the kernel expansion along the solution (:mod:`mfcx._refine`)."""
+
+    # target for the worst time step's relative interaction error |F_r - F| / |F| along the solution; when a solve
+    # ends above it, Nystrom landmarks are refitted on the swarm and the solve continues (0: no target)
+    tol: float = 0.05
+    refinements: int = 2  # refits at most per solve
+    growth: float = 1.5  # landmarks x this at each refit after the first (the first only moves them)
+    max_r: int = 400  # the most landmarks a refit may use
+
+    def __post_init__(self) -> None:
+        _number("expansion.tol", self.tol, strict=False, maximum=1e6)
+        _int("expansion.refinements", self.refinements, 0, 100)
+        _number("expansion.growth", self.growth, minimum=1.0, strict=False, maximum=100.0)
+        _int("expansion.max_r", self.max_r, 2, 100_000)
 
 
 def _budget(key: str, c: LBFGSConfig | ZoomLBFGSConfig) -> None:
@@ -453,6 +477,7 @@ class RunConfig:
     problem: ProblemConfig = field(default_factory=ProblemConfig)
     kernel: KernelConfig = field(default_factory=KernelConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    expansion: ExpansionConfig = field(default_factory=ExpansionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
 
     def __post_init__(self) -> None:
@@ -482,7 +507,13 @@ class RunConfig:
         return tomli_w.dumps(_tomlable(self.to_dict()))
 
 
-SECTIONS = {"problem": ProblemConfig, "kernel": KernelConfig, "features": FeaturesConfig, "solver": SolverConfig}
+SECTIONS = {
+    "problem": ProblemConfig,
+    "kernel": KernelConfig,
+    "features": FeaturesConfig,
+    "expansion": ExpansionConfig,
+    "solver": SolverConfig,
+}
 
 
 def _tomlable(d: dict) -> dict:

@@ -44,6 +44,11 @@ class FeatureMap(eqx.Module):
     def __call__(self, x: Array) -> Array:
         """``zeta(x)``."""
 
+    def at(self, x: Array, k: Array | int) -> Array:
+        """``zeta_k(x)``: the features at time step ``k`` (1..n). The same at every step unless a map has features
+        of its own per step (:class:`mfcx.NystromFeatures` with per-step landmarks)."""
+        return self(x)
+
     def priced(self, a: Array) -> PricedFeatures:
         """The interaction term of prices ``a`` (n, r) as one scalar field per step: ``(x, k) -> a_k^T zeta(x)``
         (``k`` 1-based). Maps with a linear output layer override it to fold ``a`` into that layer."""
@@ -335,10 +340,11 @@ class KernelExpansion(eqx.Module):
         return self.features.dim
 
     def zeta(self, x: Array, k: Array | int | None = None) -> Array:
-        """Features of position ``x`` at time step ``k`` (1-based, 1..n; ignored when not centred)."""
-        if self.centers is None or k is None:
+        """Features of position ``x`` at time step ``k`` (1-based, 1..n; ``None``: a map that is the same at every
+        step, uncentred)."""
+        if k is None:
             return self.features(x)
-        return self.features(x - self.centers[k - 1])
+        return self.features.at(x if self.centers is None else x - self.centers[k - 1], k)
 
     def priced(self, a: Array) -> PricedFeatures:
         """``(x, k) -> a_k^T zeta_k(x)`` for prices ``a`` (n, r), centres included (see :meth:`FeatureMap.priced`)."""

@@ -153,6 +153,27 @@ def entry_names(path: str | os.PathLike) -> set[str]:
     return set(_open(path, None, names_only=True)[0])
 
 
+def read_meta(path: str | os.PathLike) -> dict:
+    """The metadata of an mfcx file alone (its arrays are checked for size but not decompressed)."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = _members(path, zf, array_limit())
+            if META_KEY not in infos:
+                raise ValueError(f"{path}: not an mfcx file (no metadata entry)")
+            meta_arr = _read_member(path, zf, META_KEY, infos[META_KEY], array_limit())
+        meta = json.loads(str(meta_arr[()]), parse_constant=_refuse_json_constant)
+    except ValueError as exc:
+        if str(exc).startswith(f"{path}:"):
+            raise
+        raise ValueError(f"{path}: corrupted or unsafe array file ({_reason(exc)})") from None
+    except Exception as exc:  # zipfile, zlib and the OS raise many kinds: all mean "unreadable"
+        raise ValueError(f"{path}: corrupted or truncated file ({_reason(exc)})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: not an mfcx file (the metadata is not a JSON object)")
+    return meta
+
+
 def array_limit() -> int:
     """The cap on one file's arrays, in bytes: ``$MFCX_MAX_ARRAY_BYTES`` when set, else :data:`MAX_ARRAY_BYTES`."""
     text = os.environ.get("MFCX_MAX_ARRAY_BYTES", "").strip()

@@ -166,3 +166,15 @@ class CustomKernel(Kernel):
 
 
 KERNELS: dict[str, type[Kernel]] = {"gaussian": GaussianKernel, "imq": InverseMultiquadricKernel}
+
+
+def kernel_from_description(d: object) -> Kernel:
+    """The built-in kernel that ``describe()`` gave ``d`` (what a stored Nystrom map records of its kernel)."""
+    classes = {
+        "GaussianKernel": (GaussianKernel, ("alpha", "sigma")),
+        "InverseMultiquadricKernel": (InverseMultiquadricKernel, ("alpha", "c", "beta")),
+    }
+    if not isinstance(d, dict) or d.get("type") not in classes:
+        raise ValueError(f"kernel: expected the description of a built-in kernel (Gaussian or IMQ), got {d!r:.120}")
+    cls, names = classes[d["type"]]
+    return cls(**{k: float(d[k]) for k in names}, dim=int(d["dim"]))

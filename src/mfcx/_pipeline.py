@@ -19,9 +19,10 @@ from ._checkpoint import Checkpointer
 from ._config import RunConfig, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
-from ._presets import PRESETS, build_initial, build_problem, build_solver
+from ._presets import FROM_CONFIG, PRESETS, build_initial, build_kernel, build_problem, build_solver
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
+from ._refine import Stage, solve_to_tolerance, solve_with_target
 from .outer import Reuse
 
 SUMMARY_KEYS = (
@@ -45,6 +46,7 @@ SUMMARY_KEYS = (
     "unconverged_agents",
 )
 CHECKPOINT_FILE = "checkpoint.npz"
+EXPANSION_FILE = "expansion.npz"  # a refined expansion (mfcx._refine), written when a solve refits its features
 LOG_FILE = "log.txt"
 STOPPED = {
     "tolerance": "converged",
@@ -191,39 +193,78 @@ def solve_in_dir(
     initial = problem.initial if initial is None else initial
     x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = solver_for(cfg, reuse=reuse_a is not None)
-    ck = Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=checkpoint_every, on_write=on_checkpoint)
-    state = None
-    extra = None
+    target = cfg.expansion if reuse_a is None else replace(cfg.expansion, tol=0.0)  # a reuse keeps its a's features
+    state, extra, start = None, None, None
+    done: list[Stage] = []
+    refinements: list[dict] = []
     if resume:
         from . import _io
 
         _io.remove_stale_temporaries(out)  # what a kill mid-write left: the resume owns the folder now
-        state = ck.load(solver.snapshot_template(problem))
-        if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
-            raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
-        from . import _io
-
+        if (out / EXPANSION_FILE).is_file():  # a refined stage: its expansion, start and the stages before it
+            problem, theta0, a0, refinements, stage_dicts = rd.load_refined(out / EXPANSION_FILE, problem)
+            done, start = [Stage.from_dict(d) for d in stage_dicts], (theta0, a0)
+        ck = _checkpointer(out, problem, solver, checkpoint_every, on_checkpoint)
+        if start is None or _checkpoint_is_for(out / CHECKPOINT_FILE, problem):
+            state = ck.load(solver.snapshot_template(problem))
+            if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
+                raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
         _io.write_text(out / "config.toml", cfg.to_toml())  # solver.max_outer may have changed
         resumed = _read_meta(out).get("resumed", [])
-        extra = {"resumed": [*resumed, {"from_iteration": state.iteration, "command": command}]}
+        iteration = sum(d.outer_iterations for d in done) + (state.iteration if state is not None else 0)
+        extra = {"resumed": [*resumed, {"from_iteration": iteration, "command": command}]}
     else:
         start_run_dir(out, cfg, problem, force=force, command=command, meta=meta)
         if reuse_a is not None:
             rd.save_dual(out / "dual.npz", problem, reuse_a)
     if on_start is not None:
         on_start()
-    sol = solver.solve(
+    pending = [state]
+
+    def solve_stage(prob: Problem, theta0, a0, budget: int) -> Solution:
+        resume_state = pending.pop() if pending else None
+        return replace(solver, max_outer=max(budget, 0)).solve(
+            prob,
+            x0,
+            theta0=theta0,
+            a0=reuse_a if a0 is None else a0,
+            callback=progress,
+            resume=resume_state,
+            checkpoint=_checkpointer(out, prob, solver, checkpoint_every, on_checkpoint),
+            should_stop=should_stop,
+        )
+
+    def on_refine(prob: Problem, theta0, a0, steps: list[dict], finished: list[Stage]) -> None:
+        rd.save_refined(out / EXPANSION_FILE, prob, theta0, a0, _jsonable(steps), [s.to_dict() for s in finished])
+        (out / CHECKPOINT_FILE).unlink(missing_ok=True)  # the previous stage's: a resume starts this stage afresh
+
+    problem, sol, report = solve_to_tolerance(
         problem,
-        x0,
-        a0=reuse_a,
-        callback=progress,
-        resume=state,
-        checkpoint=ck,
-        should_stop=should_stop,
+        target,
+        cfg.solver.max_outer,
+        solve_stage,
+        on_refine=on_refine,
+        done=done,
+        refinements=refinements,
+        start=start,
     )
-    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | (meta or {})
+    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | {"expansion": report} | (meta or {})
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
+
+
+def _checkpointer(out: Path, problem: Problem, solver: PrimalDual, every: int, on_write) -> Checkpointer:
+    return Checkpointer.for_solve(out / CHECKPOINT_FILE, problem, solver, every=every, on_write=on_write)
+
+
+def _checkpoint_is_for(path: Path, problem: Problem) -> bool:
+    """Whether the checkpoint at ``path`` exists and is of ``problem`` (a refinement removes the previous stage's
+    checkpoint after writing the refined expansion; a kill in between leaves the old one, which is not resumed)."""
+    from . import _io
+
+    if not path.is_file():
+        return False
+    return _io.read_meta(path).get("fingerprint") == problem.fingerprint()
 
 
 def solve_config(
@@ -232,8 +273,8 @@ def solve_config(
     """Solve the problem a config describes with its own agents and seed."""
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
-    sol = build_solver(cfg.solver).solve(problem, x0, callback=progress)
-    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed)
+    problem, sol, report = solve_with_target(build_solver(cfg.solver), problem, x0, cfg.expansion, callback=progress)
+    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | {"expansion": report}
 
 
 def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]:
@@ -249,8 +290,14 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]
         if not (run_dir / name).is_file():
             raise ValueError(f"{run_dir}: not a run directory (no {name})")
     cfg = load_toml(run_dir / "config.toml", PRESETS)
-    a, features, K_r, meta = rd.load_dual(run_dir / "dual.npz")
-    problem = build_problem(cfg, features=features, K_r=K_r)
+    a, features, K_r, meta = rd.load_dual(run_dir / "dual.npz", kernel=build_kernel(cfg.kernel))
+    if meta.get("n") != cfg.problem.n:  # before the stored expansion is fitted to the config's grid
+        raise ValueError(
+            f"{run_dir / 'dual.npz'}: a was computed for another problem (n = {meta.get('n')} time steps, "
+            f"its config.toml gives {cfg.problem.n})"
+        )
+    centers = meta["centers"] if meta.get("centers_stored") else FROM_CONFIG  # older files: the config's path
+    problem = build_problem(cfg, features=features, K_r=K_r, centers=centers)
     problem.require_identity(f"reuse the a of {run_dir}")
     rd.check_same_problem(run_dir / "dual.npz", meta["fingerprint"], problem)
     if a.shape != (problem.n, problem.r):

@@ -26,9 +26,12 @@ from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourie
 from ._grid import TimeGrid
 from ._initial import GaussianInitial, GivenStates, InitialDistribution
 from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
+from ._nystrom import fit_nystrom
 from ._primal_dual import PrimalDual
 from ._problem import Problem
 
+FROM_CONFIG = object()  # build_problem's centres: the config's (the reference path when features.centred)
+PRIOR_POINTS = 2000  # initial states the Nystrom prior places its landmarks on
 SHIPPED_WEIGHTS = {True: "gaussian-centred.npz", False: "gaussian-workspace.npz"}
 
 PRESETS: dict[str, RunConfig] = {
@@ -119,13 +122,36 @@ def build_initial(p: ProblemConfig) -> InitialDistribution:
     return GivenStates(states)
 
 
-def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: object = None) -> Problem:
-    """The :class:`Problem` a config describes (``features``/``K_r``: stored ones, when reusing a run)."""
+def prior_points(initial: InitialDistribution, position_dim: int, spread: float, seed: int) -> np.ndarray:
+    """Where the swarm is expected before any solve, relative to its path: the initial cloud's positions (up to
+    :data:`PRIOR_POINTS` of them, drawn with ``seed``) about their mean, scaled by ``spread``."""
+    if isinstance(initial, GivenStates):
+        states = initial.states[:PRIOR_POINTS]
+    else:
+        states = initial.sample(PRIOR_POINTS, seed)
+    pos = np.asarray(states, dtype=np.float64)[:, :position_dim]
+    return spread * (pos - pos.mean(axis=0))
+
+
+def build_problem(
+    cfg: RunConfig, *, features: FeatureMap | None = None, K_r: object = None, centers: object = FROM_CONFIG
+) -> Problem:
+    """The :class:`Problem` a config describes (``features``/``K_r``/``centers``: stored ones, when reusing a run;
+    ``centers`` None for none, :data:`FROM_CONFIG` (the default) for the config's reference path or none)."""
     p = cfg.problem
     dynamics = DoubleIntegrator() if p.dynamics == "double-integrator" else Quadrotor(mass=p.mass, gravity=p.gravity)
     kernel = build_kernel(cfg.kernel)
-    if features is None:
+    initial = build_initial(p)
+    if features is None and cfg.features.type == "nystrom":
+        f = cfg.features
+        pts = prior_points(initial, dynamics.position_dim, f.spread, f.seed)
+        if not f.centred or not kernel.translation_invariant:
+            pts = pts + np.asarray(p.x_mean[: dynamics.position_dim])  # uncentred: the cloud where it starts
+        features = fit_nystrom(kernel, pts, min(f.r, pts.shape[0]), f.seed)
+    elif features is None:
         features = build_features(cfg.features, kernel)
+    if centers is FROM_CONFIG:
+        centers = reference_path(cfg) if cfg.features.centred else None
     state_cost = (
         ZeroStateCost()
         if p.obstacles == "none" or p.alpha2 == 0
@@ -137,9 +163,9 @@ def build_problem(cfg: RunConfig, *, features: FeatureMap | None = None, K_r: ob
     return Problem(
         dynamics=dynamics,
         kernel=kernel,
-        expansion=KernelExpansion(features, K_r, reference_path(cfg) if cfg.features.centred else None),
+        expansion=KernelExpansion(features, K_r, centers),
         terminal_cost=QuadraticTerminal(alpha3=p.alpha3, target=tuple(p.target)),
-        initial=build_initial(p),
+        initial=initial,
         grid=TimeGrid(T=p.T, n=p.n, scheme=p.scheme),
         running_cost=ControlEnergy(),
         state_cost=state_cost,

@@ -69,6 +69,11 @@ class Problem:
         pos_dim = getattr(self.state_cost, "position_dim", None)
         if pos_dim is not None and pos_dim != pdim:
             raise ValueError(f"state_cost.position_dim: expected {pdim}, got {pos_dim}")
+        steps = getattr(self.expansion.features, "steps", None)
+        if steps is not None and steps != self.grid.n:
+            raise ValueError(
+                f"features.landmarks: expected landmarks for {self.grid.n} time steps (the grid's n), got {steps}"
+            )
         if self.expansion.centers is not None:
             if self.expansion.centers.shape != (self.grid.n, pdim):
                 raise ValueError(

@@ -27,7 +27,9 @@ import jax
 import numpy as np
 
 from . import _io
-from ._features import FeatureMap, NeuralFeatures, RandomFourierFeatures
+from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourierFeatures
+from ._kernels import Kernel, kernel_from_description
+from ._nystrom import NystromFeatures
 from ._problem import Problem
 
 DUAL_FORMAT = "mfcx.dual"
@@ -123,15 +125,84 @@ def feature_arrays(features: FeatureMap) -> tuple[dict[str, np.ndarray], dict]:
         return arrays, meta
     if isinstance(features, RandomFourierFeatures):
         return {"omega": np.asarray(features.omega, dtype=np.float64)}, {"type": "rff", "alpha": features.alpha}
-    raise ValueError(f"features: a {type(features).__name__} cannot be stored in a run directory (neural or rff only)")
+    if isinstance(features, NystromFeatures):
+        arrays = {"landmarks": np.asarray(features.landmarks, np.float64), "W": np.asarray(features.W, np.float64)}
+        return arrays, {"type": "nystrom", "per_step": features.stepwise, "kernel": features.kernel.describe()}
+    raise ValueError(
+        f"features: a {type(features).__name__} cannot be stored in a run directory (nystrom, neural or rff only)"
+    )
+
+
+def expansion_arrays(expansion: KernelExpansion) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays (``features.*``, ``K_r`` and, when centred, ``centers``) and metadata that rebuild an expansion."""
+    arrays, fmeta = feature_arrays(expansion.features)
+    arrays = {f"features.{k}": v for k, v in arrays.items()}
+    arrays["K_r"] = np.asarray(expansion.K_r, dtype=np.float64)
+    if expansion.centers is not None:
+        arrays["centers"] = np.asarray(expansion.centers, dtype=np.float64)
+    return arrays, fmeta
+
+
+FEATURE_SCHEMAS: dict[str, dict] = {
+    "neural": {
+        "features.w1": (("hidden", "dim"), "f"),
+        "features.b1": (("hidden",), "f"),
+        "features.w2": (("r", "hidden"), "f"),
+        "features.b2": (("r",), "f"),
+    },
+    "rff": {"features.omega": (("half_r", "dim"), "f")},
+    "nystrom": {"features.landmarks": (("landmarks", "dim"), "f"), "features.W": (("r", "landmarks"), "f")},
+    "nystrom-steps": {
+        "features.landmarks": (("n", "landmarks", "dim"), "f"),
+        "features.W": (("n", "r", "landmarks"), "f"),
+    },
+}
+
+
+def expansion_schema(path: Path) -> dict:
+    """The entries an expansion's file must hold, by the feature type its entries show (``centers`` optional)."""
+    names = _io.entry_names(path)
+    kind = "neural" if "features.w1" in names else "nystrom" if "features.landmarks" in names else "rff"
+    if kind == "nystrom" and _io.read_meta(path).get("features", {}).get("per_step"):
+        kind = "nystrom-steps"
+    schema = dict(FEATURE_SCHEMAS[kind]) | {"K_r": (("r", "r"), "f")}
+    if "centers" in names:
+        schema["centers"] = ((None, "dim"), "f")
+    return schema
+
+
+def build_feature_map(path: Path, arrays: dict[str, np.ndarray], fmeta: object, kernel: Kernel | None) -> FeatureMap:
+    """The feature map of a file's ``features.*`` entries and metadata (``kernel``: the run's, for Nystrom)."""
+    import jax.numpy as jnp
+
+    if not isinstance(fmeta, dict) or fmeta.get("type") not in ("nystrom", "neural", "rff"):
+        raise ValueError(f"{path}: features: expected type 'nystrom', 'neural' or 'rff'")
+    try:
+        if fmeta["type"] == "neural":
+            return NeuralFeatures(
+                *(jnp.asarray(arrays[f"features.{k}"]) for k in ("w1", "b1", "w2", "b2")),
+                scale=float(fmeta["scale"]),
+                activation=str(fmeta["activation"]),
+                lower=tuple(float(x) for x in fmeta.get("lower", ())),
+                upper=tuple(float(x) for x in fmeta.get("upper", ())),
+            )
+        if fmeta["type"] == "nystrom":
+            if kernel is None:  # the built-in kernel it records (a custom kernel must be given)
+                kernel = kernel_from_description(fmeta.get("kernel"))
+            if fmeta.get("kernel") != kernel.describe():
+                raise ValueError(
+                    f"the landmarks were placed for the kernel {fmeta.get('kernel')}, not {kernel.describe()}"
+                )
+            return NystromFeatures(jnp.asarray(arrays["features.landmarks"]), jnp.asarray(arrays["features.W"]), kernel)
+        return RandomFourierFeatures(omega=jnp.asarray(arrays["features.omega"]), alpha=float(fmeta["alpha"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: features: invalid metadata ({exc})") from None
 
 
 def save_dual(path: Path, problem: Problem, a: np.ndarray) -> None:
     """Write ``a`` with the feature map and the problem fingerprint."""
-    arrays, fmeta = feature_arrays(problem.expansion.features)
-    arrays = {f"features.{k}": v for k, v in arrays.items()}
+    arrays, fmeta = expansion_arrays(problem.expansion)
     arrays["a"] = np.asarray(a, dtype=np.float64)
-    arrays["K_r"] = np.asarray(problem.expansion.K_r, dtype=np.float64)
     meta = {
         "format": DUAL_FORMAT,
         "version": 1,
@@ -140,6 +211,7 @@ def save_dual(path: Path, problem: Problem, a: np.ndarray) -> None:
         "n": problem.n,
         "r": problem.r,
         "features": fmeta,
+        "centers_stored": True,  # "centers" is there exactly when the expansion is centred
     }
     _io.write_npz(path, arrays, meta)
 
@@ -161,16 +233,9 @@ def _check_fingerprint(path: Path, meta: dict) -> None:
 
 def read_dual(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     """The checked arrays and metadata of ``dual.npz`` (numpy only: usable before JAX is configured)."""
-    schema: dict = {"a": (("n", "r"), "f"), "K_r": (("r", "r"), "f")}
-    if "features.w1" in _io.entry_names(path):
-        schema |= {
-            "features.w1": (("hidden", "dim"), "f"),
-            "features.b1": (("hidden",), "f"),
-            "features.w2": (("r", "hidden"), "f"),
-            "features.b2": (("r",), "f"),
-        }
-    else:
-        schema |= {"features.omega": (("half_r", "dim"), "f")}
+    schema: dict = {"a": (("n", "r"), "f")} | expansion_schema(path)
+    if "centers" in schema:
+        schema["centers"] = (("n", "dim"), "f")
     arrays, meta = _io.read_npz(path, DUAL_FORMAT, schema)
     if meta.get("n") != arrays["a"].shape[0] or meta.get("r") != arrays["a"].shape[1]:
         raise ValueError(
@@ -180,16 +245,19 @@ def read_dual(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
-def load_dual(path: Path, problem: Problem | None = None) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
-    """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked.
+def load_dual(
+    path: Path, problem: Problem | None = None, *, kernel: Kernel | None = None
+) -> tuple[np.ndarray, FeatureMap, np.ndarray, dict]:
+    """Read ``dual.npz``: (a, feature map, K_r, metadata), every entry checked; ``metadata["centers"]`` is the
+    expansion's stored reference path (n, dim), or None when the file has none (then the config's is used).
 
     With ``problem``, the ``a`` must be that problem's: its identity must be established (see
     :meth:`mfcx.Problem.require_identity`) and its fingerprint equal the file's, else one ValueError line.
+    ``kernel`` (the run's) is needed to rebuild Nystrom features (``problem``'s is taken when given).
     """
-    import jax.numpy as jnp
-
     if problem is not None:
         problem.require_identity(f"reuse the a of {path}")
+        kernel = problem.kernel if kernel is None else kernel
     arrays, meta = read_dual(path)
     if problem is not None:
         if meta.get("identity_complete") is False:
@@ -198,27 +266,12 @@ def load_dual(path: Path, problem: Problem | None = None) -> tuple[np.ndarray, F
                 "(a callable without identity=...), so it cannot be matched to this one"
             )
         check_same_problem(path, meta["fingerprint"], problem)
-    fmeta = meta.get("features", {})
-    if not isinstance(fmeta, dict) or fmeta.get("type") not in ("neural", "rff"):
-        raise ValueError(f"{path}: features: expected type 'neural' or 'rff'")
-    try:
-        if fmeta["type"] == "neural":
-            features: FeatureMap = NeuralFeatures(
-                *(jnp.asarray(arrays[f"features.{k}"]) for k in ("w1", "b1", "w2", "b2")),
-                scale=float(fmeta["scale"]),
-                activation=str(fmeta["activation"]),
-                lower=tuple(float(x) for x in fmeta.get("lower", ())),
-                upper=tuple(float(x) for x in fmeta.get("upper", ())),
-            )
-        else:
-            features = RandomFourierFeatures(omega=jnp.asarray(arrays["features.omega"]), alpha=float(fmeta["alpha"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: features: invalid metadata ({exc})") from None
+    features = build_feature_map(path, arrays, meta.get("features", {}), kernel)
     if features.r != arrays["a"].shape[1]:
         raise ValueError(
             f"{path}: a: expected {features.r} columns (the number of features), got {arrays['a'].shape[1]}"
         )
-    return arrays["a"], features, arrays["K_r"], meta
+    return arrays["a"], features, arrays["K_r"], meta | {"centers": arrays.get("centers")}
 
 
 def save_solution(
@@ -260,3 +313,49 @@ def run_meta(problem: Problem | None, seed: int | None, command: list[str] | Non
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "x64": bool(jax.config.jax_enable_x64),
     }
+
+
+EXPANSION_FORMAT = "mfcx.refined-expansion"
+
+
+def save_refined(
+    path: Path,
+    problem: Problem,
+    theta0: np.ndarray,
+    a0: np.ndarray,
+    refinements: list[dict],
+    stages: list[dict],
+) -> None:
+    """A refined expansion and the start of the stage that uses it (controls, mapped ``a``), with the refinements
+    and the finished stages' records: what a resume of a refined solve needs (``expansion.npz``)."""
+    arrays, fmeta = expansion_arrays(problem.expansion)
+    arrays |= {"theta0": np.asarray(theta0, np.float64), "a0": np.asarray(a0, np.float64)}
+    meta = {
+        "format": EXPANSION_FORMAT,
+        "version": 1,
+        "fingerprint": problem.fingerprint(),
+        "features": fmeta,
+        "refinements": refinements,
+        "stages": stages,
+    }
+    _io.write_npz(path, arrays, meta)
+
+
+def load_refined(path: Path, base: Problem) -> tuple[Problem, np.ndarray, np.ndarray, list[dict], list[dict]]:
+    """Read ``expansion.npz`` for ``base`` (the config's problem): (the refined problem, theta0, a0, refinements,
+    finished stages), its fingerprint checked against the problem it rebuilds."""
+    from dataclasses import replace
+
+    schema = expansion_schema(path) | {"theta0": (("agents", "n", "q"), "f"), "a0": (("n", "r"), "f")}
+    if "centers" in schema:
+        schema["centers"] = (("n", "dim"), "f")
+    arrays, meta = _io.read_npz(path, EXPANSION_FORMAT, schema)
+    features = build_feature_map(path, arrays, meta.get("features", {}), base.kernel)
+    expansion = KernelExpansion(features, arrays["K_r"], arrays.get("centers"))
+    problem = replace(base, expansion=expansion)
+    _check_fingerprint(path, meta)
+    check_same_problem(path, meta["fingerprint"], problem)
+    refinements, stages = meta.get("refinements"), meta.get("stages")
+    if not isinstance(refinements, list) or not isinstance(stages, list):
+        raise ValueError(f"{path}: expected the lists 'refinements' and 'stages' in its metadata")
+    return problem, arrays["theta0"], arrays["a0"], refinements, stages

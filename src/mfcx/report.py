@@ -136,8 +136,14 @@ def _kernel_figure(cfg, problem):
     from . import plots
 
     exp = problem.expansion
+    step = max(1, problem.n // 2)
+    if getattr(exp.features, "stepwise", False):  # Nystrom landmarks per step: the slice through their middle
+        center = np.asarray(exp.features.landmarks[step - 1]).mean(axis=0)
+        if exp.centers is not None:
+            center = center + np.asarray(exp.centers[step - 1])
+        title = f"{cfg.name}, landmarks of step {step}"
+        return plots.kernel_slice(problem.kernel, exp, center=center, step=step, title=title)
     if exp.centers is not None:
-        step = max(1, problem.n // 2)
         center = np.asarray(exp.centers[step - 1])
         return plots.kernel_slice(problem.kernel, exp, center=center, step=step, title=f"{cfg.name}, centred")
     lo = getattr(exp.features, "lower", ())

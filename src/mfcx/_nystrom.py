@@ -1,0 +1,238 @@
+"""Nystrom features: the kernel's own columns at landmarks placed where the agents are.
+
+``zeta(x) = W k(Z, x)`` with landmarks ``Z = z_1 .. z_m`` and ``W = K_ZZ^{-1/2}``, so that
+
+    zeta(x)^T zeta(y) = k(x, Z) K_ZZ^{-1} k(Z, y),
+
+the orthogonal projection of ``K(x, .)`` onto the span of the kernel's columns at the landmarks (Williams &
+Seeger 2001). Three properties make it the default expansion (``features.type = "nystrom"``):
+
+* it is exact at the landmarks and accurate between them wherever the landmarks cover the swarm, so its accuracy
+  is a matter of placing them, not of fitting a network: they are the k-means centres of positions of the swarm
+  (:func:`fit_nystrom`), measured ones after a solve, or a prior cloud before it;
+* ``K(x, x) - zeta(x)^T zeta(x) >= 0`` (the power function) is a pointwise certificate: by Cauchy-Schwarz in the
+  kernel's Hilbert space ``|K(x, y) - zeta(x)^T zeta(y)| <= sqrt(P(x) P(y))`` (:meth:`NystromFeatures.power`);
+* the priced form is a radial-basis network, ``a_k^T zeta(x) = sum_j v_kj K(z_j, x)`` with ``v = a W``: one
+  kernel value per landmark and agent step, the cost of the paper's network with as many hidden units.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import _validate as v
+from ._features import FeatureMap, PricedFeatures, _array_digest
+from ._kernels import Kernel, RadialKernel
+
+#: eigenvalues of ``K_ZZ`` below this fraction of the largest are floored there (a landmark set whose columns are
+#: nearly dependent keeps a bounded ``W``; it only loses accuracy in those directions)
+EIGEN_FLOOR = 1e-10
+
+
+def kernel_columns(kernel: Kernel, landmarks: Array, x: Array) -> Array:
+    """``k(Z, x)``: the kernel between every landmark and the position ``x``, shape (m,)."""
+    if isinstance(kernel, RadialKernel):
+        d = landmarks - x
+        return kernel.profile(jnp.sum(d * d, axis=-1))
+    return jax.vmap(kernel, in_axes=(0, None))(landmarks, x)
+
+
+def kernel_block(kernel: Kernel, landmarks: Array, xs: Array) -> Array:
+    """``k(Z, x_j)`` for positions ``xs`` (B, dim): shape (B, m). A radial kernel's squared distances come from one
+    matrix product, ``|x|^2 + |z|^2 - 2 x.z`` (clamped at 0 against round-off), as in its tiled pair sums."""
+    if isinstance(kernel, RadialKernel):
+        d2 = jnp.sum(xs * xs, -1)[:, None] + jnp.sum(landmarks * landmarks, -1)[None, :] - 2.0 * xs @ landmarks.T
+        return kernel.profile(jnp.maximum(d2, 0.0))
+    return jax.vmap(lambda x: kernel_columns(kernel, landmarks, x))(xs)
+
+
+def _whitening(gram: np.ndarray) -> np.ndarray:
+    """``K_ZZ^{-1/2}`` (symmetric) of a Gram matrix, eigenvalues floored at :data:`EIGEN_FLOOR` of the largest."""
+    gram = 0.5 * (gram + gram.T)
+    w, u = np.linalg.eigh(gram)
+    if not w[-1] > 0:
+        raise ValueError("features.landmarks: the kernel's Gram matrix at the landmarks is not positive definite")
+    w = np.maximum(w, EIGEN_FLOOR * w[-1])
+    return (u / np.sqrt(w)) @ u.T
+
+
+class NystromFeatures(FeatureMap):
+    """``zeta(x) = W k(Z, x)`` (see the module), the exact ``kernel`` at landmarks ``Z``.
+
+    Shared landmarks: ``Z`` (m, dim), ``W`` (r, m). Per-step landmarks (:attr:`stepwise`): ``Z`` (n, m, dim) and
+    ``W`` (n, r, m), step ``k`` using ``Z_k`` and ``W_k`` (:meth:`at`): each step's landmarks cover the swarm where
+    it is at that step, at the same cost per evaluation (m kernel values), and need no reference path.
+    """
+
+    landmarks: Array
+    W: Array
+    kernel: Kernel
+
+    def __check_init__(self) -> None:
+        z, w = self.landmarks, self.W
+        nd = getattr(z, "ndim", 0)
+        if nd not in (2, 3):
+            raise ValueError(
+                f"features.landmarks: expected an (m, dim) or (n, m, dim) array, got shape {getattr(z, 'shape', None)}"
+            )
+        lead = z.shape[:-2]
+        if getattr(w, "ndim", 0) != nd or w.shape[:-2] != lead or w.shape[-1] != z.shape[-2]:
+            raise ValueError(
+                f"features.W: expected an {'(n, ' if lead else '('}r, {z.shape[-2]}) array (one column per "
+                f"landmark{', per step' if lead else ''}), got shape {getattr(w, 'shape', None)}"
+            )
+        if self.kernel.dim != z.shape[-1]:
+            raise ValueError(
+                f"features.landmarks: expected {self.kernel.dim}-D landmarks (the kernel's dimension), "
+                f"got {z.shape[-1]}-D"
+            )
+
+    @staticmethod
+    def from_landmarks(kernel: Kernel, landmarks: object) -> NystromFeatures:
+        """The Nystrom map of ``kernel`` at ``landmarks``, (m, dim) shared or (n, m, dim) per step:
+        ``W = K_ZZ^{-1/2}`` of each landmark set (symmetric, computed in float64)."""
+        shape = (None, None, kernel.dim) if np.ndim(landmarks) == 3 else (None, kernel.dim)
+        z = np.asarray(v.finite_array("features.landmarks", landmarks, shape), dtype=np.float64)
+        if z.shape[-2] < 1:
+            raise ValueError("features.landmarks: expected at least one landmark, got none")
+        sets = z if z.ndim == 3 else z[None]
+        with _x64():
+            grams = np.asarray(
+                jax.vmap(lambda zz: jax.vmap(lambda p: kernel_columns(kernel, zz, p))(zz))(jnp.asarray(sets)),
+                dtype=np.float64,
+            )
+        W = np.stack([_whitening(g) for g in grams])
+        W = W if z.ndim == 3 else W[0]
+        dtype = jnp.result_type(float)
+        return NystromFeatures(jnp.asarray(z, dtype), jnp.asarray(W, dtype), kernel)
+
+    @property
+    def stepwise(self) -> bool:
+        """Whether every time step has landmarks of its own."""
+        return self.landmarks.ndim == 3
+
+    @property
+    def r(self) -> int:
+        return int(self.W.shape[-2])
+
+    @property
+    def dim(self) -> int:
+        return int(self.landmarks.shape[-1])
+
+    @property
+    def m(self) -> int:
+        """Number of landmarks (kernel values per evaluation)."""
+        return int(self.landmarks.shape[-2])
+
+    @property
+    def steps(self) -> int | None:
+        """The number of time steps the per-step landmarks are for (None: shared landmarks)."""
+        return int(self.landmarks.shape[0]) if self.stepwise else None
+
+    def __call__(self, x: Array) -> Array:
+        if self.stepwise:
+            raise ValueError("features: Nystrom features with per-step landmarks need the time step (use .at(x, k))")
+        return self.W @ kernel_columns(self.kernel, self.landmarks, x)
+
+    def at(self, x: Array, k: Array | int) -> Array:
+        if not self.stepwise:
+            return self(x)
+        return self.W[k - 1] @ kernel_columns(self.kernel, self.landmarks[k - 1], x)
+
+    def priced(self, a: Array) -> LandmarkPrices:
+        a = jnp.asarray(a)
+        v_ = jnp.einsum("kr,krm->km", a, self.W) if self.stepwise else a @ self.W
+        return LandmarkPrices(self.landmarks, v_, self.kernel)
+
+    def power(self, x: Array, k: Array | int = 1) -> Array:
+        """``P(x) = K(x, x) - zeta(x)^T zeta(x) >= 0`` (up to round-off) at step ``k``: ``|K - K_r| <= sqrt(P(x)
+        P(y))`` for the pairs of a step."""
+        z = self.at(x, k)
+        return self.kernel(x, x) - z @ z
+
+    def describe(self) -> dict:
+        return super().describe() | {
+            "landmarks": self.m,
+            "per_step": self.stepwise,
+            "kernel": self.kernel.describe(),
+            "weights_sha256": _array_digest(self.landmarks, self.W),
+        }
+
+
+class LandmarkPrices(PricedFeatures):
+    """``a_k^T zeta_k(x) = v_k^T k(Z_k, x)`` with ``v_k = a_k W_k`` (n, m): ``W`` is applied once to the prices."""
+
+    landmarks: Array
+    v: Array
+    kernel: Kernel
+
+    def _landmarks(self, k: Array | int) -> Array:
+        return self.landmarks[k - 1] if self.landmarks.ndim == 3 else self.landmarks
+
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        return jnp.dot(self.v[k - 1], kernel_columns(self.kernel, self._landmarks(k), x))
+
+    def along(self, xs: Array) -> Array:
+        if self.landmarks.ndim == 3 and isinstance(self.kernel, RadialKernel):
+            z = self.landmarks  # step k's position against step k's landmarks: (n, m) squared distances
+            d2 = jnp.sum(xs * xs, -1)[:, None] + jnp.sum(z * z, -1) - 2.0 * jnp.einsum("kd,kmd->km", xs, z)
+            cols = self.kernel.profile(jnp.maximum(d2, 0.0))
+        elif self.landmarks.ndim == 3:
+            cols = jax.vmap(lambda z, x: kernel_columns(self.kernel, z, x))(self.landmarks, xs)
+        else:
+            cols = kernel_block(self.kernel, self.landmarks, xs)
+        return jnp.sum(cols * self.v, axis=-1)
+
+
+def kmeans_landmarks(points: object, m: int, seed: int = 0) -> np.ndarray:
+    """``m`` landmarks: the k-means centres of ``points`` (M, dim) (k-means++ start, Lloyd iterations; SciPy).
+
+    Clusters that end empty are dropped, so fewer than ``m`` may come back when the points have fewer distinct
+    values than ``m``.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    pts = np.asarray(v.finite_array("points", points, (None, None)), dtype=np.float64)
+    m = v.positive_int("features.r", m)
+    if pts.shape[0] < m:
+        raise ValueError(
+            f"features.r: expected at most {pts.shape[0]} landmarks (the points to place them on), got {m}"
+        )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # SciPy warns about an empty cluster; those are dropped below
+        centres, labels = kmeans2(pts, m, iter=30, minit="++", seed=np.random.default_rng(seed))
+    used = np.unique(labels)
+    return centres[used]
+
+
+def fit_nystrom(kernel: Kernel, points: object, r: int, seed: int = 0) -> NystromFeatures:
+    """Nystrom features of ``kernel`` with ``r`` landmarks at the k-means centres of ``points`` (M, dim)."""
+    return NystromFeatures.from_landmarks(kernel, kmeans_landmarks(points, r, seed))
+
+
+def fit_nystrom_steps(kernel: Kernel, positions: object, r: int, seed: int = 0) -> NystromFeatures:
+    """Nystrom features with per-step landmarks: at every step ``k`` the k-means centres of the positions
+    ``positions[:, k]`` ((N, n, dim); ``min(r, N)`` landmarks, the same number at every step)."""
+    pos = np.asarray(v.finite_array("positions", positions, (None, None, kernel.dim)), dtype=np.float64)
+    m = min(v.positive_int("features.r", r), pos.shape[0])
+    rng = np.random.default_rng(seed)
+    sets = []
+    for k in range(pos.shape[1]):
+        z = kmeans_landmarks(pos[:, k], m, seed + k)
+        if z.shape[0] < m:  # clusters ended empty (repeated positions): agents' own positions make up the number
+            z = np.concatenate([z, pos[rng.choice(pos.shape[0], m - z.shape[0], replace=False), k]])
+        sets.append(z)
+    return NystromFeatures.from_landmarks(kernel, np.stack(sets))
+
+
+def _x64():
+    """A context in which JAX computes in float64 (``jax.enable_x64`` since 0.7; ``jax.experimental`` before)."""
+    ctx = getattr(jax, "enable_x64", None)
+    if ctx is None:  # pragma: no cover - older JAX
+        from jax.experimental import enable_x64 as ctx
+    return ctx(True)

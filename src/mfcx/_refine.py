@@ -1,0 +1,229 @@
+"""The expansion's error target (``expansion.tol``): measure along the solution, refit where the agents are, go on.
+
+After a solve, :func:`expansion_error` compares the expansion with the exact kernel on the solved trajectories
+(:func:`mfcx.kernel_relative_error`: the per-step interaction ``F_r`` against the exact ``F`` of the same agents,
+and sampled same-step pairs). When the worst step's relative error exceeds the target, :func:`refit_expansion`
+places Nystrom landmarks (:mod:`mfcx._nystrom`) at the k-means centres of the agents' own positions at every time
+step, :func:`map_prices` carries ``a`` over to the new features (the agents then feel the same
+interaction forces), and the solve continues from the current controls. :func:`solve_to_tolerance` is that loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ._config import ExpansionConfig
+from ._features import KernelExpansion
+from ._interaction import kernel_relative_error
+from ._nystrom import fit_nystrom_steps
+from ._primal_dual import Solution
+from ._problem import Problem
+
+#: agents whose positions k-means sees at each step when placing landmarks (a fixed random subsample beyond that)
+MAX_FIT_AGENTS = 5_000
+#: agents per step whose values and gradients the price map is fitted on
+MAX_MAP_AGENTS = 500
+
+
+def positions_of(problem: Problem, states: np.ndarray) -> np.ndarray:
+    """The agents' positions at steps 1..n: ``states[:, 1:, :position_dim]``, shape (N, n, dim)."""
+    return np.asarray(states)[:, 1:, : problem.dynamics.position_dim]
+
+
+def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> dict[str, float]:
+    """:func:`mfcx.kernel_relative_error` of the problem's expansion along trajectories ``states`` (N, n+1, d)."""
+    return kernel_relative_error(problem.kernel, problem.expansion, positions_of(problem, states), seed=seed)
+
+
+def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0) -> Problem:
+    """The problem with Nystrom features of ``r`` landmarks per time step, placed at the k-means centres of the
+    agents' positions at that step along ``states`` (at most :data:`MAX_FIT_AGENTS` agents, a fixed subsample):
+    every step's landmarks cover the swarm where it is then, so no reference path is needed (any kernel)."""
+    pos = positions_of(problem, states)
+    if pos.shape[0] > MAX_FIT_AGENTS:
+        pos = pos[np.sort(np.random.default_rng(seed).choice(pos.shape[0], MAX_FIT_AGENTS, replace=False))]
+    features = fit_nystrom_steps(problem.kernel, pos, r, seed)
+    return replace(problem, expansion=KernelExpansion(features))
+
+
+def _field_rows(expansion: KernelExpansion, x: Array, k: Array, scale: float) -> tuple[Array, Array]:
+    """Per position: the features and ``scale`` times their Jacobian, stacked as (1 + dim) rows of r."""
+    zeta = expansion.zeta(x, k)
+    jac = jax.jacfwd(lambda p: expansion.zeta(p, k))(x)  # (r, dim)
+    return zeta, scale * jac.T
+
+
+def map_prices(
+    old: KernelExpansion, new: KernelExpansion, a: np.ndarray, positions: np.ndarray, *, length_scale: float = 1.0
+) -> np.ndarray:
+    """Prices for the ``new`` features under which the agents feel what they felt under ``old`` with ``a``.
+
+    Per step ``k``: least squares on the interaction field ``a_k^T zeta_k(x)`` and its gradient (the force, scaled
+    by the kernel's ``length_scale`` so that both are in the field's units) at the agents' positions
+    ``positions`` (N, n, dim) (at most :data:`MAX_MAP_AGENTS` of them), with a tiny ridge. Returns (n, r_new).
+    """
+    pos = jnp.asarray(positions)
+    if pos.shape[0] > MAX_MAP_AGENTS:
+        pos = pos[np.linspace(0, pos.shape[0] - 1, MAX_MAP_AGENTS).round().astype(int)]
+    priced = old.priced(jnp.asarray(a))
+
+    def one_step(xs: Array, k: Array) -> Array:
+        target_v, target_g = jax.vmap(jax.value_and_grad(lambda p: priced(p, k)))(xs)
+        phi, jac = jax.vmap(lambda p: _field_rows(new, p, k, length_scale))(xs)
+        A = jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])])
+        b = jnp.concatenate([target_v, length_scale * target_g.reshape(-1)])
+        gram = A.T @ A
+        ridge = 1e-12 * jnp.trace(gram) / gram.shape[0]
+        return jnp.linalg.solve(gram + ridge * jnp.eye(gram.shape[0]), A.T @ b)
+
+    steps = jnp.arange(1, pos.shape[1] + 1)
+    return np.asarray(jax.vmap(one_step, in_axes=(1, 0))(pos, steps), dtype=np.float64)
+
+
+def next_landmarks(problem: Problem, config: ExpansionConfig, done: int) -> int:
+    """Landmarks of refinement ``done + 1``: the current r first, then ``growth`` times more (at most ``max_r``)."""
+    r = problem.r if done == 0 else int(np.ceil(problem.r * config.growth))
+    return max(1, min(r, config.max_r))
+
+
+def kernel_length(problem: Problem) -> float:
+    """The kernel's length scale (Gaussian sigma, inverse multiquadric c; 1 for others)."""
+    return float(getattr(problem.kernel, "sigma", getattr(problem.kernel, "c", 1.0)))
+
+
+def refine(problem: Problem, sol: Solution, config: ExpansionConfig, done: int) -> tuple[Problem, np.ndarray]:
+    """Refinement ``done + 1`` after the solution ``sol``: (the problem with refitted features, the mapped ``a``)."""
+    new = refit_expansion(problem, sol.states, next_landmarks(problem, config, done), seed=done)
+    pos = positions_of(problem, sol.states)
+    a0 = map_prices(problem.expansion, new.expansion, sol.a, pos, length_scale=kernel_length(problem))
+    return new, a0
+
+
+def needs_refinement(error: dict, config: ExpansionConfig, sol: Solution, done: int, budget_left: int) -> bool:
+    """Whether to refit: the target is set and missed, refits and outer iterations are left, and the solve ended
+    at a fixed point (converged), so that the positions the features are fitted on are the solution's."""
+    return (
+        config.tol > 0
+        and error["interaction_rel_error_max"] > config.tol
+        and done < config.refinements
+        and budget_left > 0
+        and bool(sol.converged)
+    )
+
+
+@dataclass(frozen=True)
+class Stage:
+    """What the merged solution keeps of a finished stage (also stored with a refined expansion, for a resume)."""
+
+    history: list[dict]
+    wall_time_s: float
+    compile_time_s: float
+
+    @property
+    def outer_iterations(self) -> int:
+        return len(self.history)
+
+    @staticmethod
+    def of(sol: Solution) -> Stage:
+        return Stage([dict(h) for h in sol.history], float(sol.wall_time_s), float(sol.compile_time_s))
+
+    def to_dict(self) -> dict:
+        return {"history": self.history, "wall_time_s": self.wall_time_s, "compile_time_s": self.compile_time_s}
+
+    @staticmethod
+    def from_dict(d: dict) -> Stage:
+        return Stage(list(d["history"]), float(d["wall_time_s"]), float(d["compile_time_s"]))
+
+
+def merge_stages(done: list[Stage], last: Solution) -> Solution:
+    """One :class:`mfcx.Solution` of consecutive stages: the last stage's iterate, every stage's records in one
+    history (iterations numbered on, ``expansion_stage`` added, times cumulative), times summed."""
+    history: list[dict] = []
+    t_offset = 0.0
+    for index, stage in enumerate([*done, Stage.of(last)]):
+        for rec in stage.history:
+            wall = t_offset + float(rec.get("wall_time_s", 0.0))
+            history.append(rec | {"iteration": len(history) + 1, "expansion_stage": index, "wall_time_s": wall})
+        t_offset = history[-1]["wall_time_s"] if history else t_offset
+    return replace(
+        last,
+        history=history,
+        wall_time_s=sum(s.wall_time_s for s in done) + last.wall_time_s,
+        compile_time_s=sum(s.compile_time_s for s in done) + last.compile_time_s,
+    )
+
+
+def report(config: ExpansionConfig, error: dict, refinements: list[dict], stages: list[int], problem) -> dict:
+    """The summary's ``expansion`` entry: the target, whether it is met, the error reached and what was done."""
+    return {
+        "tol": config.tol,
+        "met": bool(config.tol == 0 or error["interaction_rel_error_max"] <= config.tol),
+        "error": error,
+        "refinements": refinements,
+        "stage_outer_iterations": stages,
+        "features": problem.expansion.features.describe()["type"],
+        "r": problem.r,
+    }
+
+
+def solve_to_tolerance(
+    problem: Problem,
+    config: ExpansionConfig,
+    max_outer: int,
+    solve_stage: Callable[[Problem, np.ndarray | None, np.ndarray | None, int], Solution],
+    *,
+    on_refine: Callable[[Problem, np.ndarray, np.ndarray, list[dict], list[Stage]], None] | None = None,
+    done: list[Stage] | None = None,
+    refinements: list[dict] | None = None,
+    start: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[Problem, Solution, dict]:
+    """Solve, measure the expansion along the solution, refine and continue until it meets ``config.tol``.
+
+    ``solve_stage(problem, theta0, a0, budget)`` runs one solve of at most ``budget`` outer iterations (the first
+    stage from the problem's own start, later ones from the previous stage's controls and mapped prices) and
+    returns a :class:`mfcx.Solution`; the stages share ``max_outer``. ``on_refine(problem, theta0, a0,
+    refinements, done)`` is called with each refined problem and its stage's start before that stage is solved
+    (a run directory stores them). ``done``/``refinements``/``start``: the finished stages, the refinements and
+    the current stage's start of an interrupted run (a resume of the given, refined, ``problem``).
+    Returns (the last problem, the merged solution (:func:`merge_stages`), the ``expansion`` report).
+    """
+    done = list(done or [])
+    steps = list(refinements or [])
+    theta0, a0 = start if start is not None else (None, None)
+
+    def left() -> int:
+        return max_outer - sum(s.outer_iterations for s in done)
+
+    sol = solve_stage(problem, theta0, a0, left())
+    error = expansion_error(problem, sol.states)
+    while needs_refinement(error, config, sol, len(steps), left() - sol.outer_iterations):
+        new, a0 = refine(problem, sol, config, len(steps))
+        step = {"error_before": error, "landmarks": new.r, "placed_on": "the swarm's positions at every step"}
+        steps.append(step)
+        done.append(Stage.of(sol))
+        if on_refine is not None:
+            on_refine(new, sol.theta, a0, steps, done)
+        problem = new
+        sol = solve_stage(problem, sol.theta, a0, left())
+        error = expansion_error(problem, sol.states)
+    stages = [s.outer_iterations for s in done] + [sol.outer_iterations]
+    return problem, merge_stages(done, sol), report(config, error, steps, stages, problem)
+
+
+def solve_with_target(
+    solver, problem: Problem, x0: np.ndarray, target: ExpansionConfig | None = None, *, callback=None
+) -> tuple[Problem, Solution, dict]:
+    """``solver.solve(problem, x0)`` (a :class:`mfcx.PrimalDual`) with the expansion's error target ``target``
+    (default :class:`ExpansionConfig`'s): refits and continues as :func:`solve_to_tolerance` says, the stages
+    sharing ``solver.max_outer``. Returns (the last problem, its merged solution, the ``expansion`` report)."""
+
+    def stage(prob: Problem, theta0, a0, budget: int) -> Solution:
+        return replace(solver, max_outer=max(budget, 0)).solve(prob, x0, theta0=theta0, a0=a0, callback=callback)
+
+    return solve_to_tolerance(problem, target or ExpansionConfig(), solver.max_outer, stage)

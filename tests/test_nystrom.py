@@ -1,0 +1,191 @@
+"""Nystrom features and the expansion's error target (issue 12).
+
+Independent truths: the Nystrom formula ``k(x, Z) K_ZZ^{-1} k(Z, y)`` by a float64 linear solve in numpy, the
+Gaussian kernel in closed form, the exact O(N^2) interaction of the same agents (for the certificate), and
+expansions that can represent each other exactly (for the map of ``a`` across a change of features).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfcx import GaussianKernel, InverseMultiquadricKernel, KernelExpansion, RandomFourierFeatures
+from mfcx._interaction import exact_interaction, expanded_interaction
+from mfcx._nystrom import NystromFeatures, fit_nystrom, kmeans_landmarks
+from mfcx._refine import expansion_error, map_prices, refit_expansion
+
+
+def _gauss(x, y, alpha=1.0, sigma=1.0):
+    return alpha * np.exp(-np.sum((x[:, None] - y[None]) ** 2, axis=-1) / (2 * sigma**2))
+
+
+def test_nystrom_is_the_projection_formula_and_exact_at_the_landmarks():
+    rng = np.random.default_rng(0)
+    kernel = GaussianKernel(alpha=3.0, sigma=0.8)
+    z = rng.normal(size=(12, 3))
+    feats = NystromFeatures.from_landmarks(kernel, z)
+    x, y = rng.normal(size=(30, 3)), rng.normal(size=(30, 3))
+    got = np.asarray(jax.vmap(feats)(jnp.asarray(x)) @ jax.vmap(feats)(jnp.asarray(y)).T)
+    kzz, kxz, kyz = _gauss(z, z, 3.0, 0.8), _gauss(x, z, 3.0, 0.8), _gauss(y, z, 3.0, 0.8)
+    np.testing.assert_allclose(got, kxz @ np.linalg.solve(kzz, kyz.T), rtol=1e-8, atol=1e-10)
+    at_landmarks = np.asarray(jax.vmap(feats)(jnp.asarray(z)))
+    np.testing.assert_allclose(at_landmarks @ at_landmarks.T, kzz, atol=1e-9)
+
+
+@pytest.mark.parametrize("kernel", [GaussianKernel(alpha=2.0, sigma=1.0), InverseMultiquadricKernel(c=1.5, beta=0.5)])
+def test_power_function_bounds_the_error_of_every_pair(kernel):
+    """|K(x, y) - zeta(x).zeta(y)| <= sqrt(P(x) P(y)), P = K(x, x) - |zeta(x)|^2 >= 0 (Cauchy-Schwarz in the RKHS)."""
+    rng = np.random.default_rng(1)
+    feats = NystromFeatures.from_landmarks(kernel, rng.normal(size=(15, 3)) * 1.5)
+    x, y = jnp.asarray(rng.normal(size=(400, 3)) * 2), jnp.asarray(rng.normal(size=(400, 3)) * 2)
+    err = np.abs(np.asarray(jax.vmap(kernel)(x, y) - jnp.sum(jax.vmap(feats)(x) * jax.vmap(feats)(y), axis=1)))
+    px, py = np.asarray(jax.vmap(feats.power)(x)), np.asarray(jax.vmap(feats.power)(y))
+    assert px.min() > -1e-10 and py.min() > -1e-10
+    assert np.all(err <= np.sqrt(np.maximum(px, 0) * np.maximum(py, 0)) + 1e-10)
+    assert err.max() > 1e-3  # the bound is exercised: 15 landmarks do not reproduce the kernel
+
+
+def test_priced_form_equals_the_dot_product_with_its_gradient():
+    rng = np.random.default_rng(2)
+    feats = NystromFeatures.from_landmarks(GaussianKernel(alpha=5.0), rng.normal(size=(9, 3)))
+    a = jnp.asarray(rng.normal(size=(4, 9)))
+    xs = jnp.asarray(rng.normal(size=(4, 3)))
+    priced = feats.priced(a)
+    ks = jnp.arange(1, 5)
+    dot = jax.vmap(lambda x, k: a[k - 1] @ feats(x))
+    np.testing.assert_allclose(priced.along(xs), dot(xs, ks), rtol=1e-12)
+    np.testing.assert_allclose(jax.vmap(priced)(xs, ks), dot(xs, ks), rtol=1e-12)
+    g_priced = jax.vmap(jax.grad(priced))(xs, ks)
+    g_dot = jax.vmap(jax.grad(lambda x, k: a[k - 1] @ feats(x)))(xs, ks)
+    np.testing.assert_allclose(g_priced, g_dot, rtol=1e-10, atol=1e-12)
+
+
+def test_kmeans_landmarks_cover_the_cloud_and_the_error_falls_with_r():
+    rng = np.random.default_rng(3)
+    cloud = rng.normal(size=(3000, 3)) * 1.4
+    kernel = GaussianKernel()
+    z = kmeans_landmarks(cloud, 40, seed=0)
+    assert z.shape == (40, 3) and np.all(np.isfinite(z))
+    # the centres sit in the cloud: their mean radius is that of the cloud's points (within 30 %)
+    assert abs(np.linalg.norm(z, axis=1).mean() / np.linalg.norm(cloud, axis=1).mean() - 1) < 0.3
+    x, y = cloud[:500], cloud[500:1000] * 0.5 + cloud[:500] * 0.5  # near and far pairs of the cloud
+    exact = np.exp(-np.sum((x - y) ** 2, axis=1) / 2)
+    errs = []
+    for r in (20, 60, 150):
+        f = fit_nystrom(kernel, cloud, r, seed=0)
+        approx = np.sum(np.asarray(jax.vmap(f)(jnp.asarray(x)) * jax.vmap(f)(jnp.asarray(y))), axis=1)
+        errs.append(np.linalg.norm(approx - exact) / np.linalg.norm(exact))
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 0.05, errs
+
+
+def _swarm(n_agents=60, n_steps=6, seed=4):
+    """Positions of a swarm that drifts along z and spreads: (N, n, 3)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(1, n_steps + 1) / n_steps
+    base = rng.normal(size=(n_agents, 1, 3)) * (1.0 + 0.3 * t[None, :, None])
+    return base + np.array([0.0, 0.0, 5.0]) * t[None, :, None]
+
+
+class _Positions3:
+    position_dim = 3  # the state's first three coordinates are the position
+
+
+@dataclasses.dataclass(frozen=True)
+class _Problem:
+    """What the error target needs of a problem: its kernel, expansion and the dynamics' position dimension."""
+
+    kernel: object
+    expansion: KernelExpansion
+    dynamics: object = _Positions3()
+
+    @property
+    def r(self) -> int:
+        return self.expansion.r
+
+
+def test_certificate_catches_a_bad_expansion_and_the_refit_fixes_it():
+    pos = _swarm()
+    states = np.concatenate([np.zeros((pos.shape[0], 1, 3)), pos], axis=1)  # step 0, then steps 1..n
+    kernel = GaussianKernel(alpha=10.0)
+    bad = KernelExpansion(RandomFourierFeatures.sample(jax.random.PRNGKey(0), 4, alpha=10.0))
+    err_bad = expansion_error(_Problem(kernel, bad), states)
+    # the measure is the exact O(N^2) one: recompute one step by hand
+    k = 3
+    exact = 0.5 * _gauss(pos[:, k], pos[:, k], 10.0).mean()
+    assert float(exact_interaction(kernel, jnp.asarray(pos[:, k]))) == pytest.approx(exact, rel=1e-10)
+    approx = float(expanded_interaction(bad, jnp.asarray(pos[:, k]), k + 1))
+    assert err_bad["interaction_rel_error_max"] >= abs(approx - exact) / exact - 1e-12
+    assert err_bad["interaction_rel_error_max"] > 0.2
+    refined = refit_expansion(_Problem(kernel, bad), states, 60)
+    feats = refined.expansion.features
+    assert isinstance(feats, NystromFeatures) and feats.stepwise and refined.expansion.centers is None
+    assert feats.landmarks.shape == (pos.shape[1], 60, 3)
+    err_good = expansion_error(refined, states)
+    assert err_good["interaction_rel_error_max"] < 0.01 and err_good["pair_rel_error"] < 0.05, err_good
+
+
+def test_mapped_prices_give_the_same_forces_across_a_change_of_features():
+    """New landmarks that contain the old ones (shifted with the centres) span the old field exactly: the mapped
+    a gives the same field and forces at positions the map never saw."""
+    rng = np.random.default_rng(5)
+    kernel = GaussianKernel(alpha=7.0)
+    pos = _swarm(80, 5)
+    old_centres = pos.mean(axis=0) + rng.normal(size=(5, 3)) * 0.3
+    delta = np.array([0.4, -0.2, 0.1])
+    z_old = kmeans_landmarks((pos - old_centres).reshape(-1, 3), 25, seed=1)
+    z_new = np.concatenate([z_old - delta, rng.normal(size=(15, 3)) * 2])
+    old = KernelExpansion(NystromFeatures.from_landmarks(kernel, z_old), None, old_centres)
+    new = KernelExpansion(NystromFeatures.from_landmarks(kernel, z_new), None, old_centres + delta)
+    a = rng.normal(size=(5, 25))
+    a_new = map_prices(old, new, a, pos[:40])
+    assert a_new.shape == (5, 40)
+    held = jnp.asarray(pos[40:])
+    ks = jnp.arange(1, 6)
+
+    def field_and_force(exp, prices):
+        priced = exp.priced(jnp.asarray(prices))
+        return jax.vmap(lambda xs: jax.vmap(jax.value_and_grad(priced))(xs, ks))(held)
+
+    (f_old, g_old), (f_new, g_new) = field_and_force(old, a), field_and_force(new, a_new)
+    np.testing.assert_allclose(f_new, f_old, rtol=1e-6, atol=1e-7 * np.abs(f_old).max())
+    np.testing.assert_allclose(g_new, g_old, rtol=1e-6, atol=1e-7 * np.abs(g_old).max())
+
+
+def test_per_step_landmarks_use_each_steps_own_set():
+    """Step k's features are the Nystrom map of step k's landmarks, in the expansion, its priced form and its
+    power function."""
+    rng = np.random.default_rng(6)
+    kernel = GaussianKernel(alpha=2.0)
+    z = rng.normal(size=(3, 7, 3)) + np.array([0.0, 0.0, 2.0]) * np.arange(3)[:, None, None]
+    feats = NystromFeatures.from_landmarks(kernel, z)
+    assert feats.stepwise and feats.steps == 3 and feats.m == 7
+    exp = KernelExpansion(feats)
+    x, y = jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=3))
+    a = jnp.asarray(rng.normal(size=(3, 7)))
+    for k in (1, 2, 3):
+        one = NystromFeatures.from_landmarks(kernel, z[k - 1])
+        np.testing.assert_allclose(exp.zeta(x, k), one(x), rtol=1e-12)
+        np.testing.assert_allclose(exp.kernel(x, y, k), one(x) @ one(y), rtol=1e-12)
+        np.testing.assert_allclose(exp.priced(a)(x, k), a[k - 1] @ one(x), rtol=1e-12)
+        np.testing.assert_allclose(feats.power(x, k), one.power(x), rtol=1e-10, atol=1e-14)
+    xs = jnp.asarray(rng.normal(size=(3, 3)))
+    np.testing.assert_allclose(exp.priced(a).along(xs), [a[k] @ exp.zeta(xs[k], k + 1) for k in range(3)], rtol=1e-12)
+    with pytest.raises(ValueError, match="need the time step"):
+        feats(x)
+
+
+def test_nystrom_refuses_bad_landmarks():
+    kernel = GaussianKernel()
+    with pytest.raises(ValueError, match=r"features\.landmarks"):
+        NystromFeatures.from_landmarks(kernel, np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"features\.landmarks"):
+        NystromFeatures.from_landmarks(kernel, np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match=r"features\.r: expected at most 5"):
+        kmeans_landmarks(np.zeros((5, 3)), 8)
+    with pytest.raises(ValueError, match=r"features\.W"):
+        NystromFeatures(jnp.zeros((4, 3)), jnp.zeros((4, 5)), kernel)

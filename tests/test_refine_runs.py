@@ -1,0 +1,91 @@
+"""The expansion's error target in a real run directory: refits, their files, a crash between stages, reuse.
+
+Truths: the exact O(N^2) interaction (the certificate), Nystrom's exactness at its landmarks (a refit on the
+positions of at most r agents reproduces their interaction), and an uninterrupted run of the same config (a
+resumed run must end on the same iterates, float64, to 1e-12).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mfcx._config import from_dict
+from mfcx._nystrom import NystromFeatures
+from mfcx._pipeline import EXPANSION_FILE, load_run, reuse, solve_in_dir
+from mfcx._presets import PRESETS
+from mfcx._refine import expansion_error, refit_expansion
+from mfcx._run_files import load_solution
+
+# 8 agents, 8 steps; every stage converges at its first update (tol 1e6), and the target (1e-9) is out of reach,
+# so the run refits twice: three stages of one update each
+CONFIG = {
+    "problem": {"agents": 8, "n": 8},
+    "solver": {"precision": "float64", "max_outer": 10, "tol": 1e6, "lbfgs": {"iterations": 3}},
+    "expansion": {"tol": 1e-9, "refinements": 2},
+}
+
+
+def _cfg():
+    return from_dict(CONFIG, PRESETS["quadrotor"])
+
+
+@pytest.fixture(scope="module")
+def refined_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("refined") / "run"
+    problem, sol, summary = solve_in_dir(_cfg(), out, exact=False)
+    return out, problem, sol, summary
+
+
+def test_a_run_above_its_target_refits_and_says_what_it_did(refined_run):
+    out, problem, sol, summary = refined_run
+    report = summary["expansion"]
+    assert report["stage_outer_iterations"] == [1, 1, 1] and len(report["refinements"]) == 2
+    assert report["met"] is False and report["tol"] == 1e-9
+    assert [h["expansion_stage"] for h in sol.history] == [0, 1, 2]
+    assert [h["iteration"] for h in sol.history] == [1, 2, 3]
+    feats = problem.expansion.features
+    assert isinstance(feats, NystromFeatures) and feats.stepwise and feats.m == 8  # min(r, N): every agent
+    # the reported error is the exact-kernel certificate of the final expansion along the final trajectories
+    assert report["error"] == pytest.approx(expansion_error(problem, sol.states), rel=1e-12)
+    # each refit places the landmarks on the agents of the stage before: with N <= r it reproduces their
+    # interaction exactly (Nystrom is exact at its landmarks), so what remains is the last stage's motion
+    exact_fit = expansion_error(refit_expansion(problem, sol.states, 100), sol.states)
+    assert exact_fit["interaction_rel_error_max"] < 1e-9 and exact_fit["pair_rel_error"] < 1e-8
+    before = report["refinements"][0]["error_before"]["interaction_rel_error_max"]
+    assert report["error"]["interaction_rel_error_max"] < before
+    assert json.loads((out / "summary.json").read_text())["expansion"]["refinements"][1]["landmarks"] == 8
+    assert (out / EXPANSION_FILE).is_file()
+
+
+def test_the_refined_expansion_is_what_a_reuse_loads(refined_run):
+    out, problem, sol, _ = refined_run
+    cfg, loaded, a, _ = load_run(out)
+    assert loaded.fingerprint() == problem.fingerprint() and loaded.expansion.centers is None
+    np.testing.assert_array_equal(np.asarray(loaded.expansion.features.landmarks), problem.expansion.features.landmarks)
+    np.testing.assert_allclose(a, sol.a, rtol=0, atol=0)
+    again = reuse(loaded, a, sol.x0, cfg)
+    assert again.a.shape == (8, 8) and np.all(np.isfinite(again.states))
+
+
+def test_a_crash_between_stages_resumes_to_the_uninterrupted_result(refined_run, tmp_path):
+    ref_out = refined_run[0]
+    out = tmp_path / "run"
+    calls = []
+
+    def crash_in_stage_1(record):
+        calls.append(record)
+        if len(calls) == 2:  # the first update of stage 1, before any checkpoint of it
+            raise RuntimeError("crash")
+
+    with pytest.raises(RuntimeError, match="crash"):
+        solve_in_dir(_cfg(), out, exact=False, progress=crash_in_stage_1, checkpoint_every=1)
+    assert (out / EXPANSION_FILE).is_file() and not (out / "checkpoint.npz").exists()
+    summary = solve_in_dir(_cfg(), out, resume=True, exact=False)[2]
+    assert summary["expansion"]["stage_outer_iterations"] == [1, 1, 1]
+    got, _ = load_solution(out / "solution.npz")
+    want, _ = load_solution(ref_out / "solution.npz")
+    for key in ("theta", "a", "states"):
+        np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-12)
