@@ -264,16 +264,16 @@ def check_fit_report(out: Path, iterations: int, *, seed: int = 7) -> dict:
 
 def check_timing(path: Path, sizes: list[int]) -> None:
     """timing.json: one row per size; F_exact against a plain numpy O(N^2) sum over the same positions (the
-    start cloud drawn from numpy's default_rng(0) in order of size), F_expanded against the shipped features
-    evaluated in numpy, the derived columns recomputed from the row. Measured (float32 run, N = 100, 300): F_exact
-    to 1.3e-7, F_expanded to 4.3e-8 relative: rtol 2e-6."""
-    from mfcx._presets import shipped_weights_path
+    start cloud drawn from numpy's default_rng(0) in order of size), F_expanded against the preset's features (the
+    Nystrom map, ``zeta(x) = W k(Z, x)``) evaluated in numpy, the derived columns recomputed from the row.
+    Measured (float32 run, N = 100, 300): F_exact to 1.3e-7 relative: rtol 2e-6."""
+    from mfcx._presets import PRESETS, build_problem
 
     timing = json.loads(path.read_text())
     rows = timing["rows"]
     assert [r["N"] for r in rows] == sizes
-    with np.load(shipped_weights_path(True), allow_pickle=False) as f:
-        w1, b1, w2, b2 = (f[k].astype(np.float64) for k in ("w1", "b1", "w2", "b2"))
+    features = build_problem(PRESETS["quadrotor"]).expansion.features
+    Z, W = (np.asarray(x, dtype=np.float64) for x in (features.landmarks, features.W))
     alpha1 = 5e4  # the quadrotor preset's kernel weight (PROBLEMS.md)
     rng = np.random.default_rng(0)
     for r in rows:
@@ -281,7 +281,7 @@ def check_timing(path: Path, sizes: list[int]) -> None:
         p = rng.normal(size=(n, 3)) * np.sqrt(0.8) + np.array([0.0, -0.5, 0.0])
         F = alpha1 * np.exp(-cdist(p, p, "sqeuclidean") / 2).sum() / (2 * n * n)  # F = 1/(2N^2) sum_ij K
         np.testing.assert_allclose(r["F_exact"], F, rtol=2e-6)
-        c = np.sqrt(alpha1) * (np.tanh(p @ w1.T + b1) @ w2.T + b2).mean(axis=0)  # zeta = sqrt(alpha1) zeta~, K_r = I
+        c = (alpha1 * np.exp(-cdist(p, Z, "sqeuclidean") / 2) @ W.T).mean(axis=0)  # K_r = I
         np.testing.assert_allclose(r["F_expanded"], 0.5 * c @ c, rtol=2e-6)
         assert r["rel_error"] == pytest.approx(abs(r["F_expanded"] - r["F_exact"]) / abs(r["F_exact"]), rel=1e-12)
         assert r["ratio"] == pytest.approx(r["exact_s"] / r["expanded_s"], rel=1e-12)
@@ -303,7 +303,8 @@ def test_fit_kernel_and_interaction_timing_commands(tmp_path, cli):
 
     # a solve with the fitted weights (a process, as a user runs it) carries exactly those weights in dual.npz
     res = mfcx_process(
-        "solve", "quadrotor", "--no-plots", "--agents", "6", "--set", f'features.file="{out / "features.npz"}"',
+        "solve", "quadrotor", "--no-plots", "--agents", "6", "--set", 'features.type="neural"',
+        "--set", f'features.file="{out / "features.npz"}"',
         "--out", str(tmp_path / "s"), "--quiet", *TOY,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr

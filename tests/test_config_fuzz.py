@@ -69,23 +69,27 @@ JACOBI = "solver.jacobi"  # shrink in (0, 1]; grow, restart >= 1 (1 itself allow
 FALLBACK = "solver.fallback"  # first, then: a loop other than fallback; patience 1 to 10^6; progress in (0, 1]
 LOOPS = ("anderson", "jacobi", "proximal")  # the outer loops a fallback may run (not itself)
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
+POSITIVE += ["features.spread"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
 POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSON}.regularisation"]
 POSITIVE += [f"{JACOBI}.weight", f"{JACOBI}.min_weight"]
 ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
-AT_LEAST = {f"{ANDERSON}.restart": 1, f"{JACOBI}.grow": 1, f"{JACOBI}.restart": 1}  # >= a bound other than 0
+AT_LEAST = {f"{ANDERSON}.restart": 1, f"{JACOBI}.grow": 1, f"{JACOBI}.restart": 1, "expansion.growth": 1}  # >= a bound
 AT_MOST = {
     f"{JACOBI}.shrink": 1,
     f"{FALLBACK}.progress": 1,
     f"{FALLBACK}.restart_above": 1,
 }  # finite numbers > 0 and <= a bound (the bound allowed)
-NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol"]
+NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol", "expansion.tol"]
 INTS = {
     "problem.n": (1, 100_000),
     "problem.agents": (1, 100_000_000),
     "problem.seed": (0, 2**31 - 1),
     "features.r": (2, 100_000),
     "features.seed": (0, 2**31 - 1),
+    "expansion.refinements": (0, 100),
+    "expansion.check_every": (0, 1_000_000),
+    "expansion.max_r": (2, 100_000),
     "solver.max_outer": (1, 10_000_000),
     "solver.chunk": (1, 10_000_000),
     **{f"{t}.memory": (1, 1000) for t in L_BFGS_TABLES},
@@ -102,7 +106,7 @@ CHOICES = {
     "problem.scheme": ("euler", "rk4"),
     "problem.obstacles": ("none", "paper", "offset", "smooth"),
     "kernel.type": ("gaussian", "imq"),
-    "features.type": ("neural", "rff"),
+    "features.type": ("nystrom", "neural", "rff"),
     "solver.precision": ("float32", "float64"),
     "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
     "solver.outer": ("fallback", *LOOPS),
@@ -340,10 +344,13 @@ INCONSISTENT = st.one_of(
             'features.type: "rff" (random Fourier features) needs kernel.type = "gaussian"',
         )
     ),
-    st.just(({"kernel": {"type": "imq"}}, "features.file: expected a weights file")),  # shipped weights: Gaussian
+    # the shipped network fits the Gaussian kernel with sigma = 1 (Nystrom features, the default, fit any kernel)
+    st.just(({"kernel": {"type": "imq"}, "features": {"type": "neural"}}, "features.file: expected a weights file")),
     st.floats(0.01, 100)
     .filter(lambda x: x != 1.0)
-    .map(lambda s: ({"kernel": {"sigma": s}}, "features.file: expected a weights file")),
+    .map(
+        lambda s: ({"kernel": {"sigma": s}, "features": {"type": "neural"}}, "features.file: expected a weights file")
+    ),
     st.floats(1e-3, 1e8).map(
         lambda a: (
             {"problem": {"obstacles": "none", "alpha2": a}},
@@ -778,11 +785,14 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     mu_min = value(f"{ILQR}.mu_min")
     field(f"{ILQR}.mu_max", _at_least(mu_min), keep=value(f"{ILQR}.mu_max") >= mu_min)
     gaussian = expected["kernel"]["type"] == "gaussian"
-    kinds = ("neural", "rff") if gaussian else ("neural",)
-    rff = field("features.type", st.sampled_from(kinds), keep=expected["features"]["type"] in kinds) == "rff"
-    if rff:
+    kinds = ("nystrom", "neural", "rff") if gaussian else ("nystrom", "neural")
+    kind = field("features.type", st.sampled_from(kinds), keep=expected["features"]["type"] in kinds)
+    if kind == "rff":
         field("features.r", st.integers(1, 50_000).map(lambda k: 2 * k), keep=expected["features"]["r"] % 2 == 0)
         field("features.file", st.text(max_size=30).filter(lambda s: "\0" not in s))  # unused: any path text
+    elif kind == "nystrom":  # any kernel, any r; no weights file (refused: it is the network's)
+        field("features.r", _int_in(2, 100_000))
+        field("features.file", st.just(""), keep=not expected["features"]["file"])
     else:
         field("features.r", _int_in(2, 100_000))
         if gaussian and expected["kernel"]["sigma"] == 1.0:  # the shipped weights fit
@@ -916,7 +926,10 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ({"problem": {"target": [0, 0, 7]}}, "problem.target: expected 12 numbers (the state dimension"),
         ({"problem": {"dynamics": "double-integrator"}}, "problem.x_mean: expected 6 numbers"),
         ({"problem": {"oops": 1}}, "problem.oops: unknown key (expected one of dynamics, mass"),
-        ({"oops": {}}, "oops: unknown key (expected one of preset, name, problem, kernel, features, solver)"),
+        (
+            {"oops": {}},
+            "oops: unknown key (expected one of preset, name, problem, kernel, features, expansion, solver)",
+        ),
         ({"problem": 3}, "problem: expected a table"),
         ({"name": "../../etc"}, "name: expected 1 to 100 letters"),
         ({"kernel": {"type": "imq"}, "features": {"type": "rff"}}, 'needs kernel.type = "gaussian"'),
@@ -1198,7 +1211,10 @@ def _named_cases(tmp_path: Path) -> list[tuple[list[str], str]]:
         (["solve", "quadrotor", "--set", "problem.cov=-0.8"], "problem.cov: expected a finite number > 0"),
         (["solve", "quadrotor", "--set", "solver.lbfgs.steps=[]"], "solver.lbfgs.steps: expected a list of 1 to 64"),
         (["solve", "quadrotor", "--set", "solver.gamma=3"], "solver.gamma: moved to solver.proximal.gamma"),
-        (["solve", "quadrotor", "--set", "kernel.type=imq"], "features.file: expected a weights file"),
+        (
+            ["solve", "quadrotor", "--set", "kernel.type=imq", "--set", 'features.type="neural"'],
+            "features.file: expected a weights file",
+        ),
         (["solve", "quadrotor", "--agents", "-5"], "problem.agents: expected an integer from 1"),
         (["coupled", "quadrotor", "--set", "problem.n=0"], "problem.n: expected an integer from 1"),
         (["reuse", str(tmp_path), "--agents", "4"], "not a run directory"),

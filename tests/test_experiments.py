@@ -73,21 +73,26 @@ def check_coupled_vs_pd(out, stdout: str) -> None:
 
 def check_reuse(out, stdout: str) -> None:
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["sizes"] == [6, 10] and metrics["test_agents"] == 10
+    assert metrics["sizes"] == [6, 10] and metrics["test_agents"] == 10 and metrics["seeds"] == [1]
     with np.load(out / "a_star.npz", allow_pickle=False) as z:
-        assert sorted(k for k in z.files if k != "__meta__") == ["a_10", "a_6"]
-        a = {n: z[f"a_{n}"].astype(np.float64) for n in (6, 10)}
-    assert all(x.shape == (STEPS, 50) for x in a.values())  # n steps x r features
+        assert sorted(k for k in z.files if k != "__meta__") == ["a_seed1_N10", "a_seed1_N6"]
+        a = {n: z[f"a_seed1_N{n}"].astype(np.float64) for n in (6, 10)}
+    assert all(x.shape == (STEPS, 100) for x in a.values())  # n steps x r features (the Nystrom prior's)
     ref = a[10]  # the largest estimate is the reference
     rel_a = [np.linalg.norm(a[n] - ref) / np.linalg.norm(ref) for n in (6, 10)]
+    (seed,) = metrics["per_seed"]
     # computed in float32 by the experiment, in float64 here: measured 6e-8 relative
-    np.testing.assert_allclose(metrics["rel_a_difference"], rel_a, rtol=1e-6)
+    np.testing.assert_allclose(seed["rel_a_difference"], rel_a, rtol=1e-6)
+    np.testing.assert_allclose(metrics["rel_a_difference"]["mean"], rel_a, rtol=1e-6)  # one seed: its values
+    assert metrics["rel_a_difference"]["std"] == [0.0, 0.0]
     assert rel_a[0] > 0.01  # two estimates from different swarms differ
-    rel_z = metrics["rel_trajectory_difference"]  # the trajectories themselves are not written: only their shape
-    assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf
+    for key in ("rel_trajectory_difference", "rel_trajectory_difference_tight"):
+        rel_z = seed[key]  # the trajectories themselves are not written: only their shape
+        assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf, key
+    assert 0 <= seed["reference_default_vs_tight"] < np.inf
     for n in (6, 10):
-        est = json.loads((out / f"estimate-N{n}.json").read_text())
-        assert est["agents"] == n
+        est = json.loads((out / f"estimate-seed1-N{n}.json").read_text())
+        assert est["agents"] == n and est["expansion"]["tol"] == 0  # the estimates share the prior's features
         assert est["outer_iterations"] == QUICK_OUTER or est["converged"]
         assert len(est["min_pair_distance_per_step"]) == STEPS
     for name in ("reuse.png", "reuse.svg", "reuse-trajectories.png", "reuse-trajectories.svg", "trajectories-a6.png"):

@@ -124,23 +124,25 @@ def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
 
 
 def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
-    """The issue's small-swarm target, float64, default solver (nothing swept): the primal-dual solve converges and
-    its exact J (the exact kernel, no expansion) is within 1 % of the coupled exact-kernel L-BFGS solve from the
-    same start. Measured: the dual loop stalls, the fallback switches at update 28 and converges at 104; J is
-    0.79 % above the coupled optimum (7808.2 against 7747.2)."""
+    """The issue's small-swarm target, float64, default solver and expansion target (nothing swept): the
+    primal-dual solve converges and its exact J (the exact kernel, no expansion) is within 1 % of the coupled
+    exact-kernel L-BFGS solve from the same start. Measured: the expansion is refitted at updates 25 and 75 (its
+    error along the solution 35 % and 7.9 % before, 0.6 % after), the solve converges after 192 updates, and its J
+    is 0.66 % BELOW the coupled solve's (whose L-BFGS stops in a worse local minimum). With the network features
+    of the paper the primal-dual ended 0.79 % above it."""
     problem, x0 = _quadrotors(20)
-    sol = mfcx.PrimalDual().solve(problem, x0)
+    problem, sol, report = mfcx.solve_with_target(mfcx.PrimalDual(), problem, x0)
     assert sol.converged, sol.final
     coupled = mfcx.Coupled(form="exact").solve(problem, x0)
     assert coupled.converged
     J_pd = mfcx.exact_objective(problem, x0, sol.theta)
     J_c = mfcx.exact_objective(problem, x0, coupled.theta)
-    assert J_pd <= 1.01 * J_c, (J_pd, J_c)
+    assert J_pd <= 1.01 * J_c, (J_pd, J_c, report)
 
 
 def test_an_unconverged_solve_returns_its_best_iterate():
     """Out of budget, the primal-dual returns the iterate with the lowest J_r: the plain step with a too large
-    gamma makes J_r go up and down (measured: the lowest at update 3 of 10). The returned controls are that
+    gamma makes J_r go up and down (measured: the lowest at update 6 of 10). The returned controls are that
     iterate's: the same bits as a solve stopped there, and their J_r recomputed by the coupled objective is the
     lowest recorded."""
     problem, x0 = _quadrotors(6, seed=4, steps=10)

@@ -231,24 +231,35 @@ def check_dual(fig, a: np.ndarray, T: float) -> None:
 
 
 def check_kernel(fig, dual: dict, n: int = N_STEPS, alpha1: float = 5e4) -> None:
-    """K, K_r and K_r - K on the x-y square m ± 3 through m = m_{n/2}, evaluated here in numpy from dual.npz.
+    """K, K_r and K_r - K on the x-y square m ± 3 through m, evaluated here in numpy from dual.npz.
 
-    m_k is the straight reference path from the start mean (0, -0.5, 0) to the target (0, 0, 7) (README,
-    "centred features"); K_r(x, m) = s² ζ̃(x − m)ᵀ K_r ζ̃(0) with the stored network, scale s and K_r. Measured:
-    the figure's arrays equal these to 7e-16 of max K.
+    Centred features: m = m_{n/2}, the straight reference path from the start mean (0, -0.5, 0) to the target
+    (0, 0, 7) (README, "centred features"), and K_r(x, m) = zeta(x - m)^T K_r zeta(0). The stored map is the
+    network (s^2 zeta~ with its scale s) or Nystrom features, ``zeta(x) = W k(Z, x)`` with the Gaussian kernel;
+    Nystrom features with per-step landmarks are uncentred and the square is through the mean of step n/2's
+    landmarks. Measured: the figure's arrays equal these to 7e-16 of max K.
     """
     k = n // 2
-    m = np.array([0.0, -0.5, 0.0]) + k / n * (TARGET - np.array([0.0, -0.5, 0.0]))
+    fmeta = dual["meta"]["features"]
+    per_step = fmeta["type"] == "nystrom" and fmeta["per_step"]
+    if per_step:
+        m = dual["features.landmarks"][k - 1].mean(axis=0)
+    else:
+        m = np.array([0.0, -0.5, 0.0]) + k / n * (TARGET - np.array([0.0, -0.5, 0.0]))
     X, Y = np.meshgrid(np.linspace(m[0] - 3, m[0] + 3, 120), np.linspace(m[1] - 3, m[1] + 3, 120))
     K = alpha1 * np.exp(-((X - m[0]) ** 2 + (Y - m[1]) ** 2) / 2)
 
     def zeta(x):
-        hidden = np.tanh(x @ dual["features.w1"].T + dual["features.b1"])
-        return hidden @ dual["features.w2"].T + dual["features.b2"]
+        if fmeta["type"] == "neural":
+            hidden = np.tanh(x @ dual["features.w1"].T + dual["features.b1"])
+            return fmeta["scale"] * (hidden @ dual["features.w2"].T + dual["features.b2"])
+        z = dual["features.landmarks"][k - 1] if per_step else dual["features.landmarks"]
+        w = dual["features.W"][k - 1] if per_step else dual["features.W"]
+        return alpha1 * np.exp(-np.sum((x[..., None, :] - z) ** 2, axis=-1) / 2) @ w.T
 
-    d = np.stack([X.ravel() - m[0], Y.ravel() - m[1], np.zeros(X.size)], axis=1)
-    scale = dual["meta"]["features"]["scale"]
-    Kr = (scale**2 * zeta(d) @ dual["K_r"] @ zeta(np.zeros(3))).reshape(X.shape)
+    pts = np.stack([X.ravel(), Y.ravel(), np.full(X.size, m[2])], axis=1)
+    y0 = m if per_step else np.zeros(3)
+    Kr = (zeta(pts if per_step else pts - m) @ dual["K_r"] @ zeta(y0)).reshape(X.shape)
     for ax, want in zip(fig.axes[:3], (K, Kr, Kr - K), strict=True):
         (mesh,) = ax.collections
         np.testing.assert_allclose(

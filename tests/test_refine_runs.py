@@ -42,21 +42,25 @@ def refined_run(tmp_path_factory):
 def test_a_run_above_its_target_refits_and_says_what_it_did(refined_run):
     out, problem, sol, summary = refined_run
     report = summary["expansion"]
-    assert report["stage_outer_iterations"] == [1, 1, 1] and len(report["refinements"]) == 2
-    assert report["met"] is False and report["tol"] == 1e-9
+    assert summary["expansion_stage_iterations"] == [1, 1, 1] and report["refinements"] == 2
+    assert report["met"] is False and report["tol"] == 1e-9 and report["per_step_landmarks"] is True
     assert [h["expansion_stage"] for h in sol.history] == [0, 1, 2]
     assert [h["iteration"] for h in sol.history] == [1, 2, 3]
     feats = problem.expansion.features
     assert isinstance(feats, NystromFeatures) and feats.stepwise and feats.m == 8  # min(r, N): every agent
     # the reported error is the exact-kernel certificate of the final expansion along the final trajectories
-    assert report["error"] == pytest.approx(expansion_error(problem, sol.states), rel=1e-12)
+    final = expansion_error(problem, sol.states)
+    assert summary["kernel_rel_error"] == pytest.approx(final, rel=1e-12)
+    assert report["interaction_rel_error_max"] == pytest.approx(final["interaction_rel_error_max"], rel=1e-12)
     # each refit places the landmarks on the agents of the stage before: with N <= r it reproduces their
-    # interaction exactly (Nystrom is exact at its landmarks), so what remains is the last stage's motion
+    # interaction exactly (Nystrom is exact at its landmarks; up to the map's float32 values, 1e-7), so what
+    # remains is the last stage's motion
     exact_fit = expansion_error(refit_expansion(problem, sol.states, 100), sol.states)
-    assert exact_fit["interaction_rel_error_max"] < 1e-9 and exact_fit["pair_rel_error"] < 1e-8
-    before = report["refinements"][0]["error_before"]["interaction_rel_error_max"]
-    assert report["error"]["interaction_rel_error_max"] < before
-    assert json.loads((out / "summary.json").read_text())["expansion"]["refinements"][1]["landmarks"] == 8
+    assert exact_fit["interaction_rel_error_max"] < 1e-6 and exact_fit["pair_rel_error"] < 1e-5
+    steps = summary["expansion_refinements"]
+    assert [s["at_stage_iteration"] for s in steps] == [1, 1] and [s["landmarks"] for s in steps] == [8, 8]
+    assert final["interaction_rel_error_max"] < steps[0]["error_before_max"]
+    assert json.loads((out / "summary.json").read_text())["expansion_refinements"] == steps
     assert (out / EXPANSION_FILE).is_file()
 
 
@@ -84,7 +88,7 @@ def test_a_crash_between_stages_resumes_to_the_uninterrupted_result(refined_run,
         solve_in_dir(_cfg(), out, exact=False, progress=crash_in_stage_1, checkpoint_every=1)
     assert (out / EXPANSION_FILE).is_file() and not (out / "checkpoint.npz").exists()
     summary = solve_in_dir(_cfg(), out, resume=True, exact=False)[2]
-    assert summary["expansion"]["stage_outer_iterations"] == [1, 1, 1]
+    assert summary["expansion_stage_iterations"] == [1, 1, 1]
     got, _ = load_solution(out / "solution.npz")
     want, _ = load_solution(ref_out / "solution.npz")
     for key in ("theta", "a", "states"):

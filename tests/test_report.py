@@ -51,8 +51,10 @@ def check_summary_table(text: str, summary: dict) -> None:
     assert set(rows) == set(want), set(rows) ^ set(want)
     for key, val in want.items():
         shown = html.unescape(rows[key])
-        if isinstance(val, list):
+        if isinstance(val, list) and val and all(isinstance(x, (int, float)) for x in val):
             assert shown == f"{len(val)} values, min {min(val):.4g}, max {max(val):.4g}", key
+        elif isinstance(val, list):  # other lists (e.g. the expansion's refinements) as they are
+            assert shown == str(val), key
         elif isinstance(val, float):
             assert float(shown) == pytest.approx(val, rel=5e-6), key
         else:

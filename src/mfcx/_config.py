@@ -165,10 +165,15 @@ class FeaturesConfig:
         _int("features.r", self.r, 2, 100_000)
         if not isinstance(self.centred, bool):
             raise ValueError(f"features.centred: expected true or false, got {_show(self.centred)}")
-        _number("features.spread", self.spread, maximum=1e3)
+        _number("features.spread", self.spread)
         _int("features.seed", self.seed, 0, MAX_SEED)
         if self.type == "rff" and self.r % 2:
             raise ValueError(f"features.r: expected an even number for random Fourier features, got {self.r}")
+        if self.type == "nystrom" and self.file:
+            raise ValueError(
+                'features.file: a weights file is read by features.type = "neural", got features.type = "nystrom" '
+                '(the default): set features.type = "neural" to use it'
+            )
 
 
 @dataclass(frozen=True)
@@ -179,13 +184,17 @@ class ExpansionConfig:
     # ends above it, Nystrom landmarks are refitted on the swarm and the solve continues (0: no target)
     tol: float = 0.05
     refinements: int = 2  # refits at most per solve
+    # check the expansion every this many outer iterations during a stage too (the stage then goes on where it
+    # stopped, the same iterates, when the target is met), not only when it converges (0: only then)
+    check_every: int = 25
     growth: float = 1.5  # landmarks x this at each refit after the first (the first only moves them)
     max_r: int = 400  # the most landmarks a refit may use
 
     def __post_init__(self) -> None:
-        _number("expansion.tol", self.tol, strict=False, maximum=1e6)
+        _number("expansion.tol", self.tol, strict=False)
         _int("expansion.refinements", self.refinements, 0, 100)
-        _number("expansion.growth", self.growth, minimum=1.0, strict=False, maximum=100.0)
+        _int("expansion.check_every", self.check_every, 0, 1_000_000)
+        _number("expansion.growth", self.growth, minimum=1.0, strict=False)
         _int("expansion.max_r", self.max_r, 2, 100_000)
 
 

@@ -222,46 +222,92 @@ def run_reuse(
     plots: bool,
     sizes=(100, 400, 800, 1000),
     test_agents: int = 1000,
+    seeds=(1, 2, 3, 4),
+    tight: float = 0.1,
 ) -> dict:
-    """Estimate a with N agents, re-solve the primal for the same fresh agents with each a (paper Fig. 6, 8)."""
+    """Estimate a with N agents, re-solve the primal for the same fresh agents with each a (paper Fig. 6, 8).
+
+    For every seed: a*_N from a solve of N agents (initial states of that seed), for each N in ``sizes``; then
+    ``test_agents`` fresh agents (their own seed) solved primal-only with each a*_N, to the run's primal tolerance
+    (the paper's averaged criterion) and to ``tight`` times it. Reported per seed and as mean and spread over the
+    seeds: ``||z(a*_N) - z(a*_ref)|| / ||z(a*_ref)||`` (the fresh agents' trajectories) and ``||a*_N - a*_ref|| /
+    ||a*_ref||``, ref the largest N; and, for a*_ref, the difference between its two reuses (what stopping at the
+    averaged criterion alone leaves in the trajectories). All estimates share the config's features (the Nystrom
+    prior; ``expansion.tol = 0``): a's of different feature maps could not be compared entry by entry.
+    """
     base = PRESETS["quadrotor"]
     if quick:
-        sizes, test_agents = (6, 10), 10
+        sizes, test_agents, seeds = (6, 10), 10, seeds[:1]
+    base = replace(base, expansion=replace(base.expansion, tol=0.0))
     ref_n = sizes[-1]
-    a_star, trajs = {}, {}
+    per_seed, a_store, trajs = [], {}, {}
     with rd.RunWriter(out, force) as w:
-        for n in sizes:
-            cfg = with_agents(base, n, seed=1)
-            if quick:
-                cfg = _quick(cfg, n)
-            _log(quiet, f"reuse: estimating a with N = {n}")
-            problem, sol, summary = solve_config(cfg, exact=False)
-            a_star[n] = sol.a
-            w.json(f"estimate-N{n}.json", _clean(summary))
-        test_cfg = with_agents(base if not quick else _quick(base, test_agents), test_agents, seed=12345)
-        problem = build_problem(test_cfg)
-        x0 = problem.initial.sample(test_agents, 12345)
-        for n in sizes:
-            _log(quiet, f"reuse: primal only for {test_agents} fresh agents with a*_{n}")
-            trajs[n] = reuse(problem, a_star[n], x0, test_cfg).states
-        ref_z, ref_a = trajs[ref_n], a_star[ref_n]
-        rel_traj = [float(np.linalg.norm(trajs[n] - ref_z) / np.linalg.norm(ref_z)) for n in sizes]
-        rel_a = [float(np.linalg.norm(a_star[n] - ref_a) / np.linalg.norm(ref_a)) for n in sizes]
+        for seed in seeds:
+            a_star, estimates = {}, {}
+            for n in sizes:
+                cfg = with_agents(base, n, seed=seed)
+                if quick:
+                    cfg = _quick(cfg, n)
+                _log(quiet, f"reuse: seed {seed}: estimating a with N = {n}")
+                _, sol, summary = solve_config(cfg, exact=False)
+                a_star[n] = sol.a
+                a_store[f"a_seed{seed}_N{n}"] = sol.a
+                estimates[n] = {"converged": bool(sol.converged), "outer_iterations": sol.outer_iterations}
+                w.json(f"estimate-seed{seed}-N{n}.json", _clean(summary))
+            test_seed = 10_000 + seed
+            test_cfg = with_agents(base if not quick else _quick(base, test_agents), test_agents, seed=test_seed)
+            tight_cfg = replace(test_cfg, solver=replace(test_cfg.solver, tol=test_cfg.solver.tol * tight))
+            problem = build_problem(test_cfg)
+            x0 = problem.initial.sample(test_agents, test_seed)
+            z, z_tight, passes = {}, {}, {}
+            for n in sizes:
+                _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
+                z[n] = reuse(problem, a_star[n], x0, test_cfg).states
+                sol_t = reuse(problem, a_star[n], x0, tight_cfg)
+                z_tight[n], passes[n] = sol_t.states, sol_t.outer_iterations
+            trajs = z_tight if seed == seeds[0] else trajs
+
+            def rel(x, y):
+                return float(np.linalg.norm(x - y) / np.linalg.norm(y))
+
+            per_seed.append(
+                {
+                    "seed": seed,
+                    "estimates": {str(n): estimates[n] for n in sizes},
+                    "rel_trajectory_difference": [rel(z[n], z[ref_n]) for n in sizes],
+                    "rel_trajectory_difference_tight": [rel(z_tight[n], z_tight[ref_n]) for n in sizes],
+                    "rel_a_difference": [rel(a_star[n], a_star[ref_n]) for n in sizes],
+                    "reference_default_vs_tight": rel(z[ref_n], z_tight[ref_n]),
+                    "tight_reuse_passes": [passes[n] for n in sizes],
+                }
+            )
+        keys = ("rel_trajectory_difference", "rel_trajectory_difference_tight", "rel_a_difference")
+        stats = {
+            key: {
+                "mean": np.mean([s[key] for s in per_seed], axis=0).tolist(),
+                "std": np.std([s[key] for s in per_seed], axis=0).tolist(),
+            }
+            for key in keys
+        }
         results = {
             "sizes": list(sizes),
             "test_agents": test_agents,
-            "rel_trajectory_difference": rel_traj,
-            "rel_a_difference": rel_a,
+            "seeds": list(seeds),
+            "tight_factor": tight,
+            "per_seed": per_seed,
+            **stats,
+            "reference_default_vs_tight": float(np.mean([s["reference_default_vs_tight"] for s in per_seed])),
+            "paper": {"sizes": [100, 400, 800], "rel_trajectory_difference": [0.0302, 0.0301, 0.0304]},
         }
-        _io.write_npz(
-            w.path("a_star.npz"), {f"a_{n}": a_star[n] for n in sizes}, {"format": "mfcx.reuse-a", "version": 1}
-        )
+        _io.write_npz(w.path("a_star.npz"), a_store, {"format": "mfcx.reuse-a", "version": 2})
         w.json("metrics.json", results)
         if plots:
             from . import plots as pl
 
             target = test_cfg.problem.target[:3]
-            pl.save_all(pl.reuse_summary(list(sizes), rel_traj, rel_a), w.tmp, "reuse")
+            traj_runs = np.array([s["rel_trajectory_difference_tight"] for s in per_seed])
+            a_runs = np.array([s["rel_a_difference"] for s in per_seed])
+            pl.save_all(pl.reuse_summary(list(sizes), traj_runs, a_runs), w.tmp, "reuse")
             pl.save_all(pl.reuse_trajectories(trajs, target), w.tmp, "reuse-trajectories")
             pl.save(
                 pl.trajectories(trajs[sizes[0]], target, title=f"{test_agents} fresh agents, a* from N = {sizes[0]}"),

@@ -93,11 +93,18 @@ class NystromFeatures(FeatureMap):
             )
 
     @staticmethod
-    def from_landmarks(kernel: Kernel, landmarks: object) -> NystromFeatures:
+    def from_landmarks(kernel: Kernel, landmarks: object, *, float32_values: bool = False) -> NystromFeatures:
         """The Nystrom map of ``kernel`` at ``landmarks``, (m, dim) shared or (n, m, dim) per step:
-        ``W = K_ZZ^{-1/2}`` of each landmark set (symmetric, computed in float64)."""
+        ``W = K_ZZ^{-1/2}`` of each landmark set (symmetric, computed in float64).
+
+        ``float32_values``: landmarks and ``W`` rounded to float32 values (``W`` from the rounded landmarks), so that
+        the map is the same, bit for bit, whatever precision JAX runs in: a problem built in a float64 session has the
+        fingerprint of its rebuild in a float32 one (what the pipeline's maps do; the rounding changes the kernel
+        values by about 1e-7 relative, far below the expansion's own error)."""
         shape = (None, None, kernel.dim) if np.ndim(landmarks) == 3 else (None, kernel.dim)
         z = np.asarray(v.finite_array("features.landmarks", landmarks, shape), dtype=np.float64)
+        if float32_values:
+            z = z.astype(np.float32).astype(np.float64)
         if z.shape[-2] < 1:
             raise ValueError("features.landmarks: expected at least one landmark, got none")
         sets = z if z.ndim == 3 else z[None]
@@ -108,6 +115,8 @@ class NystromFeatures(FeatureMap):
             )
         W = np.stack([_whitening(g) for g in grams])
         W = W if z.ndim == 3 else W[0]
+        if float32_values:
+            W = W.astype(np.float32).astype(np.float64)
         dtype = jnp.result_type(float)
         return NystromFeatures(jnp.asarray(z, dtype), jnp.asarray(W, dtype), kernel)
 
@@ -210,24 +219,56 @@ def kmeans_landmarks(points: object, m: int, seed: int = 0) -> np.ndarray:
     return centres[used]
 
 
-def fit_nystrom(kernel: Kernel, points: object, r: int, seed: int = 0) -> NystromFeatures:
-    """Nystrom features of ``kernel`` with ``r`` landmarks at the k-means centres of ``points`` (M, dim)."""
-    return NystromFeatures.from_landmarks(kernel, kmeans_landmarks(points, r, seed))
+def fit_nystrom(
+    kernel: Kernel, points: object, r: int, seed: int = 0, *, float32_values: bool = False
+) -> NystromFeatures:
+    """Nystrom features of ``kernel`` with ``r`` landmarks at the k-means centres of ``points`` (M, dim)
+    (``float32_values``: see :meth:`NystromFeatures.from_landmarks`)."""
+    return NystromFeatures.from_landmarks(kernel, kmeans_landmarks(points, r, seed), float32_values=float32_values)
 
 
-def fit_nystrom_steps(kernel: Kernel, positions: object, r: int, seed: int = 0) -> NystromFeatures:
-    """Nystrom features with per-step landmarks: at every step ``k`` the k-means centres of the positions
-    ``positions[:, k]`` ((N, n, dim); ``min(r, N)`` landmarks, the same number at every step)."""
+def fit_nystrom_steps(
+    kernel: Kernel,
+    positions: object,
+    r: int,
+    seed: int = 0,
+    *,
+    window: int = 2,
+    spread: float = 0.5,
+    copies: int = 3,
+    max_points: int = 4000,
+    float32_values: bool = False,
+) -> NystromFeatures:
+    """Nystrom features with per-step landmarks: at every step ``k``, ``r`` landmarks at the k-means centres of the
+    positions ``positions`` ((N, n, dim)) of steps ``k - window .. k + window``, each also with ``copies`` copies
+    moved by ``spread`` kernel widths at random (at most ``max_points`` of them, a fixed random subsample).
+
+    The neighbouring steps and the moved copies make the landmarks cover the neighbourhood of the swarm, not only
+    the points it occupied: an optimiser that moves the agents a little finds no hole in the expansion there (with
+    landmarks exactly at the agents' positions, the interaction between them is exact and falls away from them:
+    measured at 20 quadrotors, the continued solve then moved the agents where the error was 82 %).
+    ``float32_values``: see :meth:`NystromFeatures.from_landmarks`.
+    """
     pos = np.asarray(v.finite_array("positions", positions, (None, None, kernel.dim)), dtype=np.float64)
-    m = min(v.positive_int("features.r", r), pos.shape[0])
+    r = v.positive_int("features.r", r)
+    _, n_steps, dim = pos.shape
+    width = float(getattr(kernel, "sigma", getattr(kernel, "c", 1.0)))
     rng = np.random.default_rng(seed)
+    clouds = []
+    for k in range(n_steps):
+        pts = pos[:, max(0, k - window) : k + window + 1].reshape(-1, dim)
+        pts = np.concatenate([pts] + [pts + spread * width * rng.standard_normal(pts.shape) for _ in range(copies)])
+        if pts.shape[0] > max_points:
+            pts = pts[rng.choice(pts.shape[0], max_points, replace=False)]
+        clouds.append(pts)
+    m = min(r, min(c.shape[0] for c in clouds))
     sets = []
-    for k in range(pos.shape[1]):
-        z = kmeans_landmarks(pos[:, k], m, seed + k)
-        if z.shape[0] < m:  # clusters ended empty (repeated positions): agents' own positions make up the number
-            z = np.concatenate([z, pos[rng.choice(pos.shape[0], m - z.shape[0], replace=False), k]])
+    for k, pts in enumerate(clouds):
+        z = kmeans_landmarks(pts, m, seed + k)
+        if z.shape[0] < m:  # clusters ended empty (repeated positions): points of the cloud make up the number
+            z = np.concatenate([z, pts[rng.choice(pts.shape[0], m - z.shape[0], replace=False)]])
         sets.append(z)
-    return NystromFeatures.from_landmarks(kernel, np.stack(sets))
+    return NystromFeatures.from_landmarks(kernel, np.stack(sets), float32_values=float32_values)
 
 
 def _x64():

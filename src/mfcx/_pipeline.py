@@ -22,7 +22,7 @@ from ._metrics import swarm_metrics
 from ._presets import FROM_CONFIG, PRESETS, build_initial, build_kernel, build_problem, build_solver
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
-from ._refine import Stage, solve_to_tolerance, solve_with_target
+from ._refine import Stage, solve_to_tolerance, solve_with_target, stage_runner
 from .outer import Reuse
 
 SUMMARY_KEYS = (
@@ -219,20 +219,14 @@ def solve_in_dir(
             rd.save_dual(out / "dual.npz", problem, reuse_a)
     if on_start is not None:
         on_start()
-    pending = [state]
-
-    def solve_stage(prob: Problem, theta0, a0, budget: int) -> Solution:
-        resume_state = pending.pop() if pending else None
-        return replace(solver, max_outer=max(budget, 0)).solve(
-            prob,
-            x0,
-            theta0=theta0,
-            a0=reuse_a if a0 is None else a0,
-            callback=progress,
-            resume=resume_state,
-            checkpoint=_checkpointer(out, prob, solver, checkpoint_every, on_checkpoint),
-            should_stop=should_stop,
-        )
+    run = stage_runner(
+        solver,
+        x0,
+        callback=progress,
+        should_stop=should_stop,
+        checkpointer=lambda prob: _checkpointer(out, prob, solver, checkpoint_every, on_checkpoint),
+        a_default=reuse_a,
+    )
 
     def on_refine(prob: Problem, theta0, a0, steps: list[dict], finished: list[Stage]) -> None:
         rd.save_refined(out / EXPANSION_FILE, prob, theta0, a0, _jsonable(steps), [s.to_dict() for s in finished])
@@ -242,13 +236,14 @@ def solve_in_dir(
         problem,
         target,
         cfg.solver.max_outer,
-        solve_stage,
+        run,
         on_refine=on_refine,
         done=done,
         refinements=refinements,
         start=start,
+        resume=state,
     )
-    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | {"expansion": report} | (meta or {})
+    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | report | (meta or {})
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
 
@@ -274,7 +269,7 @@ def solve_config(
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     problem, sol, report = solve_with_target(build_solver(cfg.solver), problem, x0, cfg.expansion, callback=progress)
-    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | {"expansion": report}
+    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | report
 
 
 def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]:

@@ -77,11 +77,12 @@ def shipped_weights_path(centred: bool = False) -> Path:
 
 
 def reference_path(cfg: RunConfig) -> np.ndarray:
-    """Centres ``m_1 .. m_n``: the straight line from the start mean's position to the target's, uniform in time."""
+    """Centres ``m_1 .. m_n``: the straight line from the start mean's position to the target's, uniform in time,
+    at float32 values (the same centres, and problem fingerprint, in a float32 and a float64 session)."""
     p0 = np.asarray(cfg.problem.x_mean[:3])
     p1 = np.asarray(cfg.problem.target[:3])
     s = np.arange(1, cfg.problem.n + 1) / cfg.problem.n
-    return p0 + s[:, None] * (p1 - p0)
+    return (p0 + s[:, None] * (p1 - p0)).astype(np.float32).astype(np.float64)
 
 
 def build_kernel(cfg: KernelConfig) -> Kernel:
@@ -147,7 +148,7 @@ def build_problem(
         pts = prior_points(initial, dynamics.position_dim, f.spread, f.seed)
         if not f.centred or not kernel.translation_invariant:
             pts = pts + np.asarray(p.x_mean[: dynamics.position_dim])  # uncentred: the cloud where it starts
-        features = fit_nystrom(kernel, pts, min(f.r, pts.shape[0]), f.seed)
+        features = fit_nystrom(kernel, pts, min(f.r, pts.shape[0]), f.seed, float32_values=True)
     elif features is None:
         features = build_features(cfg.features, kernel)
     if centers is FROM_CONFIG:

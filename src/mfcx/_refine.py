@@ -44,11 +44,13 @@ def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> d
 def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0) -> Problem:
     """The problem with Nystrom features of ``r`` landmarks per time step, placed at the k-means centres of the
     agents' positions at that step along ``states`` (at most :data:`MAX_FIT_AGENTS` agents, a fixed subsample):
-    every step's landmarks cover the swarm where it is then, so no reference path is needed (any kernel)."""
+    every step's landmarks cover the swarm where it is then, so no reference path is needed (any kernel). Its
+    arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of a float64 run is the
+    same map when a float32 session reuses it."""
     pos = positions_of(problem, states)
     if pos.shape[0] > MAX_FIT_AGENTS:
         pos = pos[np.sort(np.random.default_rng(seed).choice(pos.shape[0], MAX_FIT_AGENTS, replace=False))]
-    features = fit_nystrom_steps(problem.kernel, pos, r, seed)
+    features = fit_nystrom_steps(problem.kernel, pos, r, seed, float32_values=True)
     return replace(problem, expansion=KernelExpansion(features))
 
 
@@ -105,16 +107,89 @@ def refine(problem: Problem, sol: Solution, config: ExpansionConfig, done: int) 
     return new, a0
 
 
-def needs_refinement(error: dict, config: ExpansionConfig, sol: Solution, done: int, budget_left: int) -> bool:
-    """Whether to refit: the target is set and missed, refits and outer iterations are left, and the solve ended
-    at a fixed point (converged), so that the positions the features are fitted on are the solution's."""
+def needs_refinement(error: dict, config: ExpansionConfig, done: int, budget_left: int) -> bool:
+    """Whether to refit: the target is set and missed, and refits and outer iterations are left."""
     return (
         config.tol > 0
         and error["interaction_rel_error_max"] > config.tol
         and done < config.refinements
         and budget_left > 0
-        and bool(sol.converged)
     )
+
+
+class KeepLast:
+    """What the driver writes checkpoints to during a stage: the last snapshot is kept in memory (a check's
+    continuation resumes from it) and passed on to ``inner`` (a :class:`mfcx.Checkpointer`, or None)."""
+
+    def __init__(self, inner=None):
+        self.inner, self.last = inner, None
+
+    def due(self, iteration: int) -> bool:
+        return self.inner is not None and self.inner.due(iteration)
+
+    def write(self, snapshot) -> None:
+        self.last = snapshot
+        if self.inner is not None:
+            self.inner.write(snapshot)
+
+
+StageRun = tuple[Solution, object, bool]  # (solution, last snapshot or None, stopped for a check)
+
+
+def stage_runner(
+    solver,
+    x0: np.ndarray,
+    *,
+    callback: Callable[[dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    checkpointer: Callable[[Problem], object] | None = None,
+    a_default: np.ndarray | None = None,
+) -> Callable[..., StageRun]:
+    """The ``solve_stage`` of :func:`solve_to_tolerance` for a :class:`mfcx.PrimalDual`: ``run(problem, theta0, a0,
+    budget, resume, stop_at)`` solves at most ``budget`` outer iterations (``resume``: a snapshot of this stage to
+    continue from), stopping after iteration ``stop_at`` for a check of the expansion; the callback sees iterations
+    and times counted on from ``offset`` (the stages before: their iterations and seconds). ``checkpointer(problem)``
+    makes the stage's checkpointer; ``a_default`` is the ``a0`` when none is given (a reuse's fixed prices)."""
+
+    def run(
+        problem: Problem,
+        theta0,
+        a0,
+        budget: int,
+        resume=None,
+        stop_at: int | None = None,
+        offset: tuple[int, float] = (0, 0.0),
+    ) -> StageRun:
+        keep = KeepLast(None if checkpointer is None else checkpointer(problem))
+        seen = [0 if resume is None else resume.iteration]
+        check = [False]
+
+        def on_record(rec: dict) -> None:
+            seen[0] = rec["iteration"]
+            if callback is not None:  # numbered and timed on from the stages before
+                callback(
+                    rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
+                )
+
+        def stop() -> bool:
+            if should_stop is not None and should_stop():
+                return True
+            check[0] = stop_at is not None and seen[0] >= stop_at
+            return check[0]
+
+        sol = replace(solver, max_outer=max(budget, 0)).solve(
+            problem,
+            x0,
+            theta0=theta0,
+            a0=a_default if a0 is None else a0,
+            callback=on_record,
+            resume=resume,
+            checkpoint=keep,
+            should_stop=stop,
+        )
+        return sol, keep.last, check[0] and sol.stop_reason == "interrupted"
+
+    return run
 
 
 @dataclass(frozen=True)
@@ -151,24 +226,48 @@ def merge_stages(done: list[Stage], last: Solution) -> Solution:
             wall = t_offset + float(rec.get("wall_time_s", 0.0))
             history.append(rec | {"iteration": len(history) + 1, "expansion_stage": index, "wall_time_s": wall})
         t_offset = history[-1]["wall_time_s"] if history else t_offset
+    before = sum(s.outer_iterations for s in done)
+    final = dict(last.final)
+    if history:  # the final record's iteration and time are the merged history's
+        final |= {"iteration": len(history), "wall_time_s": history[-1]["wall_time_s"], "expansion_stage": len(done)}
+    if "best_iteration" in final:
+        best = final["best_iteration"] + before
+        final |= {"best_iteration": best, "iteration": best, "wall_time_s": history[best - 1]["wall_time_s"]}
     return replace(
         last,
         history=history,
+        final=final,
         wall_time_s=sum(s.wall_time_s for s in done) + last.wall_time_s,
         compile_time_s=sum(s.compile_time_s for s in done) + last.compile_time_s,
     )
 
 
 def report(config: ExpansionConfig, error: dict, refinements: list[dict], stages: list[int], problem) -> dict:
-    """The summary's ``expansion`` entry: the target, whether it is met, the error reached and what was done."""
+    """What the summary shows of the error target: ``expansion`` (the target, whether the error along the
+    solution meets it, the refits, the final map), ``expansion_stage_iterations`` (outer iterations per stage) and
+    ``expansion_refinements`` (per refit: where it happened, the error that triggered it, the landmarks placed).
+    The error reached is the summary's ``kernel_rel_error``."""
+    feats = problem.expansion.features
     return {
-        "tol": config.tol,
-        "met": bool(config.tol == 0 or error["interaction_rel_error_max"] <= config.tol),
-        "error": error,
-        "refinements": refinements,
-        "stage_outer_iterations": stages,
-        "features": problem.expansion.features.describe()["type"],
-        "r": problem.r,
+        "expansion": {
+            "tol": config.tol,
+            "met": bool(config.tol == 0 or error["interaction_rel_error_max"] <= config.tol),
+            "interaction_rel_error_max": error["interaction_rel_error_max"],
+            "refinements": len(refinements),
+            "features": feats.describe()["type"],
+            "r": problem.r,
+            "per_step_landmarks": bool(getattr(feats, "stepwise", False)),
+        },
+        "expansion_stage_iterations": stages,
+        "expansion_refinements": [
+            {
+                "at_stage_iteration": step["at_stage_iteration"],
+                "error_before_max": step["error_before"]["interaction_rel_error_max"],
+                "error_before_mean": step["error_before"]["interaction_rel_error_mean"],
+                "landmarks": step["landmarks"],
+            }
+            for step in refinements
+        ],
     }
 
 
@@ -176,41 +275,74 @@ def solve_to_tolerance(
     problem: Problem,
     config: ExpansionConfig,
     max_outer: int,
-    solve_stage: Callable[[Problem, np.ndarray | None, np.ndarray | None, int], Solution],
+    solve_stage: Callable[..., StageRun],
     *,
     on_refine: Callable[[Problem, np.ndarray, np.ndarray, list[dict], list[Stage]], None] | None = None,
     done: list[Stage] | None = None,
     refinements: list[dict] | None = None,
     start: tuple[np.ndarray, np.ndarray] | None = None,
+    resume=None,
 ) -> tuple[Problem, Solution, dict]:
     """Solve, measure the expansion along the solution, refine and continue until it meets ``config.tol``.
 
-    ``solve_stage(problem, theta0, a0, budget)`` runs one solve of at most ``budget`` outer iterations (the first
-    stage from the problem's own start, later ones from the previous stage's controls and mapped prices) and
-    returns a :class:`mfcx.Solution`; the stages share ``max_outer``. ``on_refine(problem, theta0, a0,
-    refinements, done)`` is called with each refined problem and its stage's start before that stage is solved
-    (a run directory stores them). ``done``/``refinements``/``start``: the finished stages, the refinements and
-    the current stage's start of an interrupted run (a resume of the given, refined, ``problem``).
-    Returns (the last problem, the merged solution (:func:`merge_stages`), the ``expansion`` report).
+    The expansion is checked when a stage converges and, during a stage, every ``config.check_every`` outer
+    iterations (the stage stops there, and continues from its own snapshot, the same iterates as without the
+    stop, when the target is met). A check that misses the target, with refits and budget left, refits
+    (:func:`refine`) and starts a new stage from the current controls and the mapped ``a``; the stages share
+    ``max_outer``. ``solve_stage``: :func:`stage_runner`'s ``run``. ``on_refine(problem, theta0, a0, refinements,
+    done)`` is called with each refined problem and its stage's start before that stage is solved (a run directory
+    stores them). ``done``/``refinements``/``start``/``resume``: the finished stages, the refinements, the current
+    stage's start and its snapshot, of an interrupted run (a resume of the given, refined, ``problem``).
+    Returns (the last problem, the merged solution (:func:`merge_stages`), the summary's entries (:func:`report`)).
     """
     done = list(done or [])
     steps = list(refinements or [])
     theta0, a0 = start if start is not None else (None, None)
+    every = config.check_every if config.tol > 0 and config.refinements > len(steps) else 0
 
     def left() -> int:
         return max_outer - sum(s.outer_iterations for s in done)
 
-    sol = solve_stage(problem, theta0, a0, left())
-    error = expansion_error(problem, sol.states)
-    while needs_refinement(error, config, sol, len(steps), left() - sol.outer_iterations):
-        new, a0 = refine(problem, sol, config, len(steps))
-        step = {"error_before": error, "landmarks": new.r, "placed_on": "the swarm's positions at every step"}
-        steps.append(step)
-        done.append(Stage.of(sol))
-        if on_refine is not None:
-            on_refine(new, sol.theta, a0, steps, done)
-        problem = new
-        sol = solve_stage(problem, sol.theta, a0, left())
+    def next_check(iteration: int) -> int | None:
+        return None if every == 0 else (iteration // every + 1) * every
+
+    carried = [0.0, 0.0]  # wall and compile time of the earlier segments of a stage continued after a check
+
+    def offset() -> tuple[int, float]:
+        return max_outer - left(), sum(float(s.history[-1]["wall_time_s"]) for s in done if s.history)
+
+    sol, snap, checked = solve_stage(
+        problem, theta0, a0, left(), resume, next_check(resume.iteration if resume else 0), offset()
+    )
+    error = None
+    while sol.converged or checked:
+        error = expansion_error(problem, sol.states)
+        if needs_refinement(error, config, len(steps), left() - sol.outer_iterations):
+            new, a0 = refine(problem, sol, config, len(steps))
+            steps.append({"error_before": error, "landmarks": new.r, "at_stage_iteration": sol.outer_iterations})
+            done.append(
+                Stage.of(
+                    replace(
+                        sol, wall_time_s=sol.wall_time_s + carried[0], compile_time_s=sol.compile_time_s + carried[1]
+                    )
+                )
+            )
+            carried = [0.0, 0.0]
+            if on_refine is not None:
+                on_refine(new, sol.theta, a0, steps, done)
+            problem, error = new, None
+            every = every if config.refinements > len(steps) else 0
+            sol, snap, checked = solve_stage(problem, sol.theta, a0, left(), None, next_check(0), offset())
+        elif checked:  # on target: the same stage goes on from where it stopped
+            carried = [carried[0] + sol.wall_time_s, carried[1] + sol.compile_time_s]
+            sol, snap, checked = solve_stage(
+                problem, None, None, left(), snap, next_check(sol.outer_iterations), offset()
+            )
+            error = None
+        else:
+            break
+    sol = replace(sol, wall_time_s=sol.wall_time_s + carried[0], compile_time_s=sol.compile_time_s + carried[1])
+    if error is None:
         error = expansion_error(problem, sol.states)
     stages = [s.outer_iterations for s in done] + [sol.outer_iterations]
     return problem, merge_stages(done, sol), report(config, error, steps, stages, problem)
@@ -220,10 +352,8 @@ def solve_with_target(
     solver, problem: Problem, x0: np.ndarray, target: ExpansionConfig | None = None, *, callback=None
 ) -> tuple[Problem, Solution, dict]:
     """``solver.solve(problem, x0)`` (a :class:`mfcx.PrimalDual`) with the expansion's error target ``target``
-    (default :class:`ExpansionConfig`'s): refits and continues as :func:`solve_to_tolerance` says, the stages
-    sharing ``solver.max_outer``. Returns (the last problem, its merged solution, the ``expansion`` report)."""
-
-    def stage(prob: Problem, theta0, a0, budget: int) -> Solution:
-        return replace(solver, max_outer=max(budget, 0)).solve(prob, x0, theta0=theta0, a0=a0, callback=callback)
-
-    return solve_to_tolerance(problem, target or ExpansionConfig(), solver.max_outer, stage)
+    (default :class:`ExpansionConfig`'s): checks, refits and continues as :func:`solve_to_tolerance` says, the
+    stages sharing ``solver.max_outer``. Returns (the last problem, its merged solution, the summary's entries
+    of the target (:func:`report`))."""
+    run = stage_runner(solver, x0, callback=callback)
+    return solve_to_tolerance(problem, target or ExpansionConfig(), solver.max_outer, run)

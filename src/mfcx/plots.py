@@ -270,17 +270,36 @@ def timing(rows: Sequence[Mapping], *, title: str = "") -> Figure:
     return fig
 
 
-def reuse_summary(sizes: Sequence[int], rel_traj: Sequence[float], rel_a: Sequence[float]) -> Figure:
-    """Relative trajectory and coefficient differences against the number of agents used to estimate a (Fig. 8)."""
+def reuse_summary(
+    sizes: Sequence[int], rel_traj, rel_a, *, paper: Sequence[float] | None = (0.0302, 0.0301, 0.0304)
+) -> Figure:
+    """Relative trajectory and coefficient differences against the number of agents used to estimate a (Fig. 8).
+
+    ``rel_traj``/``rel_a``: one value per size, or one row per seed (then the mean with the seeds' spread as error
+    bars, and each seed faintly). ``paper``: the paper's trajectory differences for the sizes but the last."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    axes[0].plot(sizes, rel_traj, "o-")
-    axes[0].set_xlabel("agents N used to estimate a")
-    axes[0].set_ylabel("‖z(a_N) − z(a_ref)‖ / ‖z(a_ref)‖")
-    axes[1].plot(sizes, rel_a, "o-")
-    axes[1].set_xlabel("agents N used to estimate a")
-    axes[1].set_ylabel("‖a_N − a_ref‖ / ‖a_ref‖")
-    for ax in axes:
+    for ax, values, label in (
+        (axes[0], rel_traj, "‖z(a_N) − z(a_ref)‖ / ‖z(a_ref)‖"),
+        (axes[1], rel_a, "‖a_N − a_ref‖ / ‖a_ref‖"),
+    ):
+        runs = np.atleast_2d(np.asarray(values, dtype=float))
+        for row in runs if len(runs) > 1 else ():
+            ax.plot(sizes, row, "-", color="tab:blue", alpha=0.25, lw=0.8)
+        ax.errorbar(
+            sizes,
+            runs.mean(0),
+            yerr=runs.std(0) if len(runs) > 1 else None,
+            fmt="o-",
+            color="tab:blue",
+            capsize=3,
+            label=f"mfcx ({len(runs)} seed{'s' if len(runs) > 1 else ''})",
+        )
+        ax.set_xlabel("agents N used to estimate a")
+        ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
+    if paper is not None and len(paper) == len(sizes) - 1:
+        axes[0].plot(sizes[:-1], paper, "s--", color="tab:gray", label="paper")
+    axes[0].legend()
     fig.suptitle(f"reuse: differences against the reference N = {sizes[-1]}")
     fig.tight_layout()
     return fig

@@ -1,0 +1,149 @@
+"""Kernel expansions compared on solved trajectories (issue 12): error against the exact kernel, cost, fit time.
+
+For each run directory (a quad-1k and a di-1k solve: their ``solution.npz`` trajectories are the test set), every
+expansion is measured by :func:`mfcx.kernel_relative_error` along those trajectories (per-step interaction error,
+mean and worst step, over the run's agents; sampled same-step pairs), and timed: the fit (placing landmarks, or
+nothing for the shipped network and random features) and the cost per evaluation, the priced field and its gradient
+``a_k^T zeta_k(p)`` for 1,000 agents x n steps (the primal step's inner loop), median of 20, as a ratio to the
+paper's network measured in the same process. Then the coupled J_r solve at 20 quadrotors with each expansion
+against the coupled exact-kernel solve from the same start (exact J compared).
+
+    python benchmarks/expansions.py --quad RUN_DIR --di RUN_DIR [--out FILE] [--no-coupled]
+
+Make the run directories with the default solver, e.g. ``mfcx solve quadrotor --no-plots --out runs/q1k`` and
+``mfcx solve double-integrator --agents 1000 --set solver.max_outer=15 --no-plots --out runs/di1k`` (the double
+integrator does not converge at 1,000 agents; its trajectories pass the obstacles after a few updates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quad", required=True, help="run directory of a quadrotor solve (its trajectories)")
+    ap.add_argument("--di", required=True, help="run directory of a double-integrator solve")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "expansions.json"))
+    ap.add_argument("--no-coupled", action="store_true", help="skip the coupled 20-quadrotor comparison")
+    args = ap.parse_args()
+    from mfcx.cli import configure_jax
+
+    configure_jax("float32")
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import mfcx
+    from mfcx._config import load_toml
+    from mfcx._presets import PRESETS, build_problem, with_agents
+    from mfcx._run_files import device_info, load_solution
+
+    results: dict = {"device": device_info(), "runs": {}}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def save():
+        out.write_text(json.dumps(results, indent=2, default=float))
+
+    def cost_ms(expansion, n_steps, r):
+        """Median ms of the priced field and its gradient for 1,000 agents x n steps (float32, jitted)."""
+        rng = np.random.default_rng(0)
+        xs = jnp.asarray(rng.normal(size=(1000, n_steps, 3)), jnp.float32)
+        priced = expansion.priced(jnp.asarray(rng.normal(size=(n_steps, r)), jnp.float32))
+        f = jax.jit(jax.vmap(jax.value_and_grad(lambda p: jnp.sum(priced.along(p)))))
+        jax.block_until_ready(f(xs))
+        times = []
+        for _ in range(20):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(xs))
+            times.append(time.perf_counter() - t0)
+        return 1e3 * statistics.median(times)
+
+    def variants(cfg, problem, states):
+        """(name, problem with that expansion, fit seconds) for every expansion compared."""
+        pos = states[:, 1:, :3]
+        mean_path = pos.mean(axis=0)
+        neural_cfg = replace(cfg, features=replace(cfg.features, type="neural"))
+        net = build_problem(neural_cfg)
+        yield "network (paper's, shipped), reference path", net, 0.0
+        yield (
+            "network, swarm's mean path",
+            replace(net, expansion=mfcx.KernelExpansion(net.expansion.features, None, mean_path)),
+            0.0,
+        )
+        for r in (100, 200):
+            rff = mfcx.RandomFourierFeatures.sample(jax.random.PRNGKey(0), r, alpha=problem.kernel.alpha)
+            yield f"random Fourier, r={r}", replace(problem, expansion=mfcx.KernelExpansion(rff)), 0.0
+        t0 = time.perf_counter()
+        prior = build_problem(cfg)
+        yield "Nystrom prior r=100 (default before a solve), reference path", prior, time.perf_counter() - t0
+        centred = (pos - mean_path).reshape(-1, 3)
+        pick = np.random.default_rng(0).choice(centred.shape[0], min(20_000, centred.shape[0]), replace=False)
+        t0 = time.perf_counter()
+        shared = mfcx.fit_nystrom(problem.kernel, centred[pick], 100)
+        t_shared = time.perf_counter() - t0
+        yield (
+            "Nystrom r=100 on the swarm, mean path",
+            replace(problem, expansion=mfcx.KernelExpansion(shared, None, mean_path)),
+            t_shared,
+        )
+        for r in (50, 100, 150):
+            t0 = time.perf_counter()
+            refit = mfcx.refit_expansion(problem, states, r)
+            yield f"Nystrom r={r} per step on the swarm (the refit)", refit, time.perf_counter() - t0
+
+    base_cost = None
+    for label, run in (("quad-1k", args.quad), ("di-1k", args.di)):
+        run = Path(run)
+        cfg = load_toml(run / "config.toml", PRESETS)
+        arrays, _ = load_solution(run / "solution.npz")
+        states = arrays["states"]
+        problem = build_problem(cfg)
+        rows = []
+        for name, pb, fit_s in variants(cfg, problem, states):
+            err = mfcx.kernel_relative_error(pb.kernel, pb.expansion, states[:, 1:, :3])
+            ms = cost_ms(pb.expansion, pb.n, pb.r)
+            if base_cost is None:
+                base_cost = ms
+            rows.append(
+                {"expansion": name, "r": pb.r, **err, "fit_s": fit_s, "cost_ms": ms, "cost_ratio": ms / base_cost}
+            )
+            print(
+                f"{label:8s} {name:62s} r={pb.r:4d} mean {err['interaction_rel_error_mean']:.4f} "
+                f"max {err['interaction_rel_error_max']:.4f} pairs {err['pair_rel_error']:.4f} "
+                f"fit {fit_s:5.2f}s cost {ms:6.1f} ms ({ms / base_cost:.2f}x)",
+                flush=True,
+            )
+            results["runs"][label] = {"run": str(run), "agents": int(states.shape[0]), "rows": rows}
+            save()
+
+    if not args.no_coupled:
+        from mfcx._coupled import exact_objective
+        from mfcx._pipeline import coupled_solve
+
+        cfg = with_agents(PRESETS["quadrotor"], 20)
+        problem, exact_sol = coupled_solve(cfg, "exact")
+        x0 = exact_sol.x0
+        j_exact = exact_objective(problem, x0, exact_sol.theta)
+        coupled = {"exact_kernel_J": j_exact, "rows": []}
+        for name, typ in (("network (paper's)", "neural"), ("Nystrom prior r=100 (default)", "nystrom")):
+            c = replace(cfg, features=replace(cfg.features, type=typ))
+            pb, sol = coupled_solve(c, "Jr")
+            j = exact_objective(pb, sol.x0, sol.theta)
+            coupled["rows"].append({"expansion": name, "exact_J": j, "above_exact_kernel_optimum": j / j_exact - 1})
+            print(
+                f"coupled J_r, 20 quadrotors, {name}: exact J {j:.2f} vs {j_exact:.2f} ({100 * (j / j_exact - 1):+.2f} %)"
+            )
+        results["coupled_20"] = coupled
+        save()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
