@@ -47,6 +47,8 @@ LONG = [
     "solver.tol=1e-9",
     "--set",
     "problem.n=10",
+    "--set",
+    "expansion.tol=0",  # one stage: the checkpoints of a solve that refits its features are tested in test_refine_runs
     "--checkpoint-every",
     "1",
     "--no-plots",

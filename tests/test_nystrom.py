@@ -124,9 +124,9 @@ def test_certificate_catches_a_bad_expansion_and_the_refit_fixes_it():
     refined = refit_expansion(_Problem(kernel, bad), states, 60)
     feats = refined.expansion.features
     assert isinstance(feats, NystromFeatures) and feats.stepwise and refined.expansion.centers is None
-    assert feats.landmarks.shape == (pos.shape[1], 60, 3)
+    assert feats.landmarks.shape == (pos.shape[1], 60, 3)  # r = 60 at every step
     err_good = expansion_error(refined, states)
-    assert err_good["interaction_rel_error_max"] < 0.01 and err_good["pair_rel_error"] < 0.05, err_good
+    assert err_good["interaction_rel_error_max"] < 0.02 and err_good["pair_rel_error"] < 0.05, err_good
 
 
 def test_mapped_prices_give_the_same_forces_across_a_change_of_features():

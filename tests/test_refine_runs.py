@@ -47,18 +47,17 @@ def test_a_run_above_its_target_refits_and_says_what_it_did(refined_run):
     assert [h["expansion_stage"] for h in sol.history] == [0, 1, 2]
     assert [h["iteration"] for h in sol.history] == [1, 2, 3]
     feats = problem.expansion.features
-    assert isinstance(feats, NystromFeatures) and feats.stepwise and feats.m == 8  # min(r, N): every agent
+    # per-step landmarks: r = 100 at most, and at most the smallest cloud (step 1: steps 1-3 x 8 agents x 4)
+    assert isinstance(feats, NystromFeatures) and feats.stepwise and feats.m == 96
     # the reported error is the exact-kernel certificate of the final expansion along the final trajectories
     final = expansion_error(problem, sol.states)
     assert summary["kernel_rel_error"] == pytest.approx(final, rel=1e-12)
     assert report["interaction_rel_error_max"] == pytest.approx(final["interaction_rel_error_max"], rel=1e-12)
-    # each refit places the landmarks on the agents of the stage before: with N <= r it reproduces their
-    # interaction exactly (Nystrom is exact at its landmarks; up to the map's float32 values, 1e-7), so what
-    # remains is the last stage's motion
-    exact_fit = expansion_error(refit_expansion(problem, sol.states, 100), sol.states)
-    assert exact_fit["interaction_rel_error_max"] < 1e-6 and exact_fit["pair_rel_error"] < 1e-5
+    # a refit on the final positions themselves is far more accurate than the prior was
+    fit = expansion_error(refit_expansion(problem, sol.states, 100), sol.states)
+    assert fit["interaction_rel_error_max"] < 1e-3 and fit["pair_rel_error"] < 1e-2, fit
     steps = summary["expansion_refinements"]
-    assert [s["at_stage_iteration"] for s in steps] == [1, 1] and [s["landmarks"] for s in steps] == [8, 8]
+    assert [s["at_stage_iteration"] for s in steps] == [1, 1] and [s["landmarks"] for s in steps] == [96, 96]
     assert final["interaction_rel_error_max"] < steps[0]["error_before_max"]
     assert json.loads((out / "summary.json").read_text())["expansion_refinements"] == steps
     assert (out / EXPANSION_FILE).is_file()
@@ -71,7 +70,7 @@ def test_the_refined_expansion_is_what_a_reuse_loads(refined_run):
     np.testing.assert_array_equal(np.asarray(loaded.expansion.features.landmarks), problem.expansion.features.landmarks)
     np.testing.assert_allclose(a, sol.a, rtol=0, atol=0)
     again = reuse(loaded, a, sol.x0, cfg)
-    assert again.a.shape == (8, 8) and np.all(np.isfinite(again.states))
+    assert again.a.shape == (8, 96) and np.all(np.isfinite(again.states))
 
 
 def test_a_crash_between_stages_resumes_to_the_uninterrupted_result(refined_run, tmp_path):

@@ -202,7 +202,8 @@ def test_an_unconverged_coupled_solve_returns_the_best_iterate_it_saw():
     iterations accept increases of the objective (38, measured; the last value 30,422 against a best of 29,373):
     the returned controls are those of the lowest recorded objective, recomputed independently."""
     cfg = mfcx.preset("double-integrator")
-    cfg = replace(cfg, problem=replace(cfg.problem, n=12))
+    # the paper's network features: the situation (increases accepted at the end) was measured with them
+    cfg = replace(cfg, problem=replace(cfg.problem, n=12), features=replace(cfg.features, type="neural"))
     problem = mfcx.build_problem(cfg)
     x0 = problem.initial.sample(4, 0)
     sol = mfcx.Coupled(form="expanded", max_iterations=300).solve(problem, x0)

@@ -77,12 +77,11 @@ def shipped_weights_path(centred: bool = False) -> Path:
 
 
 def reference_path(cfg: RunConfig) -> np.ndarray:
-    """Centres ``m_1 .. m_n``: the straight line from the start mean's position to the target's, uniform in time,
-    at float32 values (the same centres, and problem fingerprint, in a float32 and a float64 session)."""
+    """Centres ``m_1 .. m_n``: the straight line from the start mean's position to the target's, uniform in time."""
     p0 = np.asarray(cfg.problem.x_mean[:3])
     p1 = np.asarray(cfg.problem.target[:3])
     s = np.arange(1, cfg.problem.n + 1) / cfg.problem.n
-    return (p0 + s[:, None] * (p1 - p0)).astype(np.float32).astype(np.float64)
+    return p0 + s[:, None] * (p1 - p0)
 
 
 def build_kernel(cfg: KernelConfig) -> Kernel:
