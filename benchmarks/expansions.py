@@ -31,6 +31,7 @@ def main() -> int:
     ap.add_argument("--di", required=True, help="run directory of a double-integrator solve")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "expansions.json"))
     ap.add_argument("--no-coupled", action="store_true", help="skip the coupled 20-quadrotor comparison")
+    ap.add_argument("--quad-network", help="also measure on this quadrotor run (e.g. a solve with the network)")
     args = ap.parse_args()
     from mfcx.cli import configure_jax
 
@@ -81,7 +82,7 @@ def main() -> int:
             rff = mfcx.RandomFourierFeatures.sample(jax.random.PRNGKey(0), r, alpha=problem.kernel.alpha)
             yield f"random Fourier, r={r}", replace(problem, expansion=mfcx.KernelExpansion(rff)), 0.0
         t0 = time.perf_counter()
-        prior = build_problem(cfg)
+        prior = build_problem(replace(cfg, features=replace(cfg.features, type="nystrom", file="", r=100)))
         yield "Nystrom prior r=100 (default before a solve), reference path", prior, time.perf_counter() - t0
         centred = (pos - mean_path).reshape(-1, 3)
         pick = np.random.default_rng(0).choice(centred.shape[0], min(20_000, centred.shape[0]), replace=False)
@@ -99,9 +100,13 @@ def main() -> int:
             yield f"Nystrom r={r} per step on the swarm (the refit)", refit, time.perf_counter() - t0
 
     base_cost = None
-    for label, run in (("quad-1k", args.quad), ("di-1k", args.di)):
+    cases = [("quad-1k", args.quad), ("di-1k", args.di)]
+    if args.quad_network:
+        cases.append(("quad-1k, network's solution", args.quad_network))
+    for label, run in cases:
         run = Path(run)
-        cfg = load_toml(run / "config.toml", PRESETS)
+        # a run of an older release may not load its config.toml: the network's solution is the preset's problem
+        cfg = PRESETS["quadrotor"] if label.startswith("quad-1k, network") else load_toml(run / "config.toml", PRESETS)
         arrays, _ = load_solution(run / "solution.npz")
         states = arrays["states"]
         problem = build_problem(cfg)
@@ -115,7 +120,7 @@ def main() -> int:
                 {"expansion": name, "r": pb.r, **err, "fit_s": fit_s, "cost_ms": ms, "cost_ratio": ms / base_cost}
             )
             print(
-                f"{label:8s} {name:62s} r={pb.r:4d} mean {err['interaction_rel_error_mean']:.4f} "
+                f"{label:10s} {name:62s} r={pb.r:4d} mean {err['interaction_rel_error_mean']:.4f} "
                 f"max {err['interaction_rel_error_max']:.4f} pairs {err['pair_rel_error']:.4f} "
                 f"fit {fit_s:5.2f}s cost {ms:6.1f} ms ({ms / base_cost:.2f}x)",
                 flush=True,
@@ -134,7 +139,7 @@ def main() -> int:
         coupled = {"exact_kernel_J": j_exact, "rows": []}
         for name, typ in (("network (paper's)", "neural"), ("Nystrom prior r=100 (default)", "nystrom")):
             c = replace(cfg, features=replace(cfg.features, type=typ))
-            pb, sol = coupled_solve(c, "Jr")
+            pb, sol = coupled_solve(c, "expanded")
             j = exact_objective(pb, sol.x0, sol.theta)
             coupled["rows"].append({"expansion": name, "exact_J": j, "above_exact_kernel_optimum": j / j_exact - 1})
             print(

@@ -1,11 +1,15 @@
 """The expansion's error target (``expansion.tol``): measure along the solution, refit where the agents are, go on.
 
-After a solve, :func:`expansion_error` compares the expansion with the exact kernel on the solved trajectories
-(:func:`mfcx.kernel_relative_error`: the per-step interaction ``F_r`` against the exact ``F`` of the same agents,
-and sampled same-step pairs). When the worst step's relative error exceeds the target, :func:`refit_expansion`
-places Nystrom landmarks (:mod:`mfcx._nystrom`) at the k-means centres of the agents' own positions at every time
-step, :func:`map_prices` carries ``a`` over to the new features (the agents then feel the same
-interaction forces), and the solve continues from the current controls. :func:`solve_to_tolerance` is that loop.
+When a solve converges, and every ``expansion.check_every`` outer iterations during it, :func:`expansion_error`
+compares the expansion with the exact kernel on the current trajectories (:func:`mfcx.kernel_relative_error`: the
+per-step interaction ``F_r`` against the exact ``F`` of the same agents, and sampled same-step pairs). When the
+worst step's relative error exceeds the target, :func:`refit_expansion` places Nystrom landmarks
+(:mod:`mfcx._nystrom`) of every time step on the swarm's positions around that step, :func:`map_prices` carries
+``a`` over to the new features (the agents then feel the same interaction forces), and the solve continues from
+the current controls as a new stage; on target, the same stage goes on from its snapshot. :func:`solve_to_tolerance`
+is that loop, :func:`stage_runner` runs one stage of a :class:`mfcx.PrimalDual`, :func:`solve_with_target` is the
+Python entry point. Agents stay independent given the broadcast prices: the refit and the map use the positions
+the solve already gathers, between outer iterations.
 """
 
 from __future__ import annotations
@@ -43,7 +47,8 @@ def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> d
 
 def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0) -> Problem:
     """The problem with Nystrom features of ``r`` landmarks per time step, placed at the k-means centres of the
-    agents' positions at that step along ``states`` (at most :data:`MAX_FIT_AGENTS` agents, a fixed subsample):
+    agents' positions around that step along ``states`` (:func:`mfcx.fit_nystrom_steps`; at most
+    :data:`MAX_FIT_AGENTS` agents, a fixed subsample):
     every step's landmarks cover the swarm where it is then, so no reference path is needed (any kernel). Its
     arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of a float64 run is the
     same map when a float32 session reuses it."""
