@@ -90,6 +90,7 @@ def check_reuse(out, stdout: str) -> None:
         rel_z = seed[key]  # the trajectories themselves are not written: only their shape
         assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf, key
     assert 0 <= seed["reference_default_vs_tight"] < np.inf
+    assert json.loads((out / "seed1.json").read_text()) == seed  # written as soon as the seed was done
     for n in (6, 10):
         est = json.loads((out / f"estimate-seed1-N{n}.json").read_text())
         assert est["agents"] == n and est["expansion"]["tol"] == 0  # the estimates share the prior's features

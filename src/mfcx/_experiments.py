@@ -281,6 +281,9 @@ def run_reuse(
                     "tight_reuse_passes": [passes[n] for n in sizes],
                 }
             )
+            # each seed's result as soon as it is known (a long run killed later keeps it in its temporary folder)
+            w.json(f"seed{seed}.json", _clean(per_seed[-1]))
+            _log(quiet, f"reuse: seed {seed}: " + _reuse_line(per_seed[-1], sizes))
         keys = ("rel_trajectory_difference", "rel_trajectory_difference_tight", "rel_a_difference")
         stats = {
             key: {
@@ -315,6 +318,21 @@ def run_reuse(
             )
         w.commit()
     return results
+
+
+def _reuse_line(result: dict, sizes) -> str:
+    """One seed's reuse differences on one line, per estimate size."""
+    parts = [
+        f"a*_{n}: trajectories {t:.4f} (tight {tt:.4f}), a {a:.4f}"
+        for n, t, tt, a in zip(
+            sizes,
+            result["rel_trajectory_difference"],
+            result["rel_trajectory_difference_tight"],
+            result["rel_a_difference"],
+            strict=True,
+        )
+    ]
+    return "; ".join(parts[:-1]) + f"; reference default vs tight {result['reference_default_vs_tight']:.4f}"
 
 
 def run_experiment(
