@@ -127,6 +127,7 @@ def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
         mfcx.Fallback(patience=0)
 
 
+@pytest.mark.slow  # about 3 minutes (400 float64 outer iterations): `pytest -m slow` runs it
 def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
     """The issue's small-swarm target, float64, default solver and expansion target but a larger budget: the
     primal-dual solve converges and its exact J (the exact kernel, no expansion) is within 1 % of the coupled
