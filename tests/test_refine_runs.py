@@ -92,3 +92,13 @@ def test_a_crash_between_stages_resumes_to_the_uninterrupted_result(refined_run,
     want, _ = load_solution(ref_out / "solution.npz")
     for key in ("theta", "a", "states"):
         np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-12)
+
+
+def test_a_single_agent_solve_has_no_pairs_to_measure_and_says_so(tmp_path):
+    # one agent: no interaction pairs, so the target can be neither met nor missed (no refit, no crash)
+    cfg = from_dict({**CONFIG, "problem": {"agents": 1, "n": 8}}, PRESETS["quadrotor"])
+    problem, sol, summary = solve_in_dir(cfg, tmp_path / "one", exact=False)
+    assert sol.states.shape[0] == 1 and np.isfinite(sol.states).all()
+    assert summary["expansion"]["met"] is None and summary["expansion"]["interaction_rel_error_max"] is None
+    assert summary["expansion"]["refinements"] == 0 and "kernel_rel_error" not in summary
+    assert expansion_error(problem, sol.states) is None

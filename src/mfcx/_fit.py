@@ -226,16 +226,12 @@ def evaluate_fit(net: NeuralFeatures, kernel: Kernel, x: np.ndarray, y: np.ndarr
 def validation_pairs(kernel: Kernel, config: FitConfig) -> tuple[np.ndarray, np.ndarray, int]:
     """The held-out pairs of a fit: ``(x, y, n_local)``, local pairs first (reproducible from the config)."""
     lower, upper = np.asarray(config.lower), np.asarray(config.upper)
-    sigma = _length_scale(kernel)
+    sigma = kernel.length_scale
     rng = np.random.default_rng([config.seed, 1])
     n = config.validation_pairs
     x_loc, y_loc = sample_pairs(rng, n, lower, upper, 1.0, config.local_scale * sigma)
     x_uni, y_uni = sample_pairs(rng, n, lower, upper, 0.0, 1.0)
     return np.concatenate([x_loc, x_uni]), np.concatenate([y_loc, y_uni]), n
-
-
-def _length_scale(kernel: Kernel) -> float:
-    return float(getattr(kernel, "sigma", getattr(kernel, "c", 1.0)))
 
 
 def fit_features(
@@ -262,7 +258,7 @@ def fit_features(
     if lower.shape[0] != kernel.dim:
         raise ValueError(f"fit.box: expected {kernel.dim}-D corners (the kernel's dimension), got {lower.shape[0]}-D")
     report_every = v.positive_int("report_every", report_every)
-    sigma = _length_scale(kernel)
+    sigma = kernel.length_scale
     rng = np.random.default_rng(config.seed)
     px, py = sample_pairs(rng, config.samples, lower, upper, config.local_fraction, config.local_scale * sigma)
     px, py = jnp.asarray(px, jnp.float32), jnp.asarray(py, jnp.float32)

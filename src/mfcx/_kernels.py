@@ -54,6 +54,11 @@ class Kernel(eqx.Module):
         """The overall weight (alpha1) of the kernel; 1 for kernels without one."""
         return 1.0
 
+    @property
+    def length_scale(self) -> float:
+        """The distance over which the kernel changes (what sampling and landmark spreads scale with); 1 here."""
+        return 1.0
+
     def describe(self) -> dict:
         return {"type": type(self).__name__, "dim": self.dim}
 
@@ -102,6 +107,10 @@ class GaussianKernel(RadialKernel):
         return GaussianKernel(alpha=1.0, sigma=self.sigma, dim=self.dim)
 
     @property
+    def length_scale(self) -> float:
+        return float(self.sigma)
+
+    @property
     def weight(self) -> float:
         return self.alpha
 
@@ -131,6 +140,10 @@ class InverseMultiquadricKernel(RadialKernel):
 
     def normalised(self) -> InverseMultiquadricKernel:
         return InverseMultiquadricKernel(alpha=1.0, c=self.c, beta=self.beta, dim=self.dim)
+
+    @property
+    def length_scale(self) -> float:
+        return float(self.c)
 
     @property
     def weight(self) -> float:

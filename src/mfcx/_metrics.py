@@ -45,12 +45,21 @@ def min_pair_distances(pos: np.ndarray, block: int = 256) -> np.ndarray:
 
 
 def swarm_metrics(
-    problem: Problem, x0: np.ndarray, theta: np.ndarray, states: np.ndarray, *, exact: bool = True, seed: int = 0
+    problem: Problem,
+    x0: np.ndarray,
+    theta: np.ndarray,
+    states: np.ndarray,
+    *,
+    exact: bool = True,
+    seed: int = 0,
+    kernel_error: dict | None = None,
 ) -> dict:
     """Metrics of a swarm solution (PROBLEMS.md, "Useful metrics for every solve").
 
     Pairwise quantities (minimum distance, exact objective, kernel error) use at most
     ``MAX_AGENTS_PAIRWISE`` agents (a fixed random subsample beyond that; the summary says so).
+    ``kernel_error``: the expansion's error along ``states`` when the caller has measured it already
+    (:func:`mfcx.expansion_error`, the error target's check); otherwise it is measured here.
     """
     pdim = problem.dynamics.position_dim
     pos = states[:, 1:, :pdim]
@@ -72,7 +81,11 @@ def swarm_metrics(
         mins = min_pair_distances(pos[sub])
         out["min_pair_distance"] = float(mins.min())
         out["min_pair_distance_per_step"] = mins.tolist()
-        out["kernel_rel_error"] = kernel_relative_error(problem.kernel, problem.expansion, pos[sub], seed=seed)
+        out["kernel_rel_error"] = (
+            kernel_error
+            if kernel_error is not None
+            else kernel_relative_error(problem.kernel, problem.expansion, pos[sub], seed=seed)
+        )
     if exact:
         out["objective_J_exact"] = exact_objective(problem, x0[sub], theta[sub])
     if isinstance(problem.state_cost, Obstacles) and problem.state_cost.obstacles:

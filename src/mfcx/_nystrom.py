@@ -252,7 +252,7 @@ def fit_nystrom_steps(
     pos = np.asarray(v.finite_array("positions", positions, (None, None, kernel.dim)), dtype=np.float64)
     r = v.positive_int("features.r", r)
     _, n_steps, dim = pos.shape
-    width = float(getattr(kernel, "sigma", getattr(kernel, "c", 1.0)))
+    width = kernel.length_scale
     rng = np.random.default_rng(seed)
     clouds = []
     for k in range(n_steps):

@@ -71,8 +71,11 @@ def solver_for(cfg: RunConfig, *, reuse: bool = False) -> PrimalDual:
     return replace(solver, outer=Reuse()) if reuse else solver
 
 
-def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int = 0) -> dict:
-    """``summary.json`` of a primal-dual solution."""
+def summarise(
+    problem: Problem, sol: Solution, *, exact: bool = True, seed: int = 0, target: dict | None = None
+) -> dict:
+    """``summary.json`` of a primal-dual solution; ``target``: the error target's entries
+    (:func:`mfcx._refine.report`), whose measured error is the summary's ``kernel_rel_error``."""
     last = sol.final
     out = {
         "converged": bool(sol.converged),
@@ -91,8 +94,10 @@ def summarise(problem: Problem, sol: Solution, *, exact: bool = True, seed: int 
         out["fault"] = sol.fault
     if sol.checkpoint_iteration is not None:
         out["checkpoint_iteration"] = sol.checkpoint_iteration
-    out |= swarm_metrics(problem, sol.x0, sol.theta, sol.states, exact=exact, seed=seed)
-    return out
+    target = dict(target or {})
+    error = target.pop("kernel_rel_error", None)
+    out |= swarm_metrics(problem, sol.x0, sol.theta, sol.states, exact=exact, seed=seed, kernel_error=error)
+    return out | target
 
 
 def write_run(
@@ -243,7 +248,7 @@ def solve_in_dir(
         start=start,
         resume=state,
     )
-    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | report | (meta or {})
+    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | (meta or {})
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
 
@@ -269,7 +274,7 @@ def solve_config(
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     problem, sol, report = solve_with_target(build_solver(cfg.solver), problem, x0, cfg.expansion, callback=progress)
-    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed) | report
+    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report)
 
 
 def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]:

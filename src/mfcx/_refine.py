@@ -40,8 +40,11 @@ def positions_of(problem: Problem, states: np.ndarray) -> np.ndarray:
     return np.asarray(states)[:, 1:, : problem.dynamics.position_dim]
 
 
-def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> dict[str, float]:
-    """:func:`mfcx.kernel_relative_error` of the problem's expansion along trajectories ``states`` (N, n+1, d)."""
+def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> dict[str, float] | None:
+    """:func:`mfcx.kernel_relative_error` of the problem's expansion along trajectories ``states`` (N, n+1, d);
+    None for a single agent (no pairs: there is no interaction to measure)."""
+    if np.shape(states)[0] < 2:
+        return None
     return kernel_relative_error(problem.kernel, problem.expansion, positions_of(problem, states), seed=seed)
 
 
@@ -99,23 +102,19 @@ def next_landmarks(problem: Problem, config: ExpansionConfig, done: int) -> int:
     return max(1, min(r, config.max_r))
 
 
-def kernel_length(problem: Problem) -> float:
-    """The kernel's length scale (Gaussian sigma, inverse multiquadric c; 1 for others)."""
-    return float(getattr(problem.kernel, "sigma", getattr(problem.kernel, "c", 1.0)))
-
-
 def refine(problem: Problem, sol: Solution, config: ExpansionConfig, done: int) -> tuple[Problem, np.ndarray]:
     """Refinement ``done + 1`` after the solution ``sol``: (the problem with refitted features, the mapped ``a``)."""
     new = refit_expansion(problem, sol.states, next_landmarks(problem, config, done), seed=done)
     pos = positions_of(problem, sol.states)
-    a0 = map_prices(problem.expansion, new.expansion, sol.a, pos, length_scale=kernel_length(problem))
+    a0 = map_prices(problem.expansion, new.expansion, sol.a, pos, length_scale=problem.kernel.length_scale)
     return new, a0
 
 
-def needs_refinement(error: dict, config: ExpansionConfig, done: int, budget_left: int) -> bool:
-    """Whether to refit: the target is set and missed, and refits and outer iterations are left."""
+def needs_refinement(error: dict | None, config: ExpansionConfig, done: int, budget_left: int) -> bool:
+    """Whether to refit: the target is set and missed (measured), and refits and outer iterations are left."""
     return (
-        config.tol > 0
+        error is not None
+        and config.tol > 0
         and error["interaction_rel_error_max"] > config.tol
         and done < config.refinements
         and budget_left > 0
@@ -250,14 +249,17 @@ def merge_stages(done: list[Stage], last: Solution) -> Solution:
 def report(config: ExpansionConfig, error: dict, refinements: list[dict], stages: list[int], problem) -> dict:
     """What the summary shows of the error target: ``expansion`` (the target, whether the error along the
     solution meets it, the refits, the final map), ``expansion_stage_iterations`` (outer iterations per stage) and
-    ``expansion_refinements`` (per refit: where it happened, the error that triggered it, the landmarks placed).
-    The error reached is the summary's ``kernel_rel_error``."""
+    ``expansion_refinements`` (per refit: where it happened, the error that triggered it, the landmarks placed)
+    and ``kernel_rel_error`` (the error reached, ``error``: the summary's, not measured a second time)."""
     feats = problem.expansion.features
+    worst = None if error is None else error["interaction_rel_error_max"]
     return {
+        "kernel_rel_error": error,
         "expansion": {
             "tol": config.tol,
-            "met": bool(config.tol == 0 or error["interaction_rel_error_max"] <= config.tol),
-            "interaction_rel_error_max": error["interaction_rel_error_max"],
+            # one agent: nothing to measure, so the target is neither met nor missed
+            "met": None if worst is None else bool(config.tol == 0 or worst <= config.tol),
+            "interaction_rel_error_max": worst,
             "refinements": len(refinements),
             "features": feats.describe()["type"],
             "r": problem.r,
