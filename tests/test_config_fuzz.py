@@ -79,6 +79,7 @@ AT_MOST = {
     f"{JACOBI}.shrink": 1,
     f"{FALLBACK}.progress": 1,
     f"{FALLBACK}.restart_above": 1,
+    "solver.quantile": 1,
 }  # finite numbers > 0 and <= a bound (the bound allowed)
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol", "expansion.tol"]
 INTS = {
@@ -110,6 +111,7 @@ CHOICES = {
     "solver.precision": ("float32", "float64"),
     "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
     "solver.outer": ("fallback", *LOOPS),
+    "solver.stop": ("auto", "averaged", "agents"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,
 }
@@ -775,6 +777,7 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
         field(key, st.sampled_from(CHOICES[key]))
     for key in ("solver.primal", "solver.outer"):  # the tables of the names not chosen are validated all the same
         field(key, st.sampled_from(CHOICES[key]))
+    field("solver.stop", st.sampled_from(CHOICES["solver.stop"]))
     for key in (f"{FALLBACK}.first", f"{FALLBACK}.then"):  # the same loop twice is allowed
         field(key, st.sampled_from(CHOICES[key]))
     # the cross-field rules, on the values chosen so far

@@ -86,11 +86,13 @@ def check_reuse(out, stdout: str) -> None:
     np.testing.assert_allclose(metrics["rel_a_difference"]["mean"], rel_a, rtol=1e-6)  # one seed: its values
     assert metrics["rel_a_difference"]["std"] == [0.0, 0.0]
     assert rel_a[0] > 0.01  # two estimates from different swarms differ
-    for key in ("rel_trajectory_difference", "rel_trajectory_difference_tight"):
+    for key in ("rel_trajectory_difference", "rel_trajectory_difference_averaged"):
         rel_z = seed[key]  # the trajectories themselves are not written: only their shape
         assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf, key
-    assert 0 <= seed["reference_default_vs_tight"] < np.inf
-    assert json.loads((out / "seed1.json").read_text()) == seed  # written as soon as the seed was done
+    assert 0 <= seed["reference_averaged_vs_agents"] < np.inf
+    assert metrics["reuse_rule"]["stop"] == "agents"
+    assert json.loads((out / "seed1.json").read_text()) == seed
+    assert not (out.parent / f".{out.name}.cache").exists()  # the finished pieces' cache is gone once out is written
     for n in (6, 10):
         est = json.loads((out / f"estimate-seed1-N{n}.json").read_text())
         assert est["agents"] == n and est["expansion"]["tol"] == 0  # the estimates share the prior's features
@@ -140,3 +142,35 @@ def test_every_experiment_runs_at_toy_size(tmp_path, name):
             "kernel-fit": check_kernel_fit,
         }[name](out, res.stdout)
     assert f"results                          {out}" in res.stdout
+
+
+def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkeypatch):
+    """A reuse experiment stopped after its estimates (here: the first reuse raises) keeps them in its cache; run
+    again, it takes them from there (no solve) and ends with the same metrics as a run that was never stopped."""
+    from mfcx import _experiments as ex
+
+    fresh = ex.run_reuse(tmp_path / "fresh", quick=True, force=False, quiet=True, plots=False)
+    real_reuse, real_solve = ex.reuse, ex.solve_config
+
+    def broken(*args, **kw):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "stopped"
+    monkeypatch.setattr(ex, "reuse", broken)
+    with pytest.raises(KeyboardInterrupt):
+        ex.run_reuse(out, quick=True, force=False, quiet=True, plots=False)
+    cache = tmp_path / ".stopped.cache"
+    assert not out.exists() and sorted(p.name for p in cache.iterdir()) == [
+        "estimate-seed1-N10.json",
+        "estimate-seed1-N10.npz",
+        "estimate-seed1-N6.json",
+        "estimate-seed1-N6.npz",
+    ]
+    monkeypatch.setattr(ex, "reuse", real_reuse)
+    monkeypatch.setattr(ex, "solve_config", broken)  # a solve now would fail the test: the estimates are cached
+    again = ex.run_reuse(out, quick=True, force=False, quiet=True, plots=False)
+    assert again == fresh and not cache.exists()
+    # a cache of other settings is not used: a changed config solves again
+    monkeypatch.setattr(ex, "solve_config", real_solve)
+    ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True})
+    assert ex._Cache(cache).load("estimate-seed1-N6", "the-tag", (10, 100)) is None

@@ -418,6 +418,9 @@ MOVED = {
 }
 
 
+STOPS = ("auto", "averaged", "agents")
+
+
 @dataclass(frozen=True)
 class SolverConfig:
     """``[solver]``: the primal solver and outer loop by name (their settings in the tables of those names), the
@@ -428,6 +431,8 @@ class SolverConfig:
     tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
+    stop: str = "auto"  # primal criterion: "averaged" (the paper's norm of the agent-averaged gradient), "agents" (a share `quantile` of the agents each with its own gradient norm <= tol) or "auto" (averaged for a solve, agents for a reuse)
+    quantile: float = 1.0  # share of agents the "agents" rule asks to be converged (1: every agent)
     chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
     precision: str = "float32"  # "float32" or "float64"
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
@@ -444,6 +449,8 @@ class SolverConfig:
         _number("solver.tol", self.tol)
         _number("solver.rtol", self.rtol, strict=False)
         _int("solver.max_outer", self.max_outer, 1, 10_000_000)
+        _choice("solver.stop", self.stop, STOPS)
+        _number("solver.quantile", self.quantile, maximum=1.0)
         _int("solver.chunk", self.chunk, 1, 10_000_000)
         _choice("solver.precision", self.precision, PRECISIONS)
         for name, choice in (PRIMALS | OUTERS).items():

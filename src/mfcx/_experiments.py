@@ -21,7 +21,7 @@ from ._config import RunConfig
 from ._fit import FitConfig, fit_features
 from ._kernels import GaussianKernel, InverseMultiquadricKernel
 from ._pipeline import coupled_solve, reuse, solve_config, solve_in_dir
-from ._presets import PRESETS, build_problem, with_agents
+from ._presets import PRESETS, build_problem, build_solver, with_agents
 from ._progress import describe_record
 from ._timing import growth_exponents, interaction_timing
 
@@ -223,68 +223,93 @@ def run_reuse(
     sizes=(100, 400, 800, 1000),
     test_agents: int = 1000,
     seeds=(1, 2, 3, 4),
-    tight: float = 0.1,
 ) -> dict:
     """Estimate a with N agents, re-solve the primal for the same fresh agents with each a (paper Fig. 6, 8).
 
     For every seed: a*_N from a solve of N agents (initial states of that seed), for each N in ``sizes``; then
-    ``test_agents`` fresh agents (their own seed) solved primal-only with each a*_N, to the run's primal tolerance
-    (the paper's averaged criterion) and to ``tight`` times it. Reported per seed and as mean and spread over the
-    seeds: ``||z(a*_N) - z(a*_ref)|| / ||z(a*_ref)||`` (the fresh agents' trajectories) and ``||a*_N - a*_ref|| /
-    ||a*_ref||``, ref the largest N; and, for a*_ref, the difference between its two reuses (what stopping at the
-    averaged criterion alone leaves in the trajectories). All estimates share the config's features (the Nystrom
-    prior; ``expansion.tol = 0``): a's of different feature maps could not be compared entry by entry.
+    ``test_agents`` fresh agents (their own seed) solved primal-only with each a*_N, to the reuse's default rule
+    (every agent's own gradient norm <= tol) and to the paper's averaged criterion. Reported per seed and as mean
+    and spread over the seeds: ``||z(a*_N) - z(a*_ref)|| / ||z(a*_ref)||`` (the fresh agents' trajectories) under
+    both rules and ``||a*_N - a*_ref|| / ||a*_ref||``, ref the largest N; and, for a*_ref, the difference between
+    its two reuses (what stopping at the averaged criterion leaves in the trajectories). All estimates share the
+    config's features (the Nystrom prior; ``expansion.tol = 0``): a's of different feature maps could not be
+    compared entry by entry.
+
+    Finished work is kept in ``.NAME.cache`` beside ``out`` (each estimate's a and summary, each seed's result,
+    checked against the problem and solver settings): a run killed or interrupted goes on from there when run
+    again; the cache is removed once ``out`` is written.
     """
     base = PRESETS["quadrotor"]
     if quick:
         sizes, test_agents, seeds = (6, 10), 10, seeds[:1]
     base = replace(base, expansion=replace(base.expansion, tol=0.0))
     ref_n = sizes[-1]
+    cache = _Cache(out.parent / f".{out.name}.cache")
     per_seed, a_store, trajs = [], {}, {}
     with rd.RunWriter(out, force) as w:
         for seed in seeds:
+            test_seed = 10_000 + seed
+            test_cfg = with_agents(base if not quick else _quick(base, test_agents), test_agents, seed=test_seed)
+            averaged_cfg = replace(test_cfg, solver=replace(test_cfg.solver, stop="averaged"))
+            problem = build_problem(test_cfg)
             a_star, estimates = {}, {}
             for n in sizes:
                 cfg = with_agents(base, n, seed=seed)
                 if quick:
                     cfg = _quick(cfg, n)
-                _log(quiet, f"reuse: seed {seed}: estimating a with N = {n}")
-                _, sol, summary = solve_config(cfg, exact=False)
-                a_star[n] = sol.a
-                a_store[f"a_seed{seed}_N{n}"] = sol.a
-                estimates[n] = {"converged": bool(sol.converged), "outer_iterations": sol.outer_iterations}
-                w.json(f"estimate-seed{seed}-N{n}.json", _clean(summary))
-            test_seed = 10_000 + seed
-            test_cfg = with_agents(base if not quick else _quick(base, test_agents), test_agents, seed=test_seed)
-            tight_cfg = replace(test_cfg, solver=replace(test_cfg.solver, tol=test_cfg.solver.tol * tight))
-            problem = build_problem(test_cfg)
-            x0 = problem.initial.sample(test_agents, test_seed)
-            z, z_tight, passes = {}, {}, {}
-            for n in sizes:
-                _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
-                z[n] = reuse(problem, a_star[n], x0, test_cfg).states
-                sol_t = reuse(problem, a_star[n], x0, tight_cfg)
-                z_tight[n], passes[n] = sol_t.states, sol_t.outer_iterations
-            trajs = z_tight if seed == seeds[0] else trajs
+                key = f"estimate-seed{seed}-N{n}"
+                tag = _fingerprint(cfg)
+                hit = cache.load(key, tag, (problem.n, problem.r))
+                if hit is None:
+                    _log(quiet, f"reuse: seed {seed}: estimating a with N = {n}")
+                    _, sol, summary = solve_config(cfg, exact=False)
+                    hit = (sol.a, _clean(summary))
+                    cache.save(key, tag, *hit)
+                else:
+                    _log(quiet, f"reuse: seed {seed}: the estimate with N = {n} from the cache")
+                a_star[n], summary = hit
+                a_store[f"a_seed{seed}_N{n}"] = a_star[n]
+                estimates[n] = {"converged": summary["converged"], "outer_iterations": summary["outer_iterations"]}
+                w.json(f"{key}.json", summary)
+            tag = _fingerprint(test_cfg, *(a_star[n] for n in sizes))
+            result = cache.load_json(f"seed{seed}", tag)
+            if result is None or (seed == seeds[0] and cache.load_arrays(f"trajectories-seed{seed}", tag) is None):
+                x0 = problem.initial.sample(test_agents, test_seed)
+                z, z_avg, passes, passes_avg, worst = {}, {}, {}, {}, {}
+                for n in sizes:
+                    _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
+                    sol = reuse(problem, a_star[n], x0, test_cfg)
+                    z[n], passes[n] = sol.states, sol.outer_iterations
+                    worst[n] = sol.final["worst_agent_grad_norm"]
+                    sol_avg = reuse(problem, a_star[n], x0, averaged_cfg)
+                    z_avg[n], passes_avg[n] = sol_avg.states, sol_avg.outer_iterations
 
-            def rel(x, y):
-                return float(np.linalg.norm(x - y) / np.linalg.norm(y))
+                def rel(x, y):
+                    return float(np.linalg.norm(x - y) / np.linalg.norm(y))
 
-            per_seed.append(
-                {
+                result = {
                     "seed": seed,
                     "estimates": {str(n): estimates[n] for n in sizes},
                     "rel_trajectory_difference": [rel(z[n], z[ref_n]) for n in sizes],
-                    "rel_trajectory_difference_tight": [rel(z_tight[n], z_tight[ref_n]) for n in sizes],
+                    "rel_trajectory_difference_averaged": [rel(z_avg[n], z_avg[ref_n]) for n in sizes],
                     "rel_a_difference": [rel(a_star[n], a_star[ref_n]) for n in sizes],
-                    "reference_default_vs_tight": rel(z[ref_n], z_tight[ref_n]),
-                    "tight_reuse_passes": [passes[n] for n in sizes],
+                    "reference_averaged_vs_agents": rel(z_avg[ref_n], z[ref_n]),
+                    "reuse_passes": [passes[n] for n in sizes],
+                    "reuse_passes_averaged": [passes_avg[n] for n in sizes],
+                    "reuse_worst_agent_grad_norm": [worst[n] for n in sizes],
                 }
-            )
-            # each seed's result as soon as it is known (a long run killed later keeps it in its temporary folder)
-            w.json(f"seed{seed}.json", _clean(per_seed[-1]))
-            _log(quiet, f"reuse: seed {seed}: " + _reuse_line(per_seed[-1], sizes))
-        keys = ("rel_trajectory_difference", "rel_trajectory_difference_tight", "rel_a_difference")
+                cache.save_json(f"seed{seed}", tag, result)
+                if seed == seeds[0]:
+                    cache.save_arrays(f"trajectories-seed{seed}", tag, {f"N{n}": z[n] for n in sizes})
+            else:
+                _log(quiet, f"reuse: seed {seed}: its reuses from the cache")
+            if seed == seeds[0]:
+                kept = cache.load_arrays(f"trajectories-seed{seed}", tag)
+                trajs = {n: kept[f"N{n}"] for n in sizes}
+            per_seed.append(result)
+            w.json(f"seed{seed}.json", result)
+            _log(quiet, f"reuse: seed {seed}: " + _reuse_line(result, sizes))
+        keys = ("rel_trajectory_difference", "rel_trajectory_difference_averaged", "rel_a_difference")
         stats = {
             key: {
                 "mean": np.mean([s[key] for s in per_seed], axis=0).tolist(),
@@ -296,10 +321,10 @@ def run_reuse(
             "sizes": list(sizes),
             "test_agents": test_agents,
             "seeds": list(seeds),
-            "tight_factor": tight,
+            "reuse_rule": {"stop": "agents", "tol": test_cfg.solver.tol},
             "per_seed": per_seed,
             **stats,
-            "reference_default_vs_tight": float(np.mean([s["reference_default_vs_tight"] for s in per_seed])),
+            "reference_averaged_vs_agents": float(np.mean([s["reference_averaged_vs_agents"] for s in per_seed])),
             "paper": {"sizes": [100, 400, 800], "rel_trajectory_difference": [0.0302, 0.0301, 0.0304]},
         }
         _io.write_npz(w.path("a_star.npz"), a_store, {"format": "mfcx.reuse-a", "version": 2})
@@ -308,7 +333,7 @@ def run_reuse(
             from . import plots as pl
 
             target = test_cfg.problem.target[:3]
-            traj_runs = np.array([s["rel_trajectory_difference_tight"] for s in per_seed])
+            traj_runs = np.array([s["rel_trajectory_difference"] for s in per_seed])
             a_runs = np.array([s["rel_a_difference"] for s in per_seed])
             pl.save_all(pl.reuse_summary(list(sizes), traj_runs, a_runs), w.tmp, "reuse")
             pl.save_all(pl.reuse_trajectories(trajs, target), w.tmp, "reuse-trajectories")
@@ -317,22 +342,94 @@ def run_reuse(
                 w.path(f"trajectories-a{sizes[0]}.png"),
             )
         w.commit()
+    cache.remove()
     return results
+
+
+def _fingerprint(cfg: RunConfig, *arrays: np.ndarray) -> str:
+    """What a cached result of a config depends on: its problem's fingerprint, its solver settings (and those of a
+    reuse) and the given arrays (the prices a reuse is given)."""
+    import hashlib
+    import json
+
+    solvers = [build_solver(cfg.solver, reuse=r).settings() for r in (False, True)]
+    h = hashlib.sha256(build_problem(cfg).fingerprint().encode())
+    h.update(json.dumps(_clean(solvers) + [cfg.solver.precision, cfg.problem.agents], sort_keys=True).encode())
+    for arr in arrays:
+        h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+class _Cache:
+    """Finished pieces of a long experiment, each stored with the fingerprint of what it depends on (a piece whose
+    fingerprint differs is computed again). Arrays as .npz (no pickles), results as JSON."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def _meta(self, name: str) -> dict | None:
+        try:
+            return _io.read_meta(self.folder / f"{name}.npz")
+        except (OSError, ValueError):
+            return None
+
+    def save(self, name: str, tag: str, a: np.ndarray, summary: dict) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        _io.write_json(self.folder / f"{name}.json", {"tag": tag, "summary": summary})
+        _io.write_npz(self.folder / f"{name}.npz", {"a": a}, {"format": "mfcx.reuse-cache", "version": 1, "tag": tag})
+
+    def load(self, name: str, tag: str, shape: tuple[int, int]) -> tuple[np.ndarray, dict] | None:
+        info = self.load_json(name, tag, key="summary")
+        if info is None or (self._meta(name) or {}).get("tag") != tag:
+            return None
+        arrays, _ = _io.read_npz(self.folder / f"{name}.npz", "mfcx.reuse-cache", {"a": (shape, "f")})
+        return arrays["a"], info
+
+    def save_json(self, name: str, tag: str, data: dict) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        _io.write_json(self.folder / f"{name}.json", {"tag": tag, "result": data})
+
+    def load_json(self, name: str, tag: str, key: str = "result") -> dict | None:
+        import json
+
+        try:
+            data = json.loads((self.folder / f"{name}.json").read_text())
+        except (OSError, ValueError):
+            return None
+        return data.get(key) if isinstance(data, dict) and data.get("tag") == tag else None
+
+    def save_arrays(self, name: str, tag: str, arrays: dict) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        _io.write_npz(self.folder / f"{name}.npz", arrays, {"format": "mfcx.reuse-cache", "version": 1, "tag": tag})
+
+    def load_arrays(self, name: str, tag: str) -> dict | None:
+        if (self._meta(name) or {}).get("tag") != tag:
+            return None
+        names = _io.entry_names(self.folder / f"{name}.npz") - {_io.META_KEY}
+        arrays, _ = _io.read_npz(
+            self.folder / f"{name}.npz", "mfcx.reuse-cache", {k: ((None, None, None), "f") for k in names}
+        )
+        return arrays
+
+    def remove(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def _reuse_line(result: dict, sizes) -> str:
     """One seed's reuse differences on one line, per estimate size."""
     parts = [
-        f"a*_{n}: trajectories {t:.4f} (tight {tt:.4f}), a {a:.4f}"
+        f"a*_{n}: trajectories {t:.4f} (averaged rule {tt:.4f}), a {a:.4f}"
         for n, t, tt, a in zip(
             sizes,
             result["rel_trajectory_difference"],
-            result["rel_trajectory_difference_tight"],
+            result["rel_trajectory_difference_averaged"],
             result["rel_a_difference"],
             strict=True,
         )
     ]
-    return "; ".join(parts[:-1]) + f"; reference default vs tight {result['reference_default_vs_tight']:.4f}"
+    return "; ".join(parts[:-1]) + f"; reference averaged vs agents rule {result['reference_averaged_vs_agents']:.4f}"
 
 
 def run_experiment(

@@ -67,8 +67,15 @@ def resolve_config(spec: str) -> RunConfig:
 
 def solver_for(cfg: RunConfig, *, reuse: bool = False) -> PrimalDual:
     """The solver of a config's solve, or (``reuse``) of a reuse of a saved ``a``: the same with :class:`mfcx.Reuse`."""
-    solver = build_solver(cfg.solver)
+    solver = build_solver(cfg.solver, reuse=reuse)
     return replace(solver, outer=Reuse()) if reuse else solver
+
+
+def stop_rule(solver: PrimalDual) -> dict:
+    """The summary's record of the primal stopping rule (``stop``: ``"averaged"`` or ``"agents"``, with its
+    ``quantile``): which criterion ``converged`` refers to (both are always reported: ``primal_grad_norm`` and
+    ``unconverged_agents`` / ``worst_agent_grad_norm``)."""
+    return {"stop": solver.stop} | ({"stop_quantile": solver.quantile} if solver.stop == "agents" else {})
 
 
 def summarise(
@@ -248,7 +255,8 @@ def solve_in_dir(
         start=start,
         resume=state,
     )
-    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | (meta or {})
+    summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | stop_rule(solver)
+    summary |= meta or {}
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
 
@@ -273,8 +281,9 @@ def solve_config(
     """Solve the problem a config describes with its own agents and seed."""
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
-    problem, sol, report = solve_with_target(build_solver(cfg.solver), problem, x0, cfg.expansion, callback=progress)
-    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report)
+    solver = build_solver(cfg.solver)
+    problem, sol, report = solve_with_target(solver, problem, x0, cfg.expansion, callback=progress)
+    return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | stop_rule(solver)
 
 
 def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]:

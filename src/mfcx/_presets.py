@@ -174,14 +174,26 @@ def build_problem(
     )
 
 
-def build_solver(cfg: SolverConfig) -> PrimalDual:
+def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
     """The :class:`PrimalDual` solver a config describes: the primal solver and the outer loop it names
     (:data:`mfcx._config.PRIMALS`, :data:`mfcx._config.OUTERS`), each from its own table; the tables of the
     names not chosen play no part. The per-agent primal ``tol`` keeps its default (0: every agent spends its budget).
+    ``reuse``: the stopping rule ``"auto"`` is that of a reuse (every agent's own gradient) instead of a solve's
+    (the paper's averaged gradient).
     """
     primal = PRIMALS[cfg.primal].build(cfg.primal_settings)
     outer = OUTERS[cfg.outer].build(cfg.outer_settings, cfg)
-    return PrimalDual(primal=primal, outer=outer, tol=cfg.tol, rtol=cfg.rtol, max_outer=cfg.max_outer, chunk=cfg.chunk)
+    stop = cfg.stop if cfg.stop != "auto" else ("agents" if reuse else "averaged")
+    return PrimalDual(
+        primal=primal,
+        outer=outer,
+        tol=cfg.tol,
+        rtol=cfg.rtol,
+        max_outer=cfg.max_outer,
+        chunk=cfg.chunk,
+        stop=stop,
+        quantile=cfg.quantile,
+    )
 
 
 def with_agents(cfg: RunConfig, agents: int | None = None, seed: int | None = None) -> RunConfig:

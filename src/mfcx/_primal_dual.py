@@ -131,6 +131,9 @@ def _measures(problem: Problem, n_agents: int, tot: dict, sq_mfc: Array, a: Arra
     )
 
 
+STOP_RULES = ("averaged", "agents")  # the primal criterion of :class:`PrimalDual` (its ``stop``)
+
+
 @dataclass(frozen=True)
 class PrimalDual:
     """The primal-dual solver: a primal solver for every agent, an outer loop for the prices, a backend for where
@@ -150,6 +153,11 @@ class PrimalDual:
         chunk: agents per block (:class:`mfcx.backends.BlockPlan`); blocks are the unit of work and of the
             reduction order, so the iterates depend on it (and on nothing about the machine).
         backend: where the blocks run (default the local devices); it never changes the iterates.
+        stop: the primal criterion: ``"averaged"`` (the paper's: the norm of the agent-averaged gradient,
+            ``||grad||/N``, which shrinks like ``1/sqrt(N)`` for a swarm of agents each as far from its optimum)
+            or ``"agents"`` (a share ``quantile`` of the agents each have their own gradient norm <= ``tol``:
+            a larger swarm is not stopped earlier). The dual and MFC criteria are the same under both.
+        quantile: the share of agents the ``"agents"`` rule asks to be converged (1: every agent).
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
@@ -159,6 +167,8 @@ class PrimalDual:
     max_outer: int = 200
     chunk: int = 256
     backend: Backend = field(default_factory=LocalBackend)
+    stop: str = "averaged"
+    quantile: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.primal, PrimalSolver):
@@ -171,6 +181,10 @@ class PrimalDual:
         v.nonnegative("solver.rtol", self.rtol)
         v.positive_int("solver.max_outer", self.max_outer)
         v.positive_int("solver.chunk", self.chunk)
+        if self.stop not in STOP_RULES:
+            raise ValueError(f"solver.stop: expected one of {', '.join(STOP_RULES)}, got {self.stop!r}")
+        if isinstance(self.quantile, bool) or not isinstance(self.quantile, int | float) or not 0 < self.quantile <= 1:
+            raise ValueError(f"solver.quantile: expected a number in (0, 1], got {self.quantile!r}")
 
     def settings(self) -> dict:
         """The settings that determine the iterates (recorded in, and checked against, checkpoints): the backend
@@ -181,17 +195,31 @@ class PrimalDual:
             "tol": self.tol,
             "rtol": self.rtol,
             "chunk": self.chunk,
-        }
+        } | ({"stop": self.stop, "quantile": self.quantile} if self.stop != "averaged" else {})
 
-    def thresholds(self, first: dict, prices_norm: float) -> dict[str, float]:
+    def criteria(self) -> tuple[str, ...]:
+        """The record entries that must all be below their :meth:`thresholds` to stop: the outer loop's
+        (:attr:`mfcx.OuterLoop.criteria`), with the primal criterion ``"unconverged_agents"`` under the
+        ``"agents"`` rule."""
+        swap = {"primal_grad_norm": "unconverged_agents"} if self.stop == "agents" else {}
+        return tuple(swap.get(key, key) for key in self.outer.criteria)
+
+    def thresholds(self, first: dict, prices_norm: float, n_agents: int = 1) -> dict[str, float]:
         """What each criterion must fall below: ``tol + rtol * scale``, the scale of the dual residual being
         ``prices_norm = max_k ||a_k||`` at the measured iterate and that of each gradient criterion its value in the
-        first iteration's record ``first``."""
+        first iteration's record ``first``; for the ``"agents"`` rule, the count of agents above ``tol`` on their
+        own gradient must be at most ``(1 - quantile) * n_agents`` (rounded down)."""
+        allowed = np.floor((1.0 - self.quantile) * n_agents + 1e-9)
         return {
             "primal_grad_norm": self.tol + self.rtol * first["primal_grad_norm"],
             "mfc_grad_norm": self.tol + self.rtol * first["mfc_grad_norm"],
             "dual_residual": self.tol + self.rtol * prices_norm,
+            "unconverged_agents": float(allowed) + 0.5,
         }
+
+    def converged(self, record: dict, thresholds: dict[str, float]) -> bool:
+        """Whether every one of :meth:`criteria` of the iteration's record is below its threshold."""
+        return all(record[key] < thresholds[key] for key in self.criteria())
 
     def snapshot_template(self, problem: Problem) -> Template:
         """The leaves (shape, dtype kind) of the primal state (per agent) and of the outer state, from
@@ -348,7 +376,7 @@ class PrimalDual:
             fault = fault_message({"iteration": it, **rec}, counts, n_agents)
             first = rec if it == 1 else history0[0]
             prices_norm = float(jnp.max(jnp.linalg.norm(a, axis=-1))) if self.rtol else 0.0
-            converged = fault is None and outer.terminate(rec, self.thresholds(first, prices_norm))
+            converged = fault is None and self.converged(rec, self.thresholds(first, prices_norm, n_agents))
             if fault is None and rec["objective_Jr"] < best["value"]:  # theta is never donated: no copy needed
                 best.update(theta=theta, a=a, iteration=it, value=rec["objective_Jr"])
             if fault is None and not converged:

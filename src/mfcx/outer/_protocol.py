@@ -1,8 +1,8 @@
 """The outer-loop protocol: how the prices ``a`` that every agent sees move from one outer iteration to the next.
 
 Each outer iteration k of :class:`mfcx.PrimalDual`: the agents take one primal step against the prices
-``prices(state)``; the swarm's one reduction gives :class:`Measures` at the new controls; ``terminate`` says
-whether the loop has converged; if not, ``step`` makes the next state. The state is a pytree (its leaves are
+``prices(state)``; the swarm's one reduction gives :class:`Measures` at the new controls; the solver's stopping
+rule (:meth:`mfcx.PrimalDual.converged`, on the loop's :attr:`OuterLoop.criteria`) says whether it has converged; if not, ``step`` makes the next state. The state is a pytree (its leaves are
 checkpointed like any other), so a loop with momentum, a step size or a penalty resumes bit for bit.
 """
 
@@ -35,7 +35,7 @@ class Measures(eqx.Module):
 
 class OuterLoop(eqx.Module):
     """An outer loop: ``init`` (its state from the first prices), ``prices`` (the ``a`` agents see), ``step``
-    (the next state from the measures) and ``terminate`` (converged yet, from one iteration's record).
+    (the next state from the measures); ``criteria`` (which record entries the stopping rule checks).
 
     ``criteria`` names the record entries that must all be below their thresholds; the progress display's time
     estimate uses the same tuple.
@@ -71,11 +71,6 @@ class OuterLoop(eqx.Module):
         """True: the step from ``before`` to ``after`` sends every agent back to the controls the solve started
         from (with a fresh primal state). Read on the host; only loops with :attr:`may_restart` do."""
         return False
-
-    def terminate(self, record: dict, thresholds: dict[str, float]) -> bool:
-        """Converged: every entry of :attr:`criteria` of the iteration's record is below its threshold
-        (:meth:`mfcx.PrimalDual.thresholds`: the tolerance, plus the relative allowance)."""
-        return all(record[key] < thresholds[key] for key in self.criteria)
 
     def describe(self) -> dict:
         """The loop's type and every field (:func:`mfcx._identity.settings_of`)."""

@@ -1,0 +1,97 @@
+"""The primal stopping rule: the paper's norm of the agent-AVERAGED gradient against every agent's own.
+
+The averaged criterion ``||grad_theta||/N`` of N agents each at gradient norm g is ``g / sqrt(N)``: a larger swarm
+is stopped earlier. The ``"agents"`` rule (the default of a reuse) asks every agent (or a share ``quantile`` of
+them) to be below ``tol`` on its own gradient. Truth: each agent's gradient recomputed outside the solver by
+``jax.grad`` of its decoupled objective (:func:`mfcx._agent.agent_cost`) at the returned controls.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfcx
+from mfcx._agent import agent_cost
+from mfcx._config import from_dict
+from mfcx._pipeline import build_problem, solver_for
+from mfcx._presets import PRESETS, with_agents
+
+N_AGENTS = 32
+TOL = 0.5  # the paper's
+
+
+@pytest.fixture(scope="module")
+def swarm():
+    problem = build_problem(with_agents(PRESETS["quadrotor"], N_AGENTS, seed=5))
+    x0 = np.asarray(problem.initial.sample(N_AGENTS, 5))
+    # the prices of a short primal-dual solve: what a reuse is given
+    a = mfcx.PrimalDual(max_outer=3).solve(problem, x0).a
+    return problem, x0, a
+
+
+def _agent_gradient_norms(problem, x0, theta, a) -> np.ndarray:
+    grad = jax.vmap(jax.grad(lambda x, t: agent_cost(problem, x, t, jnp.asarray(a)), argnums=1))
+    return np.linalg.norm(np.asarray(grad(jnp.asarray(x0), jnp.asarray(theta))).reshape(len(x0), -1), axis=1)
+
+
+def _reuse(stop: str, quantile: float = 1.0, max_outer: int = 80):
+    # the default primal solver (L-BFGS, 20 iterations a pass)
+    return mfcx.PrimalDual(outer=mfcx.Reuse(), tol=TOL, max_outer=max_outer, stop=stop, quantile=quantile)
+
+
+def test_the_averaged_criterion_stops_with_agents_above_tol_and_the_agents_rule_does_not(swarm):
+    problem, x0, a = swarm
+    tol = TOL
+    averaged = _reuse("averaged").solve(problem, x0, a0=a)
+    agents = _reuse("agents").solve(problem, x0, a0=a)
+    assert averaged.converged and agents.converged
+    g_avg = _agent_gradient_norms(problem, x0, averaged.theta, a)
+    g_all = _agent_gradient_norms(problem, x0, agents.theta, a)
+    # the paper's criterion is the averaged norm: sqrt(sum g_i^2) / N, below tol while agents are far above it
+    np.testing.assert_allclose(averaged.final["primal_grad_norm"], np.linalg.norm(g_avg) / N_AGENTS, rtol=1e-6)
+    assert g_avg.max() > tol, g_avg.max()
+    # the agents' rule: every agent's own gradient, recomputed, is below tol; it took more passes
+    assert g_all.max() <= tol, g_all.max()
+    assert agents.final["unconverged_agents"] == 0
+    np.testing.assert_allclose(agents.final["worst_agent_grad_norm"], g_all.max(), rtol=1e-6)
+    assert agents.outer_iterations > averaged.outer_iterations
+
+
+def test_a_quantile_lets_that_share_of_agents_stop_the_reuse(swarm):
+    problem, x0, a = swarm
+    tol, q = TOL, 0.75
+    allowed = int((1 - q) * N_AGENTS)
+    sol = _reuse("agents", quantile=q).solve(problem, x0, a0=a)
+    g = _agent_gradient_norms(problem, x0, sol.theta, a)
+    assert sol.converged and np.sum(g > tol) <= allowed
+    # it stopped at the first pass that met it, before every agent had converged
+    counts = [r["unconverged_agents"] for r in sol.history]
+    assert counts[-1] <= allowed and all(c > allowed for c in counts[:-1]), counts
+    assert np.sum(g > tol) == counts[-1] > 0
+
+
+def test_the_config_default_is_the_averaged_rule_for_a_solve_and_the_agents_rule_for_a_reuse():
+    cfg = PRESETS["quadrotor"]
+    assert cfg.solver.stop == "auto"
+    assert solver_for(cfg).stop == "averaged" and solver_for(cfg, reuse=True).stop == "agents"
+    chosen = from_dict({"solver": {"stop": "agents", "quantile": 0.9}}, cfg)
+    assert solver_for(chosen).stop == "agents" and solver_for(chosen).quantile == 0.9
+    assert solver_for(from_dict({"solver": {"stop": "averaged"}}, cfg), reuse=True).stop == "averaged"
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"stop": "every"}, "solver.stop"),
+        ({"quantile": 0.0}, "solver.quantile"),
+        ({"quantile": 1.5}, "solver.quantile"),
+    ],
+)
+def test_a_bad_stopping_rule_is_refused_by_name(table, message):
+    with pytest.raises(ValueError, match=message):
+        from_dict({"solver": table}, PRESETS["quadrotor"])
+    with pytest.raises(ValueError, match=message):
+        mfcx.PrimalDual(**{k: v for k, v in table.items()})
