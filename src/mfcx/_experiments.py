@@ -354,7 +354,7 @@ def _fingerprint(cfg: RunConfig, *arrays: np.ndarray) -> str:
 
     solvers = [build_solver(cfg.solver, reuse=r).settings() for r in (False, True)]
     h = hashlib.sha256(build_problem(cfg).fingerprint().encode())
-    h.update(json.dumps(_clean(solvers) + [cfg.solver.precision, cfg.problem.agents], sort_keys=True).encode())
+    h.update(json.dumps([*_clean(solvers), cfg.solver.precision, cfg.problem.agents], sort_keys=True).encode())
     for arr in arrays:
         h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
     return h.hexdigest()
