@@ -69,7 +69,7 @@ JACOBI = "solver.jacobi"  # shrink in (0, 1]; grow, restart >= 1 (1 itself allow
 FALLBACK = "solver.fallback"  # first, then: a loop other than fallback; patience 1 to 10^6; progress in (0, 1]
 LOOPS = ("anderson", "jacobi", "proximal")  # the outer loops a fallback may run (not itself)
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
-POSITIVE += ["features.spread"]
+POSITIVE += ["features.spread", "backend.cpus_per_worker"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
 POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSON}.regularisation"]
 POSITIVE += [f"{JACOBI}.weight", f"{JACOBI}.min_weight"]
@@ -93,6 +93,7 @@ INTS = {
     "expansion.max_r": (2, 100_000),
     "solver.max_outer": (1, 10_000_000),
     "solver.chunk": (1, 10_000_000),
+    "backend.workers": (1, 100_000),
     **{f"{t}.memory": (1, 1000) for t in L_BFGS_TABLES},
     **{f"{t}.iterations": (0, 1_000_000) for t in L_BFGS_TABLES},
     **{f"{t}.gd_iterations": (0, 10_000_000) for t in L_BFGS_TABLES},
@@ -112,6 +113,7 @@ CHOICES = {
     "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
+    "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,
 }
@@ -146,7 +148,8 @@ SCHEMA = {
 # file paths (strings without NUL); problem.x0_file, given initial states, comes with `solve --x0` (test_x0.py)
 PATHS = tuple(k for k in ("features.file", "problem.x0_file") if k == "features.file" or k in SCHEMA)
 SCHEMA_KEYS = sorted(k for k in SCHEMA if k.count(".") == 2)  # the keys of tables: section.table.key
-OTHER = (*STEPS, *BOOLS, *PATHS)
+ADDRESS = "backend.address"  # "", auto or HOST:PORT (no spaces): reached only when a Ray solve starts
+OTHER = (*STEPS, *BOOLS, *PATHS, ADDRESS)
 FIELD_KEYS = [*POSITIVE, *NONNEGATIVE, *ABOVE, *AT_LEAST, *AT_MOST, *INTS, *CHOICES, *VECTORS, *OTHER]
 STATE_DIM = {"double-integrator": 6, "quadrotor": 12}
 PRESET_LIST = ", ".join(PRESETS)
@@ -778,6 +781,8 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     for key in ("solver.primal", "solver.outer"):  # the tables of the names not chosen are validated all the same
         field(key, st.sampled_from(CHOICES[key]))
     field("solver.stop", st.sampled_from(CHOICES["solver.stop"]))
+    field("backend.type", st.sampled_from(CHOICES["backend.type"]))
+    field(ADDRESS, st.sampled_from(["", "auto", "10.0.0.1:6379", "ray://head:10001"]))
     for key in (f"{FALLBACK}.first", f"{FALLBACK}.then"):  # the same loop twice is allowed
         field(key, st.sampled_from(CHOICES[key]))
     # the cross-field rules, on the values chosen so far

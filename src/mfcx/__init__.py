@@ -73,6 +73,8 @@ from ._run_files import save_dual as save_dual
 from .backends import Backend as Backend
 from .backends import InProcessShards as InProcessShards
 from .backends import LocalBackend as LocalBackend
+from .backends import RayBackend as RayBackend
+from .backends import WorkerLost as WorkerLost
 from .outer import AndersonDual as AndersonDual
 from .outer import Fallback as Fallback
 from .outer import OuterLoop as OuterLoop

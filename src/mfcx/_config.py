@@ -487,6 +487,28 @@ def _check_registry() -> None:
 _check_registry()
 
 
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """``[backend]``: where the agents run (it never changes the iterates: not part of a checkpoint's settings)."""
+
+    type: str = "local"  # "local" (this process's devices) or "ray" (shards in Ray actors: pip install 'mfcx[ray]')
+    workers: int = 2  # ray: shards, each a Ray actor (at most one per block of agents)
+    address: str = ""  # ray: an existing cluster ("auto", or HOST:PORT from `ray start --head`); "" starts a local one
+    cpus_per_worker: float = 1.0  # ray: the CPUs each actor asks for
+
+    def __post_init__(self) -> None:
+        _choice("backend.type", self.type, BACKENDS)
+        _int("backend.workers", self.workers, 1, 100_000)
+        if not isinstance(self.address, str) or any(ch.isspace() or ch == "\0" for ch in self.address):
+            raise ValueError(
+                f"backend.address: expected a Ray address such as 10.0.0.1:6379 or auto, got {_show(self.address)}"
+            )
+        _number("backend.cpus_per_worker", self.cpus_per_worker)
+
+
 @dataclass(frozen=True)
 class RunConfig:
     name: str = "quadrotor"
@@ -495,6 +517,7 @@ class RunConfig:
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     expansion: ExpansionConfig = field(default_factory=ExpansionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not NAME_PATTERN.fullmatch(self.name):
@@ -529,6 +552,7 @@ SECTIONS = {
     "features": FeaturesConfig,
     "expansion": ExpansionConfig,
     "solver": SolverConfig,
+    "backend": BackendConfig,
 }
 
 

@@ -19,7 +19,7 @@ from ._checkpoint import Checkpointer
 from ._config import RunConfig, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
-from ._presets import FROM_CONFIG, PRESETS, build_initial, build_kernel, build_problem, build_solver
+from ._presets import FROM_CONFIG, PRESETS, build_backend, build_initial, build_kernel, build_problem, build_solver
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
 from ._refine import Stage, solve_to_tolerance, solve_with_target, stage_runner
@@ -67,7 +67,7 @@ def resolve_config(spec: str) -> RunConfig:
 
 def solver_for(cfg: RunConfig, *, reuse: bool = False) -> PrimalDual:
     """The solver of a config's solve, or (``reuse``) of a reuse of a saved ``a``: the same with :class:`mfcx.Reuse`."""
-    solver = build_solver(cfg.solver, reuse=reuse)
+    solver = replace(build_solver(cfg.solver, reuse=reuse), backend=build_backend(cfg.backend))
     return replace(solver, outer=Reuse()) if reuse else solver
 
 
@@ -281,7 +281,7 @@ def solve_config(
     """Solve the problem a config describes with its own agents and seed."""
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
-    solver = build_solver(cfg.solver)
+    solver = replace(build_solver(cfg.solver), backend=build_backend(cfg.backend))
     problem, sol, report = solve_with_target(solver, problem, x0, cfg.expansion, callback=progress)
     return problem, sol, summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | stop_rule(solver)
 

@@ -13,6 +13,7 @@ from . import _io
 from ._config import (
     OUTERS,
     PRIMALS,
+    BackendConfig,
     FeaturesConfig,
     KernelConfig,
     LBFGSConfig,
@@ -29,6 +30,7 @@ from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
 from ._nystrom import fit_nystrom
 from ._primal_dual import PrimalDual
 from ._problem import Problem
+from .backends import Backend, LocalBackend
 
 FROM_CONFIG = object()  # build_problem's centres: the config's (the reference path when features.centred)
 PRIOR_POINTS = 2000  # initial states the Nystrom prior places its landmarks on
@@ -194,6 +196,15 @@ def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
         stop=stop,
         quantile=cfg.quantile,
     )
+
+
+def build_backend(cfg: BackendConfig) -> Backend:
+    """The backend a config's ``[backend]`` names: the local devices, or Ray actors (imported only then)."""
+    if cfg.type == "local":
+        return LocalBackend()
+    from .backends._ray import RayBackend
+
+    return RayBackend(workers=cfg.workers, address=cfg.address or None, cpus_per_worker=cfg.cpus_per_worker)
 
 
 def with_agents(cfg: RunConfig, agents: int | None = None, seed: int | None = None) -> RunConfig:

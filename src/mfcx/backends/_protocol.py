@@ -21,6 +21,14 @@ PerAgent = Callable[..., tuple[object, dict, dict]]
 Run = Callable[[tuple, tuple], tuple[object, dict[str, np.ndarray]]]
 
 
+class WorkerLost(RuntimeError):
+    """A worker holding a shard of the agents died and could not be replaced (resume from the last checkpoint)."""
+
+
+class BackendUnavailable(ValueError):
+    """A backend's engine is not installed, or its cluster cannot be reached (a user error: the CLI exits with 2)."""
+
+
 class Backend(abc.ABC):
     """Places agents, maps a per-agent function over them, returns partial sums, gathers results."""
 

@@ -102,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
         )
         sp.add_argument("--verbose", action="store_true", help="also report checkpoints and timings")
         sp.add_argument("--no-plots", action="store_true", help="do not draw the run's figures")
+        sp.add_argument("--backend", choices=("local", "ray"), help="where the agents run (default: the config's)")
+        sp.add_argument("--workers", type=int, metavar="K", help="ray: shards, each a Ray actor (default 2)")
+        sp.add_argument(
+            "--address", metavar="HOST:PORT", help="ray: join this cluster (`ray start --head`; auto: this machine's)"
+        )
 
     s = sub.add_parser("solve", help="primal-dual solve of a preset or a TOML config")
     s.add_argument("config", nargs="?", help="preset name (see `mfcx presets`) or path to a .toml config")

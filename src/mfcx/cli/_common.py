@@ -10,6 +10,7 @@ from pathlib import Path
 
 EXIT_USAGE = 2
 EXIT_FAULT = 3
+EXIT_WORKER_LOST = 4  # a Ray worker died and could not be replaced (resume from the checkpoint)
 EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
 
 

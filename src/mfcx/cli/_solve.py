@@ -10,6 +10,7 @@ from .. import cli as _cli  # the package: see "Patching" in its docstring
 from ._common import (
     EXIT_FAULT,
     EXIT_SIGNAL,
+    EXIT_WORKER_LOST,
     UsageError,
     _check_run_flags,
     _given_states,
@@ -57,21 +58,50 @@ def _resume_config(args: argparse.Namespace):
     else:
         cfg = with_agents(apply_overrides(stored, args.set or []), args.agents, args.seed)
         what = "--set/--agents/--seed would change the run's config"
-    if replace(cfg, solver=replace(cfg.solver, max_outer=stored.solver.max_outer)) != stored:
-        raise ValueError(f"--resume {run}: {what} (only solver.max_outer may change on resume)")
+    if replace(cfg, solver=replace(cfg.solver, max_outer=stored.solver.max_outer), backend=stored.backend) != stored:
+        raise ValueError(f"--resume {run}: {what} (only solver.max_outer and [backend] may change on resume)")
     return cfg, run
+
+
+def _with_backend(cfg, args: argparse.Namespace):
+    """The config with ``--backend``/``--workers``/``--address`` applied (the backend never changes the iterates,
+    so a resume may change it too)."""
+    from dataclasses import replace
+
+    kind, workers, address = (getattr(args, k, None) for k in ("backend", "workers", "address"))
+    if kind is None and workers is None and address is None:
+        return cfg
+    b = cfg.backend
+    kind = kind or b.type
+    if kind != "ray" and (workers is not None or address is not None):
+        raise UsageError('--workers/--address: only with --backend ray (or backend.type = "ray" in the config)')
+    return replace(
+        cfg,
+        backend=replace(
+            b,
+            type=kind,
+            workers=b.workers if workers is None else workers,
+            address=b.address if address is None else address,
+        ),
+    )
 
 
 def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, exact: bool, **kw) -> int:
     """A checkpointed solve or reuse into ``out`` with progress, log, graceful stops, figures and exit status.
 
     Exit status: 0 when it ran to the end (converged or out of outer iterations: see ``converged``),
-    130/143 after SIGINT/SIGTERM (checkpoint and summary written), 3 after a numerical fault.
+    130/143 after SIGINT/SIGTERM (checkpoint and summary written), 3 after a numerical fault, 4 after a Ray worker
+    was lost for good (resume from the checkpoint).
     """
     from .._interrupt import GracefulStop
     from .._pipeline import LOG_FILE, solve_in_dir, solver_for
+    from .._presets import build_backend
     from .._progress import Progress, RunLog
+    from ..backends import WorkerLost
 
+    cfg = _with_backend(cfg, args)
+    if cfg.backend.type == "ray":  # no Ray, or a bad address: one line and status 2 before anything is written
+        build_backend(cfg.backend).connect()
     log = RunLog(out / LOG_FILE)
     criteria = solver_for(cfg, reuse=kw.get("reuse_a") is not None).outer.criteria  # a reuse: the primal alone
     with Progress(
@@ -85,20 +115,28 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
             on_signal=lambda name: progress.note(f"{name}: stopping after the current iteration (again to abort)")
         )
         with stop:
-            _, sol, summary = solve_in_dir(
-                cfg,
-                out,
-                resume=bool(args.resume),
-                force=args.force,
-                checkpoint_every=args.checkpoint_every,
-                progress=progress,
-                should_stop=stop,
-                on_checkpoint=lambda it: progress.note(f"checkpoint written after iteration {it}", verbose_only=True),
-                on_start=lambda: progress.note(head),
-                exact=exact,
-                command=["mfcx", *sys.argv[1:]],
-                **kw,
-            )
+            try:
+                _, sol, summary = solve_in_dir(
+                    cfg,
+                    out,
+                    resume=bool(args.resume),
+                    force=args.force,
+                    checkpoint_every=args.checkpoint_every,
+                    progress=progress,
+                    should_stop=stop,
+                    on_checkpoint=lambda it: progress.note(
+                        f"checkpoint written after iteration {it}", verbose_only=True
+                    ),
+                    on_start=lambda: progress.note(head),
+                    exact=exact,
+                    command=["mfcx", *sys.argv[1:]],
+                    **kw,
+                )
+            except WorkerLost as exc:  # a shard's worker lost for good: one line, the resume command
+                log.write(f"error: {exc}")
+                log.close()
+                print(f"mfcx: error: {exc}; continue with: mfcx {args.command} --resume {out}", file=sys.stderr)
+                return EXIT_WORKER_LOST
         progress.note(
             f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations; compile "
             f"{sol.compile_time_s:.1f} s, iterations {sol.wall_time_s:.1f} s this session",

@@ -1,0 +1,142 @@
+"""The Ray backend (issue 11): a solve on 2 local Ray workers equals the local one; a worker killed for real
+(SIGKILL of its process) mid-solve is replaced and the solve ends with the same result; one that cannot come
+back ends the solve with a clear error; a missing Ray gives one line and exit status 2.
+
+The local cluster is bound to the loopback address. Truth: the local backend's solve of the same problem (the
+blocks, and so the partial sums and every iterate, are the same whatever holds them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+
+import numpy as np
+import pytest
+
+import mfcx
+from helpers import ENV, TOY
+from helpers import mfcx as run_mfcx
+from mfcx._pipeline import build_problem
+from mfcx._presets import PRESETS, with_agents
+
+ray = pytest.importorskip("ray", reason="the Ray extra is not installed (pip install -e '.[ray]'): CI installs it")
+
+N_AGENTS = 12
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _ray_session():
+    # the actors inherit this process's environment when Ray starts: its compilation cache too
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", ENV["JAX_COMPILATION_CACHE_DIR"])
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def case():
+    cfg = with_agents(PRESETS["quadrotor"], N_AGENTS, 0)
+    cfg = dataclasses.replace(cfg, problem=dataclasses.replace(cfg.problem, n=10))
+    problem = build_problem(cfg)
+    x0 = np.asarray(problem.initial.sample(N_AGENTS, 0))
+    # 3 blocks of 4 agents: 2 shards of 2 and 1 blocks
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), max_outer=5, chunk=4)
+    return problem, x0, solver, solver.solve(problem, x0)
+
+
+def _same(sol, ref) -> None:
+    np.testing.assert_array_equal(sol.theta, ref.theta)
+    np.testing.assert_array_equal(sol.a, ref.a)
+    np.testing.assert_array_equal(sol.states, ref.states)
+    keys = ("primal_grad_norm", "dual_residual", "mfc_grad_norm", "objective_Jr", "worst_agent_grad_norm")
+    assert [[r[k] for k in keys] for r in sol.history] == [[r[k] for k in keys] for r in ref.history]
+
+
+def test_a_solve_on_two_ray_workers_equals_the_local_one(case):
+    problem, x0, solver, local = case
+    backend = mfcx.RayBackend(workers=2)
+    sol = dataclasses.replace(solver, backend=backend).solve(problem, x0)
+    _same(sol, local)  # float64: the same bits (the issue asks 1e-9 relative)
+    pids = backend.actor_pids()
+    assert len(set(pids)) == 2 and os.getpid() not in pids  # two worker processes did the work
+    # a reuse of that a, primal only with every agent's own stopping rule, too
+    reuse = dataclasses.replace(solver, outer=mfcx.Reuse(), stop="agents", max_outer=4)
+    _same(
+        dataclasses.replace(reuse, backend=backend).solve(problem, x0, a0=local.a), reuse.solve(problem, x0, a0=local.a)
+    )
+
+
+def test_a_worker_killed_mid_solve_is_replaced_and_the_solve_ends_as_if_uninterrupted(case):
+    problem, x0, solver, local = case
+    backend = mfcx.RayBackend(workers=2)
+    before = backend.replacements
+    killed = []
+
+    def kill_at_iteration_2(rec: dict) -> None:
+        if rec["iteration"] == 2 and not killed:
+            pid = backend.actor_pids()[1]
+            os.kill(pid, signal.SIGKILL)  # for real: the worker's process dies with its agents' state
+            killed.append(pid)
+
+    sol = dataclasses.replace(solver, backend=backend).solve(problem, x0, callback=kill_at_iteration_2)
+    assert killed and backend.replacements == before + 1
+    assert killed[0] not in backend.actor_pids()  # a new process holds shard 1 now
+    _same(sol, local)
+
+
+def test_a_worker_that_cannot_come_back_ends_the_solve_with_a_clear_error(case):
+    problem, x0, solver, _ = case
+    backend = mfcx.RayBackend(workers=2, max_replacements=0)
+
+    def kill(rec: dict) -> None:
+        if rec["iteration"] == 1:
+            os.kill(backend.actor_pids()[0], signal.SIGKILL)
+
+    with pytest.raises(mfcx.WorkerLost, match="shard 0"):
+        dataclasses.replace(solver, backend=backend).solve(problem, x0, callback=kill)
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"workers": 0}, "backend.workers"),
+        ({"address": " "}, "backend.address"),
+        ({"cpus_per_worker": -1}, "backend.cpus_per_worker"),
+        ({"max_replacements": -1}, "backend.max_replacements"),
+    ],
+)
+def test_bad_ray_settings_are_refused_by_name(kw, message):
+    with pytest.raises(ValueError, match=message):
+        mfcx.RayBackend(**kw)
+
+
+def test_without_ray_installed_the_command_line_says_so_in_one_line(tmp_path):
+    fake = tmp_path / "site" / "ray"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('No module named ray')\n")
+    env = {**ENV, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), ENV.get("PYTHONPATH", "")])}
+    res = run_mfcx(
+        "solve", "quadrotor", "--agents", "4", *TOY, "--backend", "ray", "--out", str(tmp_path / "r"), env=env
+    )
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "ray" in lines[0] and "pip install" in lines[0], res.stderr
+    assert not (tmp_path / "r").exists()  # nothing half-written
+
+
+def test_workers_without_the_ray_backend_are_refused():
+    res = run_mfcx("solve", "quadrotor", "--agents", "4", "--workers", "2")
+    assert res.returncode == 2 and "--backend ray" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_an_address_where_no_cluster_answers_gives_one_line_and_status_2(tmp_path):
+    res = run_mfcx(
+        "solve", "quadrotor", "--agents", "4", *TOY, "--backend", "ray", "--address", "127.0.0.1:1",
+        "--out", str(tmp_path / "r"), timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "backend.address" in lines[0] and "127.0.0.1:1" in lines[0], res.stderr
+    assert not (tmp_path / "r").exists()
