@@ -221,6 +221,8 @@ def expected_message(key: str, value: object, dim: int) -> str:
         return f"{key}: expected true or false, got"
     if key in PATHS:
         return f"{key}: expected {'a file path (a string)' if isinstance(value, str) else 'a string'}, got"
+    if key == ADDRESS:
+        return f"{key}: expected {'a Ray address such as 10.0.0.1:6379 or auto' if isinstance(value, str) else 'a string'}, got"
     raise AssertionError(f"no expectation for {key}")
 
 
@@ -303,6 +305,12 @@ def bad_value(key: str):
         )
     if key in BOOLS:
         return st.one_of(st.integers(), st.text(max_size=4), st.floats(), st.sampled_from(["true", "false", 0, 1]))
+    if key == ADDRESS:  # not a string, or one with a space or a NUL in it
+        return st.one_of(
+            st.integers(),
+            st.lists(st.text(max_size=2), max_size=2),
+            st.tuples(st.text(max_size=4), st.sampled_from([" ", "\t", "\n", "\0"]), st.text(max_size=4)).map("".join),
+        )
     assert key in PATHS
     return st.one_of(
         st.integers(), st.lists(st.text(max_size=2), max_size=2), st.text(max_size=5).map(lambda s: s + "\0")
@@ -406,15 +414,16 @@ KINDS = ("field", "unknown", "moved", "top", "section", "cross", "name", "preset
 
 
 @st.composite
-def invalid_config(draw) -> tuple[dict, str, str]:
-    """(config dict with exactly one kind of defect on a valid base, how the message must start, the kind)."""
+def invalid_config(draw, kinds: tuple[str, ...] = ("field", "field", *KINDS)) -> tuple[dict, str, str]:
+    """(config dict with exactly one kind of defect on a valid base, how the message must start, the kind), the
+    kind drawn from ``kinds``."""
     base: dict = {}
     preset = draw(st.sampled_from([None, "quadrotor"]))  # both bases have the quadrotor's 12 state dimensions
     if preset:
         base["preset"] = preset
     if extra := draw(VALID_EXTRA):
         base["problem"] = extra
-    kind = draw(st.sampled_from(["field", "field", *KINDS]))
+    kind = draw(st.sampled_from(list(kinds)))
     if kind == "field":
         key, value = draw(_bad_field())
         return _merge(base, _nest(key, value)), expected_message(key, value, 12), kind
@@ -491,6 +500,9 @@ def test_generated_invalid_toml_configs():
         case=invalid_config(), broken=st.sampled_from([None, None, None, None, "syntax", "binary", "dir", "missing"])
     )
     def check(case, broken):
+        one(case, broken)
+
+    def one(case, broken):
         cfg, start, kind = case
         seen[broken or kind] += 1
         with _tmp() as d:
@@ -513,6 +525,15 @@ def test_generated_invalid_toml_configs():
 
     check()
     assert sum(seen.values()) >= N_TOML  # the cases that actually ran
+    for kind in sorted(set(KINDS) - set(seen)):  # a kind the draws happened to miss: a few cases of it alone
+
+        @seed(SEED)
+        @settings(max_examples=5, **SETTINGS)
+        @given(case=invalid_config(kinds=(kind,)))
+        def check_kind(case):
+            one(case, None)
+
+        check_kind()
     assert set(seen) == {*KINDS, "syntax", "binary", "dir", "missing"}, seen  # every kind of defect among them
 
 
@@ -936,7 +957,7 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ({"problem": {"oops": 1}}, "problem.oops: unknown key (expected one of dynamics, mass"),
         (
             {"oops": {}},
-            "oops: unknown key (expected one of preset, name, problem, kernel, features, expansion, solver)",
+            "oops: unknown key (expected one of preset, name, problem, kernel, features, expansion, solver, backend)",
         ),
         ({"problem": 3}, "problem: expected a table"),
         ({"name": "../../etc"}, "name: expected 1 to 100 letters"),
