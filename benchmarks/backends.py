@@ -4,9 +4,12 @@ Runs a preset (default quadrotor, 1,000 agents, the paper's quad-1k) on ``LocalB
 local devices (``LocalBackend()``, 2 CPU devices on a 2-core machine) and on ``InProcessShards(3)``, in ONE
 process and in that order, and reports whether every record of the three histories (all but the wall time), the
 controls and ``a`` are identical, with each backend's wall time (compile time apart) and the ratio of the
-one-device time to the others.
+one-device time to the others. With ``--ray K`` also on :class:`mfcx.RayBackend` with K local workers (a local
+Ray cluster; ``pip install 'mfcx[ray]'``), and the Ray overhead per outer iteration: the median time of an
+iteration (from the history, compile and Ray start-up apart) against all local devices (issue 11: <= 5 % with
+2 workers at quad-1k).
 
-    python benchmarks/backends.py [--preset quadrotor] [--agents 1000] [--max-outer 200] [--out FILE]
+    python benchmarks/backends.py [--preset quadrotor] [--agents 1000] [--max-outer 200] [--ray 2] [--out FILE]
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ def main() -> int:
     ap.add_argument("--preset", default="quadrotor")
     ap.add_argument("--agents", type=int, default=1000)
     ap.add_argument("--max-outer", type=int, default=200)
+    ap.add_argument("--ray", type=int, default=0, metavar="K", help="also on K local Ray workers")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "backends.json"))
     args = ap.parse_args()
     from mfcx.cli import configure_jax
@@ -43,6 +47,8 @@ def main() -> int:
         "local-all-devices": mfcx.LocalBackend(),
         "3-in-process-shards": mfcx.InProcessShards(shards=3),
     }
+    if args.ray:
+        backends[f"ray-{args.ray}-workers"] = mfcx.RayBackend(workers=args.ray)
     runs, sols = {}, {}
     for name, backend in backends.items():
         sol = replace(base, backend=backend).solve(problem, x0)
@@ -53,6 +59,7 @@ def main() -> int:
             "objective_Jr": sol.final.get("objective_Jr"),
             "wall_time_s": sol.wall_time_s,
             "compile_time_s": sol.compile_time_s,
+            "iteration_median_s": float(np.median(np.diff([0.0] + [h["wall_time_s"] for h in sol.history]))),
         }
         print(f"  {name}: {runs[name]}", file=sys.stderr, flush=True)
 
@@ -75,10 +82,14 @@ def main() -> int:
         "identical_to_one_device": same,
         "speedup_over_one_device": {name: one / r["wall_time_s"] for name, r in runs.items()},
     }
+    if args.ray:
+        local = runs["local-all-devices"]["iteration_median_s"]
+        out["ray_overhead_per_iteration"] = runs[f"ray-{args.ray}-workers"]["iteration_median_s"] / local - 1.0
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2, default=float))
-    print(json.dumps({k: out[k] for k in ("identical_to_one_device", "speedup_over_one_device")}, indent=2))
+    keys = ("identical_to_one_device", "speedup_over_one_device", "ray_overhead_per_iteration")
+    print(json.dumps({k: out[k] for k in keys if k in out}, indent=2))
     return 0 if all(same.values()) else 1
 
 

@@ -140,3 +140,14 @@ def test_an_address_where_no_cluster_answers_gives_one_line_and_status_2(tmp_pat
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "backend.address" in lines[0] and "127.0.0.1:1" in lines[0], res.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_the_command_line_solves_on_ray_workers_with_the_local_result(tmp_path):
+    args = ["solve", "quadrotor", "--agents", "6", *TOY, "--no-plots", "--quiet"]
+    local = run_mfcx(*args, "--out", str(tmp_path / "local"))
+    on_ray = run_mfcx(*args, "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray"))
+    assert local.returncode == 0 and on_ray.returncode == 0, (local.stderr, on_ray.stderr)
+    with np.load(tmp_path / "local" / "solution.npz") as a, np.load(tmp_path / "ray" / "solution.npz") as b:
+        for key in ("theta", "states", "a"):
+            np.testing.assert_array_equal(a[key], b[key])
+    assert 'type = "ray"' in (tmp_path / "ray" / "config.toml").read_text()
