@@ -142,6 +142,8 @@ def test_an_address_where_no_cluster_answers_gives_one_line_and_status_2(tmp_pat
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow  # two command-line solves and a Ray start (about 2 minutes on 2 busy cores); the in-process
+# equality above and benchmarks/backends.py --ray cover the same blocks
 def test_the_command_line_solves_on_ray_workers_with_the_local_result(tmp_path):
     args = ["solve", "quadrotor", "--agents", "6", *TOY, "--no-plots", "--quiet"]
     local = run_mfcx(*args, "--out", str(tmp_path / "local"))

@@ -125,9 +125,8 @@ class _Session:
     max_replacements: int
     actors: list = field(default_factory=list)
     x64: bool = False
-    journal: list = field(
-        default_factory=list
-    )  # ("put", key, parts) | ("prepare", args_of) | ("run", args_of) | ("free", keys)
+    # in order: ("put", key, parts) | ("prepare", args_of) | ("run", args_of) | ("free", keys)
+    journal: list = field(default_factory=list)
     live: set = field(default_factory=set)  # keys the driver holds
     pending: list = field(default_factory=list)  # keys the driver let go of, to free in the actors
     replacements: int = 0
