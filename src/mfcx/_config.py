@@ -432,7 +432,7 @@ class SolverConfig:
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
     stop: str = "auto"  # primal criterion: "averaged" (the paper's norm of the agent-averaged gradient), "agents" (a share `quantile` of the agents each with its own gradient norm <= tol) or "auto" (averaged for a solve, agents for a reuse)
-    quantile: float = 1.0  # share of agents the "agents" rule asks to be converged (1: every agent)
+    quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; in float32 a few of 300 quadrotors rose above 0.5 again after reaching it, so every agent was never met)
     chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
     precision: str = "float32"  # "float32" or "float64"
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"

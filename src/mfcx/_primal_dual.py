@@ -157,7 +157,9 @@ class PrimalDual:
             ``||grad||/N``, which shrinks like ``1/sqrt(N)`` for a swarm of agents each as far from its optimum)
             or ``"agents"`` (a share ``quantile`` of the agents each have their own gradient norm <= ``tol``:
             a larger swarm is not stopped earlier). The dual and MFC criteria are the same under both.
-        quantile: the share of agents the ``"agents"`` rule asks to be converged (1: every agent).
+        quantile: the share of agents the ``"agents"`` rule asks to be converged (1: every agent; the default 0.99
+            because in float32 a few agents near the tolerance go above it again: measured on a 300-quadrotor
+            reuse, the count of agents above 0.5 fell to 1 after 66 passes and rose to 13 by pass 116).
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
@@ -168,7 +170,7 @@ class PrimalDual:
     chunk: int = 256
     backend: Backend = field(default_factory=LocalBackend)
     stop: str = "averaged"
-    quantile: float = 1.0
+    quantile: float = 0.99
 
     def __post_init__(self) -> None:
         if not isinstance(self.primal, PrimalSolver):
