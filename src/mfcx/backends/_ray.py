@@ -80,14 +80,14 @@ class _Shard:
 
         return jax.tree.map(lambda k: self.arrays[k], keys)
 
-    def prepare(self, pid: int, fn_bytes: bytes, n_args: int, donate: tuple, keys: tuple, shared: tuple, count, mask):
+    def prepare(self, pid: int, fn, n_args: int, donate: tuple, keys: tuple, shared: tuple, count, mask):
+        # ``fn`` arrives through Ray's own transport from this solve's driver (never read from a file)
         import jax
         import jax.numpy as jnp
-        from ray import cloudpickle
 
         from mfcx.backends._program import block_program
 
-        program = block_program(cloudpickle.loads(fn_bytes), n_args)
+        program = block_program(fn, n_args)
         jitted = jax.jit(program, donate_argnums=tuple(2 + i for i in donate))
         count, mask = jnp.asarray(count), jnp.asarray(mask)
         args = self._resolve(keys)
@@ -359,7 +359,7 @@ class RayBackend(Backend):
     def prepare(
         self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()
     ) -> Run:
-        from ray import cloudpickle
+        import ray
 
         s = self.session
         ranges = self.ranges(plan)
@@ -367,13 +367,13 @@ class RayBackend(Backend):
         mask = plan.mask()
         counts = [np.int32(b - a) for a, b in ranges]
         masks = [mask[a:b] for a, b in ranges]
-        fn_bytes = cloudpickle.dumps(fn)
+        fn_ref = ray.put(fn)  # sent once, to every actor (and to a replacement)
         pid = next(_PROGRAMS)
         shared0 = _host(shared)
         keys0 = _keys(args)
 
         def prepare_args(i):
-            return (pid, fn_bytes, len(args), tuple(donate), keys0, shared0, counts[i], masks[i])
+            return (pid, fn_ref, len(args), tuple(donate), keys0, shared0, counts[i], masks[i])
 
         s.journal.append(("prepare", prepare_args))
         skeleton = s.call_all("prepare", prepare_args)[0]
