@@ -111,4 +111,4 @@ class Recorder:
         return True
 
     def write(self, state) -> None:
-        self.states.append(state)
+        self.states.append(state.materialised())

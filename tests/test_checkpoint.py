@@ -10,7 +10,6 @@ import json
 import os
 import random
 import secrets
-import shutil
 import signal
 import subprocess
 import sys
@@ -290,8 +289,20 @@ def _checkpointer(problem, solver, path, every=1):
 SWITCH_AFTER_RESUME = {mfcx.Fallback: {"patience": 6, "progress": 1e-9}}
 
 
-@pytest.mark.parametrize("outer", REUSE_TOO)
-@pytest.mark.parametrize("primal", PRIMAL_SOLVERS)
+def _resume_cases() -> list:
+    """Every primal solver with the default outer loop (Fallback: the largest state, a restart after the resume)
+    and L-BFGS with every outer loop run by default; the other pairs by `pytest -m slow` (each case is mostly
+    compilation: 20-45 s on 2 cores)."""
+    cases = []
+    for p in PRIMAL_SOLVERS:
+        for o in REUSE_TOO:
+            default = o.values[0] is mfcx.Fallback or p.values[0] is mfcx.LBFGS
+            marks = () if default else (pytest.mark.slow,)
+            cases.append(pytest.param(p.values[0], o.values[0], id=f"{p.id}-{o.id}", marks=marks))
+    return cases
+
+
+@pytest.mark.parametrize(("primal", "outer"), _resume_cases())
 def test_api_resume_continues_with_the_same_iterates(tmp_path, primal, outer):
     """Every primal solver with every outer loop: interrupted, checkpointed and resumed, it goes on with the
     iterates of the uninterrupted solve, to the last bit (the solve runs on the 2 devices; the resume of the
@@ -333,8 +344,8 @@ def test_float32_resume_continues_with_bit_identical_iterates(tmp_path):
         solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-9, max_outer=9)
 
         def keep(iteration: int) -> None:
-            if iteration == 6:
-                shutil.copyfile(path, kept)
+            if iteration == 6:  # the index and its shard files
+                mfcx._checkpoint.copy(path, kept)
 
         ck = mfcx.Checkpointer.for_solve(path, problem, solver, every=3, on_write=keep)
         full = solver.solve(problem, x0, checkpoint=ck)

@@ -121,7 +121,9 @@ def check_kernel_fit(out, stdout: str) -> None:
         # at toy size quad-5k is quad-1k's code path with another agent count: run by `pytest -m slow`
         pytest.param("quad-5k", marks=pytest.mark.slow),
         "coupled-vs-pd",
-        "reuse",
+        # the reuse experiment runs in full (its estimates, reuses and results, checked by check_reuse) in
+        # test_an_interrupted_reuse_experiment_goes_on_from_its_cache; its command line by `pytest -m slow`
+        pytest.param("reuse", marks=pytest.mark.slow),
         "interaction-timing",
         "kernel-fit",
     ],
@@ -170,6 +172,7 @@ def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkey
     monkeypatch.setattr(ex, "solve_config", broken)  # a solve now would fail the test: the estimates are cached
     again = ex.run_reuse(out, quick=True, force=False, quiet=True, plots=False)
     assert again == fresh and not cache.exists()
+    check_reuse(out, "")
     # a cache of other settings is not used: a changed config solves again
     monkeypatch.setattr(ex, "solve_config", real_solve)
     ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True})

@@ -181,8 +181,10 @@ def _assert_same_iterates(sol: dict, ref: dict) -> None:
     assert sol["thetas"].shape == ref["thetas"].shape  # converged in the same iteration
     np.testing.assert_allclose(sol["thetas"], ref["thetas"], rtol=0, atol=4e-8)
     np.testing.assert_allclose(sol["as"], ref["as"], rtol=0, atol=1e-8)
-    np.testing.assert_allclose(sol["theta"], ref["theta"], rtol=0, atol=5e-13)
-    np.testing.assert_allclose(sol["a"], ref["a"], rtol=0, atol=1.5e-12)
+    # the converged iterates: within round-off of each other; measured 4.4e-14 on one CPU, 1.5e-12 on another
+    # (an AVX2 machine whose XLA kernels round differently); theta is of magnitude 37
+    np.testing.assert_allclose(sol["theta"], ref["theta"], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(sol["a"], ref["a"], rtol=0, atol=1e-10)  # of magnitude 107
     np.testing.assert_allclose(sol["objective"], ref["objective"], rtol=1.5e-10)
     assert sol["converged"]
 
@@ -249,24 +251,29 @@ def test_in_process_shards_give_the_same_iterates_to_the_last_bit(reference):
 
 
 def test_relative_tolerance_stops_where_its_thresholds_say():
-    """rtol (issue 9 item 4): with a negligible absolute tol, the solve stops at the first iteration whose dual
-    residual is below rtol * max_k |a_k| and whose gradient criteria are below rtol times their first values,
-    recomputed here from the history and the returned a; and it is then near the closed-form optimum."""
+    """rtol (issue 9 item 4): with a small absolute tol, the solve stops at the first iteration whose dual
+    residual is below tol + rtol * max_k |a_k| and whose gradient criteria are below tol + rtol times their first
+    values, recomputed here from the history and the returned a; and it is then near the closed-form optimum.
+
+    The absolute part is not negligible for the primal criterion: iLQR is exact on this problem, so its first
+    value is already ~4e-9 and its relative threshold ~4e-16, below round-off; tol = 1e-9 is the floor that
+    float64 reaches on every machine (measured on two CPUs: the primal criterion wanders between 1e-12 and 6e-11
+    in the last 50 iterations)."""
     problem = _lq_problem()
     x0 = problem.initial.sample(N, seed=1)
-    rtol = 1e-7
-    sol = mfcx.PrimalDual(tol=1e-12, rtol=rtol).solve(problem, x0)
+    tol, rtol = 1e-9, 1e-7
+    sol = mfcx.PrimalDual(tol=tol, rtol=rtol).solve(problem, x0)
     assert sol.converged, sol.final
     first, last = sol.history[0], sol.history[-1]
     scale_a = float(np.max(np.linalg.norm(sol.a, axis=-1)))  # the returned a is the one measured last
-    assert scale_a > 10  # a relative tolerance means something here: |a| is far from 1
-    assert last["dual_residual"] < 1e-12 + rtol * scale_a
+    assert scale_a > 10 and tol < 1e-3 * rtol * scale_a  # the relative part decides the dual residual here
+    assert last["dual_residual"] < tol + rtol * scale_a
     for key in ("primal_grad_norm", "mfc_grad_norm"):
-        assert last[key] < 1e-12 + rtol * first[key]
+        assert last[key] < tol + rtol * first[key]
     before = sol.history[-2]
     assert not (
-        before["dual_residual"] < 1e-12 + rtol * scale_a * 1.01
-        and all(before[k] < 1e-12 + rtol * first[k] for k in ("primal_grad_norm", "mfc_grad_norm"))
+        before["dual_residual"] < tol + rtol * scale_a * 1.01
+        and all(before[k] < tol + rtol * first[k] for k in ("primal_grad_norm", "mfc_grad_norm"))
     )
     theta_star = _exact_optimum(problem, x0)
     assert np.linalg.norm(sol.theta - theta_star) <= 1e-5 * np.linalg.norm(theta_star)

@@ -153,3 +153,49 @@ def test_the_command_line_solves_on_ray_workers_with_the_local_result(tmp_path):
         for key in ("theta", "states", "a"):
             np.testing.assert_array_equal(a[key], b[key])
     assert 'type = "ray"' in (tmp_path / "ray" / "config.toml").read_text()
+
+
+# a float64 solve of 12 quadrotors checkpointed at every outer iteration, long enough to be killed in the middle
+DRIVER_RUN = [
+    "--agents",
+    "12",
+    *("--set", "solver.precision=float64", "--set", "solver.max_outer=8", "--set", "solver.tol=1e-9"),
+    *("--set", "solver.lbfgs.iterations=4", "--set", "problem.n=10", "--set", "expansion.tol=0"),
+    *("--set", "solver.chunk=4", "--checkpoint-every", "1", "--no-plots", "--no-exact", "--quiet"),
+]
+
+
+def _index(path):
+    import json
+
+    with np.load(path, allow_pickle=False) as f:
+        return json.loads(str(f["__meta__"]))
+
+
+def test_a_killed_driver_resumes_from_the_workers_shard_checkpoints(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    local = run_mfcx("solve", "quadrotor", *DRIVER_RUN, "--out", str(tmp_path / "local"))
+    assert local.returncode == 0, local.stderr
+    out = tmp_path / "ray"
+    cmd = [sys.executable, "-m", "mfcx.cli", "solve", "quadrotor", *DRIVER_RUN, "--backend", "ray", "--workers", "2"]
+    proc = subprocess.Popen([*cmd, "--out", str(out)], env=ENV, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not ((out / "checkpoint.npz").exists() and _index(out / "checkpoint.npz")["iteration"] >= 3):
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() - t0 < 400, "no checkpoint of iteration 3"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # the driver, mid-solve: its workers' cluster goes with it
+    proc.wait()
+    index = _index(out / "checkpoint.npz")
+    assert not (out / "summary.json").exists() and index["iteration"] < 8
+    # per shard: two files, one per worker, each of its own 2 and 1 blocks of 4 agents; no file holds them all
+    assert [e["agents"] for e in index["shards"]] == [[0, 8], [8, 12]]
+    assert "theta" not in mfcx._io.entry_names(out / "checkpoint.npz")
+    res = run_mfcx("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
+    assert res.returncode == 0, res.stderr
+    with np.load(tmp_path / "local" / "solution.npz") as a, np.load(out / "solution.npz") as b:
+        for key in ("theta", "states", "a"):
+            np.testing.assert_array_equal(a[key], b[key])

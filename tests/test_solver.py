@@ -187,14 +187,25 @@ def test_mfc_criterion_is_the_gradient_of_J_r():
 
 
 def test_reuse_reproduces_controls_of_a_converged_solve():
+    """A reuse of the converged a, from the solve's own start (zero controls), reproduces its controls.
+
+    With iLQR as the primal. Cold-start L-BFGS (40 iterations a pass) does not, on one CPU of two: agent 2's
+    problem is non-convex and its L-BFGS path from zero ends in another, worse, local minimum (cost 9614 against
+    7002 at the solve's controls; measured), which the primal-dual path, seeing other a on its way, avoided.
+    Both primal solvers keep the solve's controls when started from them (a stationary point of every agent)."""
     problem = _small_quadrotor()
     x0 = problem.initial.sample(5, seed=8)
     solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=40), tol=1e-3, max_outer=300)
     sol = solver.solve(problem, x0)
     assert sol.converged
-    again = replace(solver, outer=mfcx.Reuse()).solve(problem, x0, a0=sol.a)
+    again = replace(solver, primal=mfcx.ILQR(), outer=mfcx.Reuse()).solve(problem, x0, a0=sol.a)
+    assert again.converged
     rel = np.linalg.norm(again.theta - sol.theta) / np.linalg.norm(sol.theta)
     assert rel < 1e-4, rel
+    for primal in (mfcx.LBFGS(iterations=40), mfcx.ILQR()):
+        warm = replace(solver, primal=primal, outer=mfcx.Reuse()).solve(problem, x0, a0=sol.a, theta0=sol.theta)
+        assert warm.converged and len(warm.history) == 1
+        assert np.linalg.norm(warm.theta - sol.theta) <= 1e-4 * np.linalg.norm(sol.theta)
 
 
 def test_an_unconverged_coupled_solve_returns_the_best_iterate_it_saw():

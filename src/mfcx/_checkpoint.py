@@ -3,22 +3,33 @@
 A checkpoint (a :class:`Snapshot` on disk) holds the loop state after ``iteration`` completed outer iterations:
 the controls ``theta``, the prices ``a`` the next iteration sees, the leaves of the primal solver's state (for
 L-BFGS the agents' curvature memory; agent axis first) and of the outer loop's state, whatever solver and loop
-they are (their shapes are checked against templates from ``jax.eval_shape``), the initial states ``x0`` (drawn
-once from the seed: the only randomness of a solve), the history so far, and the fingerprints of the problem
-and of the solver settings. Resuming from it
+they are (their shapes are checked against templates from ``jax.eval_shape``), a digest of the initial states
+``x0`` (drawn once from the seed, the only randomness of a solve: a resume draws them again and must find the
+same), the history so far, and the fingerprints of the problem and of the solver settings. Resuming from it
 feeds the same arrays to the same compiled step, so the iterates that follow are the ones an uninterrupted run
 computes (bit for bit on the same machine).
 
-Files are written atomically (:func:`mfcx._io.write_npz`: temporary file, fsync, rename): a kill at any
-instant leaves the previous checkpoint or the new one, never a torn file.
+Per shard. The per-agent arrays (controls, primal state, start and best controls) are not in the checkpoint
+file itself but in one file per shard of agents, ``NAME.shards/itIIIIII-SSSS.npz``, each holding a contiguous
+range of agents; the checkpoint file ``NAME.npz`` is the index: the global state (prices, outer state, history)
+and, per shard, its file, its agent range and the SHA-256 of its bytes. Whoever holds a shard writes it (on the
+Ray backend, the worker that holds it: no process gathers the swarm to checkpoint it; on a cluster the folder
+must be on storage every worker can write to).
+
+Files are written atomically (:func:`mfcx._io.write_npz`: temporary file, fsync, rename), the shards first and
+the index last: a kill at any instant leaves the previous index with the shard files it names, or the new one
+with its own; shard files that no index names any more are deleted after the index is replaced.
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
-from collections.abc import Callable
-from dataclasses import dataclass, field
+import re
+import shutil
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +38,15 @@ from . import _io
 from . import _validate as v
 
 CHECKPOINT_FORMAT = "mfcx.checkpoint"
-CHECKPOINT_VERSION = 3  # 2: generic primal and outer state leaves; 3: the best iterate (and the start controls)
+SHARD_FORMAT = "mfcx.checkpoint-shard"
+# 2: generic primal and outer state leaves; 3: the best iterate (and the start controls); 4: per-shard files
+CHECKPOINT_VERSION = 4
+SHARD_VERSION = 1
 
 
 Leaves = tuple[tuple[tuple[int, ...], str], ...]  # (shape, dtype kind) of each leaf of a state pytree
+# writes the per-agent arrays of a snapshot as shard files: (folder, file-name prefix) -> the index entries
+AgentWriter = Callable[[Path, str], list[dict]]
 
 
 @dataclass(frozen=True)
@@ -44,19 +60,62 @@ class Template:
 
 @dataclass(frozen=True)
 class Snapshot:
-    """The primal-dual loop after ``iteration`` outer iterations (numpy arrays, agent axis first)."""
+    """The primal-dual loop after ``iteration`` outer iterations (numpy arrays, agent axis first).
+
+    A snapshot that a solve hands to its checkpointer may leave the per-agent fields None and give
+    ``write_agents`` instead: its backend then writes them, shard by shard, where they live. A snapshot read
+    back (:func:`load`) has them all, joined in agent order.
+    """
 
     iteration: int
-    theta: np.ndarray  # (N, n, q)
+    theta: np.ndarray | None  # (N, n, q)
     a: np.ndarray  # (n, r): the prices the next iteration sees
     primal: tuple[np.ndarray, ...]  # leaves of the primal solver's state, each (N, ...)
     outer: tuple[np.ndarray, ...]  # leaves of the outer loop's state
-    x0: np.ndarray  # (N, d)
+    x0_digest: str  # :func:`states_digest` of the initial states (N, d)
     history: list[dict] = field(default_factory=list)
     start: np.ndarray | None = None  # (N, n, q) the controls the solve started from, for a loop that restarts
     best_iteration: int = 0  # the iterate with the lowest J_r so far (0: none yet)
     best_theta: np.ndarray | None = None  # (N, n, q) its controls
     best_a: np.ndarray | None = None  # (n, r) the prices they answered
+    n_agents: int = 0  # N (0: from theta)
+    write_agents: AgentWriter | None = None  # the backend's writer of the per-agent arrays (None: from the fields)
+    gather_agents: Callable[[], dict[str, np.ndarray]] | None = None  # ... and its gatherer (for :meth:`materialised`)
+
+    def materialised(self) -> Snapshot:
+        """This snapshot with its per-agent arrays on the host (gathered from the backend if it left them there)."""
+        if self.theta is not None or self.gather_agents is None:
+            return self
+        arrays = self.gather_agents()
+        primal = tuple(arrays[f"primal.{i}"] for i in range(sum(k.startswith("primal.") for k in arrays)))
+        return replace(
+            self,
+            theta=arrays["theta"],
+            primal=primal,
+            start=arrays.get("start"),
+            best_theta=arrays.get("best.theta"),
+            write_agents=None,
+            gather_agents=None,
+        )
+
+    def agent_arrays(self) -> dict[str, np.ndarray]:
+        """The per-agent arrays by their names in the shard files."""
+        out = {"theta": self.theta} | {f"primal.{i}": leaf for i, leaf in enumerate(self.primal)}
+        if self.start is not None:
+            out["start"] = self.start
+        if self.best_iteration and self.best_theta is not None:
+            out["best.theta"] = self.best_theta
+        return {k: np.asarray(x) for k, x in out.items()}
+
+    def matches(self, x0: np.ndarray) -> bool:
+        """Whether ``x0`` are the initial states this snapshot was taken with."""
+        return states_digest(x0) == self.x0_digest
+
+
+def states_digest(x0: np.ndarray) -> str:
+    """SHA-256 of initial states (as float64, C order, with their shape): what a checkpoint records of them."""
+    x = np.ascontiguousarray(np.asarray(x0, dtype=np.float64))
+    return hashlib.sha256(repr(x.shape).encode() + x.tobytes()).hexdigest()
 
 
 def settings_fingerprint(solver_description: dict) -> str:
@@ -65,21 +124,61 @@ def settings_fingerprint(solver_description: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def shard_folder(path: str | Path) -> Path:
+    """The folder of the shard files of the checkpoint ``path`` (``ck.npz`` -> ``ck.shards``)."""
+    path = Path(path)
+    return path.with_name(path.stem + ".shards")
+
+
+def write_shard(folder: Path, name: str, arrays: Mapping[str, np.ndarray], agents: tuple[int, int]) -> dict:
+    """Write one shard file (agents ``agents[0]`` to ``agents[1] - 1``) atomically; returns its index entry.
+
+    Called by whoever holds the shard (a Ray worker on the backend's nodes, or the driver)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = agents[1] - agents[0]
+    for key, x in arrays.items():
+        if np.shape(x)[:1] != (rows,):
+            raise ValueError(f"{key}: expected {rows} rows (agents {agents[0]}..{agents[1] - 1}), got {np.shape(x)}")
+    _io.write_npz(
+        folder / name, arrays, {"format": SHARD_FORMAT, "version": SHARD_VERSION, "agents": [int(a) for a in agents]}
+    )
+    digest = hashlib.sha256((folder / name).read_bytes()).hexdigest()
+    return {"file": name, "agents": [int(agents[0]), int(agents[1])], "sha256": digest}
+
+
+def _host_writer(state: Snapshot, ranges: list[tuple[int, int]]) -> AgentWriter:
+    """The writer of a snapshot whose per-agent arrays are on the host: one shard per agent range."""
+
+    def write(folder: Path, prefix: str) -> list[dict]:
+        arrays = state.agent_arrays()
+        return [
+            write_shard(folder, f"{prefix}-{i:04d}.npz", {k: x[a:b] for k, x in arrays.items()}, (a, b))
+            for i, (a, b) in enumerate(ranges)
+        ]
+
+    return write
+
+
+HOST_SHARD_AGENTS = 65_536  # agents per shard file when the host writes them (an API snapshot of numpy arrays)
+
+
 def save(path: str | Path, state: Snapshot, *, problem_fingerprint: str, settings: str) -> None:
-    """Write ``state`` to ``path`` atomically."""
-    arrays = {
-        "theta": np.asarray(state.theta),
-        "a": np.asarray(state.a),
-        "x0": np.asarray(state.x0),
-    }
-    if state.start is not None:
-        arrays["start"] = np.asarray(state.start)
+    """Write ``state`` to ``path`` (the index) and its shard folder, atomically (see the module docstring)."""
+    path = Path(path)
+    n_agents = state.n_agents or int(np.shape(state.theta)[0])
+    writer = state.write_agents
+    if writer is None:
+        edges = [*range(0, n_agents, HOST_SHARD_AGENTS), n_agents]
+        writer = _host_writer(state, list(itertools.pairwise(edges)))
+    folder = shard_folder(path)
+    entries = sorted(writer(folder, f"it{state.iteration:06d}"), key=lambda e: e["agents"][0])
+    _check_cover(path, entries, n_agents)
+    arrays = {"a": np.asarray(state.a)}
     if state.best_iteration:
-        arrays["best.theta"] = np.asarray(state.best_theta)
         arrays["best.a"] = np.asarray(state.best_a)
-    for part in ("primal", "outer"):
-        for i, leaf in enumerate(getattr(state, part)):
-            arrays[f"{part}.{i}"] = np.asarray(leaf)
+    for i, leaf in enumerate(state.outer):
+        arrays[f"outer.{i}"] = np.asarray(leaf)
     meta = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -88,29 +187,81 @@ def save(path: str | Path, state: Snapshot, *, problem_fingerprint: str, setting
         "settings": settings,
         "history": state.history,
         "best_iteration": int(state.best_iteration),
+        "n_agents": n_agents,
+        "x0_sha256": state.x0_digest,
+        "shard_folder": folder.name,
+        "shards": entries,
     }
     _io.write_npz(path, arrays, meta)
+    named = {e["file"] for e in entries}
+    for old in folder.glob("it*.npz"):  # the previous checkpoint's shards: no index names them now
+        if old.name not in named:
+            old.unlink(missing_ok=True)
+
+
+def copy(src: str | Path, dst: str | Path) -> None:
+    """Copy the checkpoint ``src`` (its index and shard files) to ``dst`` and ``dst``'s own shard folder: a
+    checkpoint kept aside while the solve goes on replacing ``src``."""
+    src, dst = Path(src), Path(dst)
+    meta = _io.read_meta(src)
+    folder = meta.get("shard_folder")
+    if meta.get("format") != CHECKPOINT_FORMAT or not isinstance(folder, str) or not _FOLDER_NAME.fullmatch(folder):
+        raise ValueError(f"{src}: not a checkpoint of this version (no shard folder named)")
+    with np.load(src, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files if k != _io.META_KEY}
+    target = shard_folder(dst)
+    target.mkdir(parents=True, exist_ok=True)
+    for entry in meta.get("shards", []):
+        shutil.copyfile(src.parent / folder / entry["file"], target / entry["file"])
+    _io.write_npz(dst, arrays, meta | {"shard_folder": target.name})
+
+
+def remove(path: str | Path) -> None:
+    """Delete a checkpoint: its index first (a kill in between leaves shard files that no index names, which
+    the next write deletes), then its shard folder."""
+    path = Path(path)
+    path.unlink(missing_ok=True)
+    folder = shard_folder(path)
+    if folder.is_dir():
+        for f in folder.iterdir():
+            if f.is_file() and not f.is_symlink():
+                f.unlink(missing_ok=True)
+        try:
+            folder.rmdir()
+        except OSError:  # something else was put there: left alone
+            pass
+
+
+def _check_cover(path: Path, entries: list[dict], n_agents: int) -> None:
+    """The shards' agent ranges, in order, must tile 0..N-1 exactly."""
+    at = 0
+    for e in entries:
+        agents = e.get("agents") if isinstance(e, dict) else None
+        if (
+            not isinstance(agents, list)
+            or len(agents) != 2
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in agents)
+            or agents[0] != at
+            or agents[1] <= at
+        ):
+            raise ValueError(f"{path}: shards: expected contiguous agent ranges from {at}, got {agents!r}")
+        if not isinstance(e.get("file"), str) or not _SHARD_NAME.fullmatch(e["file"]):
+            raise ValueError(f"{path}: shards: expected a shard file name itNNNNNN-SSSS.npz, got {e.get('file')!r}")
+        at = agents[1]
+    if at != n_agents:
+        raise ValueError(f"{path}: shards: they cover agents 0..{at - 1}, expected 0..{n_agents - 1}")
 
 
 def load(path: str | Path, *, problem_fingerprint: str, settings: str, template: Template) -> Snapshot:
-    """Read a checkpoint, refusing one written for another problem or other solver settings.
+    """Read a checkpoint and its shard files, refusing one written for another problem or other solver settings.
 
     Args:
         template: the expected leaves of the primal state (per agent) and the outer state
-            (:meth:`mfcx.PrimalDual.snapshot_template`); every entry is checked against it.
+            (:meth:`mfcx.PrimalDual.snapshot_template`); every entry is checked against it, and every shard
+            file against its digest in the index (a shard of another checkpoint, or a damaged one, is refused).
     """
     path = Path(path)
-    schema: dict = {
-        "theta": (("N", "n", "q"), "f"),
-        "a": (("n", "r"), "f"),
-        "x0": (("N", "d"), "f"),
-    }
-    if template.start:
-        schema["start"] = (("N", "n", "q"), "f")
-    schema["best.theta"] = (("N", "n", "q"), "f")  # every checkpoint is written after at least one iterate
-    schema["best.a"] = (("n", "r"), "f")
-    for i, (shape, kind) in enumerate(template.primal):
-        schema[f"primal.{i}"] = (("N", *shape), kind)
+    schema: dict = {"a": (("n", "r"), "f"), "best.a": (("n", "r"), "f")}  # written after at least one iterate
     for i, (shape, kind) in enumerate(template.outer):
         schema[f"outer.{i}"] = (shape, kind)
     arrays, meta = _io.read_npz(path, CHECKPOINT_FORMAT, schema, versions=(CHECKPOINT_VERSION,))
@@ -130,19 +281,57 @@ def load(path: str | Path, *, problem_fingerprint: str, settings: str, template:
     best = meta.get("best_iteration")
     if not isinstance(best, int) or isinstance(best, bool) or not 1 <= best <= iteration:
         raise ValueError(f"{path}: best_iteration: expected an integer from 1 to {iteration}, got {best!r}")
+    n_agents = meta.get("n_agents")
+    if not isinstance(n_agents, int) or isinstance(n_agents, bool) or n_agents < 1:
+        raise ValueError(f"{path}: n_agents: expected a positive integer, got {n_agents!r}")
+    if not isinstance(meta.get("x0_sha256"), str):
+        raise ValueError(f"{path}: x0_sha256: expected the digest of the initial states")
+    entries = meta.get("shards")
+    if not isinstance(entries, list) or not entries:
+        raise ValueError(f"{path}: shards: expected a list of shard files")
+    _check_cover(path, entries, n_agents)
+    folder = meta.get("shard_folder")
+    if not isinstance(folder, str) or not _FOLDER_NAME.fullmatch(folder):
+        raise ValueError(f"{path}: shard_folder: expected a folder name NAME.shards beside it, got {folder!r}")
+    parts = [_read_shard(path, path.parent / folder, e, template) for e in entries]
+    joined = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return Snapshot(
         iteration=iteration,
-        theta=arrays["theta"],
+        theta=joined["theta"],
         a=arrays["a"],
-        primal=tuple(arrays[f"primal.{i}"] for i in range(len(template.primal))),
+        primal=tuple(joined[f"primal.{i}"] for i in range(len(template.primal))),
         outer=tuple(arrays[f"outer.{i}"] for i in range(len(template.outer))),
-        x0=arrays["x0"],
+        x0_digest=meta["x0_sha256"],
         history=history,
-        start=arrays.get("start"),
+        start=joined.get("start"),
         best_iteration=best,
-        best_theta=arrays["best.theta"],
+        best_theta=joined["best.theta"],
         best_a=arrays["best.a"],
+        n_agents=n_agents,
     )
+
+
+_SHARD_NAME = re.compile(r"it\d{6}-\d{4}\.npz")
+_FOLDER_NAME = re.compile(r"[\w.-]+\.shards")
+
+
+def _read_shard(path: Path, folder: Path, entry: dict, template: Template) -> dict[str, np.ndarray]:
+    """One shard file of the checkpoint ``path``, checked against its index entry and the template."""
+    file = folder / entry["file"]
+    rows = entry["agents"][1] - entry["agents"][0]
+    schema: dict = {"theta": ((rows, "n", "q"), "f"), "best.theta": ((rows, "n", "q"), "f")}
+    if template.start:
+        schema["start"] = ((rows, "n", "q"), "f")
+    for i, (shape, kind) in enumerate(template.primal):
+        schema[f"primal.{i}"] = ((rows, *shape), kind)
+    if not file.is_file():
+        raise ValueError(f"{path}: shard file {file} is missing")
+    if hashlib.sha256(file.read_bytes()).hexdigest() != entry.get("sha256"):
+        raise ValueError(f"{file}: not the shard this checkpoint wrote (its SHA-256 differs from the index's)")
+    arrays, meta = _io.read_npz(file, SHARD_FORMAT, schema, versions=(SHARD_VERSION,))
+    if meta.get("agents") != entry["agents"]:
+        raise ValueError(f"{file}: agents: expected {entry['agents']}, got {meta.get('agents')!r}")
+    return arrays
 
 
 @dataclass(frozen=True)

@@ -121,7 +121,7 @@ def read_npz(
 
 def read_states(path: str | os.PathLike, state_dim: int, name: str = "--x0") -> np.ndarray:
     """Initial states (N, ``state_dim``) from an ``.npz`` holding an array ``x0``: a plain ``np.savez(path, x0=X)``
-    or an mfcx results file that has one (a run's ``solution.npz``, a checkpoint).
+    or an mfcx results file that has one (a run's ``solution.npz``).
 
     Checked like every array file (no pickle, plain dtypes, sizes from the zip directory first, CRC), then: a
     float or integer (N, state_dim) array, N >= 1, finite. Refusals are one ``ValueError`` line naming ``name``.

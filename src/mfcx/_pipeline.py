@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import _checkpoint
 from . import _run_files as rd
 from ._checkpoint import Checkpointer
 from ._config import RunConfig, load_toml
@@ -213,13 +214,15 @@ def solve_in_dir(
         from . import _io
 
         _io.remove_stale_temporaries(out)  # what a kill mid-write left: the resume owns the folder now
+        if _checkpoint.shard_folder(out / CHECKPOINT_FILE).is_dir():
+            _io.remove_stale_temporaries(_checkpoint.shard_folder(out / CHECKPOINT_FILE))
         if (out / EXPANSION_FILE).is_file():  # a refined stage: its expansion, start and the stages before it
             problem, theta0, a0, refinements, stage_dicts = rd.load_refined(out / EXPANSION_FILE, problem)
             done, start = [Stage.from_dict(d) for d in stage_dicts], (theta0, a0)
         ck = _checkpointer(out, problem, solver, checkpoint_every, on_checkpoint)
         if start is None or _checkpoint_is_for(out / CHECKPOINT_FILE, problem):
             state = ck.load(solver.snapshot_template(problem))
-            if state.x0.shape != x0.shape or not np.array_equal(state.x0, x0):
+            if not state.matches(x0):
                 raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
         _io.write_text(out / "config.toml", cfg.to_toml())  # solver.max_outer may have changed
         resumed = _read_meta(out).get("resumed", [])
@@ -242,7 +245,7 @@ def solve_in_dir(
 
     def on_refine(prob: Problem, theta0, a0, steps: list[dict], finished: list[Stage]) -> None:
         rd.save_refined(out / EXPANSION_FILE, prob, theta0, a0, _jsonable(steps), [s.to_dict() for s in finished])
-        (out / CHECKPOINT_FILE).unlink(missing_ok=True)  # the previous stage's: a resume starts this stage afresh
+        _checkpoint.remove(out / CHECKPOINT_FILE)  # the previous stage's: a resume starts this stage afresh
 
     problem, sol, report = solve_to_tolerance(
         problem,

@@ -30,7 +30,7 @@ from jax import Array
 
 from . import _validate as v
 from ._agent import AgentProblem, agent_cost_and_features, rollout, step_features
-from ._checkpoint import Checkpointer, Snapshot, Template
+from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
@@ -279,7 +279,8 @@ class PrimalDual:
         if outer.needs_prices and a0 is None:
             raise ValueError(f"a: the outer loop {type(outer).__name__} (a reuse) needs the prices a")
         if resume is not None:
-            if resume.x0.shape != x0.shape or not np.array_equal(resume.x0, x0):
+            resume = resume.materialised()
+            if not resume.matches(x0):
                 raise ValueError("resume: the checkpoint's initial states differ from x0")
             theta0 = resume.theta
         dtype = jnp.result_type(float)
@@ -389,20 +390,28 @@ class PrimalDual:
                 history0.append(rec)
             return Outcome(rec, (theta, memory, ostate), fault, converged)
 
+        x0_digest = states_digest(x0)
+
         def snapshot(it: int, state, history: list[dict]) -> Snapshot:
             theta, memory, ostate = state
-            return Snapshot(
+            named = {"theta": theta} | {f"primal.{i}": leaf for i, leaf in enumerate(jax.tree.leaves(memory))}
+            if start is not None:
+                named["start"] = start
+            if best["theta"] is not None:
+                named["best.theta"] = best["theta"]
+            return Snapshot(  # the per-agent arrays: written shard by shard where they live
                 iteration=it,
-                theta=be.gather(plan, theta),
+                theta=None,
                 a=np.asarray(outer.prices(ostate)),
-                primal=tuple(jax.tree.leaves(be.gather(plan, memory))),
+                primal=(),
                 outer=tuple(np.asarray(x) for x in jax.tree.leaves(ostate)),
-                x0=x0,
+                x0_digest=x0_digest,
                 history=list(history),
-                start=None if start is None else be.gather(plan, start),
                 best_iteration=best["iteration"],
-                best_theta=None if best["theta"] is None else be.gather(plan, best["theta"]),
                 best_a=None if best["a"] is None else np.asarray(best["a"]),
+                n_agents=n_agents,
+                write_agents=lambda folder, prefix: be.write_blocks(plan, named, folder, prefix),
+                gather_agents=lambda: be.gather(plan, named),
             )
 
         driven = drive(

@@ -67,6 +67,15 @@ class BlockPlan:
         arr = np.asarray(arr)
         return arr.reshape(self.padded, *arr.shape[2:])[: self.n_agents]
 
+    def agents(self, start: int, stop: int) -> tuple[int, int]:
+        """The real agents ``(first, last + 1)`` of blocks ``start`` to ``stop - 1``."""
+        return start * self.block, min(stop * self.block, self.n_agents)
+
+    def rows(self, blocks: np.ndarray, start: int) -> np.ndarray:
+        """Consecutive blocks ``(k, B, ...)`` from block ``start`` -> their real agents' rows (padding dropped)."""
+        first, last = self.agents(start, start + blocks.shape[0])
+        return np.asarray(blocks).reshape(-1, *blocks.shape[2:])[: last - first]
+
     def mask(self) -> np.ndarray:
         """(C, B) booleans: True on real agents."""
         return (np.arange(self.padded) < self.n_agents).reshape(self.blocks, self.block)

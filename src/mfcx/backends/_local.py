@@ -64,6 +64,18 @@ class LocalBackend(Backend):
     def gather(self, plan: BlockPlan, placed: object) -> object:
         return jax.tree.map(lambda x: plan.join(np.asarray(x)[: plan.blocks]), placed)
 
+    def shard_arrays(self, plan: BlockPlan, named: dict[str, object]):
+        """One shard per device: its real blocks, copied from that device alone."""
+        _, m, _ = self._layout(plan)
+
+        def on_device(x, start: int) -> np.ndarray:
+            part = next(s for s in x.addressable_shards if (s.index[0].start or 0) == start)
+            return np.asarray(part.data)
+
+        for start in range(0, plan.blocks, m):
+            stop = min(start + m, plan.blocks)
+            yield (start, stop), {k: plan.rows(on_device(x, start)[: stop - start], start) for k, x in named.items()}
+
     def prepare(
         self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()
     ) -> Run:

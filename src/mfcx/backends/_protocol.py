@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -50,3 +51,20 @@ class Backend(abc.ABC):
         per-block partial sums as numpy arrays (C, ...) in block order. ``donate``: indices of ``args`` whose
         buffers the run may reuse (the caller does not read them afterwards).
         """
+
+    def write_blocks(self, plan: BlockPlan, named: dict[str, object], folder: Path, prefix: str) -> list[dict]:
+        """Write resident per-agent arrays (``named``: file entry name -> resident array) as shard files
+        ``folder/PREFIX-SSSS.npz`` (:func:`mfcx._checkpoint.write_shard`), each by whoever holds that shard;
+        returns their index entries. The default gathers one shard at a time on the host."""
+        from .._checkpoint import write_shard
+
+        return [
+            write_shard(folder, f"{prefix}-{i:04d}.npz", arrays, plan.agents(a, b))
+            for i, ((a, b), arrays) in enumerate(self.shard_arrays(plan, named))
+        ]
+
+    def shard_arrays(self, plan: BlockPlan, named: dict[str, object]):
+        """``((first block, stop block), {name: rows})`` of each shard in turn, on the host (for
+        :meth:`write_blocks`); the default: the whole swarm as one shard."""
+        gathered = self.gather(plan, named)
+        yield (0, plan.blocks), gathered

@@ -4,7 +4,8 @@ Shard ``i`` (a contiguous range of blocks, as :class:`mfcx.InProcessShards` spli
 which holds its part of every resident array and runs :func:`block_program` over it, compiled once per program.
 Per call the driver sends the keys of the resident arguments and the broadcast values (``a``, the anchor weight:
 n x r numbers), and gets back the per-block partial sums; per-agent data crosses only when it is placed (the
-start) and gathered (checkpoints and the result). The host sums the partials in block order
+start) and gathered (the result); checkpoints are written by each actor, of its own shard
+(:meth:`RayBackend.write_blocks`). The host sums the partials in block order
 (:func:`mfcx.backends.combine`), so a solve on Ray gives the same iterates, to the last bit, as on one device.
 
 Faults. Every placement, compilation and run is written in a journal on the driver (the host's blocks of placed
@@ -112,6 +113,18 @@ class _Shard:
 
     def get(self, keys: list) -> list:
         return [np.asarray(self.arrays[k]) for k in keys]
+
+    def write(self, folder: str, name: str, keys: dict, agents: tuple[int, int]) -> dict:
+        """This shard's rows of the resident arrays ``keys`` (entry name -> key) as one shard file."""
+        from pathlib import Path
+
+        from mfcx._checkpoint import write_shard
+
+        rows = agents[1] - agents[0]
+        arrays = {
+            k: (lambda x: x.reshape(-1, *x.shape[2:])[:rows])(np.asarray(self.arrays[key])) for k, key in keys.items()
+        }
+        return write_shard(Path(folder), name, arrays, agents)
 
 
 @dataclass
@@ -355,6 +368,17 @@ class RayBackend(Backend):
         per_shard = s.call_all("get", lambda i: (keys,), journaled=False)
         joined = [plan.join(np.concatenate([part[j] for part in per_shard])) for j in range(len(keys))]
         return jax.tree.unflatten(treedef, joined)
+
+    def write_blocks(self, plan: BlockPlan, named: dict[str, object], folder, prefix: str) -> list[dict]:
+        """Each worker writes its own shard's file (the folder must be on storage every worker can write to)."""
+        s = self.session
+        ranges = self.ranges(plan)
+        keys = {k: r.key for k, r in named.items()}
+        return s.call_all(
+            "write",
+            lambda i: (str(folder), f"{prefix}-{i:04d}.npz", keys, plan.agents(*ranges[i])),
+            journaled=False,
+        )
 
     def prepare(
         self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()

@@ -70,6 +70,10 @@ class InProcessShards(Backend):
             is_leaf=lambda x: isinstance(x, Parts),
         )
 
+    def shard_arrays(self, plan: BlockPlan, named: dict[str, object]):
+        for i, (a, b) in enumerate(self.ranges(plan)):
+            yield (a, b), {k: plan.rows(np.asarray(p.parts[i]), a) for k, p in named.items()}
+
     def prepare(
         self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()
     ) -> Run:

@@ -124,6 +124,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--agents", type=int, help="number of fresh agents N")
     s.add_argument("--seed", type=int, default=None, help="seed of their initial states")
     s.add_argument("--no-exact", action="store_true", help="skip the exact O(N^2) objective (always beyond 20,000)")
+    s.add_argument(
+        "--shard-agents",
+        type=int,
+        metavar="K",
+        help="stream the reuse in shards of K agents, each solved, written and dropped (default beyond 50,000 "
+        "agents: shards of 25,000)",
+    )
+    s.add_argument(
+        "--sample", type=int, metavar="K", help="streamed: agents kept for pairwise metrics and figures (5,000)"
+    )
     x0_flag(s)
     run_flags(s)
     common_out(s)

@@ -9,16 +9,38 @@ from .. import cli as _cli  # the package: see "Patching" in its docstring
 from ._common import UsageError, _check_run_flags, _given_states, _out_dir
 from ._solve import _resume_dir
 
+STREAM_ABOVE = 50_000  # a reuse of more agents is streamed shard by shard (mfcx._stream) unless told otherwise
+
+
+def _streamed_meta(run: Path) -> dict | None:
+    """The ``streamed`` settings a streamed reuse recorded in its ``meta.json`` (None: not a streamed reuse)."""
+    import json
+
+    try:
+        meta = json.loads((run / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    got = meta.get("streamed") if isinstance(meta, dict) else None
+    return got if isinstance(got, dict) else None
+
 
 def cmd_reuse(args: argparse.Namespace) -> int:
     from .._config import load_toml
     from .._presets import PRESETS, with_agents
 
     _check_run_flags(args)
+    for flag in ("shard_agents", "sample"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise UsageError(f"--{flag.replace('_', '-')}: expected a positive integer, got {value}")
+    streamed = None
     if args.resume:
         if args.run_dir is not None or args.agents is not None or args.seed is not None or args.x0 is not None:
             raise UsageError("--resume: the run directory holds the reuse's source a, agents and seed; give none")
-        run = _resume_dir(args.resume)
+        if args.shard_agents is not None or args.sample is not None:
+            raise UsageError("--resume: the run directory holds the shard size and the sample; give neither")
+        streamed = _streamed_meta(Path(args.resume))
+        run = Path(args.resume) if streamed is not None else _resume_dir(args.resume)
     else:
         if args.run_dir is None or (args.agents is None and args.x0 is None):
             raise UsageError("reuse: expected RUN_DIR and --agents N or --x0 FILE.npz (or --resume REUSE_DIR)")
@@ -46,6 +68,19 @@ def cmd_reuse(args: argparse.Namespace) -> int:
 
     _, problem, a, _ = load_run(run)
     meta = None if args.resume else {"reused_from": str(run)}
+    if not args.resume and (args.shard_agents is not None or cfg.problem.agents > STREAM_ABOVE):
+        from .._stream import DEFAULT_SAMPLE, DEFAULT_SHARD_AGENTS
+
+        streamed = {
+            "shard_agents": args.shard_agents or DEFAULT_SHARD_AGENTS,
+            "sample": args.sample or DEFAULT_SAMPLE,
+        }
+    elif args.sample is not None and not args.resume:
+        raise UsageError(f"--sample: only for a streamed reuse (--shard-agents, or more than {STREAM_ABOVE} agents)")
+    if streamed is not None:
+        from ._stream import run_streamed
+
+        return run_streamed(args, cfg, out, problem, a, streamed, meta)
     exact = not args.no_exact and cfg.problem.agents <= 20_000  # the exact O(N^2) objective: affordable only so far
     verb = "resuming reuse of a in" if args.resume else f"reusing a of {run} (primal only) for"
     return _cli._run_checkpointed(args, cfg, out, verb, exact=exact, problem=problem, reuse_a=a, meta=meta)

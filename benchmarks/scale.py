@@ -1,0 +1,135 @@
+"""How a streamed reuse scales with the number of agents: wall time, time per agent, peak memory (issue 11).
+
+Estimates a once (the quadrotor preset with ``--estimate-agents`` agents, the paper's reuse source), then runs
+``mfcx reuse SRC --agents N --shard-agents S`` for each N of ``--sizes``, each in its own process (its peak
+resident memory is that process's, read by the parent from ``getrusage(RUSAGE_CHILDREN)`` of a one-child
+wrapper; with ``--backend ray`` the Ray workers' memory is not in it: said in the output). Every size runs the
+same streamed code path, to the per-agent stopping rule (the reuse default, quantile 0.99), in float32.
+
+Reported per N: wall time of the reuse (the summary's sum over shards, compilation included, and the whole
+command), passes, agents above tolerance, peak memory, time per agent; the log-log slope of the time against N
+between consecutive sizes and over all of them; and what the largest measured time per agent predicts for 1e5
+and 1e6 agents (issue 11's targets: 1e5 in <= 2 min and <= 4 GB, 1e6 in <= 20 min and <= 8 GB, slope <= 1.05).
+
+    python benchmarks/scale.py [--sizes 1000,10000] [--estimate-agents 100] [--shard-agents 25000]
+        [--backend local|ray] [--workers 2] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+WRAPPER = (
+    "import resource, subprocess, sys\n"
+    "rc = subprocess.run(sys.argv[1:]).returncode\n"
+    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
+    "sys.exit(rc)\n"
+)
+TARGETS = {"1e5": {"seconds": 120, "gib": 4}, "1e6": {"seconds": 1200, "gib": 8}, "slope": 1.05}
+
+
+def _mfcx(*args: str) -> tuple[float, float]:
+    """``mfcx ARGS`` in a child process: (wall seconds, peak resident GiB)."""
+    t0 = time.perf_counter()
+    res = subprocess.run(
+        [sys.executable, "-c", WRAPPER, sys.executable, "-m", "mfcx.cli", *args],
+        capture_output=True,
+        text=True,
+    )
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"mfcx {' '.join(args)} failed ({res.returncode}): {res.stderr.strip()[-2000:]}")
+    return wall, int(res.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss: KiB on Linux
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1000,10000")
+    ap.add_argument("--estimate-agents", type=int, default=100)
+    ap.add_argument("--shard-agents", type=int, default=25_000)
+    ap.add_argument("--backend", choices=("local", "ray"), default="local")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--keep", help="keep the runs in this folder (default: a temporary one, removed)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "scale.json"))
+    args = ap.parse_args()
+    sizes = [int(float(x)) for x in args.sizes.split(",")]
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mfcx-scale-"))
+    work.mkdir(parents=True, exist_ok=True)
+    src = work / f"estimate-{args.estimate_agents}"
+    t_est = 0.0
+    if not (src / "summary.json").is_file():
+        t_est, _ = _mfcx(
+            "solve", "quadrotor", "--agents", str(args.estimate_agents), "--seed", "1", "--no-plots", "--no-exact",
+            "--quiet", "--force", "--out", str(src),
+        )  # fmt: skip
+    est = json.loads((src / "summary.json").read_text())
+    backend = ["--backend", "ray", "--workers", str(args.workers)] if args.backend == "ray" else []
+    rows = []
+    for n in sizes:
+        out = work / f"reuse-{n}"
+        wall, gib = _mfcx(
+            "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(args.shard_agents),
+            "--no-plots", "--quiet", "--force", "--out", str(out), *backend,
+        )  # fmt: skip
+        s = json.loads((out / "summary.json").read_text())
+        st = s["streamed"]
+        rows.append(
+            {
+                "agents": n,
+                "shards": st["shards"],
+                "reuse_s": st["wall_time_s"],
+                "compile_s": st["compile_time_s"],
+                "command_s": wall,
+                "peak_gib": gib,
+                "passes_max": st["passes_max"],
+                "passes_mean": st["passes_mean"],
+                "converged": s["converged"],
+                "unconverged_agents": st["unconverged_agents"],
+                "worst_agent_grad_norm": st["worst_agent_grad_norm"],
+                "objective_Jr": s["objective_Jr"],
+                "us_per_agent": 1e6 * st["wall_time_s"] / n,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    slopes = [
+        math.log(b["reuse_s"] / a["reuse_s"]) / math.log(b["agents"] / a["agents"]) for a, b in itertools.pairwise(rows)
+    ]
+    overall = (
+        math.log(rows[-1]["reuse_s"] / rows[0]["reuse_s"]) / math.log(rows[-1]["agents"] / rows[0]["agents"])
+        if len(rows) > 1
+        else None
+    )
+    per_agent = rows[-1]["reuse_s"] / rows[-1]["agents"]
+    predicted = {f"1e{k}": per_agent * 10**k for k in (5, 6)}
+    result = {
+        "machine": {"cpus": os.cpu_count(), "load_average_at_end": os.getloadavg()},
+        "backend": args.backend + (f" ({args.workers} workers; their memory is not in peak_gib)" if backend else ""),
+        "estimate": {"agents": args.estimate_agents, "seconds": t_est, "converged": est.get("converged")},
+        "shard_agents": args.shard_agents,
+        "rows": rows,
+        "slopes": slopes,
+        "slope_overall": overall,
+        "predicted_seconds_from_largest": predicted,
+        "targets": TARGETS,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: result[k] for k in ("slopes", "slope_overall", "predicted_seconds_from_largest")}))
+    if not args.keep:
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,132 @@
+"""A reuse streamed shard by shard (issue 11 item 4): each shard is the reuse of its own agents, the whole swarm's
+metrics are those of all its agents together, an interrupted stream resumes to the same result, and the command
+line streams with ``--shard-agents``.
+
+Truth: each shard's own reuse (``PrimalDual.solve`` of its agents with the same a), the coupled objective J_r of
+all agents at once (:func:`mfcx.coupled_objective`, O(N) features summed in one pass over every agent), and
+numpy over all the agents' final states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mfcx
+from helpers import mfcx as run_mfcx
+from mfcx import _stream
+from mfcx._metrics import distance_to_target
+from mfcx._pipeline import build_problem
+from mfcx._presets import PRESETS, with_agents
+
+N_AGENTS, SHARD, SAMPLE, SEED = 12, 5, 7, 3
+
+
+@pytest.fixture(scope="module")
+def case():
+    with jax.enable_x64(True):
+        cfg = with_agents(PRESETS["quadrotor"], N_AGENTS, SEED)
+        cfg = dataclasses.replace(cfg, problem=dataclasses.replace(cfg.problem, n=10))
+        problem = build_problem(cfg)
+        est = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), max_outer=3)
+        a = est.solve(problem, problem.initial.sample(8, 0)).a  # a from 8 other agents
+        solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), outer=mfcx.Reuse(), max_outer=4, stop="agents")
+        yield problem, a, solver
+
+
+def _stream_into(out, problem, a, solver, **kw):
+    return _stream.stream_reuse(
+        problem, a, solver, problem.initial, N_AGENTS, SEED, out, shard_agents=SHARD, sample=SAMPLE, **kw
+    )
+
+
+def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(tmp_path, case):
+    problem, a, solver = case
+    with jax.enable_x64(True):
+        sol, summary = _stream_into(tmp_path, problem, a, solver)
+        plan = _stream.StreamPlan(N_AGENTS, SHARD)
+        index = json.loads((tmp_path / "agents" / "index.json").read_text())
+        assert [e["agents"] for e in index["shards"]] == [[0, 5], [5, 10], [10, 12]]
+        dims = (problem.dynamics.state_dim, problem.n, problem.dynamics.control_dim)
+        x0s, thetas, states = [], [], []
+        for k, entry in enumerate(index["shards"]):
+            x0 = _stream.shard_states(problem.initial, plan, SEED, k)
+            own = solver.solve(problem, x0, a0=a)  # the shard's own reuse, apart from the stream
+            arrays = _stream.read_shard(tmp_path / "agents", entry, dims)
+            np.testing.assert_array_equal(arrays["x0"], x0)
+            np.testing.assert_array_equal(arrays["theta"], own.theta)
+            np.testing.assert_array_equal(arrays["states"], own.states)
+            assert entry["passes"] == own.outer_iterations and entry["converged"] == own.converged
+            x0s.append(x0), thetas.append(own.theta), states.append(own.states)
+        x0, theta, states = (np.concatenate(x) for x in (x0s, thetas, states))
+        assert len({tuple(r) for r in np.round(x0, 12)}) == N_AGENTS  # the shards drew different agents
+        j_r = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(theta), "expanded"))
+    assert summary["objective_Jr"] == pytest.approx(j_r, rel=1e-12)
+    dist = distance_to_target(states[:, -1, :3], problem.terminal_cost.target)
+    assert summary["mean_final_distance"] == pytest.approx(dist.mean(), rel=1e-12)
+    assert summary["max_final_distance"] == pytest.approx(dist.max(), rel=1e-12)
+    assert summary["fraction_within_0_5"] == np.mean(dist <= 0.5)
+    keep = _stream.sample_indices(N_AGENTS, SAMPLE, SEED)  # the sample: those rows of the whole swarm
+    assert keep.size == SAMPLE and summary["streamed"]["sample_agents"] == SAMPLE
+    np.testing.assert_array_equal(sol.theta, theta[keep])
+    np.testing.assert_array_equal(sol.states, states[keep])
+    pos = states[keep][:, 1:, :3]
+    pair = (
+        np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.where(np.eye(SAMPLE, dtype=bool), np.inf, 0)[..., None]
+    )
+    assert summary["min_pair_distance"] == pytest.approx(pair.min(), rel=1e-6)
+    assert summary["streamed"]["shards"] == 3 and summary["stopped"] in ("tolerance", "max_outer")
+
+
+def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a_changed_shard(tmp_path, case):
+    problem, a, solver = case
+    with jax.enable_x64(True):
+        full, full_summary = _stream_into(tmp_path / "full", problem, a, solver)
+        polls = iter(range(100))
+        _, part_summary = _stream_into(tmp_path / "cut", problem, a, solver, should_stop=lambda: next(polls) >= 1)
+        assert part_summary["stopped"] == "interrupted" and part_summary["streamed"]["shards"] == 1
+        again, summary = _stream_into(tmp_path / "cut", problem, a, solver)
+        assert summary == full_summary | {"streamed": summary["streamed"]}
+        np.testing.assert_array_equal(again.theta, full.theta)
+        # a shard file changed after it was indexed is refused by its digest; other settings by the index
+        shard = tmp_path / "cut" / "agents" / "shard-00001.npz"
+        blob = bytearray(shard.read_bytes())
+        blob[len(blob) // 2] ^= 0xFF
+        shard.write_bytes(bytes(blob))
+        with pytest.raises(ValueError, match="SHA-256"):
+            _stream_into(tmp_path / "cut", problem, a, solver)
+        with pytest.raises(ValueError, match="another reuse"):
+            _stream.stream_reuse(
+                problem, a, solver, problem.initial, N_AGENTS + 1, SEED, tmp_path / "full", shard_agents=SHARD
+            )
+
+
+def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
+    out = tmp_path / "streamed"
+    res = run_mfcx(
+        "reuse", str(toy_quad_run), "--agents", "9", "--shard-agents", "4", "--sample", "5",
+        "--out", str(out), "--no-plots",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("shard ") >= 3, res.stderr  # one line per shard
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["agents"] == 9 and summary["streamed"]["shards"] == 3 and summary["stop"] == "agents"
+    assert json.loads((out / "meta.json").read_text())["streamed"] == {"shard_agents": 4, "sample": 5}
+    with np.load(out / "solution.npz", allow_pickle=False) as f:
+        assert f["theta"].shape[0] == 5  # the sample
+    assert sorted(p.name for p in (out / "agents").iterdir()) == [
+        "index.json",
+        "shard-00000.npz",
+        "shard-00001.npz",
+        "shard-00002.npz",
+    ]
+    res = run_mfcx("reuse", "--resume", str(out), "--no-plots", "--quiet")  # nothing left: the same summary
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "summary.json").read_text())["objective_Jr"] == summary["objective_Jr"]
+    bad = run_mfcx("reuse", str(toy_quad_run), "--agents", "9", "--shard-agents", "0", "--out", str(tmp_path / "b"))
+    assert bad.returncode == 2 and "--shard-agents" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
