@@ -51,6 +51,15 @@ def _mfcx(*args: str) -> tuple[float, float]:
     return wall, int(res.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss: KiB on Linux
 
 
+def log_slopes(rows: list[dict]) -> tuple[list[float], float | None]:
+    """The log-log slopes of the reuse time against N between consecutive rows, and from the first to the last."""
+
+    def slope(a: dict, b: dict) -> float:
+        return math.log(b["reuse_s"] / a["reuse_s"]) / math.log(b["agents"] / a["agents"])
+
+    return [slope(a, b) for a, b in itertools.pairwise(rows)], (slope(rows[0], rows[-1]) if len(rows) > 1 else None)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1000,10000")
@@ -58,6 +67,12 @@ def main() -> int:
     ap.add_argument("--shard-agents", type=int, default=25_000)
     ap.add_argument("--backend", choices=("local", "ray"), default="local")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--max-passes",
+        type=int,
+        help="cap each shard's reuse at this many passes (time per agent-pass; default: the source's 200)",
+    )
+    ap.add_argument("--runs", default="", help="extra N:S pairs run after --sizes, e.g. 16000:4000 (memory by shard)")
     ap.add_argument("--keep", help="keep the runs in this folder (default: a temporary one, removed)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "scale.json"))
     args = ap.parse_args()
@@ -72,12 +87,27 @@ def main() -> int:
             "--quiet", "--force", "--out", str(src),
         )  # fmt: skip
     est = json.loads((src / "summary.json").read_text())
+    if args.max_passes:  # the same a and problem, the reuse's budget capped (the fingerprint is the problem's)
+        import shutil
+        from dataclasses import replace
+
+        from mfcx._config import load_toml
+        from mfcx._presets import PRESETS
+
+        capped = work / f"estimate-{args.estimate_agents}-cap{args.max_passes}"
+        shutil.copytree(src, capped, dirs_exist_ok=True)
+        cfg = load_toml(src / "config.toml", PRESETS)
+        cfg = replace(cfg, solver=replace(cfg.solver, max_outer=args.max_passes))
+        (capped / "config.toml").write_text(cfg.to_toml())
+        src = capped
     backend = ["--backend", "ray", "--workers", str(args.workers)] if args.backend == "ray" else []
     rows = []
-    for n in sizes:
-        out = work / f"reuse-{n}"
+    runs = [(n, args.shard_agents) for n in sizes]
+    runs += [tuple(int(float(x)) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
+    for n, shard in runs:
+        out = work / f"reuse-{n}-{shard}"
         wall, gib = _mfcx(
-            "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(args.shard_agents),
+            "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(shard),
             "--no-plots", "--quiet", "--force", "--out", str(out), *backend,
         )  # fmt: skip
         s = json.loads((out / "summary.json").read_text())
@@ -85,6 +115,7 @@ def main() -> int:
         rows.append(
             {
                 "agents": n,
+                "shard_agents": shard,
                 "shards": st["shards"],
                 "reuse_s": st["wall_time_s"],
                 "compile_s": st["compile_time_s"],
@@ -97,24 +128,19 @@ def main() -> int:
                 "worst_agent_grad_norm": st["worst_agent_grad_norm"],
                 "objective_Jr": s["objective_Jr"],
                 "us_per_agent": 1e6 * st["wall_time_s"] / n,
+                "us_per_agent_pass": 1e6 * st["wall_time_s"] / (n * st["passes_mean"]),
             }
         )
         print(json.dumps(rows[-1]), flush=True)
-    slopes = [
-        math.log(b["reuse_s"] / a["reuse_s"]) / math.log(b["agents"] / a["agents"]) for a, b in itertools.pairwise(rows)
-    ]
-    overall = (
-        math.log(rows[-1]["reuse_s"] / rows[0]["reuse_s"]) / math.log(rows[-1]["agents"] / rows[0]["agents"])
-        if len(rows) > 1
-        else None
-    )
-    per_agent = rows[-1]["reuse_s"] / rows[-1]["agents"]
+    slopes, overall = log_slopes(rows[: len(sizes)])  # one shard size: the time against N
+    per_agent = rows[len(sizes) - 1]["reuse_s"] / rows[len(sizes) - 1]["agents"]
     predicted = {f"1e{k}": per_agent * 10**k for k in (5, 6)}
     result = {
         "machine": {"cpus": os.cpu_count(), "load_average_at_end": os.getloadavg()},
         "backend": args.backend + (f" ({args.workers} workers; their memory is not in peak_gib)" if backend else ""),
         "estimate": {"agents": args.estimate_agents, "seconds": t_est, "converged": est.get("converged")},
         "shard_agents": args.shard_agents,
+        "max_passes": args.max_passes,
         "rows": rows,
         "slopes": slopes,
         "slope_overall": overall,

@@ -13,6 +13,10 @@ import helpers  # noqa: E402  (sets MFCX_TEST_JAX_CACHE before xdist starts its 
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_num_cpu_devices", 2)
+# the in-process solves share the session's persistent compilation cache with the command-line ones: a test that
+# solves, stops and resumes the same problem, or solves it on two backends, compiles each program once
+jax.config.update("jax_compilation_cache_dir", helpers.CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 
 @pytest.fixture(scope="session")

@@ -87,10 +87,13 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
     problem, a, solver = case
     with jax.enable_x64(True):
         full, full_summary = _stream_into(tmp_path / "full", problem, a, solver)
-        polls = iter(range(100))
-        _, part_summary = _stream_into(tmp_path / "cut", problem, a, solver, should_stop=lambda: next(polls) >= 1)
+        cut = tmp_path / "cut"
+        # stopped in the first pass of shard 1, once shard 0 is indexed: shard 1 keeps its checkpoint
+        _, part_summary = _stream_into(cut, problem, a, solver, should_stop=(cut / "agents" / "index.json").exists)
         assert part_summary["stopped"] == "interrupted" and part_summary["streamed"]["shards"] == 1
-        again, summary = _stream_into(tmp_path / "cut", problem, a, solver)
+        assert (cut / "agents" / "current.npz").is_file()
+        again, summary = _stream_into(cut, problem, a, solver)
+        assert not (cut / "agents" / "current.npz").exists()
         assert summary == full_summary | {"streamed": summary["streamed"]}
         np.testing.assert_array_equal(again.theta, full.theta)
         # a shard file changed after it was indexed is refused by its digest; other settings by the index

@@ -33,7 +33,8 @@ import numpy as np
 from . import _io
 from . import _validate as v
 from ._agent import agent_cost_and_features
-from ._checkpoint import settings_fingerprint
+from ._checkpoint import Checkpointer, Snapshot, settings_fingerprint
+from ._checkpoint import remove as remove_checkpoint
 from ._costs import Obstacles
 from ._driver import RESULTS
 from ._initial import GivenStates, InitialDistribution
@@ -43,6 +44,7 @@ from ._problem import Problem
 
 AGENTS_DIR = "agents"
 INDEX_FILE = "index.json"
+CURRENT = "current.npz"  # the checkpoint of the shard in progress
 SHARD_FORMAT = "mfcx.agents-shard"
 INDEX_FORMAT = "mfcx.agents-index"
 DEFAULT_SHARD_AGENTS = 25_000  # ~0.3 GB of solver state for the quadrotor in float32
@@ -207,6 +209,17 @@ def read_shard(folder: Path, entry: dict, dims: tuple[int, int, int]) -> dict[st
     return arrays
 
 
+def _shard_resume(ck: Checkpointer, solver: PrimalDual, problem: Problem, x0: np.ndarray) -> Snapshot | None:
+    """The checkpoint of the shard in progress when it is this shard's (its initial states), else None."""
+    if not ck.path.is_file():
+        return None
+    state = ck.load(solver.snapshot_template(problem))
+    if not state.matches(x0):  # a shard that was finished and indexed after its checkpoint was last written
+        remove_checkpoint(ck.path)
+        return None
+    return state
+
+
 def stream_reuse(
     problem: Problem,
     a: np.ndarray,
@@ -221,12 +234,16 @@ def stream_reuse(
     on_shard: Callable[[dict], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     callback: Callable[[dict], None] | None = None,
-) -> tuple[Solution, dict]:
+    checkpoint_every: int = 5,
+) -> tuple[Solution | None, dict]:
     """Reuse ``a`` for ``n_agents`` agents shard by shard into ``out/agents/`` (resuming at the first unfinished
-    shard); returns the sample's :class:`Solution` and the whole swarm's summary entries.
+    shard); returns the sample's :class:`Solution` and the whole swarm's summary entries (None and a summary that
+    says ``"interrupted"`` when it was stopped before its first shard was done).
 
-    ``on_shard`` gets each finished shard's index entry; ``should_stop`` is polled between shards (True: stop
-    there, the summary says ``"interrupted"``); ``callback`` gets every outer iteration's record of a shard.
+    ``on_shard`` gets each finished shard's index entry; ``should_stop`` is polled after every pass and between
+    shards (True: stop there, the summary says ``"interrupted"``); the shard in progress is checkpointed every
+    ``checkpoint_every`` passes (``agents/current.npz``, per shard like every checkpoint), so a stop or a kill in
+    the middle of a shard loses at most that many passes. ``callback`` gets every pass's record of a shard.
     """
     plan = StreamPlan(n_agents, shard_agents)
     v.positive_int("reuse.sample", sample)
@@ -247,7 +264,12 @@ def stream_reuse(
         first, last = plan.range(k)
         x0 = shard_states(initial, plan, seed, k)
         t0 = time.perf_counter()
-        sol = solver.solve(problem, x0, a0=a, callback=callback)
+        ck = Checkpointer.for_solve(folder / CURRENT, problem, solver, every=checkpoint_every)
+        resume = _shard_resume(ck, solver, problem, x0)
+        sol = solver.solve(problem, x0, a0=a, callback=callback, resume=resume, checkpoint=ck, should_stop=should_stop)
+        if sol.stop_reason == "interrupted":  # mid-shard: its checkpoint is where the resume goes on
+            stopped = True
+            break
         if sol.stop_reason == "nonfinite":
             raise FloatingPointError(f"shard {k} (agents {first}..{last - 1}): {sol.fault}")
         parts = shard_partials(problem, a, x0, sol.theta, sol.states)
@@ -276,16 +298,17 @@ def stream_reuse(
         del sol
         index = {"format": INDEX_FORMAT, "version": 1, "settings": settings, "shards": shards}
         _io.write_json(folder / INDEX_FILE, index)
+        remove_checkpoint(folder / CURRENT)  # the shard is in the index: its checkpoint is done with
         if on_shard is not None:
             on_shard(entry)
     return _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped)
 
 
-def _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped) -> tuple[Solution, dict]:
+def _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped) -> tuple[Solution | None, dict]:
     """The sample of the finished shards (read one file at a time) and the whole swarm's summary."""
     done = shards[-1]["agents"][1] if shards else 0
-    if not done:
-        raise ValueError("reuse: interrupted before its first shard was finished: nothing to summarise")
+    if not done:  # stopped in the first shard: nothing to summarise yet (its checkpoint is kept)
+        return None, {"stopped": "interrupted", "converged": False, "streamed": {"shards": 0, "of_shards": plan.shards}}
     keep = sample_indices(done, sample, seed)
     rows: dict[str, list] = {"x0": [], "theta": [], "states": []}
     for entry in shards:

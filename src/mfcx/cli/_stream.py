@@ -57,7 +57,9 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
                 f"{entry['unconverged_agents']} agents above tol, {entry['wall_time_s']:.1f} s"
             )
 
-        stop = GracefulStop(on_signal=lambda name: progress.note(f"{name}: stopping after the current shard"))
+        stop = GracefulStop(
+            on_signal=lambda name: progress.note(f"{name}: stopping after the current pass (again to abort)")
+        )
         with stop:
             try:
                 sol, whole = stream_reuse(
@@ -72,6 +74,7 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
                     sample=int(streamed["sample"]),
                     on_shard=on_shard,
                     should_stop=stop,
+                    checkpoint_every=args.checkpoint_every,
                 )
             except WorkerLost as exc:
                 log.write(f"error: {exc}")
@@ -83,6 +86,10 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
                 log.close()
                 print(f"mfcx: error: {exc}; the finished shards are kept in {out / 'agents'}", file=sys.stderr)
                 return EXIT_FAULT
+        if sol is None:  # stopped inside the first shard: its checkpoint is kept, nothing to summarise yet
+            progress.note(f"interrupted by {stop.name} in shard 1; continue with: mfcx reuse --resume {out}")
+            log.close()
+            return EXIT_SIGNAL.get(stop.name or "", 130)
         summary = whole | stop_rule(solver) | {"reused_from": (meta or {}).get("reused_from")}
         summary = {k: x for k, x in summary.items() if x is not None}
         if args.resume:
