@@ -117,8 +117,9 @@ def check_kernel_fit(out, stdout: str) -> None:
     "name",
     [
         "di-1k",
-        "quad-1k",
-        # at toy size quad-5k is quad-1k's code path with another agent count: run by `pytest -m slow`
+        # at toy size quad-1k and quad-5k are di-1k's code path with another preset and agent count: run by
+        # `pytest -m slow`
+        pytest.param("quad-1k", marks=pytest.mark.slow),
         pytest.param("quad-5k", marks=pytest.mark.slow),
         "coupled-vs-pd",
         # the reuse experiment runs in full (its estimates, reuses and results, checked by check_reuse) in
@@ -170,7 +171,7 @@ def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkey
     ]
     monkeypatch.setattr(ex, "reuse", real_reuse)
     monkeypatch.setattr(ex, "solve_config", broken)  # a solve now would fail the test: the estimates are cached
-    again = ex.run_reuse(out, quick=True, force=False, quiet=True, plots=False)
+    again = ex.run_reuse(out, quick=True, force=False, quiet=True, plots=True)  # with its figures
     assert again == fresh and not cache.exists()
     check_reuse(out, "")
     # a cache of other settings is not used: a changed config solves again

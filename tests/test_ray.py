@@ -194,7 +194,9 @@ def test_a_killed_driver_resumes_from_the_workers_shard_checkpoints(tmp_path):
     # per shard: two files, one per worker, each of its own 2 and 1 blocks of 4 agents; no file holds them all
     assert [e["agents"] for e in index["shards"]] == [[0, 8], [8, 12]]
     assert "theta" not in mfcx._io.entry_names(out / "checkpoint.npz")
-    res = run_mfcx("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
+    # resumed on the local backend (the backend never changes the iterates): the shards the workers wrote are read
+    # by another kind of process, and no second Ray cluster is started
+    res = run_mfcx("solve", "--resume", str(out), "--backend", "local", "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
     with np.load(tmp_path / "local" / "solution.npz") as a, np.load(out / "solution.npz") as b:
         for key in ("theta", "states", "a"):

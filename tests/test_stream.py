@@ -88,8 +88,15 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
     with jax.enable_x64(True):
         full, full_summary = _stream_into(tmp_path / "full", problem, a, solver)
         cut = tmp_path / "cut"
-        # stopped in the first pass of shard 1, once shard 0 is indexed: shard 1 keeps its checkpoint
-        _, part_summary = _stream_into(cut, problem, a, solver, should_stop=(cut / "agents" / "index.json").exists)
+        # stopped after the first pass of shard 1 (the poll before a shard lets it start; the one after its first
+        # pass stops it): shard 1 keeps its checkpoint
+        polls = []
+
+        def stop_in_shard_1() -> bool:
+            polls.append((cut / "agents" / "index.json").exists())
+            return sum(polls) >= 2
+
+        _, part_summary = _stream_into(cut, problem, a, solver, should_stop=stop_in_shard_1)
         assert part_summary["stopped"] == "interrupted" and part_summary["streamed"]["shards"] == 1
         assert (cut / "agents" / "current.npz").is_file()
         again, summary = _stream_into(cut, problem, a, solver)

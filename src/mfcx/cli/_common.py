@@ -123,6 +123,14 @@ def _require(modules: dict[str, str], what: str) -> None:
         raise UsageError(f"{what} needs {install_hint(absent)}")
 
 
+def _worker_lost(log, exc: Exception, command: str, out: Path) -> int:
+    """A Ray worker lost for good: the log line, one line on stderr with the resume command, exit status 4."""
+    log.write(f"error: {exc}")
+    log.close()
+    print(f"mfcx: error: {exc}; continue with: mfcx {command} --resume {out}", file=sys.stderr)
+    return EXIT_WORKER_LOST
+
+
 def _write_meta(out: Path, seed: int | None) -> None:
     """``meta.json`` (versions, device, seed, command) in a results folder that has none of its own."""
     from .. import _io

@@ -10,13 +10,13 @@ from .. import cli as _cli  # the package: see "Patching" in its docstring
 from ._common import (
     EXIT_FAULT,
     EXIT_SIGNAL,
-    EXIT_WORKER_LOST,
     UsageError,
     _check_run_flags,
     _given_states,
     _mode,
     _out_dir,
     _print_summary,
+    _worker_lost,
     _write_figures,
 )
 
@@ -133,10 +133,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
                     **kw,
                 )
             except WorkerLost as exc:  # a shard's worker lost for good: one line, the resume command
-                log.write(f"error: {exc}")
-                log.close()
-                print(f"mfcx: error: {exc}; continue with: mfcx {args.command} --resume {out}", file=sys.stderr)
-                return EXIT_WORKER_LOST
+                return _worker_lost(log, exc, args.command, out)
         progress.note(
             f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations; compile "
             f"{sol.compile_time_s:.1f} s, iterations {sol.wall_time_s:.1f} s this session",

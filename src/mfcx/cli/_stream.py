@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ._common import EXIT_FAULT, EXIT_SIGNAL, EXIT_WORKER_LOST, _mode, _print_summary, _write_figures
+from ._common import EXIT_FAULT, EXIT_SIGNAL, _mode, _print_summary, _worker_lost, _write_figures
 from ._solve import _with_backend
 
 
@@ -77,10 +77,7 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
                     checkpoint_every=args.checkpoint_every,
                 )
             except WorkerLost as exc:
-                log.write(f"error: {exc}")
-                log.close()
-                print(f"mfcx: error: {exc}; continue with: mfcx reuse --resume {out}", file=sys.stderr)
-                return EXIT_WORKER_LOST
+                return _worker_lost(log, exc, "reuse", out)
             except FloatingPointError as exc:
                 log.write(f"error: {exc}")
                 log.close()
