@@ -31,6 +31,27 @@ def toy_quad_run(tmp_path_factory):
     return out
 
 
+# The files whose tests take longest (measured: minutes each on 2 cores), handed out first: with --dist loadfile
+# a worker takes a whole file, so a long file collected last runs alone at the end while the other worker idles.
+LONG_FILES = (
+    "test_checkpoint.py",
+    "test_experiments.py",
+    "test_ray.py",
+    "test_stream.py",
+    "test_refine_runs.py",
+    "test_outer_loops.py",
+    "test_cli.py",
+    "test_plots.py",
+    "test_solver.py",
+    "test_x0.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the order inside a file is kept
+
+
 def pytest_sessionfinish(session, exitstatus):
     """The session's compilation cache is removed at its end (the controller's, after the workers are done)."""
     if _OWN_CACHE and not os.environ.get("PYTEST_XDIST_WORKER"):
