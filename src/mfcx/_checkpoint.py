@@ -143,7 +143,7 @@ def write_shard(folder: Path, name: str, arrays: Mapping[str, np.ndarray], agent
     _io.write_npz(
         folder / name, arrays, {"format": SHARD_FORMAT, "version": SHARD_VERSION, "agents": [int(a) for a in agents]}
     )
-    digest = hashlib.sha256((folder / name).read_bytes()).hexdigest()
+    digest = _io.file_digest(folder / name)
     return {"file": name, "agents": [int(agents[0]), int(agents[1])], "sha256": digest}
 
 
@@ -326,7 +326,7 @@ def _read_shard(path: Path, folder: Path, entry: dict, template: Template) -> di
         schema[f"primal.{i}"] = ((rows, *shape), kind)
     if not file.is_file():
         raise ValueError(f"{path}: shard file {file} is missing")
-    if hashlib.sha256(file.read_bytes()).hexdigest() != entry.get("sha256"):
+    if _io.file_digest(file) != entry.get("sha256"):
         raise ValueError(f"{file}: not the shard this checkpoint wrote (its SHA-256 differs from the index's)")
     arrays, meta = _io.read_npz(file, SHARD_FORMAT, schema, versions=(SHARD_VERSION,))
     if meta.get("agents") != entry["agents"]:

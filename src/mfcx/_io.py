@@ -148,6 +148,17 @@ def read_states(path: str | os.PathLike, state_dim: int, name: str = "--x0") -> 
     return x0
 
 
+def file_digest(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes, read in 4 MiB pieces (shard files can be large)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def entry_names(path: str | os.PathLike) -> set[str]:
     """The array entries of an mfcx file, from its zip directory alone (nothing decompressed)."""
     return set(_open(path, None, names_only=True)[0])

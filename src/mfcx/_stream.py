@@ -154,14 +154,6 @@ def combine_partials(problem: Problem, parts: list[dict]) -> dict:
     return out
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def stream_settings(problem: Problem, a: np.ndarray, solver: PrimalDual, plan: StreamPlan, seed: int) -> dict:
     """What determines a streamed reuse's shards (recorded in the index, checked on resume)."""
     a = np.ascontiguousarray(np.asarray(a, np.float64))
@@ -195,7 +187,7 @@ def read_index(folder: Path, settings: dict) -> list[dict]:
         if not isinstance(entry, dict) or entry.get("file") != f"shard-{k:05d}.npz":
             raise ValueError(f"{path}: shards[{k}]: expected the entry of shard-{k:05d}.npz")
         file = folder / entry["file"]
-        if not file.is_file() or _digest(file) != entry.get("sha256"):
+        if not file.is_file() or _io.file_digest(file) != entry.get("sha256"):
             raise ValueError(f"{file}: missing, or not the file the index names (SHA-256 differs)")
     return shards
 
@@ -283,7 +275,7 @@ def stream_reuse(
         entry = {
             "file": name,
             "agents": [first, last],
-            "sha256": _digest(folder / name),
+            "sha256": _io.file_digest(folder / name),
             "passes": sol.outer_iterations,
             "converged": bool(sol.converged),
             "stop_reason": str(sol.stop_reason),

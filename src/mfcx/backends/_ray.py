@@ -114,17 +114,16 @@ class _Shard:
     def get(self, keys: list) -> list:
         return [np.asarray(self.arrays[k]) for k in keys]
 
-    def write(self, folder: str, name: str, keys: dict, agents: tuple[int, int]) -> dict:
-        """This shard's rows of the resident arrays ``keys`` (entry name -> key) as one shard file."""
+    def write(self, folder: str, name: str, keys: dict, plan, start: int) -> dict:
+        """This shard's rows (its blocks from block ``start``) of the resident arrays ``keys`` (entry name -> key)
+        as one shard file."""
         from pathlib import Path
 
         from mfcx._checkpoint import write_shard
 
-        rows = agents[1] - agents[0]
-        arrays = {
-            k: (lambda x: x.reshape(-1, *x.shape[2:])[:rows])(np.asarray(self.arrays[key])) for k, key in keys.items()
-        }
-        return write_shard(Path(folder), name, arrays, agents)
+        arrays = {k: plan.rows(np.asarray(self.arrays[key]), start) for k, key in keys.items()}
+        rows = next(iter(arrays.values())).shape[0]  # this shard's real agents
+        return write_shard(Path(folder), name, arrays, (start * plan.block, start * plan.block + rows))
 
 
 @dataclass
@@ -376,7 +375,7 @@ class RayBackend(Backend):
         keys = {k: r.key for k, r in named.items()}
         return s.call_all(
             "write",
-            lambda i: (str(folder), f"{prefix}-{i:04d}.npz", keys, plan.agents(*ranges[i])),
+            lambda i: (str(folder), f"{prefix}-{i:04d}.npz", keys, plan, ranges[i][0]),
             journaled=False,
         )
 
