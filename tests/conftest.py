@@ -4,6 +4,11 @@ import os
 import shutil
 
 os.environ.setdefault("MFCX_COMPILATION_CACHE", "off")
+# XLA compiles the tests' programs without its backend (LLVM) optimisation: most of the suite's time is compiling
+# small programs that then run for milliseconds. Measured on 2 cores, the whole run: 790 s against 901 s. The
+# results are the same programs' (the tests' tolerances hold either way); `XLA_FLAGS= pytest` compiles as users do.
+# Set before JAX starts, and inherited by the command-line tests' subprocesses.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 _OWN_CACHE = "MFCX_TEST_JAX_CACHE" not in os.environ  # helpers makes the session's cache folder, shared by workers
 
 import jax  # noqa: E402

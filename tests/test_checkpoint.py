@@ -290,15 +290,17 @@ SWITCH_AFTER_RESUME = {mfcx.Fallback: {"patience": 6, "progress": 1e-9}}
 
 
 def _resume_cases() -> list:
-    """Run by default: every primal solver with the default outer loop (Fallback: the largest state, holding an
-    AndersonDual and a ProximalJacobi state, with its switch and restart after the resume), and L-BFGS with the
-    paper's ProximalDual and with Reuse; the other pairs by `pytest -m slow` (each case is mostly compilation:
-    15-45 s on 2 cores)."""
+    """Run by default: both shipped primal solvers (L-BFGS, iLQR) with the default outer loop (Fallback: the
+    largest state, holding an AndersonDual and a ProximalJacobi state, with its switch and restart after the
+    resume), and L-BFGS with Reuse; the other pairs (optax's zoom L-BFGS, the paper's ProximalDual, whose state is
+    ``a`` alone, ...) by `pytest -m slow` (each case is mostly compilation: 15-45 s on 2 cores)."""
     cases = []
     for p in PRIMAL_SOLVERS:
         for o in REUSE_TOO:
-            lbfgs_with = (mfcx.ProximalDual, mfcx.Reuse)
-            default = o.values[0] is mfcx.Fallback or (p.values[0] is mfcx.LBFGS and o.values[0] in lbfgs_with)
+            shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR)
+            default = (shipped and o.values[0] is mfcx.Fallback) or (
+                p.values[0] is mfcx.LBFGS and o.values[0] is mfcx.Reuse
+            )
             marks = () if default else (pytest.mark.slow,)
             cases.append(pytest.param(p.values[0], o.values[0], id=f"{p.id}-{o.id}", marks=marks))
     return cases
