@@ -94,11 +94,21 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset, quad_run):
 
 
 def test_reuse_solves_fresh_agents(tmp_path, quad_run):
+    """A reuse with the run's a, with solver settings of its own (``--set solver.*``: here iLQR for one pass,
+    where the run had L-BFGS for 2)."""
     out = tmp_path / "reuse"
-    res = mfcx("reuse", str(quad_run), "--agents", "6", "--seed", "3", "--out", str(out), "--quiet")
+    sets = ["--set", 'solver.primal="ilqr"', "--set", "solver.ilqr.iterations=2", "--set", "solver.max_outer=1"]
+    res = mfcx("reuse", str(quad_run), "--agents", "6", "--seed", "3", *sets, "--out", str(out), "--quiet")
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"] == 6
+    stored = (out / "config.toml").read_text()
+    assert (
+        'primal = "ilqr"' in stored
+        and "max_outer = 1\n" in stored
+        and 'primal = "lbfgs"' in (quad_run / "config.toml").read_text()
+    )
+    assert len((out / "history.csv").read_text().strip().splitlines()) == 2  # the header and the one pass
     with (
         np.load(out / "dual.npz", allow_pickle=False) as new,
         np.load(quad_run / "dual.npz", allow_pickle=False) as old,
@@ -126,6 +136,21 @@ def test_reuse_refuses_other_grid(tmp_path, quad_run):
         ["reuse", str(other), "--agents", "4", "--out", str(tmp_path / "y")], "another problem", jax_mode="allow"
     )
     assert not (tmp_path / "y").exists()
+
+
+@pytest.mark.parametrize(
+    "item,fragment",
+    [
+        ("problem.n=9", "--set problem.n: a reuse may change only solver.* and backend.* keys"),
+        ("kernel.alpha1=1", "--set kernel.alpha1: a reuse may change only"),
+        ("solver.tol=-1", "solver.tol"),
+    ],
+)
+def test_reuse_refuses_a_set_of_the_problem_or_a_bad_value(tmp_path, quad_run, item, fragment):
+    assert_refused_in_process(
+        ["reuse", str(quad_run), "--agents", "4", "--set", item, "--out", str(tmp_path / "s")], fragment
+    )
+    assert not (tmp_path / "s").exists()
 
 
 @pytest.mark.parametrize(

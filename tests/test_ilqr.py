@@ -50,6 +50,43 @@ def test_ilqr_is_exact_in_one_iteration_on_the_lq_agent():
     np.testing.assert_allclose(np.asarray(got), theta_star, rtol=0, atol=1e-9 * np.abs(theta_star).max())
 
 
+@pytest.mark.parametrize("anchored", [False, True])
+@pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
+def test_the_model_differentiates_the_features_in_positions_to_the_full_hessian(preset, anchored):
+    """``linearise`` takes the features' derivatives in the position coordinates alone
+    (:meth:`mfcx.AgentProblem.stage_derivatives`): its gradients and Hessians equal ``jax.grad``/``jax.hessian`` of
+    the whole stage and terminal costs in all of (z, u), with the interaction, the anchor's proximal term and (the
+    double integrator) the obstacles' state cost."""
+    cfg = mfcx.preset(preset)
+    problem = mfcx.build_problem(replace(cfg, problem=replace(cfg.problem, n=6)))
+    rng = np.random.default_rng(3)
+    x0 = jnp.asarray(problem.initial.sample(1, seed=2)[0])
+    a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 30)
+    anchor = jnp.asarray(rng.normal(size=(problem.n, problem.r))) if anchored else None
+    agent = mfcx.AgentProblem(problem, x0, a, anchor, 0.7)
+    q = problem.dynamics.control_dim
+    theta = jnp.asarray(rng.normal(size=(problem.n, q)) * 2.0)
+    zs = _rollout(agent.dynamics, agent.x0, theta)
+    m = linearise(agent, zs, theta)
+    ks = jnp.arange(problem.n)
+    gz, gu = jax.vmap(jax.grad(agent.stage_cost, argnums=(0, 1)))(zs[:-1], theta, ks)
+    (hzz, _), (huz, huu) = jax.vmap(jax.hessian(agent.stage_cost, argnums=(0, 1)))(zs[:-1], theta, ks)
+    pairs = [
+        (m.lz, gz),
+        (m.lu, gu),
+        (m.lzz, hzz),
+        (m.luz, huz),
+        (m.luu, huu),
+        (m.vz, jax.grad(agent.terminal_cost)(zs[-1])),
+        (m.vzz, jax.hessian(agent.terminal_cost)(zs[-1])),
+    ]
+    assert float(jnp.max(jnp.abs(hzz[1:, :3, :3]))) > 0  # the position block carries the interaction
+    for got, want in pairs:
+        np.testing.assert_allclose(
+            np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(want)))
+        )
+
+
 def test_the_riccati_step_is_the_newton_step_of_the_gauss_newton_model():
     """For one small quadrotor agent: the backward pass's step, applied to the LINEARISED dynamics, equals
     -H^-1 g of the Gauss-Newton quadratic model assembled densely (its controls-to-states map G from A and B,

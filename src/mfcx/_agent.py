@@ -125,16 +125,28 @@ class AgentProblem(eqx.Module):
         grid = self.problem.grid
         return grid.step(self.problem.dynamics, jnp.asarray(k, z.dtype) * grid.h, z, u)
 
-    def _state_terms(self, z: Array, k: Array | int) -> Array:
-        """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` for k in 1..n."""
+    def _position_terms(self, pos: Array, k: Array | int) -> Array:
+        """The terms of step k in 1..n that depend on the position alone: ``h a_k^T zeta_k(pos)`` and the anchor's
+        proximal term (everything the features enter)."""
         p, h = self.problem, self.problem.grid.h
-        t = jnp.asarray(k, z.dtype) * h
-        pos = z[: p.dynamics.position_dim]
-        terms = h * (p.state_cost(t, z) + p.expansion.priced(self.a)(pos, k))
+        terms = h * p.expansion.priced(self.a)(pos, k)
         if self.anchor is None:
             return terms
         d = p.expansion.zeta(pos, k) - self.anchor[k - 1]
         return terms + self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
+
+    def _state_terms(self, z: Array, k: Array | int) -> Array:
+        """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` (and the anchor's term) for k in 1..n."""
+        p, h = self.problem, self.problem.grid.h
+        t = jnp.asarray(k, z.dtype) * h
+        return h * p.state_cost(t, z) + self._position_terms(z[: p.dynamics.position_dim], k)
+
+    def _private_stage(self, z: Array, u: Array, k: Array | int) -> Array:
+        """Stage k's terms other than the position terms: ``h L(t_k, z_k, u_k) + [k >= 1] h V(t_k, z_k)``."""
+        p, h = self.problem, self.problem.grid.h
+        t = jnp.asarray(k, z.dtype) * h
+        state = h * p.state_cost(jnp.asarray(jnp.maximum(k, 1), z.dtype) * h, z)
+        return h * p.running_cost(t, z, u) + jnp.where(k >= 1, state, 0.0)
 
     def stage_cost(self, z: Array, u: Array, k: Array | int) -> Array:
         """The cost of stage k = 0..n-1 (see the class docstring)."""
@@ -147,6 +159,40 @@ class AgentProblem(eqx.Module):
     def terminal_cost(self, z: Array) -> Array:
         """``G(z_n)`` plus the state terms of step n."""
         return self.problem.terminal_cost(z) + self._state_terms(z, self.problem.n)
+
+    def _position_derivatives(self, z: Array, k: Array | int) -> tuple[Array, Array]:
+        """Gradient and Hessian in ``z`` of the position terms of step k (1..n): nonzero only in the position
+        block, so they are taken in the ``position_dim`` coordinates alone (3 directions, not ``d + q``)."""
+        pd = self.problem.dynamics.position_dim
+        pos = z[:pd]
+        g = jax.grad(self._position_terms)(pos, k)
+        H = jax.hessian(self._position_terms)(pos, k)
+        d = z.shape[0]
+        return jnp.zeros(d, z.dtype).at[:pd].set(g), jnp.zeros((d, d), z.dtype).at[:pd, :pd].set(H)
+
+    def stage_derivatives(self, z: Array, u: Array, k: Array | int) -> tuple[Array, Array, Array, Array, Array]:
+        """``(l_z, l_u, l_zz, l_uz, l_uu)`` of :meth:`stage_cost` at ``(z, u)``: what iLQR's model needs.
+
+        Equal to ``jax.grad``/``jax.hessian`` of ``stage_cost`` (tested), but the features are differentiated in
+        the position coordinates alone: the interaction's Hessian in all ``d + q`` coordinates cost 16 directions
+        through the features at the quadrotor (most of an iLQR iteration), where 3 carry it."""
+        gz, gu = jax.grad(self._private_stage, argnums=(0, 1))(z, u, k)
+        (hzz, _), (huz, huu) = jax.hessian(self._private_stage, argnums=(0, 1))(z, u, k)
+        pz, pzz = self._position_derivatives(z, jnp.maximum(k, 1))
+        on = k >= 1
+        return gz + jnp.where(on, pz, 0.0), gu, hzz + jnp.where(on, pzz, 0.0), huz, huu
+
+    def terminal_derivatives(self, z: Array) -> tuple[Array, Array]:
+        """Gradient and Hessian of :meth:`terminal_cost` at ``z`` (the position terms as in
+        :meth:`stage_derivatives`)."""
+        n, h = self.problem.n, self.problem.grid.h
+        t = jnp.asarray(n, z.dtype) * h
+
+        def rest(zz: Array) -> Array:
+            return self.problem.terminal_cost(zz) + h * self.problem.state_cost(t, zz)
+
+        pz, pzz = self._position_derivatives(z, n)
+        return jax.grad(rest)(z) + pz, jax.hessian(rest)(z) + pzz
 
     def rollout(self, theta: Array) -> Array:
         """States ``z_0 .. z_n`` (n+1, d) under controls ``theta`` (n, q), by :meth:`dynamics`."""

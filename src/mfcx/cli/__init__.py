@@ -134,6 +134,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--sample", type=int, metavar="K", help="streamed: agents kept for pairwise metrics and figures (5,000)"
     )
+    s.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help='override a solver.* or backend.* key of the run\'s config, e.g. solver.primal="ilqr" (the problem, '
+        "kernel, features and expansion are the run's: a was computed for them)",
+    )
     x0_flag(s)
     run_flags(s)
     common_out(s)

@@ -10,6 +10,22 @@ from ._common import UsageError, _check_run_flags, _given_states, _out_dir
 from ._solve import _resume_dir
 
 STREAM_ABOVE = 50_000  # a reuse of more agents is streamed shard by shard (mfcx._stream) unless told otherwise
+REUSE_SECTIONS = ("solver", "backend")  # what --set may change in a reuse: how the agents are solved, not their problem
+
+
+def _reuse_overrides(cfg, items: list[str]):
+    """The run's config with ``--set`` items applied; an item outside ``solver.*`` and ``backend.*`` is refused
+    (the problem, kernel, features and expansion are those the reused a was computed for)."""
+    from .._config import apply_overrides
+
+    for item in items:
+        key = item.split("=", 1)[0].strip()
+        if key.split(".")[0] not in REUSE_SECTIONS:
+            raise UsageError(
+                f"--set {key}: a reuse may change only solver.* and backend.* keys (the problem, kernel, features "
+                "and expansion are those of the run whose a is reused)"
+            )
+    return apply_overrides(cfg, items)
 
 
 def _streamed_meta(run: Path) -> dict | None:
@@ -39,6 +55,8 @@ def cmd_reuse(args: argparse.Namespace) -> int:
             raise UsageError("--resume: the run directory holds the reuse's source a, agents and seed; give none")
         if args.shard_agents is not None or args.sample is not None:
             raise UsageError("--resume: the run directory holds the shard size and the sample; give neither")
+        if args.set:
+            raise UsageError("--resume: the reuse directory holds its config; give no --set")
         streamed = _streamed_meta(Path(args.resume))
         run = Path(args.resume) if streamed is not None else _resume_dir(args.resume)
     else:
@@ -52,7 +70,7 @@ def cmd_reuse(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         # fresh agents: drawn from rho_0 (not the source run's own given states), or the states of --x0
-        cfg = replace(cfg, problem=replace(cfg.problem, x0_file=""))
+        cfg = _reuse_overrides(replace(cfg, problem=replace(cfg.problem, x0_file="")), args.set or [])
         cfg = _given_states(with_agents(cfg, args.agents, args.seed), args)
         out = _out_dir(args, "reuse")
     else:

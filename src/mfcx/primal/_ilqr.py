@@ -98,10 +98,18 @@ class _Model(NamedTuple):
 
 
 def linearise(agent, zs: Array, us: Array) -> _Model:
-    """Dynamics Jacobians and cost gradients and Hessians at every stage of the rollout ``zs`` under ``us``."""
+    """Dynamics Jacobians and cost gradients and Hessians at every stage of the rollout ``zs`` under ``us``.
+
+    An agent that gives its own ``stage_derivatives(z, u, k)`` and ``terminal_derivatives(z)`` (as
+    :class:`mfcx.AgentProblem` does, differentiating the features in the position coordinates alone) is quadratised
+    by them; any other by ``jax.grad`` and ``jax.hessian`` of its stage and terminal costs."""
     f, cost_k, cost_n = _stages(agent)
     ks = jnp.arange(us.shape[0])
     A, B = jax.vmap(jax.jacfwd(f, argnums=(0, 1)))(zs[:-1], us, ks)
+    if hasattr(agent, "stage_derivatives") and hasattr(agent, "terminal_derivatives"):
+        lz, lu, lzz, luz, luu = jax.vmap(agent.stage_derivatives)(zs[:-1], us, ks)
+        vz, vzz = agent.terminal_derivatives(zs[-1])
+        return _Model(A, B, lz, lu, lzz, luz, luu, vz, vzz)
     grads = jax.vmap(jax.grad(cost_k, argnums=(0, 1)))(zs[:-1], us, ks)
     (lzz, lzu), (luz, luu) = jax.vmap(jax.hessian(cost_k, argnums=(0, 1)))(zs[:-1], us, ks)
     del lzu
