@@ -189,3 +189,56 @@ def test_nystrom_refuses_bad_landmarks():
         kmeans_landmarks(np.zeros((5, 3)), 8)
     with pytest.raises(ValueError, match=r"features\.W"):
         NystromFeatures(jnp.zeros((4, 3)), jnp.zeros((4, 5)), kernel)
+
+
+def _priced_fields():
+    """Every priced field with derivatives of its own (and the autodiff default, for a non-radial kernel and
+    random Fourier features): (name, field, number of steps)."""
+    from mfcx import CustomKernel, NeuralFeatures
+
+    rng = np.random.default_rng(11)
+    n = 4
+    gauss = GaussianKernel(alpha=40.0, sigma=0.9)
+    imq = InverseMultiquadricKernel(c=1.5, beta=0.5)
+    shared = NystromFeatures.from_landmarks(gauss, rng.normal(size=(9, 3)))
+    per_step = NystromFeatures.from_landmarks(gauss, rng.normal(size=(n, 9, 3)))
+    custom = CustomKernel(fn=lambda x, y: jnp.exp(-jnp.sum(jnp.abs(x - y) ** 1.5)) * (1 + x @ y / 9))
+    net = NeuralFeatures.init(jax.random.PRNGKey(3), dim=3, hidden=7, r=5)
+    net = NeuralFeatures(net.w1, jnp.asarray(rng.normal(size=7)), net.w2, net.b2, activation="softplus")
+    rff = RandomFourierFeatures.sample(jax.random.PRNGKey(4), r=16, dim=3, sigma=1.0, alpha=3.0)
+    centres = jnp.asarray(rng.normal(size=(n, 3)))
+    fields = [
+        ("nystrom-gauss", shared),
+        ("nystrom-per-step", per_step),
+        ("nystrom-imq", NystromFeatures.from_landmarks(imq, rng.normal(size=(8, 3)))),
+        ("nystrom-custom-kernel", NystromFeatures.from_landmarks(custom, rng.normal(size=(6, 3)))),
+        ("network", net),
+        ("network-tanh", NeuralFeatures.init(jax.random.PRNGKey(5), dim=3, hidden=6, r=4)),
+        ("rff", rff),
+    ]
+    out = []
+    for name, feats in fields:
+        a = jnp.asarray(rng.normal(size=(n, feats.r)) * 5)
+        out.append((name, feats.priced(a)))
+        if name in ("nystrom-gauss", "network"):  # on a reference path: CentredPrices forwards the shift
+            out.append((f"{name}-centred", KernelExpansion(feats, centers=centres).priced(a)))
+    return out, n
+
+
+@pytest.mark.parametrize("index", range(9))
+def test_priced_derivatives_equal_automatic_differentiation(index):
+    """The closed-form gradient and Hessian of a priced field (what iLQR's model takes) equal jax.grad and
+    jax.hessian of the same field, at every step, far from and near its landmarks."""
+    fields, n = _priced_fields()
+    assert len(fields) == 9
+    name, priced = fields[index]
+    rng = np.random.default_rng(index)
+    for k in range(1, n + 1):
+        for x in rng.normal(size=(5, 3)) * 1.5:
+            x = jnp.asarray(x)
+            g, H = priced.derivatives(x, k)
+            g_ref, H_ref = jax.grad(priced)(x, k), jax.hessian(priced)(x, k)
+            scale = float(jnp.max(jnp.abs(H_ref))) + float(jnp.max(jnp.abs(g_ref)))
+            np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-11, atol=1e-13 * scale, err_msg=name)
+            np.testing.assert_allclose(np.asarray(H), np.asarray(H_ref), rtol=1e-11, atol=1e-13 * scale, err_msg=name)
+            np.testing.assert_allclose(np.asarray(H), np.asarray(H).T, rtol=0, atol=1e-13 * scale, err_msg=name)

@@ -162,11 +162,20 @@ class AgentProblem(eqx.Module):
 
     def _position_derivatives(self, z: Array, k: Array | int) -> tuple[Array, Array]:
         """Gradient and Hessian in ``z`` of the position terms of step k (1..n): nonzero only in the position
-        block, so they are taken in the ``position_dim`` coordinates alone (3 directions, not ``d + q``)."""
-        pd = self.problem.dynamics.position_dim
+        block, so they are taken in the ``position_dim`` coordinates alone (3 directions, not ``d + q``), the
+        interaction's by the priced field's own :meth:`~mfcx.PricedFeatures.derivatives`."""
+        p, h = self.problem, self.problem.grid.h
+        pd = p.dynamics.position_dim
         pos = z[:pd]
-        g = jax.grad(self._position_terms)(pos, k)
-        H = jax.hessian(self._position_terms)(pos, k)
+        g, H = p.expansion.priced(self.a).derivatives(pos, k)
+        g, H = h * g, h * H
+        if self.anchor is not None:
+
+            def proximal(x: Array) -> Array:
+                d = p.expansion.zeta(x, k) - self.anchor[k - 1]
+                return self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
+
+            g, H = g + jax.grad(proximal)(pos), H + jax.hessian(proximal)(pos)
         d = z.shape[0]
         return jnp.zeros(d, z.dtype).at[:pd].set(g), jnp.zeros((d, d), z.dtype).at[:pd, :pd].set(H)
 

@@ -72,6 +72,12 @@ class PricedFeatures(eqx.Module):
         """``a_k^T zeta(x_k)`` for positions ``xs`` (n, dim) at the steps k = 1..n: shape (n,)."""
         return jax.vmap(self)(xs, jnp.arange(1, xs.shape[0] + 1))
 
+    def derivatives(self, x: Array, k: Array | int) -> tuple[Array, Array]:
+        """Gradient (dim,) and Hessian (dim, dim) of the field at ``x``, step ``k``: what iLQR's model needs. By
+        automatic differentiation here; fields with a closed form (:class:`mfcx.LandmarkPrices` of a radial
+        kernel) override it."""
+        return jax.grad(self)(x, k), jax.hessian(self)(x, k)
+
 
 class DotPrices(PricedFeatures):
     """The plain form: the r features, then their dot product with ``a_k``."""
@@ -102,6 +108,15 @@ class NetworkPrices(PricedFeatures):
         # the steps' rows of v line up with the positions: an elementwise product, no gather of v per step
         hidden = ACTIVATIONS[self.activation](xs @ self.w1.T + self.b1)
         return jnp.sum(hidden * self.v, axis=-1) + self.c
+
+    def derivatives(self, x: Array, k: Array | int) -> tuple[Array, Array]:
+        """In closed form: ``grad = W1^T (v_k * act'(s))`` and ``hess = W1^T diag(v_k * act''(s)) W1`` with
+        ``s = W1 x + b1`` (act' and act'' by forward differentiation, elementwise)."""
+        s = self.w1 @ x + self.b1
+        ones = jnp.ones_like(s)
+        act = ACTIVATIONS[self.activation]
+        d1, d2 = jax.jvp(lambda t: jax.jvp(act, (t,), (ones,))[1], (s,), (ones,))
+        return self.w1.T @ (self.v[k - 1] * d1), (self.w1.T * (self.v[k - 1] * d2)) @ self.w1
 
 
 class NeuralFeatures(FeatureMap):
@@ -374,6 +389,9 @@ class CentredPrices(PricedFeatures):
 
     def along(self, xs: Array) -> Array:
         return self.inner.along(xs - self.centers)
+
+    def derivatives(self, x: Array, k: Array | int) -> tuple[Array, Array]:
+        return self.inner.derivatives(x - self.centers[k - 1], k)
 
 
 def _array_digest(*arrays: Array) -> str:

@@ -197,6 +197,23 @@ class LandmarkPrices(PricedFeatures):
             cols = kernel_block(self.kernel, self.landmarks, xs)
         return jnp.sum(cols * self.v, axis=-1)
 
+    def derivatives(self, x: Array, k: Array | int) -> tuple[Array, Array]:
+        """For a radial kernel ``phi(|x - z|^2)``, in closed form with ``e_j = x - z_j``:
+        ``grad = sum_j v_j 2 phi'_j e_j`` and ``hess = sum_j v_j (4 phi''_j e_j e_j^T + 2 phi'_j I)`` (phi' and phi''
+        by forward differentiation of the profile, elementwise): one pass over the landmarks instead of the
+        ``dim`` passes of a Hessian by automatic differentiation."""
+        if not isinstance(self.kernel, RadialKernel):
+            return super().derivatives(x, k)
+        e = x - self._landmarks(k)  # (m, dim)
+        d2 = jnp.sum(e * e, axis=-1)
+        ones = jnp.ones_like(d2)
+        dphi, ddphi = jax.jvp(lambda t: jax.jvp(self.kernel.profile, (t,), (ones,))[1], (d2,), (ones,))
+        w1 = 2.0 * self.v[k - 1] * dphi
+        w2 = 4.0 * self.v[k - 1] * ddphi
+        grad = w1 @ e
+        hess = (e * w2[:, None]).T @ e + jnp.sum(w1) * jnp.eye(x.shape[0], dtype=x.dtype)
+        return grad, hess
+
 
 def kmeans_landmarks(points: object, m: int, seed: int = 0) -> np.ndarray:
     """``m`` landmarks: the k-means centres of ``points`` (M, dim) (k-means++ start, Lloyd iterations; SciPy).
