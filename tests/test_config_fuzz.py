@@ -99,6 +99,7 @@ INTS = {
     **{f"{t}.gd_iterations": (0, 10_000_000) for t in L_BFGS_TABLES},
     "solver.zoom_lbfgs.linesearch_steps": (1, 1000),
     f"{ILQR}.iterations": (1, 1_000_000),
+    f"{ILQR}.ladder": (1, 8),
     f"{ANDERSON}.memory": (1, 100),
     f"{FALLBACK}.patience": (1, 1_000_000),
 }
@@ -1126,7 +1127,7 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     table = {
         "lbfgs": ["steps=[1.0, 0.3]"],
         "zoom_lbfgs": ["linesearch_steps=7"],
-        "ilqr": ["steps=[1.0, 0.1]", "mu_min=1e-4", "mu_max=1e4", "mu_factor=4"],
+        "ilqr": ["steps=[1.0, 0.1]", "mu_min=1e-4", "mu_max=1e4", "mu_factor=4", "ladder=3"],
     }[primal]
     mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", *(f"solver.{primal}.{t}" for t in table)]
     # every outer table set, with different values: the chosen one is built from its own table only (a fallback's
@@ -1146,7 +1147,7 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     want = {
         "lbfgs": mfcx.LBFGS(iterations=4, steps=(1.0, 0.3)),
         "zoom_lbfgs": mfcx.ZoomLBFGS(iterations=4, linesearch_steps=7),
-        "ilqr": mfcx.ILQR(iterations=4, steps=(1.0, 0.1), mu_min=1e-4, mu_max=1e4, mu_factor=4.0, tol=0.0),
+        "ilqr": mfcx.ILQR(iterations=4, steps=(1.0, 0.1), mu_min=1e-4, mu_max=1e4, mu_factor=4.0, tol=0.0, ladder=3),
     }
     want_outer = {
         "proximal": mfcx.ProximalDual(gamma=3.0),

@@ -150,18 +150,19 @@ def test_ilqr_matches_a_tight_lbfgs_solve_of_the_same_quadrotor_agent(seed):
     assert float(jnp.linalg.norm(jax.grad(agent)(ilqr))) < 1e-5 * max(1.0, abs(c_ilqr))
 
 
-@pytest.mark.parametrize("obstacles", ["paper", "smooth"])
-def test_the_line_search_never_increases_an_agents_cost(obstacles):
+@pytest.mark.parametrize(("obstacles", "ladder"), [("paper", 4), ("smooth", 4), ("paper", 1)])
+def test_the_line_search_never_increases_an_agents_cost(obstacles, ladder):
     """Double-integrator agents with the paper's box-gated obstacles (zero derivative of the gate) and the smooth
     ones, strong random prices (an indefinite model): after every single iLQR iteration the cost is at most what
-    it was, and over 20 iterations it falls."""
+    it was, and over 20 iterations it falls; also with one regularisation term per backward pass (``ladder = 1``:
+    an indefinite model then rejects the iteration and raises the term)."""
     cfg = mfcx.preset("double-integrator")
     cfg = replace(cfg, problem=replace(cfg.problem, n=12, obstacles=obstacles))
     problem = mfcx.build_problem(cfg)
     rng = np.random.default_rng(7)
     x0 = jnp.asarray(problem.initial.sample(6, seed=1))
     a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 200)
-    one = mfcx.ILQR(iterations=1)
+    one = mfcx.ILQR(iterations=1, ladder=ladder)
 
     @jax.jit
     def run(x0):

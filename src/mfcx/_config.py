@@ -264,10 +264,12 @@ class ILQRConfig:
     mu_min: float = 1e-6  # smallest non-zero Levenberg-Marquardt term (below it: the pure Gauss-Newton step)
     mu_max: float = 1e8  # largest Levenberg-Marquardt term
     mu_factor: float = 10.0  # growth of the term after a rejected step (and shrinking after an accepted one)
+    ladder: int = 4  # Levenberg-Marquardt terms tried at once by each backward pass: mu, mu f, ..., mu f^(ladder-1)
 
     def __post_init__(self) -> None:
         key = self.KEY
         _int(f"{key}.iterations", self.iterations, 1, 1_000_000)
+        _int(f"{key}.ladder", self.ladder, 1, 8)
         steps = _vector(f"{key}.steps", self.steps, None)
         if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
             raise ValueError(f"{key}.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")

@@ -208,6 +208,8 @@ class ILQR(PrimalSolver):
         mu_max: the largest.
         mu_factor: how ``mu`` grows after a rejected step (and shrinks after an accepted one).
         tol: per-agent gradient norm at which the agent stops moving.
+        ladder: the Levenberg-Marquardt terms tried at once by each backward pass (``mu, mu f, ...``): each costs
+            one Riccati pass.
     """
 
     iterations: int = eqx.field(default=5, static=True)
@@ -216,6 +218,7 @@ class ILQR(PrimalSolver):
     mu_max: float = eqx.field(default=1e8, static=True)
     mu_factor: float = eqx.field(default=10.0, static=True)
     tol: float = eqx.field(default=0.0, static=True)
+    ladder: int = eqx.field(default=LADDER, static=True)
 
     def __check_init__(self) -> None:
         v.positive_int("primal.iterations", self.iterations)
@@ -228,6 +231,7 @@ class ILQR(PrimalSolver):
         if not self.mu_factor > 1:
             raise ValueError(f"primal.mu_factor: expected a number above 1, got {self.mu_factor!r}")
         v.nonnegative("primal.tol", self.tol)
+        v.positive_int("primal.ladder", self.ladder)
 
     def init(self, theta: Array) -> ILQRState:
         return ILQRState(mu=jnp.zeros((), theta.dtype))
@@ -237,7 +241,7 @@ class ILQR(PrimalSolver):
         f, cost_k, cost_n = _stages(fun)
         alphas = jnp.asarray(self.steps, theta.dtype)
 
-        ladder = self.mu_factor ** jnp.arange(LADDER, dtype=theta.dtype)
+        ladder = self.mu_factor ** jnp.arange(self.ladder, dtype=theta.dtype)
 
         def iteration(carry, _):
             us, mu = carry
