@@ -12,7 +12,7 @@ between consecutive sizes and over all of them; and what the largest measured ti
 and 1e6 agents (issue 11's targets: 1e5 in <= 2 min and <= 4 GB, 1e6 in <= 20 min and <= 8 GB, slope <= 1.05).
 
     python benchmarks/scale.py [--sizes 1000,10000] [--estimate-agents 100] [--shard-agents 25000]
-        [--backend local|ray] [--workers 2] [--out FILE]
+        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--out FILE]
 """
 
 from __future__ import annotations
@@ -74,6 +74,9 @@ def main() -> int:
     )
     ap.add_argument("--runs", default="", help="extra N:S pairs run after --sizes, e.g. 16000:4000 (memory by shard)")
     ap.add_argument("--keep", help="keep the runs in this folder (default: a temporary one, removed)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="a solver.* key for the reuses (repeatable)"
+    )
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "scale.json"))
     args = ap.parse_args()
     sizes = [int(float(x)) for x in args.sizes.split(",")]
@@ -109,6 +112,7 @@ def main() -> int:
         wall, gib = _mfcx(
             "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(shard),
             "--no-plots", "--quiet", "--force", "--out", str(out), *backend,
+            *(x for item in args.set for x in ("--set", item)),
         )  # fmt: skip
         s = json.loads((out / "summary.json").read_text())
         st = s["streamed"]
@@ -138,6 +142,7 @@ def main() -> int:
     result = {
         "machine": {"cpus": os.cpu_count(), "load_average_at_end": os.getloadavg()},
         "backend": args.backend + (f" ({args.workers} workers; their memory is not in peak_gib)" if backend else ""),
+        "reuse_settings": args.set,
         "estimate": {"agents": args.estimate_agents, "seconds": t_est, "converged": est.get("converged")},
         "shard_agents": args.shard_agents,
         "max_passes": args.max_passes,
