@@ -128,12 +128,14 @@ class AgentProblem(eqx.Module):
     def _position_terms(self, pos: Array, k: Array | int) -> Array:
         """The terms of step k in 1..n that depend on the position alone: ``h a_k^T zeta_k(pos)`` and the anchor's
         proximal term (everything the features enter)."""
+        terms = self.problem.grid.h * self.problem.expansion.priced(self.a)(pos, k)
+        return terms if self.anchor is None else terms + self._proximal(pos, k)
+
+    def _proximal(self, pos: Array, k: Array | int) -> Array:
+        """The anchor's term ``weight (h/2) (zeta_k - anchor_k)^T K_r (zeta_k - anchor_k)`` (needs an anchor)."""
         p, h = self.problem, self.problem.grid.h
-        terms = h * p.expansion.priced(self.a)(pos, k)
-        if self.anchor is None:
-            return terms
         d = p.expansion.zeta(pos, k) - self.anchor[k - 1]
-        return terms + self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
+        return self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
 
     def _state_terms(self, z: Array, k: Array | int) -> Array:
         """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` (and the anchor's term) for k in 1..n."""
@@ -170,12 +172,7 @@ class AgentProblem(eqx.Module):
         g, H = p.expansion.priced(self.a).derivatives(pos, k)
         g, H = h * g, h * H
         if self.anchor is not None:
-
-            def proximal(x: Array) -> Array:
-                d = p.expansion.zeta(x, k) - self.anchor[k - 1]
-                return self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
-
-            g, H = g + jax.grad(proximal)(pos), H + jax.hessian(proximal)(pos)
+            g, H = g + jax.grad(self._proximal)(pos, k), H + jax.hessian(self._proximal)(pos, k)
         d = z.shape[0]
         return jnp.zeros(d, z.dtype).at[:pd].set(g), jnp.zeros((d, d), z.dtype).at[:pd, :pd].set(H)
 

@@ -74,8 +74,8 @@ class PricedFeatures(eqx.Module):
 
     def derivatives(self, x: Array, k: Array | int) -> tuple[Array, Array]:
         """Gradient (dim,) and Hessian (dim, dim) of the field at ``x``, step ``k``: what iLQR's model needs. By
-        automatic differentiation here; fields with a closed form (:class:`mfcx.LandmarkPrices` of a radial
-        kernel) override it."""
+        automatic differentiation here; fields with a closed form (:class:`NetworkPrices`, and
+        :class:`mfcx._nystrom.LandmarkPrices` of a radial kernel) override it."""
         return jax.grad(self)(x, k), jax.hessian(self)(x, k)
 
 
