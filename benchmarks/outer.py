@@ -4,10 +4,12 @@ Rows (issue 9's table): three linear-quadratic problems (8 double-integrator age
 zeta(x) = S x, SPD K_r, n = 10, 25, 50; float64, tol 1e-8, theta against the closed-form optimum), the quadrotor
 at N = 20, 50, 100 (seed 3), 1,000 and 5,000 and the double integrator at N = 10 (presets, float32, the paper's
 tol 0.5). Each row runs every loop of --loops from the same start in the same process (a ratio on the same
-machine); the default loop is "fallback", the paper's is "proximal". Compile time is reported apart.
+machine); the default loop is "fallback", the paper's is "proximal". A loop may name the stop rule's pairs after
+a colon (``solver.finish``): "fallback:iterate" tests only the controls with the prices they answered (the
+paper's), "fallback" the default (also the mean-field pair). Compile time is reported apart.
 
     python benchmarks/outer.py [--rows lq-10,lq-25,lq-50,quad-20,quad-50,quad-100,quad-1k,quad-5k,di-10]
-        [--loops proximal,fallback] [--max-outer 200] [--out FILE]
+        [--loops proximal:iterate,fallback:iterate,fallback] [--max-outer 200] [--out FILE]
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ def lq_optimum(problem, x0):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", default=ROWS)
-    ap.add_argument("--loops", default="proximal,fallback")
+    ap.add_argument("--loops", default="proximal:iterate,fallback:iterate,fallback")
     ap.add_argument("--max-outer", type=int, default=200)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "outer.json"))
     args = ap.parse_args()
@@ -106,8 +108,9 @@ def main() -> int:
             x0 = np.asarray(problem.initial.sample(n_agents, seed))
             base = replace(cfg.solver, max_outer=args.max_outer)
         entry: dict = {}
-        for loop in args.loops.split(","):
-            solver = build_solver(replace(base, outer=loop))
+        for name in args.loops.split(","):
+            loop, _, finish = name.partition(":")
+            solver = build_solver(replace(base, outer=loop, finish=finish or base.finish))
             t = time.perf_counter()
             sol = solver.solve(problem, x0)
             total = time.perf_counter() - t
@@ -121,13 +124,14 @@ def main() -> int:
                 "objective_Jr": final.get("objective_Jr"),
                 "criteria": {k: final.get(k) for k in ("primal_grad_norm", "dual_residual", "mfc_grad_norm")},
                 "switched_at": next((r["iteration"] for r in sol.history if r.get("outer_stage") == 2), None),
+                "mean_field_prices": bool(final.get("mean_field_prices")),
             }
             if lq:
                 res["theta_relative_error"] = float(np.linalg.norm(sol.theta - truth) / np.linalg.norm(truth))
             elif problem.n * x0.shape[0] <= 50 * 1000:
                 res["exact_J"] = mfcx.exact_objective(problem, x0, sol.theta)
-            entry[loop] = res
-            print(row, loop, json.dumps(res, default=float), flush=True)
+            entry[name] = res
+            print(row, name, json.dumps(res, default=float), flush=True)
         results["rows"][row] = entry
         out.write_text(json.dumps(results, indent=2, default=float))
     return 0

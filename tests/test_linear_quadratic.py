@@ -29,7 +29,7 @@ from mfcx.backends import BlockPlan
 N, STEPS, R = 5, 8, 4
 
 # gamma = 50 and 60 inner iterations were chosen by a sweep on this problem so that the loop reaches tol 1e-6
-# (in 181 outer iterations, measured); the shipped gamma = 10 does not (test_default_settings_reach_the_lq_optimum)
+# (in 181 outer iterations with solver.finish = "iterate", 125 with the default, measured); the shipped gamma = 10 does not (test_default_settings_reach_the_lq_optimum)
 SWEPT = {"primal": mfcx.LBFGS(iterations=60), "outer": mfcx.ProximalDual(gamma=50.0), "tol": 1e-6, "max_outer": 400}
 
 
@@ -118,14 +118,27 @@ def test_expansion_is_exact_for_the_lq_kernel():
     assert float(jnp.abs(exact - expanded)) <= 1e-12 * float(jnp.abs(exact))
 
 
+def _assert_at_optimum(problem: mfcx.Problem, x0: np.ndarray, theta: np.ndarray, theta_star: np.ndarray) -> None:
+    """``theta`` is within ``|grad J(theta)| / lambda_min(H)`` of the minimiser, its gradient (autodiff of the exact
+    objective) is below the solve's tol, and it is within 1e-6 relative of the closed form (issue 9)."""
+    _, f = _objective(problem)
+    grad = np.linalg.norm(np.asarray(jax.grad(f, argnums=1)(jnp.asarray(x0), jnp.asarray(theta).ravel())))
+    assert grad <= SWEPT["tol"], grad
+    err = np.linalg.norm(theta - theta_star)
+    assert err <= grad / np.linalg.eigvalsh(_hessian())[0] * (1 + 1e-6), err
+    assert err <= 1e-6 * np.linalg.norm(theta_star), err
+
+
 def test_primal_dual_matches_linear_solve(reference):
-    """With the swept gamma (SWEPT) the loop converges to the exact optimum (measured relative error 2.0e-9)."""
+    """With the swept gamma (SWEPT) the loop converges to the exact optimum: J is a quadratic with Hessian H, so
+    ``|theta - theta*| <= |grad J(theta)| / lambda_min(H)``, and the stop rule bounds ``|grad J|`` (the MFC
+    criterion) by tol. Both are checked on the exact objective by autodiff (measured: |grad J| 9.2e-7, relative
+    error 2.0e-7 against the bound 6.2e-7; 2.0e-9 when only the iterate pair may stop the solve)."""
     problem = _lq_problem()
     x0 = reference["x0"]
     theta_star = _exact_optimum(problem, x0)
     assert reference["converged"]
-    rel = np.linalg.norm(reference["theta"] - theta_star) / np.linalg.norm(theta_star)
-    assert rel <= 2e-8, rel
+    _assert_at_optimum(problem, x0, reference["theta"], theta_star)
     # the returned a is the fixed point K_r c of the returned controls, to the dual criterion's tol 1e-6
     # (measured: 7.5e-7 at most)
     theta = jnp.asarray(reference["theta"])
@@ -170,7 +183,7 @@ def test_default_settings_reach_the_lq_optimum():
 def _assert_same_iterates(sol: dict, ref: dict) -> None:
     """Two layouts of the same solve: the same iterates up to reduction order, in every iteration.
 
-    Measured against the reference (3 other layouts, 181 iterations each): iteration 1 agrees to 1.1e-13
+    Measured against the reference (3 other layouts, 181 iterations each with solver.finish = "iterate"): iteration 1 agrees to 1.1e-13
     (theta, of magnitude 37) and 3.2e-14 (a, of magnitude 107). Iteration 2 drifts to 3.6e-9 (theta) and 1.1e-9
     (a): a round-off difference decides one line-search comparison differently there. The drift then contracts,
     and the converged iterates agree to 4.4e-14 (theta) and 1.4e-13 (a), reached in the same iteration; the
@@ -203,8 +216,7 @@ def test_agent_layout_does_not_change_the_solution(reference, chunk, layout):
     sol = _recorded_solve(chunk)
     assert sol["layout"].tolist() == layout  # [devices, blocks, agents per block]: really another layout
     _assert_same_iterates(sol, reference)
-    theta_star = _exact_optimum(_lq_problem(), sol["x0"])
-    assert np.linalg.norm(sol["theta"] - theta_star) <= 2e-8 * np.linalg.norm(theta_star)  # measured 2.0e-9
+    _assert_at_optimum(_lq_problem(), sol["x0"], sol["theta"], _exact_optimum(_lq_problem(), sol["x0"]))
 
 
 ONE_DEVICE = """

@@ -76,7 +76,11 @@ def stop_rule(solver: PrimalDual) -> dict:
     """The summary's record of the primal stopping rule (``stop``: ``"averaged"`` or ``"agents"``, with its
     ``quantile``): which criterion ``converged`` refers to (both are always reported: ``primal_grad_norm`` and
     ``unconverged_agents`` / ``worst_agent_grad_norm``)."""
-    return {"stop": solver.stop} | ({"stop_quantile": solver.quantile} if solver.stop == "agents" else {})
+    return (
+        {"stop": solver.stop}
+        | ({"stop_quantile": solver.quantile} if solver.stop == "agents" else {})
+        | ({"finish": solver.finish} if not solver.outer.needs_prices else {})
+    )
 
 
 def summarise(

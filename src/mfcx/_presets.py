@@ -195,6 +195,7 @@ def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
         chunk=cfg.chunk,
         stop=stop,
         quantile=cfg.quantile,
+        finish=cfg.finish,
     )
 
 

@@ -132,6 +132,7 @@ def _measures(problem: Problem, n_agents: int, tot: dict, sq_mfc: Array, a: Arra
 
 
 STOP_RULES = ("averaged", "agents")  # the primal criterion of :class:`PrimalDual` (its ``stop``)
+FINISH_RULES = ("mean_field", "iterate")  # which pairs (theta, a) :class:`PrimalDual` tests and returns (its ``finish``)
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,14 @@ class PrimalDual:
         quantile: the share of agents the ``"agents"`` rule asks to be converged (1: every agent; the default 0.99
             because in float32 a few agents near the tolerance go above it again: measured on a 300-quadrotor
             reuse, the count of agents above 0.5 fell to 1 after 66 passes and rose to 13 by pass 116).
+        finish: which pairs the stopping rule tests. ``"iterate"`` (the paper's): ``(theta^{k+1}, a^k)``, the
+            controls with the prices they answered. ``"mean_field"`` (the default) also tests
+            ``(theta^{k+1}, K_r c^{k+1})``, the controls with the prices their own mean features give (the dual
+            step with ``h_a`` infinite): there the dual residual is zero and the primal criterion equals the MFC
+            criterion (an agent's Lagrangian gradient at ``a = K_r c`` is its ``J_r`` gradient), so the pair is a
+            saddle point to tolerance as soon as ``theta`` is stationary for ``J_r``, and the solve stops there and
+            returns that pair (its record has ``mean_field_prices = 1``). A loop that keeps given prices
+            (:class:`mfcx.Reuse`) tests its iterate only.
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
@@ -171,6 +180,7 @@ class PrimalDual:
     backend: Backend = field(default_factory=LocalBackend)
     stop: str = "averaged"
     quantile: float = 0.99
+    finish: str = "mean_field"
 
     def __post_init__(self) -> None:
         if not isinstance(self.primal, PrimalSolver):
@@ -187,6 +197,8 @@ class PrimalDual:
             raise ValueError(f"solver.stop: expected one of {', '.join(STOP_RULES)}, got {self.stop!r}")
         if isinstance(self.quantile, bool) or not isinstance(self.quantile, int | float) or not 0 < self.quantile <= 1:
             raise ValueError(f"solver.quantile: expected a number in (0, 1], got {self.quantile!r}")
+        if self.finish not in FINISH_RULES:
+            raise ValueError(f"solver.finish: expected one of {', '.join(FINISH_RULES)}, got {self.finish!r}")
 
     def settings(self) -> dict:
         """The settings that determine the iterates (recorded in, and checked against, checkpoints): the backend
@@ -197,7 +209,9 @@ class PrimalDual:
             "tol": self.tol,
             "rtol": self.rtol,
             "chunk": self.chunk,
-        } | ({"stop": self.stop, "quantile": self.quantile} if self.stop != "averaged" else {})
+        } | ({"stop": self.stop, "quantile": self.quantile} if self.stop != "averaged" else {}) | (
+            {"finish": self.finish} if self.finish != "iterate" and not self.outer.needs_prices else {}
+        )
 
     def criteria(self) -> tuple[str, ...]:
         """The record entries that must all be below their :meth:`thresholds` to stop: the outer loop's
@@ -294,8 +308,9 @@ class PrimalDual:
             th, mem = primal.step(AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight), th, mem)
             return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
-        def mfc_pass(x, th, kc):
-            return None, {"sq_mfc": _agent_measures(problem, x, th, kc, tol)[1]["sq"]}, {}
+        def mfc_pass(x, th, kc):  # every agent at the prices K_r c of its swarm's mean features
+            summed, maxed = _agent_measures(problem, x, th, kc, tol)
+            return None, {"sq_mfc": summed["sq"], "unconverged_mfc": summed["unconverged"]}, {"sq_mfc": maxed["sq"]}
 
         feature_mean = jax.jit(lambda feats: (feats / n_agents, (feats / n_agents) @ K_r))
         measures = jax.jit(lambda tot, sq_mfc, a, c, kc: _measures(problem, n_agents, tot, sq_mfc, a, c, kc))
@@ -346,6 +361,8 @@ class PrimalDual:
         history0 = [] if resume is None else resume.history[:1]  # the first record: the relative criteria's scale
         # the iterate with the lowest J_r (returned if the budget runs out first): its controls, prices, iteration
         best: dict = {"theta": None, "a": None, "iteration": 0, "value": np.inf}
+        mean_field = self.finish == "mean_field" and not outer.needs_prices
+        finished: dict = {"a": None}  # the prices K_r c of the pair the solve stopped at, when it was that pair
         if resume is not None and resume.best_iteration:
             best = {
                 "theta": be.place(plan, np.asarray(resume.best_theta), dtype),
@@ -361,8 +378,8 @@ class PrimalDual:
             (theta, memory), parts = primal_program(args, (a, weight))(args, (a, weight))
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
-            sq_mfc = combine(run_mfc((xs, theta), (kc,))[1])["sq_mfc"]
-            m = measures(tot, sq_mfc, a, c, kc)
+            at_kc = combine(run_mfc((xs, theta), (kc,))[1])
+            m = measures(tot, at_kc["sq_mfc"], a, c, kc)
             rec = {
                 "primal_grad_norm": float(m.primal),
                 "dual_residual": float(m.dual),
@@ -374,20 +391,34 @@ class PrimalDual:
                 "anchor_weight": 0.0 if weight is None else float(weight),
                 "outer_stage": outer.stage(ostate),
                 "nonfinite_agents": int(m.nonfinite_agents),
+                "mean_field_prices": 0,
             }
             counts = dict(zip(FAULT_QUANTITIES, np.asarray(m.nonfinite).tolist(), strict=True))
             fault = fault_message({"iteration": it, **rec}, counts, n_agents)
             first = rec if it == 1 else history0[0]
             prices_norm = float(jnp.max(jnp.linalg.norm(a, axis=-1))) if self.rtol else 0.0
             converged = fault is None and self.converged(rec, self.thresholds(first, prices_norm, n_agents))
+            if it == 1:
+                history0.append(rec)
+            if mean_field and fault is None and not converged:
+                # the same controls with the prices of their own mean features: dual residual 0, primal = MFC
+                pair = rec | {
+                    "primal_grad_norm": rec["mfc_grad_norm"],
+                    "dual_residual": float(dual_residual(kc, c, K_r)),
+                    "worst_agent_grad_norm": float(np.sqrt(at_kc["max_sq_mfc"])),
+                    "lagrangian": rec["objective_Jr"],
+                    "unconverged_agents": int(at_kc["unconverged_mfc"]),
+                    "mean_field_prices": 1,
+                }
+                kc_norm = float(jnp.max(jnp.linalg.norm(kc, axis=-1))) if self.rtol else 0.0
+                if self.converged(pair, self.thresholds(first, kc_norm, n_agents)):
+                    rec, converged, finished["a"] = pair | {"iterate_dual_residual": rec["dual_residual"]}, True, kc
             if fault is None and rec["objective_Jr"] < best["value"]:  # theta is never donated: no copy needed
                 best.update(theta=theta, a=a, iteration=it, value=rec["objective_Jr"])
             if fault is None and not converged:
                 before, ostate = ostate, outer_step(ostate, m)
                 if outer.restarts(before, ostate):  # back to the start controls, with a fresh primal state
                     theta, memory = start, init_memory((start,), ())[0]
-            if it == 1:
-                history0.append(rec)
             return Outcome(rec, (theta, memory, ostate), fault, converged)
 
         x0_digest = states_digest(x0)
@@ -426,6 +457,8 @@ class PrimalDual:
         )
         theta, _, ostate = driven.state
         a = outer.prices(ostate)
+        if driven.result == RESULTS.converged and finished["a"] is not None:
+            a = finished["a"]  # the pair (theta^{k+1}, K_r c^{k+1}) met the criteria
         history = driven.history
         final = history[-1] if history else {}
         if driven.result == RESULTS.max_outer and 0 < best["iteration"] < len(history):
