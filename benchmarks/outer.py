@@ -5,11 +5,12 @@ zeta(x) = S x, SPD K_r, n = 10, 25, 50; float64, tol 1e-8, theta against the clo
 at N = 20, 50, 100 (seed 3), 1,000 and 5,000 and the double integrator at N = 10 (presets, float32, the paper's
 tol 0.5). Each row runs every loop of --loops from the same start in the same process (a ratio on the same
 machine); the default loop is "fallback", the paper's is "proximal". A loop may name the stop rule's pairs after
-a colon (``solver.finish``): "fallback:iterate" tests only the controls with the prices they answered (the
-paper's), "fallback" the default (also the mean-field pair). Compile time is reported apart.
+a colon (``solver.finish``): "fallback:mean_field" also tests the controls with the prices K_r c of their own mean
+features, "fallback" (= "fallback:iterate", the default) only the controls with the prices they answered (the
+paper's). Compile time is reported apart.
 
     python benchmarks/outer.py [--rows lq-10,lq-25,lq-50,quad-20,quad-50,quad-100,quad-1k,quad-5k,di-10]
-        [--loops proximal:iterate,fallback:iterate,fallback] [--max-outer 200] [--out FILE]
+        [--loops proximal,fallback,fallback:mean_field] [--max-outer 200] [--out FILE]
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def lq_optimum(problem, x0):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", default=ROWS)
-    ap.add_argument("--loops", default="proximal:iterate,fallback:iterate,fallback")
+    ap.add_argument("--loops", default="proximal,fallback,fallback:mean_field")
     ap.add_argument("--max-outer", type=int, default=200)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "outer.json"))
     args = ap.parse_args()

@@ -114,6 +114,7 @@ CHOICES = {
     "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
+    "solver.finish": ("iterate", "mean_field"),
     "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,
@@ -803,6 +804,7 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     for key in ("solver.primal", "solver.outer"):  # the tables of the names not chosen are validated all the same
         field(key, st.sampled_from(CHOICES[key]))
     field("solver.stop", st.sampled_from(CHOICES["solver.stop"]))
+    field("solver.finish", st.sampled_from(CHOICES["solver.finish"]))
     field("backend.type", st.sampled_from(CHOICES["backend.type"]))
     field(ADDRESS, st.sampled_from(["", "auto", "10.0.0.1:6379", "ray://head:10001"]))
     for key in (f"{FALLBACK}.first", f"{FALLBACK}.then"):  # the same loop twice is allowed

@@ -24,12 +24,13 @@ import pytest
 import mfcx
 from catalogue import OUTER_LOOPS, PRIMAL_SOLVERS, outer_loop
 from helpers import Recorder
+from mfcx._agent import agent_cost
 from mfcx.backends import BlockPlan
 
 N, STEPS, R = 5, 8, 4
 
 # gamma = 50 and 60 inner iterations were chosen by a sweep on this problem so that the loop reaches tol 1e-6
-# (in 181 outer iterations with solver.finish = "iterate", 125 with the default, measured); the shipped gamma = 10 does not (test_default_settings_reach_the_lq_optimum)
+# (in 181 outer iterations, measured; 125 with solver.finish = "mean_field"); the shipped gamma = 10 does not (test_default_settings_reach_the_lq_optimum)
 SWEPT = {"primal": mfcx.LBFGS(iterations=60), "outer": mfcx.ProximalDual(gamma=50.0), "tol": 1e-6, "max_outer": 400}
 
 
@@ -132,8 +133,8 @@ def _assert_at_optimum(problem: mfcx.Problem, x0: np.ndarray, theta: np.ndarray,
 def test_primal_dual_matches_linear_solve(reference):
     """With the swept gamma (SWEPT) the loop converges to the exact optimum: J is a quadratic with Hessian H, so
     ``|theta - theta*| <= |grad J(theta)| / lambda_min(H)``, and the stop rule bounds ``|grad J|`` (the MFC
-    criterion) by tol. Both are checked on the exact objective by autodiff (measured: |grad J| 9.2e-7, relative
-    error 2.0e-7 against the bound 6.2e-7; 2.0e-9 when only the iterate pair may stop the solve)."""
+    criterion) by tol. Both are checked on the exact objective by autodiff (measured: |grad J| 6.5e-9, relative
+    error 2.0e-9 against the bound 4.3e-9; with solver.finish = "mean_field" 9.2e-7, 2.0e-7 and 6.2e-7)."""
     problem = _lq_problem()
     x0 = reference["x0"]
     theta_star = _exact_optimum(problem, x0)
@@ -180,10 +181,36 @@ def test_default_settings_reach_the_lq_optimum():
     assert np.linalg.norm(sol.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)
 
 
+def test_the_mean_field_pair_stops_earlier_at_the_optimum(reference):
+    """``solver.finish = "mean_field"``: the same iterates as the paper's rule (the reference) until it stops,
+    earlier (measured: 125 updates against 181), at a pair that is a saddle point to tol, recomputed: ``a`` is
+    ``K_r c`` of the returned controls, the agents' averaged decoupled gradient at ``a`` is the gradient of the
+    exact objective J (autodiff over all agents) and below tol, and theta is at the closed-form optimum."""
+    problem = _lq_problem()
+    x0 = reference["x0"]
+    sol = mfcx.PrimalDual(**SWEPT, chunk=N, finish="mean_field").solve(problem, x0)
+    k = sol.outer_iterations
+    assert sol.converged and sol.final["mean_field_prices"] == 1
+    assert k - 1 < len(reference["objective"]) - 1  # stopped before the paper's rule did
+    np.testing.assert_array_equal([h["objective_Jr"] for h in sol.history], reference["objective"][:k])
+    theta = jnp.asarray(sol.theta)
+    states = jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(jnp.asarray(x0), theta)
+    c = np.mean(np.asarray(jax.vmap(jax.vmap(problem.expansion.features))(states[:, 1:, :3])), axis=0)
+    np.testing.assert_allclose(sol.a, c @ np.asarray(problem.expansion.K_r), rtol=1e-12, atol=1e-12)
+    agent = jax.vmap(jax.grad(lambda x, t: agent_cost(problem, x, t, jnp.asarray(sol.a)), argnums=1))
+    primal = float(jnp.linalg.norm(agent(jnp.asarray(x0), theta))) / N
+    _, f = _objective(problem)
+    grad_J = float(jnp.linalg.norm(jax.grad(f, argnums=1)(jnp.asarray(x0), theta.ravel())))
+    np.testing.assert_allclose(primal, grad_J, rtol=1e-8)
+    np.testing.assert_allclose(primal, sol.final["primal_grad_norm"], rtol=1e-8)
+    assert sol.final["dual_residual"] < 1e-12 and sol.final["iterate_dual_residual"] >= SWEPT["tol"]
+    _assert_at_optimum(problem, x0, sol.theta, _exact_optimum(problem, x0))
+
+
 def _assert_same_iterates(sol: dict, ref: dict) -> None:
     """Two layouts of the same solve: the same iterates up to reduction order, in every iteration.
 
-    Measured against the reference (3 other layouts, 181 iterations each with solver.finish = "iterate"): iteration 1 agrees to 1.1e-13
+    Measured against the reference (3 other layouts, 181 iterations each): iteration 1 agrees to 1.1e-13
     (theta, of magnitude 37) and 3.2e-14 (a, of magnitude 107). Iteration 2 drifts to 3.6e-9 (theta) and 1.1e-9
     (a): a round-off difference decides one line-search comparison differently there. The drift then contracts,
     and the converged iterates agree to 4.4e-14 (theta) and 1.4e-13 (a), reached in the same iteration; the

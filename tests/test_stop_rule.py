@@ -21,6 +21,7 @@ from mfcx._presets import PRESETS, with_agents
 
 N_AGENTS = 32
 TOL = 0.5  # the paper's
+MF_AGENTS, MF_SEED = 100, 3  # the mean-field pair's test (quad-100 of benchmarks/outer.py)
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +96,45 @@ def test_a_bad_stopping_rule_is_refused_by_name(table, message):
         from_dict({"solver": table}, PRESETS["quadrotor"])
     with pytest.raises(ValueError, match=message):
         mfcx.PrimalDual(**{k: v for k, v in table.items()})
+
+
+def _lagrangian_gradient_norm(problem, x0, theta, a) -> float:
+    """The paper's primal criterion recomputed: the norm of every agent's decoupled gradient at ``a``, over N."""
+    return float(np.linalg.norm(_agent_gradient_norms(problem, x0, theta, a)) / len(x0))
+
+
+@pytest.mark.slow  # about 2.5 minutes (float64, 100 agents, 2 x 20 updates); the LQ test is the default run's
+def test_the_mean_field_pair_is_a_saddle_point_to_tol_recomputed_and_stops_before_the_iterate():
+    """``solver.finish``: "mean_field" takes the paper's iterates (the default "iterate") until it stops, stops
+    where the paper's pair had not met the criteria, and the pair it returns meets the three criteria recomputed
+    from scratch: ``a`` is ``K_r c`` of the returned controls (features of their rollouts), the agents' averaged
+    decoupled gradient at ``a`` equals the coupled objective's gradient (autodiff of J_r over all agents: the MFC
+    criterion) and is below tol. (Measured in float32 on these 100 agents: 21 updates against 64.)"""
+    problem = build_problem(with_agents(PRESETS["quadrotor"], MF_AGENTS, seed=MF_SEED))
+    x0 = np.asarray(problem.initial.sample(MF_AGENTS, MF_SEED))
+    ours = mfcx.PrimalDual(finish="mean_field").solve(problem, x0)
+    assert ours.converged and ours.final["mean_field_prices"] == 1
+    k = ours.outer_iterations
+    paper = mfcx.PrimalDual(finish="iterate", max_outer=k).solve(problem, x0)
+    assert not paper.converged  # the paper's pair met the criteria at none of the k iterations
+    # the same iterates up to the stop (the last record is the returned pair's, not the iterate's)
+    drop = ("wall_time_s",)
+    for mine, theirs in zip(ours.history[: k - 1], paper.history[: k - 1], strict=True):
+        assert {key: v for key, v in mine.items() if key not in drop} == {
+            key: v for key, v in theirs.items() if key not in drop
+        }
+    assert ours.final["iterate_dual_residual"] == paper.history[k - 1]["dual_residual"] >= TOL
+    assert ours.history[-1]["dual_residual"] < 1e-9 and ours.history[-1]["mean_field_prices"] == 1
+    # the returned pair, recomputed: a = K_r c(theta)
+    states = jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(jnp.asarray(x0), jnp.asarray(ours.theta))
+    steps = jnp.arange(1, problem.n + 1)
+    feats = jax.vmap(lambda s: jax.vmap(problem.expansion.zeta)(s[1:, :3], steps))(states)
+    c = np.mean(np.asarray(feats), axis=0)
+    np.testing.assert_allclose(ours.a, c @ np.asarray(problem.expansion.K_r), rtol=1e-10, atol=1e-10)
+    # primal criterion at (theta, a) = the MFC criterion = |grad J_r| (J_r is an agent average)
+    primal = _lagrangian_gradient_norm(problem, x0, ours.theta, ours.a)
+    grad_jr = jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded"))
+    mfc = float(jnp.linalg.norm(grad_jr(jnp.asarray(ours.theta))))
+    np.testing.assert_allclose(primal, mfc, rtol=1e-8)
+    np.testing.assert_allclose(primal, ours.final["primal_grad_norm"], rtol=1e-8)
+    assert primal < TOL

@@ -132,7 +132,8 @@ def _measures(problem: Problem, n_agents: int, tot: dict, sq_mfc: Array, a: Arra
 
 
 STOP_RULES = ("averaged", "agents")  # the primal criterion of :class:`PrimalDual` (its ``stop``)
-FINISH_RULES = ("mean_field", "iterate")  # which pairs (theta, a) :class:`PrimalDual` tests and returns (its ``finish``)
+# which pairs (theta, a) :class:`PrimalDual` tests and returns (its ``finish``)
+FINISH_RULES = ("iterate", "mean_field")
 
 
 @dataclass(frozen=True)
@@ -161,14 +162,17 @@ class PrimalDual:
         quantile: the share of agents the ``"agents"`` rule asks to be converged (1: every agent; the default 0.99
             because in float32 a few agents near the tolerance go above it again: measured on a 300-quadrotor
             reuse, the count of agents above 0.5 fell to 1 after 66 passes and rose to 13 by pass 116).
-        finish: which pairs the stopping rule tests. ``"iterate"`` (the paper's): ``(theta^{k+1}, a^k)``, the
-            controls with the prices they answered. ``"mean_field"`` (the default) also tests
+        finish: which pairs the stopping rule tests. ``"iterate"`` (the paper's, the default):
+            ``(theta^{k+1}, a^k)``, the controls with the prices they answered. ``"mean_field"`` also tests
             ``(theta^{k+1}, K_r c^{k+1})``, the controls with the prices their own mean features give (the dual
             step with ``h_a`` infinite): there the dual residual is zero and the primal criterion equals the MFC
             criterion (an agent's Lagrangian gradient at ``a = K_r c`` is its ``J_r`` gradient), so the pair is a
             saddle point to tolerance as soon as ``theta`` is stationary for ``J_r``, and the solve stops there and
             returns that pair (its record has ``mean_field_prices = 1``). A loop that keeps given prices
-            (:class:`mfcx.Reuse`) tests its iterate only.
+            (:class:`mfcx.Reuse`) tests its iterate only. Not the default: with the paper's averaged criteria a
+            ``J_r``-stationary pair is met earlier the larger the swarm (the averaged gradient of N agents each at
+            gradient g is g/sqrt(N)), and the solve then stops further from the minimum (README, "Which pair the
+            stop rule tests").
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
@@ -180,7 +184,7 @@ class PrimalDual:
     backend: Backend = field(default_factory=LocalBackend)
     stop: str = "averaged"
     quantile: float = 0.99
-    finish: str = "mean_field"
+    finish: str = "iterate"
 
     def __post_init__(self) -> None:
         if not isinstance(self.primal, PrimalSolver):
@@ -203,14 +207,16 @@ class PrimalDual:
     def settings(self) -> dict:
         """The settings that determine the iterates (recorded in, and checked against, checkpoints): the backend
         is not one of them."""
-        return {
-            "primal": self.primal.describe(),
-            "outer": self.outer.describe(),
-            "tol": self.tol,
-            "rtol": self.rtol,
-            "chunk": self.chunk,
-        } | ({"stop": self.stop, "quantile": self.quantile} if self.stop != "averaged" else {}) | (
-            {"finish": self.finish} if self.finish != "iterate" and not self.outer.needs_prices else {}
+        return (
+            {
+                "primal": self.primal.describe(),
+                "outer": self.outer.describe(),
+                "tol": self.tol,
+                "rtol": self.rtol,
+                "chunk": self.chunk,
+            }
+            | ({"stop": self.stop, "quantile": self.quantile} if self.stop != "averaged" else {})
+            | ({"finish": self.finish} if self.finish != "iterate" and not self.outer.needs_prices else {})
         )
 
     def criteria(self) -> tuple[str, ...]:
