@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,7 +18,7 @@ import pytest
 from mfcx import GaussianKernel, InverseMultiquadricKernel, KernelExpansion, RandomFourierFeatures
 from mfcx._interaction import exact_interaction, expanded_interaction
 from mfcx._nystrom import NystromFeatures, fit_nystrom, kmeans_landmarks
-from mfcx._refine import expansion_error, map_prices, refit_expansion
+from mfcx._refine import consistent_prices, expansion_error, map_prices, refit_expansion
 
 
 def _gauss(x, y, alpha=1.0, sigma=1.0):
@@ -154,6 +155,65 @@ def test_mapped_prices_give_the_same_forces_across_a_change_of_features():
     (f_old, g_old), (f_new, g_new) = field_and_force(old, a), field_and_force(new, a_new)
     np.testing.assert_allclose(f_new, f_old, rtol=1e-6, atol=1e-7 * np.abs(f_old).max())
     np.testing.assert_allclose(g_new, g_old, rtol=1e-6, atol=1e-7 * np.abs(g_old).max())
+
+
+def _float32(module):
+    return jax.tree.map(lambda x: x.astype(jnp.float32) if eqx.is_inexact_array(x) else x, module)
+
+
+def _few_agents_many_landmarks():
+    """A refit's situation at small N: 20 agents, 100 landmarks per step on their own positions (so fewer field
+    rows than prices at every step, and nearly coincident landmarks), old prices ``K_r c`` of a prior expansion."""
+    kernel = GaussianKernel(alpha=7.0)
+    pos = _swarm(20, 6)
+    old = KernelExpansion(fit_nystrom(kernel, _swarm(400, 1).reshape(-1, 3), 60, 0, float32_values=True))
+    states = np.concatenate([np.zeros((20, 1, 3)), pos], axis=1)
+    new = refit_expansion(_Problem(kernel, old), states, 100).expansion
+    return pos, old, new, consistent_prices(old, pos)
+
+
+def _field(expansion, prices, pos):
+    priced = expansion.priced(jnp.asarray(prices, expansion.features.W.dtype))
+    ks = jnp.arange(1, pos.shape[1] + 1)
+    x = jnp.asarray(pos, expansion.features.W.dtype)
+    return jax.vmap(lambda xs: jax.vmap(jax.value_and_grad(priced))(xs, ks))(x)
+
+
+def test_mapped_prices_in_float32_are_those_of_float64():
+    """The map's rows in float32 (a CLI session) give the prices of the same map in float64: the float32 normal
+    equations it used to solve made the field's free directions noise (norm 203 against 1.09 here; quad-20's first
+    refit: a dual residual of 1.1e5)."""
+    pos, old, new, a = _few_agents_many_landmarks()
+    want = map_prices(old, new, a, pos)
+    old32, new32 = _float32(old), _float32(new)
+    got = map_prices(old32, new32, a.astype(np.float32), pos.astype(np.float32))
+    assert np.linalg.norm(got) == pytest.approx(np.linalg.norm(want), rel=0.05)
+    (f_old, g_old), (f_new, g_new) = _field(old32, a, pos), _field(new32, got, pos)
+    np.testing.assert_allclose(f_new, f_old, atol=1e-5 * np.abs(f_old).max())
+    np.testing.assert_allclose(g_new, g_old, atol=1e-5 * np.abs(g_old).max())
+
+
+def test_the_directions_the_field_leaves_free_keep_the_prior():
+    """Fewer rows than prices: the mapped prices reproduce the old field and forces at the agents, and their
+    change from the prior lies in the rows' span, so moving the prior along a direction the agents cannot feel
+    moves the prices by exactly that direction."""
+    pos, old, new, a = _few_agents_many_landmarks()
+    prior = consistent_prices(new, pos)
+    got = map_prices(old, new, a, pos, prior=prior)
+    (f_old, g_old), (f_new, g_new) = _field(old, a, pos), _field(new, got, pos)
+    np.testing.assert_allclose(f_new, f_old, atol=1e-9 * np.abs(f_old).max())
+    np.testing.assert_allclose(g_new, g_old, atol=1e-9 * np.abs(g_old).max())
+    # a direction no agent feels at step 1: orthogonal to its features and their Jacobians there
+    rows = np.concatenate(
+        [
+            np.concatenate([new.zeta(p, 1)[None], np.asarray(jax.jacfwd(lambda q: new.zeta(q, 1))(p)).T])
+            for p in pos[:, 0]
+        ]
+    )
+    free = np.linalg.svd(rows)[2][-1]
+    assert np.abs(rows @ free).max() < 1e-10
+    moved = map_prices(old, new, a, pos, prior=prior + np.outer(np.eye(pos.shape[1])[0], free))
+    np.testing.assert_allclose(moved - got, np.outer(np.eye(pos.shape[1])[0], free), atol=1e-9)
 
 
 def test_per_step_landmarks_use_each_steps_own_set():

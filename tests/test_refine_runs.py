@@ -9,15 +9,18 @@ from __future__ import annotations
 
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mfcx._agent import rollout
 from mfcx._config import from_dict
 from mfcx._nystrom import NystromFeatures
 from mfcx._pipeline import EXPANSION_FILE, load_run, reuse, solve_in_dir
-from mfcx._presets import PRESETS
-from mfcx._refine import expansion_error, refit_expansion
-from mfcx._run_files import load_solution
+from mfcx._presets import PRESETS, build_problem
+from mfcx._refine import consistent_prices, expansion_error, positions_of, refit_expansion
+from mfcx._run_files import load_refined, load_solution
 
 # 8 agents, 8 steps; every stage converges at its first update (tol 1e6), and the target (1e-9) is out of reach,
 # so the run refits twice: three stages of one update each
@@ -102,3 +105,51 @@ def test_a_single_agent_solve_has_no_pairs_to_measure_and_says_so(tmp_path):
     assert summary["expansion"]["met"] is None and summary["expansion"]["interaction_rel_error_max"] is None
     assert summary["expansion"]["refinements"] == 0 and "kernel_rel_error" not in summary
     assert expansion_error(problem, sol.states) is None
+
+
+# the fallback switches to its descent loop at its third update (patience 1), the check at update 3 misses the
+# target and refits: the next stage runs the descent loop alone, from the prices of its own first iterate
+SWITCHED = {
+    "problem": {"agents": 8, "n": 8},
+    "solver": {
+        "precision": "float64",
+        "max_outer": 8,
+        "tol": 1e-9,
+        "lbfgs": {"iterations": 3},
+        "fallback": {"patience": 1, "progress": 0.01},
+    },
+    "expansion": {"tol": 1e-9, "refinements": 1, "check_every": 3},
+}
+
+
+def test_a_refit_after_the_switch_goes_on_with_the_descent_loop_and_resumes_bit_for_bit(tmp_path):
+    cfg = from_dict(SWITCHED, PRESETS["quadrotor"])
+    problem, sol, summary = solve_in_dir(cfg, tmp_path / "ref", exact=False)
+    assert summary["expansion_stage_iterations"] == [3, 5]
+    assert [s["loop_stage"] for s in summary["expansion_refinements"]] == [2]
+    stage0 = [h for h in sol.history if h["expansion_stage"] == 0]
+    stage1 = [h for h in sol.history if h["expansion_stage"] == 1]
+    assert stage0[-1]["outer_stage"] == 2  # the switch came before the check (the test's premise)
+    # the descent loop from the stage's first update: its proximal term on, no dual-loop stage before it
+    assert all(h["outer_stage"] == 2 and h["anchor_weight"] > 0 for h in stage1)
+    assert stage1[0]["anchor_weight"] == 1.0
+    # its first prices are K_r c of the refitted features along the stage's first controls (computed here anew)
+    _, theta0, a0, _, _ = load_refined(tmp_path / "ref" / EXPANSION_FILE, build_problem(cfg))
+    states = jax.vmap(lambda x, th: rollout(problem, x, th))(jnp.asarray(sol.x0), jnp.asarray(theta0))
+    np.testing.assert_allclose(a0, consistent_prices(problem.expansion, positions_of(problem, states)), atol=1e-12)
+    # a crash in that stage, after a checkpoint of it, resumes to the uninterrupted iterates
+    calls = []
+
+    def crash_in_stage_1(record):
+        calls.append(record)
+        if len(calls) == 6:  # the third update of stage 1
+            raise RuntimeError("crash")
+
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="crash"):
+        solve_in_dir(cfg, out, exact=False, progress=crash_in_stage_1, checkpoint_every=1)
+    assert (out / "checkpoint.npz").exists()
+    again = solve_in_dir(cfg, out, resume=True, exact=False)[1]
+    assert [h["outer_stage"] for h in again.history] == [h["outer_stage"] for h in sol.history]
+    for key in ("theta", "a", "states"):
+        np.testing.assert_allclose(getattr(again, key), getattr(sol, key), rtol=0, atol=1e-12)

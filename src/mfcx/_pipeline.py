@@ -23,7 +23,7 @@ from ._metrics import swarm_metrics
 from ._presets import FROM_CONFIG, PRESETS, build_backend, build_initial, build_kernel, build_problem, build_solver
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
-from ._refine import Stage, solve_to_tolerance, solve_with_target, stage_runner
+from ._refine import Stage, continued_solver, solve_to_tolerance, solve_with_target, stage_runner
 from .outer import Reuse
 
 SUMMARY_KEYS = (
@@ -225,7 +225,9 @@ def solve_in_dir(
             done, start = [Stage.from_dict(d) for d in stage_dicts], (theta0, a0)
         ck = _checkpointer(out, problem, solver, checkpoint_every, on_checkpoint)
         if start is None or _checkpoint_is_for(out / CHECKPOINT_FILE, problem):
-            state = ck.load(solver.snapshot_template(problem))
+            # a stage after a refit may run the loop its predecessor had reached (OuterLoop.continued)
+            stage_solver = continued_solver(solver, int(refinements[-1].get("loop_stage", 1)) if refinements else 1)
+            state = ck.load(stage_solver.snapshot_template(problem))
             if not state.matches(x0):
                 raise ValueError(f"{ck.path}: the checkpoint's initial states differ from those of the config's seed")
         _io.write_text(out / "config.toml", cfg.to_toml())  # solver.max_outer may have changed

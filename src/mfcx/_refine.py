@@ -69,31 +69,59 @@ def _field_rows(expansion: KernelExpansion, x: Array, k: Array, scale: float) ->
     return zeta, scale * jac.T
 
 
+def consistent_prices(expansion: KernelExpansion, positions: np.ndarray) -> np.ndarray:
+    """``K_r c``: the prices of the mean features of agents at ``positions`` (N, n, dim) under ``expansion``,
+    (n, r): the fixed point of every outer loop's dual step (its dual residual is 0)."""
+    pos = jnp.asarray(positions)
+    steps = jnp.arange(1, pos.shape[1] + 1)
+    # one step at a time: a step's features of all agents, (N, r), are the largest array
+    c = jax.lax.map(
+        lambda xk: jnp.mean(jax.vmap(lambda p: expansion.zeta(p, xk[1]))(xk[0]), axis=0),
+        (jnp.swapaxes(pos, 0, 1), steps),
+    )
+    return np.asarray(c @ expansion.K_r.astype(c.dtype), dtype=np.float64)
+
+
 def map_prices(
-    old: KernelExpansion, new: KernelExpansion, a: np.ndarray, positions: np.ndarray, *, length_scale: float = 1.0
+    old: KernelExpansion,
+    new: KernelExpansion,
+    a: np.ndarray,
+    positions: np.ndarray,
+    *,
+    length_scale: float = 1.0,
+    prior: np.ndarray | None = None,
 ) -> np.ndarray:
     """Prices for the ``new`` features under which the agents feel what they felt under ``old`` with ``a``.
 
     Per step ``k``: least squares on the interaction field ``a_k^T zeta_k(x)`` and its gradient (the force, scaled
     by the kernel's ``length_scale`` so that both are in the field's units) at the agents' positions
-    ``positions`` (N, n, dim) (at most :data:`MAX_MAP_AGENTS` of them), with a tiny ridge. Returns (n, r_new).
+    ``positions`` (N, n, dim) (at most :data:`MAX_MAP_AGENTS` of them). The rows are evaluated in the session's
+    precision and solved in float64 by a truncated SVD (singular values below ``max(rows, r)`` times the rows'
+    machine epsilon of the largest are noise); the directions of the new prices that the field does not
+    determine (20 agents, 100 landmarks per step) keep the value of ``prior`` (n, r_new; default 0): with
+    :func:`consistent_prices`, the dual step's own fixed point. Normal equations in float32 made those directions
+    noise of any size: quad-20's first refit put the dual residual at 1.1e5. Returns (n, r_new).
     """
     pos = jnp.asarray(positions)
     if pos.shape[0] > MAX_MAP_AGENTS:
         pos = pos[np.linspace(0, pos.shape[0] - 1, MAX_MAP_AGENTS).round().astype(int)]
     priced = old.priced(jnp.asarray(a))
 
-    def one_step(xs: Array, k: Array) -> Array:
+    def one_step(xs: Array, k: Array) -> tuple[Array, Array]:
         target_v, target_g = jax.vmap(jax.value_and_grad(lambda p: priced(p, k)))(xs)
         phi, jac = jax.vmap(lambda p: _field_rows(new, p, k, length_scale))(xs)
-        A = jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])])
-        b = jnp.concatenate([target_v, length_scale * target_g.reshape(-1)])
-        gram = A.T @ A
-        ridge = 1e-12 * jnp.trace(gram) / gram.shape[0]
-        return jnp.linalg.solve(gram + ridge * jnp.eye(gram.shape[0]), A.T @ b)
+        return (
+            jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])]),
+            jnp.concatenate([target_v, length_scale * target_g.reshape(-1)]),
+        )
 
-    steps = jnp.arange(1, pos.shape[1] + 1)
-    return np.asarray(jax.vmap(one_step, in_axes=(1, 0))(pos, steps), dtype=np.float64)
+    rows, targets = jax.vmap(one_step, in_axes=(1, 0))(pos, jnp.arange(1, pos.shape[1] + 1))
+    rcond = max(rows.shape[1:]) * float(jnp.finfo(rows.dtype).eps)
+    rows, targets = np.asarray(rows, np.float64), np.asarray(targets, np.float64)
+    out = np.zeros((rows.shape[0], new.r)) if prior is None else np.array(prior, np.float64)
+    for k in range(rows.shape[0]):  # the change from the prior, in the rows' span only
+        out[k] += np.linalg.lstsq(rows[k], targets[k] - rows[k] @ out[k], rcond=rcond)[0]
+    return out
 
 
 def next_landmarks(problem: Problem, config: ExpansionConfig, done: int) -> int:
@@ -102,12 +130,20 @@ def next_landmarks(problem: Problem, config: ExpansionConfig, done: int) -> int:
     return max(1, min(r, config.max_r))
 
 
-def refine(problem: Problem, sol: Solution, config: ExpansionConfig, done: int) -> tuple[Problem, np.ndarray]:
-    """Refinement ``done + 1`` after the solution ``sol``: (the problem with refitted features, the mapped ``a``)."""
+def refine(
+    problem: Problem, sol: Solution, config: ExpansionConfig, done: int, *, mapped: bool = True
+) -> tuple[Problem, np.ndarray]:
+    """Refinement ``done + 1`` after the solution ``sol``: (the problem with refitted features, the first prices
+    of the next stage): ``mapped``, the solution's ``a`` carried over (:func:`map_prices`, held at the current
+    swarm's :func:`consistent_prices` where the agents' field leaves it free); otherwise those prices alone (the
+    start of a loop that prices the current iterate, :class:`mfcx.ProximalJacobi`)."""
     new = refit_expansion(problem, sol.states, next_landmarks(problem, config, done), seed=done)
     pos = positions_of(problem, sol.states)
-    a0 = map_prices(problem.expansion, new.expansion, sol.a, pos, length_scale=problem.kernel.length_scale)
-    return new, a0
+    a_kc = consistent_prices(new.expansion, pos)
+    if not mapped:
+        return new, a_kc
+    scale = problem.kernel.length_scale
+    return new, map_prices(problem.expansion, new.expansion, sol.a, pos, length_scale=scale, prior=a_kc)
 
 
 def needs_refinement(error: dict | None, config: ExpansionConfig, done: int, budget_left: int) -> bool:
@@ -163,13 +199,17 @@ def stage_runner(
         resume=None,
         stop_at: int | None = None,
         offset: tuple[int, float] = (0, 0.0),
+        loop_stage: int = 1,
     ) -> StageRun:
         keep = KeepLast(None if checkpointer is None else checkpointer(problem))
         seen = [0 if resume is None else resume.iteration]
         check = [False]
+        stage_solver = continued_solver(solver, loop_stage)
 
         def on_record(rec: dict) -> None:
             seen[0] = rec["iteration"]
+            if stage_solver is not solver:
+                rec = rec | {"outer_stage": loop_stage}
             if callback is not None:  # numbered and timed on from the stages before
                 callback(
                     rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
@@ -181,7 +221,7 @@ def stage_runner(
             check[0] = stop_at is not None and seen[0] >= stop_at
             return check[0]
 
-        sol = replace(solver, max_outer=max(budget, 0)).solve(
+        sol = replace(stage_solver, max_outer=max(budget, 0)).solve(
             problem,
             x0,
             theta0=theta0,
@@ -191,9 +231,24 @@ def stage_runner(
             checkpoint=keep,
             should_stop=stop,
         )
+        if stage_solver is not solver:  # the stage numbers of the loop it continues
+            sol = replace(sol, history=[rec | {"outer_stage": loop_stage} for rec in sol.history])
+            sol = replace(sol, final=sol.final | {"outer_stage": loop_stage})
         return sol, keep.last, check[0] and sol.stop_reason == "interrupted"
 
     return run
+
+
+def continued_solver(solver, loop_stage: int):
+    """The solver of a stage after a refit made while the outer loop was in ``loop_stage``: the same solver with
+    :meth:`mfcx.OuterLoop.continued`'s loop (itself unless the loop says otherwise)."""
+    outer = solver.outer.continued(loop_stage)
+    return solver if outer is solver.outer else replace(solver, outer=outer)
+
+
+def loop_stage_of(sol: Solution) -> int:
+    """The outer loop's stage at the last iterate of ``sol`` (1 when nothing was recorded)."""
+    return int(sol.history[-1].get("outer_stage", 1)) if sol.history else 1
 
 
 @dataclass(frozen=True)
@@ -249,7 +304,8 @@ def merge_stages(done: list[Stage], last: Solution) -> Solution:
 def report(config: ExpansionConfig, error: dict, refinements: list[dict], stages: list[int], problem) -> dict:
     """What the summary shows of the error target: ``expansion`` (the target, whether the error along the
     solution meets it, the refits, the final map), ``expansion_stage_iterations`` (outer iterations per stage) and
-    ``expansion_refinements`` (per refit: where it happened, the error that triggered it, the landmarks placed)
+    ``expansion_refinements`` (per refit: where it happened, the error that triggered it, the landmarks placed,
+    the outer loop's stage the next stage went on in)
     and ``kernel_rel_error`` (the error reached, ``error``: the summary's, not measured a second time)."""
     feats = problem.expansion.features
     worst = None if error is None else error["interaction_rel_error_max"]
@@ -272,6 +328,7 @@ def report(config: ExpansionConfig, error: dict, refinements: list[dict], stages
                 "error_before_max": step["error_before"]["interaction_rel_error_max"],
                 "error_before_mean": step["error_before"]["interaction_rel_error_mean"],
                 "landmarks": step["landmarks"],
+                "loop_stage": int(step.get("loop_stage", 1)),
             }
             for step in refinements
         ],
@@ -318,15 +375,26 @@ def solve_to_tolerance(
     def offset() -> tuple[int, float]:
         return max_outer - left(), sum(float(s.history[-1]["wall_time_s"]) for s in done if s.history)
 
+    loop_stage = int(steps[-1].get("loop_stage", 1)) if steps else 1  # where the current stage's loop began
     sol, snap, checked = solve_stage(
-        problem, theta0, a0, left(), resume, next_check(resume.iteration if resume else 0), offset()
+        problem, theta0, a0, left(), resume, next_check(resume.iteration if resume else 0), offset(), loop_stage
     )
     error = None
     while sol.converged or checked:
         error = expansion_error(problem, sol.states)
         if needs_refinement(error, config, len(steps), left() - sol.outer_iterations):
-            new, a0 = refine(problem, sol, config, len(steps))
-            steps.append({"error_before": error, "landmarks": new.r, "at_stage_iteration": sol.outer_iterations})
+            # the next stage's loop goes on where this one was (OuterLoop.continued); a later stage of the loop
+            # starts from the current iterate's own prices, the first from the mapped ones
+            loop_stage = loop_stage_of(sol)
+            new, a0 = refine(problem, sol, config, len(steps), mapped=loop_stage == 1)
+            steps.append(
+                {
+                    "error_before": error,
+                    "landmarks": new.r,
+                    "at_stage_iteration": sol.outer_iterations,
+                    "loop_stage": loop_stage,
+                }
+            )
             done.append(
                 Stage.of(
                     replace(
@@ -339,11 +407,11 @@ def solve_to_tolerance(
                 on_refine(new, sol.theta, a0, steps, done)
             problem, error = new, None
             every = every if config.refinements > len(steps) else 0
-            sol, snap, checked = solve_stage(problem, sol.theta, a0, left(), None, next_check(0), offset())
+            sol, snap, checked = solve_stage(problem, sol.theta, a0, left(), None, next_check(0), offset(), loop_stage)
         elif checked:  # on target: the same stage goes on from where it stopped
             carried = [carried[0] + sol.wall_time_s, carried[1] + sol.compile_time_s]
             sol, snap, checked = solve_stage(
-                problem, None, None, left(), snap, next_check(sol.outer_iterations), offset()
+                problem, None, None, left(), snap, next_check(sol.outer_iterations), offset(), loop_stage
             )
             error = None
         else:

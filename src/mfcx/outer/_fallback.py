@@ -109,6 +109,12 @@ class Fallback(OuterLoop):
         """1 while ``first`` runs, 2 after the switch."""
         return 2 if bool(state.switched) else 1
 
+    def continued(self, stage: int) -> OuterLoop:
+        """After a refit of the expansion (:mod:`mfcx._refine`) in stage 2, ``then`` goes on alone: the dual loop
+        stalled on this swarm, and new features do not change its agents' best responses (quad-20 with the error
+        target: each stage's dual loop stalled again for 25 updates before the switch)."""
+        return self.then if stage == 2 else self
+
     def restarts(self, before: FallbackState, after: FallbackState) -> bool:
         return bool(after.restarted) and not bool(before.restarted)
 

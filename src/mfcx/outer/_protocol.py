@@ -67,6 +67,11 @@ class OuterLoop(eqx.Module):
         """Which stage of the loop produced the prices of ``state`` (1 for a loop of one stage; recorded)."""
         return 1
 
+    def continued(self, stage: int) -> OuterLoop:
+        """The loop that goes on with a solve whose expansion was refitted while this loop was in ``stage``
+        (:mod:`mfcx._refine`): itself by default; a loop of several stages may go on with the one it had reached."""
+        return self
+
     def restarts(self, before: object, after: object) -> bool:
         """True: the step from ``before`` to ``after`` sends every agent back to the controls the solve started
         from (with a fresh primal state). Read on the host; only loops with :attr:`may_restart` do."""
