@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 import mfcx
+from mfcx._agent import rollout as mfcx_rollout
+from mfcx._agent import step_anchors
 from mfcx.primal._ilqr import _rollout, backward, linearise
 from test_linear_quadratic import _lq_problem
 
@@ -50,21 +52,29 @@ def test_ilqr_is_exact_in_one_iteration_on_the_lq_agent():
     np.testing.assert_allclose(np.asarray(got), theta_star, rtol=0, atol=1e-9 * np.abs(theta_star).max())
 
 
-@pytest.mark.parametrize("anchored", [False, True])
+@pytest.mark.parametrize("anchored", [False, "nystrom", "neural"])
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
 def test_the_model_differentiates_the_features_in_positions_to_the_full_hessian(preset, anchored):
     """``linearise`` takes the features' derivatives in the position coordinates alone
     (:meth:`mfcx.AgentProblem.stage_derivatives`): its gradients and Hessians equal ``jax.grad``/``jax.hessian`` of
-    the whole stage and terminal costs in all of (z, u), with the interaction, the anchor's proximal term and (the
-    double integrator) the obstacles' state cost."""
+    the whole stage and terminal costs in all of (z, u), with the interaction, the anchor's proximal term (the
+    kernel distance to anchored positions with Nystrom features, the K_r norm to anchored features with the
+    network) and (the double integrator) the obstacles' state cost."""
     cfg = mfcx.preset(preset)
-    problem = mfcx.build_problem(replace(cfg, problem=replace(cfg.problem, n=6)))
+    cfg = replace(cfg, problem=replace(cfg.problem, n=6))
+    if anchored == "neural":
+        cfg = replace(cfg, features=replace(cfg.features, type="neural"))
+    problem = mfcx.build_problem(cfg)
     rng = np.random.default_rng(3)
     x0 = jnp.asarray(problem.initial.sample(1, seed=2)[0])
     a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 30)
-    anchor = jnp.asarray(rng.normal(size=(problem.n, problem.r))) if anchored else None
-    agent = mfcx.AgentProblem(problem, x0, a, anchor, 0.7)
     q = problem.dynamics.control_dim
+    # the anchors of another trajectory: positions (n, dim) with Nystrom features, features (n, r) with the network
+    other = jnp.asarray(rng.normal(size=(problem.n, q)) * 2.0)
+    anchor = step_anchors(problem, mfcx_rollout(problem, x0, other)) if anchored else None
+    if anchored:
+        assert anchor.shape == (problem.n, problem.dynamics.position_dim if anchored == "nystrom" else problem.r)
+    agent = mfcx.AgentProblem(problem, x0, a, anchor, 0.7)
     theta = jnp.asarray(rng.normal(size=(problem.n, q)) * 2.0)
     zs = _rollout(agent.dynamics, agent.x0, theta)
     m = linearise(agent, zs, theta)

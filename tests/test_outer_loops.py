@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from mfcx._agent import agent_cost, rollout, step_features
+from mfcx._agent import agent_cost, rollout, step_anchors, step_features
 from mfcx._presets import PRESETS, build_problem, with_agents
 
 
@@ -34,29 +34,44 @@ def _quadrotors(
     return problem, np.asarray(problem.initial.sample(n_agents, seed))
 
 
-def test_the_agents_proximal_costs_majorise_j_r():
+@pytest.mark.parametrize("features", ["neural", "nystrom"])
+def test_the_agents_proximal_costs_majorise_j_r(features):
     """J_r(theta) <= J_r(theta0) + mean_i [A_i(theta_i) - A_i(theta0_i)], A_i the agent's cost at the prices
-    K_r c(theta0) with the proximal term on its features at theta0, and the gap is (h/2) times the variance
-    (in K_r) of the agents' feature changes: Jensen's inequality, exactly. Measured: agreement to 2e-15 relative."""
-    problem, x0 = _quadrotors(6)
+    K_r c(theta0) with the proximal term at theta0. The gap is (h/2) times mean_i sum_k d_ik - sum_k ||mean_i
+    (zeta_ik - zeta^0_ik)||^2_{K_r}, exactly: Jensen's inequality. With the network, d_ik is the K_r norm of the
+    agent's feature change (the gap is their variance; measured: agreement to 2e-15 relative); with Nystrom
+    features (K_r = I, a projection of the kernel's feature map) it is the kernel's own squared distance
+    2 (alpha - K(x_ik, x^0_ik)), computed here in closed form, and it bounds the feature change's."""
+    problem, x0 = _quadrotors(6, features=features)
     h = problem.grid.h
     K_r = np.asarray(problem.expansion.K_r)
     rng = np.random.default_rng(0)
     theta0 = jnp.asarray(np.array([9.81, 0, 0, 0]) + 0.5 * rng.normal(size=(6, problem.n, 4)))
     x = jnp.asarray(x0)
-    feats0 = jax.vmap(lambda xx, th: step_features(problem, rollout(problem, xx, th)))(x, theta0)
+    states0 = jax.vmap(lambda xx, th: rollout(problem, xx, th))(x, theta0)
+    feats0 = jax.vmap(lambda z: step_features(problem, z))(states0)
+    anchors = jax.vmap(lambda z: step_anchors(problem, z))(states0)
     a = jnp.mean(feats0, axis=0) @ K_r
     J_r = jax.jit(lambda th: mfcx.coupled_objective(problem, x, th, "expanded"))
     A = jax.jit(jax.vmap(lambda xx, th, anchor: agent_cost(problem, xx, th, a, anchor, 1.0)))
+    kernel = problem.kernel
     for scale in (0.01, 0.3, 2.0):
         theta = theta0 + scale * jnp.asarray(rng.normal(size=theta0.shape))
-        bound = float(J_r(theta0)) + float(jnp.mean(A(x, theta, feats0) - A(x, theta0, feats0)))
+        bound = float(J_r(theta0)) + float(jnp.mean(A(x, theta, anchors) - A(x, theta0, anchors)))
         exact = float(J_r(theta))
-        d = jax.vmap(lambda xx, th: step_features(problem, rollout(problem, xx, th)))(x, theta) - feats0
+        states = jax.vmap(lambda xx, th: rollout(problem, xx, th))(x, theta)
+        d = jax.vmap(lambda z: step_features(problem, z))(states) - feats0  # (N, n, r)
+        feature_d = np.asarray(jnp.sum(d * (d @ K_r), axis=-1))  # (N, n)
+        if features == "neural":
+            per_agent = feature_d
+        else:
+            dx = np.asarray(states[:, 1:, :3] - states0[:, 1:, :3])
+            per_agent = 2 * kernel.alpha * (1 - np.exp(-np.sum(dx**2, axis=-1) / (2 * kernel.sigma**2)))
+            assert np.all(per_agent >= feature_d - 1e-9 * kernel.alpha)
         mean_d = jnp.mean(d, axis=0)
-        variance = float(jnp.mean(jnp.sum(d * (d @ K_r), axis=(1, 2))) - jnp.sum(mean_d * (mean_d @ K_r)))
-        assert variance > 0 and bound >= exact
-        np.testing.assert_allclose(bound - exact, 0.5 * h * variance, rtol=1e-8, atol=1e-9 * abs(exact))
+        gap = float(np.mean(np.sum(per_agent, axis=1)) - jnp.sum(mean_d * (mean_d @ K_r)))
+        assert gap > 0 and bound >= exact
+        np.testing.assert_allclose(bound - exact, 0.5 * h * gap, rtol=1e-8, atol=1e-9 * abs(exact))
 
 
 def test_weight_one_never_increases_j_r():

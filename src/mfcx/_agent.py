@@ -65,24 +65,34 @@ def private_cost(problem: Problem, x: Array, theta: Array) -> Array:
     return private_cost_from_states(problem, rollout(problem, x, theta), theta)
 
 
-def feature_proximity(problem: Problem, feats: Array, anchor: Array) -> Array:
-    """``(h/2) sum_k (zeta_k - anchor_k)^T K_r (zeta_k - anchor_k)`` for an agent's features (n, r) and the
-    features ``anchor`` (n, r) it had at the previous outer iterate (:class:`mfcx.ProximalJacobi`)."""
-    d = feats - anchor
-    return 0.5 * problem.grid.h * jnp.sum(d * (d @ problem.expansion.K_r.astype(d.dtype)))
+def step_anchors(problem: Problem, states: Array) -> Array:
+    """What the descent loop's proximal term keeps of an agent's states ``z_0 .. z_n`` at steps 1..n
+    (:meth:`mfcx.KernelExpansion.anchor_point`): its features (n, r), or its positions (n, dim) where the kernel's
+    distance bounds the features'."""
+    ks = jnp.arange(1, problem.n + 1)
+    return jax.vmap(problem.expansion.anchor_point)(positions(problem, states[1:]), ks)
+
+
+def feature_proximity(problem: Problem, states: Array, anchor: Array) -> Array:
+    """``(h/2) sum_k d_k`` for an agent's states ``z_0 .. z_n`` and the :func:`step_anchors` ``anchor`` of its
+    previous outer iterate (:class:`mfcx.ProximalJacobi`): ``d_k`` bounds ``(zeta_k - zeta^0_k)^T K_r (zeta_k -
+    zeta^0_k)`` and is it where no kernel distance does (:meth:`mfcx.KernelExpansion.proximity`)."""
+    ks = jnp.arange(1, problem.n + 1)
+    d = jax.vmap(problem.expansion.proximity)(positions(problem, states[1:]), anchor, ks)
+    return 0.5 * problem.grid.h * jnp.sum(d)
 
 
 def agent_cost(
     problem: Problem, x: Array, theta: Array, a: Array, anchor: Array | None = None, weight: float = 1.0
 ) -> Array:
     """The decoupled primal objective of one agent for dual variables ``a`` (shape (n, r)); with an ``anchor``
-    (n, r), plus ``weight`` times :func:`feature_proximity` to it."""
+    (:func:`step_anchors`), plus ``weight`` times :func:`feature_proximity` to it."""
     states = rollout(problem, x, theta)
     inter = problem.grid.h * step_interaction(problem, states, a)
     cost = private_cost_from_states(problem, states, theta) + inter
     if anchor is None:
         return cost
-    return cost + weight * feature_proximity(problem, step_features(problem, states), anchor)
+    return cost + weight * feature_proximity(problem, states, anchor)
 
 
 def agent_cost_and_features(
@@ -110,14 +120,15 @@ class AgentProblem(eqx.Module):
     (``a`` has one row per step 1..n: ``a_k`` is ``a[k - 1]``). It is a pytree of ``x0`` and ``a``, so a batch of
     agents is a ``vmap`` over ``x0`` with ``a`` shared.
 
-    With an ``anchor`` (n, r), the agent's own features at the previous outer iterate, every state term also
-    holds ``weight (h/2) (zeta_k - anchor_k)^T K_r (zeta_k - anchor_k)`` (:class:`mfcx.ProximalJacobi`).
+    With an ``anchor`` (:func:`step_anchors` of the agent's previous outer iterate: its features, or its positions),
+    every state term also holds ``weight (h/2) d_k``, ``d_k`` the squared distance of
+    :meth:`mfcx.KernelExpansion.proximity` (:class:`mfcx.ProximalJacobi`).
     """
 
     problem: Problem = eqx.field(static=True)
     x0: Array  # (d,) initial state
     a: Array  # (n, r) prices: the dual variables the agent sees
-    anchor: Array | None = None  # (n, r) the agent's own features at the previous iterate, or None
+    anchor: Array | None = None  # (n, r) or (n, dim): step_anchors of the agent's previous iterate, or None
     weight: Array | float = 1.0  # the anchor term's weight (broadcast, like a)
 
     def dynamics(self, z: Array, u: Array, k: Array | int) -> Array:
@@ -132,10 +143,9 @@ class AgentProblem(eqx.Module):
         return terms if self.anchor is None else terms + self._proximal(pos, k)
 
     def _proximal(self, pos: Array, k: Array | int) -> Array:
-        """The anchor's term ``weight (h/2) (zeta_k - anchor_k)^T K_r (zeta_k - anchor_k)`` (needs an anchor)."""
+        """The anchor's term ``weight (h/2) d_k`` (:meth:`mfcx.KernelExpansion.proximity`; needs an anchor)."""
         p, h = self.problem, self.problem.grid.h
-        d = p.expansion.zeta(pos, k) - self.anchor[k - 1]
-        return self.weight * 0.5 * h * jnp.dot(d, p.expansion.K_r.astype(d.dtype) @ d)
+        return self.weight * 0.5 * h * p.expansion.proximity(pos, self.anchor[k - 1], k)
 
     def _state_terms(self, z: Array, k: Array | int) -> Array:
         """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` (and the anchor's term) for k in 1..n."""

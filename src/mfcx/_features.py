@@ -12,6 +12,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
@@ -22,6 +23,9 @@ from jax import Array
 from . import _io
 from . import _validate as v
 from ._identity import callable_identity, check_identity_name
+
+if TYPE_CHECKING:
+    from ._kernels import Kernel
 
 FEATURES_FORMAT = "mfcx.neural-features"
 ACTIVATIONS: dict[str, Callable[[Array], Array]] = {"tanh": jnp.tanh, "softplus": jax.nn.softplus, "gelu": jax.nn.gelu}
@@ -53,6 +57,13 @@ class FeatureMap(eqx.Module):
         """The interaction term of prices ``a`` (n, r) as one scalar field per step: ``(x, k) -> a_k^T zeta(x)``
         (``k`` 1-based). Maps with a linear output layer override it to fold ``a`` into that layer."""
         return DotPrices(self, a)
+
+    @property
+    def contracted_kernel(self) -> Kernel | None:
+        """The kernel ``K`` whose feature map ``phi`` this map contracts (``zeta_k(x) = A_k phi(x)`` with ``||A_k||
+        <= 1``, so ``||zeta_k(x) - zeta_k(y)|| <= ||phi(x) - phi(y)||``, the kernel's own distance), or None:
+        :class:`mfcx.NystromFeatures` is one (its features project ``phi`` on the landmarks' span)."""
+        return None
 
     def describe(self) -> dict:
         return {"type": type(self).__name__, "r": self.r, "dim": self.dim}
@@ -337,11 +348,15 @@ class KernelExpansion(eqx.Module):
     features: FeatureMap
     K_r: Array
     centers: Array | None = None
+    # K_r is the identity (read once, from its values): its norm is then the Euclidean one, with no r x r product
+    unit_metric: bool = eqx.field(default=False, static=True)
 
     def __init__(self, features: FeatureMap, K_r: object = None, centers: object = None):
         self.features = features
         r = features.r
         self.K_r = jnp.eye(r) if K_r is None else jnp.asarray(v.spd_matrix("expansion.K_r", K_r, r))
+        concrete = not isinstance(self.K_r, jax.core.Tracer)
+        self.unit_metric = K_r is None or (concrete and bool(np.array_equal(np.asarray(self.K_r), np.eye(r))))
         self.centers = (
             None if centers is None else jnp.asarray(v.finite_array("expansion.centers", centers, (None, features.dim)))
         )
@@ -365,6 +380,38 @@ class KernelExpansion(eqx.Module):
         """``(x, k) -> a_k^T zeta_k(x)`` for prices ``a`` (n, r), centres included (see :meth:`FeatureMap.priced`)."""
         inner = self.features.priced(a)
         return inner if self.centers is None else CentredPrices(inner, self.centers)
+
+    @property
+    def _distance_kernel(self) -> Kernel | None:
+        """The kernel whose distance bounds the features' (:attr:`FeatureMap.contracted_kernel`, K_r = I), or None."""
+        return self.features.contracted_kernel if self.unit_metric else None
+
+    def anchor_point(self, x: Array, k: Array | int) -> Array:
+        """What a proximal term on the features at step ``k`` keeps of position ``x``: the features ``zeta_k(x)``
+        (r,), or, where the kernel's distance bounds the features' (:attr:`FeatureMap.contracted_kernel`), the
+        position itself (shifted by the step's centre, as the features see it)."""
+        if self._distance_kernel is None:
+            return self.zeta(x, k)
+        return x if self.centers is None else x - self.centers[k - 1]
+
+    def proximity(self, x: Array, anchor: Array, k: Array | int) -> Array:
+        """A squared distance at step ``k`` between position ``x`` and an :meth:`anchor_point` that is at least
+        ``||zeta_k(x) - zeta_k(x0)||^2_{K_r}``, and 0 with zero gradient at ``x0``:
+        that norm itself, or the kernel's ``K(x, x) - 2 K(x, x0) + K(x0, x0)`` where it bounds the features' (one
+        kernel value instead of all r features: the descent loop's evaluations cost about what the priced ones
+        do, 1.1 against 4.7 ms for 50 quadrotors with 100 landmarks, measured)."""
+        kernel = self._distance_kernel
+        if kernel is None:
+            return self.sq_norm(self.zeta(x, k) - anchor)
+        y = x if self.centers is None else x - self.centers[k - 1]
+        return kernel(y, y) - 2.0 * kernel(y, anchor) + kernel(anchor, anchor)
+
+    def sq_norm(self, d: Array) -> Array:
+        """``d^T K_r d`` over the last axis of feature differences ``d`` (..., r) (the Euclidean norm when K_r = I:
+        no r x r product, which made the descent loop's proximal term cost 2x the features themselves)."""
+        if self.unit_metric:
+            return jnp.sum(d * d, axis=-1)
+        return jnp.sum(d * (d @ self.K_r.astype(d.dtype)), axis=-1)
 
     def kernel(self, x: Array, y: Array, k: Array | int | None = None) -> Array:
         """``zeta_k(x)^T K_r zeta_k(y)``."""

@@ -153,6 +153,12 @@ class NystromFeatures(FeatureMap):
             return self(x)
         return self.W[k - 1] @ kernel_columns(self.kernel, self.landmarks[k - 1], x)
 
+    @property
+    def contracted_kernel(self) -> Kernel:
+        """``zeta_k = W_k k(Z_k, .)`` is the kernel's feature map projected on the landmarks' span (a contraction
+        where ``W`` floors an eigenvalue), so the kernel's distance bounds the features' (K_r = I)."""
+        return self.kernel
+
     def priced(self, a: Array) -> LandmarkPrices:
         a = jnp.asarray(a)
         v_ = jnp.einsum("kr,krm->km", a, self.W) if self.stepwise else a @ self.W

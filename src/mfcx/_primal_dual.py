@@ -29,7 +29,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._agent import AgentProblem, agent_cost_and_features, rollout, step_features
+from ._agent import AgentProblem, agent_cost_and_features, rollout, step_anchors
 from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
@@ -310,7 +310,7 @@ class PrimalDual:
         theta = be.place(plan, initial_controls(problem, n_agents) if theta0 is None else np.asarray(theta0), dtype)
 
         def primal_step(x, th, mem, a, weight):
-            anchor = None if weight is None else step_features(problem, rollout(problem, x, th))
+            anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th))
             th, mem = primal.step(AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight), th, mem)
             return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
