@@ -321,7 +321,7 @@ class JacobiConfig:
     weight: float = 1.0  # first weight of the agents' proximal term (1: the majorisation bound, J_r never rises)
     shrink: float = 0.5  # weight factor after a step at which J_r fell and the dual residual did not jump
     grow: float = 4.0  # weight factor (up to 1) after any other step
-    restart: float = 1.2  # dual-residual growth that counts as a failed step
+    restart: float = 2.0  # dual-residual growth that counts as a failed step (see mfcx.ProximalJacobi)
     min_weight: float = 1e-3  # the smallest weight
 
     def __post_init__(self) -> None:

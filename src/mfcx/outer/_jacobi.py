@@ -31,9 +31,14 @@ The weight adapts: the bound with weight 1 is safe but slow (its steps are short
 updates), and with no proximal term the loop is the undamped ``a = K_r c``, which oscillates. So the loop starts
 at ``weight`` and multiplies it by ``shrink`` after every iterate at which J_r fell and the dual residual did
 not grow by more than ``restart`` times, and by ``grow`` (never above 1, where descent is guaranteed again) after
-any other. Measured (three settings tried, on quad-20 and quad-50, float64): growing only when J_r rose took
-52 and 77 updates, (shrink, grow) = (0.7, 2) took 78 and 117, the defaults (0.5, 4) with the dual-residual test
-72 and 68, at the lowest exact J of the three. Its state (prices, weight, last J_r and dual
+any other. Measured (three settings tried, on quad-20 and quad-50, float64, the features' norm as the proximal
+term): growing only when J_r rose took 52 and 77 updates, (shrink, grow) = (0.7, 2) took 78 and 117, the
+defaults (0.5, 4) with the dual-residual test 72 and 68, at the lowest exact J of the three. With the kernel
+distance (a looser bound, so the weight must go lower) a dual-residual growth of 1.2 counted most shrinks as
+failures: the weight alternated between 1 and 0.5 and the float64 20-quadrotor solve with the error target ran
+out of 400 updates; ``restart`` = 2 took 100 there, and 120 / 101 / 145 (20 agents, seeds 0-2) and 145 / 129
+(50 agents, seeds 0-1) in float32, where 1.2 took 157 / 96 / more than 200 and 101 / 130; (shrink, grow) =
+(0.8, 1.5) took 81 in float64 but more than 200 at 50 agents, seed 0 (two settings tried besides the old). Its state (prices, weight, last J_r and dual
 residual) is checkpointed like any loop's.
 """
 
@@ -77,7 +82,7 @@ class ProximalJacobi(OuterLoop):
     weight: float = eqx.field(default=1.0, static=True)
     shrink: float = eqx.field(default=0.5, static=True)
     grow: float = eqx.field(default=4.0, static=True)
-    restart: float = eqx.field(default=1.2, static=True)
+    restart: float = eqx.field(default=2.0, static=True)
     min_weight: float = eqx.field(default=1e-3, static=True)
 
     def __check_init__(self) -> None:
