@@ -142,19 +142,16 @@ def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
         mfcx.Fallback(patience=0)
 
 
-@pytest.mark.slow  # about 3 minutes (400 float64 outer iterations): `pytest -m slow` runs it
+@pytest.mark.slow  # about 1 minute (float64, 100 outer iterations): `pytest -m slow` runs it
 def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
-    """The issue's small-swarm target, float64, default solver and expansion target but a larger budget: the
-    primal-dual solve converges and its exact J (the exact kernel, no expansion) is within 1 % of the coupled
-    exact-kernel L-BFGS solve from the same start. Measured with the reference path rounded to float32 values (1e-8
-    from this one): the expansion was refitted at updates 25 and 75 (its error along the solution 35 % and 7.9 %
-    before, 0.6 % after), the solve converged after 192 updates, and its J was 0.66 % BELOW the coupled solve's
-    (whose L-BFGS stops in a worse local minimum); with this path it needs more than 200. With the network
-    features of the paper the primal-dual ended 0.79 % above it after 104."""
+    """The issue's small-swarm target, float64, the DEFAULT solver, budget and expansion target: the primal-dual
+    solve converges and its exact J (the exact kernel, no expansion) is within 1 % of the coupled exact-kernel
+    L-BFGS solve from the same start. Measured this release: 100 updates in stages of 25, 25 and 50 (two refits),
+    exact J 7716.7 against the coupled solve's 7748.2 (0.41 % below: its L-BFGS stops in a worse local minimum).
+    Before the kernel distance and the descent loop's restart of 2 it needed more than 400 updates (the features'
+    norm as the proximal term and refits that restarted the loop: 346)."""
     problem, x0 = _quadrotors(20)
-    # 400 outer iterations, not the default 200: the refits restart the outer loop, and the budget of 200 is not
-    # enough (measured: 192 updates with one reference path, more than 200 with one moved by 1e-8)
-    problem, sol, report = mfcx.solve_with_target(mfcx.PrimalDual(max_outer=400), problem, x0)
+    problem, sol, report = mfcx.solve_with_target(mfcx.PrimalDual(), problem, x0)
     assert sol.converged, sol.final
     coupled = mfcx.Coupled(form="exact").solve(problem, x0)
     assert coupled.converged
