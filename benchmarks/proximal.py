@@ -3,7 +3,7 @@
 Rows, for N quadrotors of the preset (Nystrom features, 100 landmarks; float32; jitted, vmapped, one process):
   none               the objective without the term (the dual loops' evaluation)
   features' norm     ``(h/2) sum_k ||zeta_k(x) - zeta^0_k||^2_{K_r}``: all r features at every step
-  kernel distance    ``(h/2) sum_k K(x, x) - 2 K(x, x^0) + K(x^0, x^0)`` (the default with Nystrom features,
+  kernel distance    ``(h/2) sum_k K(x, x) - 2 K(x, x^0) + K(x^0, x^0)`` (``solver.jacobi.metric = "kernel"``,
                      mfcx.KernelExpansion.proximity): one kernel value per step
 The anchors are the agents' own at a perturbed control (computed once, as the solver does per primal step).
 Each row: the median of --repeats timed calls after one warm-up, and its ratio to "none" in the same run.
@@ -27,13 +27,10 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "proximal.json"))
     args = ap.parse_args()
-    from dataclasses import replace
-
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    import mfcx
     from mfcx._agent import AgentProblem, rollout, step_anchors
     from mfcx._presets import build_problem, preset, with_agents
 
@@ -43,36 +40,23 @@ def main() -> int:
     theta = jnp.asarray(np.array([9.81, 0, 0, 0]) + 0.1 * rng.normal(size=(args.agents, problem.n, 4)), jnp.float32)
     a = jnp.asarray(0.01 * rng.normal(size=(problem.n, problem.r)), jnp.float32)
     start = theta + 0.05
-    feats = problem.expansion.features
-
-    class FeatureNorm(type(feats)):
-        """The same Nystrom features, with no kernel distance offered: the proximal term is the features' norm."""
-
-        @property
-        def contracted_kernel(self):
-            return None
-
-    by_features = replace(
-        problem,
-        expansion=mfcx.KernelExpansion(
-            FeatureNorm(landmarks=feats.landmarks, W=feats.W, kernel=feats.kernel), None, problem.expansion.centers
+    cases = {  # (the anchors, the kernel distance)
+        "none": (None, False),
+        "features' norm": (jax.vmap(lambda xi, t: step_anchors(problem, rollout(problem, xi, t)))(x, start), False),
+        "kernel distance": (
+            jax.vmap(lambda xi, t: step_anchors(problem, rollout(problem, xi, t), True))(x, start),
+            True,
         ),
-    )
-    cases = {
-        "none": (problem, None),
-        "features' norm": (
-            by_features,
-            jax.vmap(lambda xi, t: step_anchors(by_features, rollout(problem, xi, t)))(x, start),
-        ),
-        "kernel distance": (problem, jax.vmap(lambda xi, t: step_anchors(problem, rollout(problem, xi, t)))(x, start)),
     }
     rows = {}
 
-    def program(prob):
-        return jax.jit(jax.vmap(lambda xi, t, an: jax.value_and_grad(AgentProblem(prob, xi, a, an, 1.0))(t)))
+    def program(by_kernel):
+        return jax.jit(
+            jax.vmap(lambda xi, t, an: jax.value_and_grad(AgentProblem(problem, xi, a, an, 1.0, by_kernel))(t))
+        )
 
-    for name, (prob, anchors) in cases.items():
-        fn = program(prob)
+    for name, (anchors, by_kernel) in cases.items():
+        fn = program(by_kernel)
         call = lambda fn=fn, an=anchors: fn(x, theta, an)  # noqa: E731
         jax.block_until_ready(call())
         times = []

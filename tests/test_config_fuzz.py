@@ -115,6 +115,7 @@ CHOICES = {
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
+    f"{JACOBI}.metric": ("features", "kernel"),
     "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,
@@ -805,6 +806,7 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
         field(key, st.sampled_from(CHOICES[key]))
     field("solver.stop", st.sampled_from(CHOICES["solver.stop"]))
     field("solver.finish", st.sampled_from(CHOICES["solver.finish"]))
+    field(f"{JACOBI}.metric", st.sampled_from(CHOICES[f"{JACOBI}.metric"]))
     field("backend.type", st.sampled_from(CHOICES["backend.type"]))
     field(ADDRESS, st.sampled_from(["", "auto", "10.0.0.1:6379", "ray://head:10001"]))
     for key in (f"{FALLBACK}.first", f"{FALLBACK}.then"):  # the same loop twice is allowed
@@ -1024,7 +1026,7 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ),
         (
             {"solver": {"jacobi": {"step": 1}}},
-            "solver.jacobi.step: unknown key (expected one of weight, shrink, grow, restart, min_weight)",
+            "solver.jacobi.step: unknown key (expected one of weight, shrink, grow, restart, min_weight, metric)",
         ),
         (
             {"solver": {"fallback": {"first": "fallback"}}},  # not itself
@@ -1135,7 +1137,7 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     # every outer table set, with different values: the chosen one is built from its own table only (a fallback's
     # two loops from theirs)
     anderson = ["gamma=4", "memory=7", "restart=1", "regularisation=1e-6"]  # restart = 1: the bound itself
-    jacobi = ["weight=0.8", "shrink=1", "grow=1", "restart=1", "min_weight=1e-4"]  # shrink, grow, restart: bounds
+    jacobi = ["weight=0.8", "shrink=1", "grow=1", "restart=1", "min_weight=1e-4", 'metric="kernel"']  # bounds
     fallback = ["first=proximal", "then=jacobi", "patience=3", "progress=1", "restart=false"]  # progress: the bound
     outers = [
         "solver.proximal.gamma=3",
@@ -1154,7 +1156,7 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     want_outer = {
         "proximal": mfcx.ProximalDual(gamma=3.0),
         "anderson": mfcx.AndersonDual(gamma=4.0, memory=7, restart=1.0, regularisation=1e-6),
-        "jacobi": mfcx.ProximalJacobi(weight=0.8, shrink=1.0, grow=1.0, restart=1.0, min_weight=1e-4),
+        "jacobi": mfcx.ProximalJacobi(weight=0.8, shrink=1.0, grow=1.0, restart=1.0, min_weight=1e-4, metric="kernel"),
     }
     want_outer["fallback"] = mfcx.Fallback(
         first=want_outer["proximal"], then=want_outer["jacobi"], patience=3, progress=1.0, restart=False

@@ -52,14 +52,14 @@ def test_ilqr_is_exact_in_one_iteration_on_the_lq_agent():
     np.testing.assert_allclose(np.asarray(got), theta_star, rtol=0, atol=1e-9 * np.abs(theta_star).max())
 
 
-@pytest.mark.parametrize("anchored", [False, "nystrom", "neural"])
+@pytest.mark.parametrize("anchored", [False, "features", "kernel", "neural"])
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
 def test_the_model_differentiates_the_features_in_positions_to_the_full_hessian(preset, anchored):
     """``linearise`` takes the features' derivatives in the position coordinates alone
     (:meth:`mfcx.AgentProblem.stage_derivatives`): its gradients and Hessians equal ``jax.grad``/``jax.hessian`` of
     the whole stage and terminal costs in all of (z, u), with the interaction, the anchor's proximal term (the
-    kernel distance to anchored positions with Nystrom features, the K_r norm to anchored features with the
-    network) and (the double integrator) the obstacles' state cost."""
+    K_r norm to anchored features, or the kernel distance to anchored positions with Nystrom features) and (the
+    double integrator) the obstacles' state cost."""
     cfg = mfcx.preset(preset)
     cfg = replace(cfg, problem=replace(cfg.problem, n=6))
     if anchored == "neural":
@@ -69,12 +69,13 @@ def test_the_model_differentiates_the_features_in_positions_to_the_full_hessian(
     x0 = jnp.asarray(problem.initial.sample(1, seed=2)[0])
     a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 30)
     q = problem.dynamics.control_dim
-    # the anchors of another trajectory: positions (n, dim) with Nystrom features, features (n, r) with the network
+    # the anchors of another trajectory: positions (n, dim) for the kernel distance, else features (n, r)
     other = jnp.asarray(rng.normal(size=(problem.n, q)) * 2.0)
-    anchor = step_anchors(problem, mfcx_rollout(problem, x0, other)) if anchored else None
+    by_kernel = anchored == "kernel"
+    anchor = step_anchors(problem, mfcx_rollout(problem, x0, other), by_kernel) if anchored else None
     if anchored:
-        assert anchor.shape == (problem.n, problem.dynamics.position_dim if anchored == "nystrom" else problem.r)
-    agent = mfcx.AgentProblem(problem, x0, a, anchor, 0.7)
+        assert anchor.shape == (problem.n, problem.dynamics.position_dim if by_kernel else problem.r)
+    agent = mfcx.AgentProblem(problem, x0, a, anchor, 0.7, by_kernel)
     theta = jnp.asarray(rng.normal(size=(problem.n, q)) * 2.0)
     zs = _rollout(agent.dynamics, agent.x0, theta)
     m = linearise(agent, zs, theta)

@@ -65,25 +65,34 @@ def private_cost(problem: Problem, x: Array, theta: Array) -> Array:
     return private_cost_from_states(problem, rollout(problem, x, theta), theta)
 
 
-def step_anchors(problem: Problem, states: Array) -> Array:
+def step_anchors(problem: Problem, states: Array, kernel_distance: bool = False) -> Array:
     """What the descent loop's proximal term keeps of an agent's states ``z_0 .. z_n`` at steps 1..n
-    (:meth:`mfcx.KernelExpansion.anchor_point`): its features (n, r), or its positions (n, dim) where the kernel's
-    distance bounds the features'."""
+    (:meth:`mfcx.KernelExpansion.anchor_point`): its features (n, r), or (``kernel_distance``) its positions (n,
+    dim)."""
     ks = jnp.arange(1, problem.n + 1)
-    return jax.vmap(problem.expansion.anchor_point)(positions(problem, states[1:]), ks)
+    pos = positions(problem, states[1:])
+    return jax.vmap(lambda x, k: problem.expansion.anchor_point(x, k, kernel_distance))(pos, ks)
 
 
-def feature_proximity(problem: Problem, states: Array, anchor: Array) -> Array:
+def feature_proximity(problem: Problem, states: Array, anchor: Array, kernel_distance: bool = False) -> Array:
     """``(h/2) sum_k d_k`` for an agent's states ``z_0 .. z_n`` and the :func:`step_anchors` ``anchor`` of its
     previous outer iterate (:class:`mfcx.ProximalJacobi`): ``d_k`` bounds ``(zeta_k - zeta^0_k)^T K_r (zeta_k -
-    zeta^0_k)`` and is it where no kernel distance does (:meth:`mfcx.KernelExpansion.proximity`)."""
+    zeta^0_k)`` and is it unless ``kernel_distance`` (:meth:`mfcx.KernelExpansion.proximity`)."""
     ks = jnp.arange(1, problem.n + 1)
-    d = jax.vmap(problem.expansion.proximity)(positions(problem, states[1:]), anchor, ks)
+    d = jax.vmap(lambda x, an, k: problem.expansion.proximity(x, an, k, kernel_distance))(
+        positions(problem, states[1:]), anchor, ks
+    )
     return 0.5 * problem.grid.h * jnp.sum(d)
 
 
 def agent_cost(
-    problem: Problem, x: Array, theta: Array, a: Array, anchor: Array | None = None, weight: float = 1.0
+    problem: Problem,
+    x: Array,
+    theta: Array,
+    a: Array,
+    anchor: Array | None = None,
+    weight: float = 1.0,
+    kernel_distance: bool = False,
 ) -> Array:
     """The decoupled primal objective of one agent for dual variables ``a`` (shape (n, r)); with an ``anchor``
     (:func:`step_anchors`), plus ``weight`` times :func:`feature_proximity` to it."""
@@ -92,7 +101,7 @@ def agent_cost(
     cost = private_cost_from_states(problem, states, theta) + inter
     if anchor is None:
         return cost
-    return cost + weight * feature_proximity(problem, states, anchor)
+    return cost + weight * feature_proximity(problem, states, anchor, kernel_distance)
 
 
 def agent_cost_and_features(
@@ -130,6 +139,8 @@ class AgentProblem(eqx.Module):
     a: Array  # (n, r) prices: the dual variables the agent sees
     anchor: Array | None = None  # (n, r) or (n, dim): step_anchors of the agent's previous iterate, or None
     weight: Array | float = 1.0  # the anchor term's weight (broadcast, like a)
+    # the anchor is positions and the term the kernel's distance (solver.jacobi.metric = "kernel")
+    kernel_distance: bool = eqx.field(default=False, static=True)
 
     def dynamics(self, z: Array, u: Array, k: Array | int) -> Array:
         """The discrete step ``z_{k+1}`` from ``z_k`` under control ``u`` held on ``[t_k, t_{k+1})``."""
@@ -145,7 +156,7 @@ class AgentProblem(eqx.Module):
     def _proximal(self, pos: Array, k: Array | int) -> Array:
         """The anchor's term ``weight (h/2) d_k`` (:meth:`mfcx.KernelExpansion.proximity`; needs an anchor)."""
         p, h = self.problem, self.problem.grid.h
-        return self.weight * 0.5 * h * p.expansion.proximity(pos, self.anchor[k - 1], k)
+        return self.weight * 0.5 * h * p.expansion.proximity(pos, self.anchor[k - 1], k, self.kernel_distance)
 
     def _state_terms(self, z: Array, k: Array | int) -> Array:
         """``h (V(t_k, z_k) + a_k^T zeta_k(p(z_k)))`` (and the anchor's term) for k in 1..n."""
@@ -224,7 +235,7 @@ class AgentProblem(eqx.Module):
 
     def __call__(self, theta: Array) -> Array:
         """The agent's objective :func:`agent_cost` (one fused rollout): what objective-only solvers minimise."""
-        return agent_cost(self.problem, self.x0, theta, self.a, self.anchor, self.weight)
+        return agent_cost(self.problem, self.x0, theta, self.a, self.anchor, self.weight, self.kernel_distance)
 
     def objective(self, theta: Array) -> Array:
         """The sum of the stage costs along the rollout and the terminal cost: equals :func:`agent_cost`."""

@@ -381,30 +381,38 @@ class KernelExpansion(eqx.Module):
         inner = self.features.priced(a)
         return inner if self.centers is None else CentredPrices(inner, self.centers)
 
-    @property
-    def _distance_kernel(self) -> Kernel | None:
-        """The kernel whose distance bounds the features' (:attr:`FeatureMap.contracted_kernel`, K_r = I), or None."""
-        return self.features.contracted_kernel if self.unit_metric else None
-
-    def anchor_point(self, x: Array, k: Array | int) -> Array:
+    def anchor_point(self, x: Array, k: Array | int, kernel_distance: bool = False) -> Array:
         """What a proximal term on the features at step ``k`` keeps of position ``x``: the features ``zeta_k(x)``
-        (r,), or, where the kernel's distance bounds the features' (:attr:`FeatureMap.contracted_kernel`), the
-        position itself (shifted by the step's centre, as the features see it)."""
-        if self._distance_kernel is None:
+        (r,), or (``kernel_distance``) the position itself, shifted by the step's centre as the features see it."""
+        if not kernel_distance:
             return self.zeta(x, k)
         return x if self.centers is None else x - self.centers[k - 1]
 
-    def proximity(self, x: Array, anchor: Array, k: Array | int) -> Array:
-        """A squared distance at step ``k`` between position ``x`` and an :meth:`anchor_point` that is at least
-        ``||zeta_k(x) - zeta_k(x0)||^2_{K_r}``, and 0 with zero gradient at ``x0``:
-        that norm itself, or the kernel's ``K(x, x) - 2 K(x, x0) + K(x0, x0)`` where it bounds the features' (one
-        kernel value instead of all r features: the descent loop's evaluations cost about what the priced ones
-        do, 1.1 against 4.7 ms for 50 quadrotors with 100 landmarks, measured)."""
-        kernel = self._distance_kernel
-        if kernel is None:
+    def proximity(self, x: Array, anchor: Array, k: Array | int, kernel_distance: bool = False) -> Array:
+        """A squared distance at step ``k`` between position ``x`` and an :meth:`anchor_point` of ``x0``, at least
+        ``||zeta_k(x) - zeta_k(x0)||^2_{K_r}``, 0 with zero gradient at ``x0``: that norm itself, or
+        (``kernel_distance``, where the features contract the kernel's feature map:
+        :attr:`FeatureMap.contracted_kernel`, K_r = I) the kernel's ``K(x, x) - 2 K(x, x0) + K(x0, x0)``: one
+        kernel value instead of all r features (1.3 against 4.8 ms for 50 quadrotors with 100 landmarks,
+        ``benchmarks/proximal.py``), a looser bound."""
+        if not kernel_distance:
             return self.sq_norm(self.zeta(x, k) - anchor)
+        kernel = self.distance_kernel()
         y = x if self.centers is None else x - self.centers[k - 1]
         return kernel(y, y) - 2.0 * kernel(y, anchor) + kernel(anchor, anchor)
+
+    def distance_kernel(self) -> Kernel:
+        """The kernel whose distance bounds the features' (:attr:`FeatureMap.contracted_kernel`, K_r = I); a
+        ValueError naming ``solver.jacobi.metric`` when there is none."""
+        kernel = self.features.contracted_kernel if self.unit_metric else None
+        if kernel is None:
+            raise ValueError(
+                "solver.jacobi.metric: 'kernel' needs features that contract the kernel's feature map with K_r = I "
+                f"(Nystrom features), got {type(self.features).__name__}"
+                + ("" if self.unit_metric else " with a K_r other than the identity")
+                + "; use 'features'"
+            )
+        return kernel
 
     def sq_norm(self, d: Array) -> Array:
         """``d^T K_r d`` over the last axis of feature differences ``d`` (..., r) (the Euclidean norm when K_r = I:

@@ -309,9 +309,14 @@ class PrimalDual:
         xs = be.place(plan, x0, dtype)
         theta = be.place(plan, initial_controls(problem, n_agents) if theta0 is None else np.asarray(theta0), dtype)
 
+        kernel_distance = outer.kernel_distance
+        if kernel_distance:
+            problem.expansion.distance_kernel()  # a ValueError naming solver.jacobi.metric where there is none
+
         def primal_step(x, th, mem, a, weight):
-            anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th))
-            th, mem = primal.step(AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight), th, mem)
+            anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th), kernel_distance)
+            agent = AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight, kernel_distance)
+            th, mem = primal.step(agent, th, mem)
             return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
         def mfc_pass(x, th, kc):  # every agent at the prices K_r c of its swarm's mean features

@@ -105,6 +105,10 @@ class Fallback(OuterLoop):
             return self.then.anchor_weight(state.then)
         return self.first.anchor_weight(state.first)
 
+    @property
+    def kernel_distance(self) -> bool:
+        return self.first.kernel_distance or self.then.kernel_distance
+
     def stage(self, state: FallbackState) -> int:
         """1 while ``first`` runs, 2 after the switch."""
         return 2 if bool(state.switched) else 1

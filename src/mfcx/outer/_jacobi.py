@@ -16,12 +16,15 @@ outer iterate to the next, with no step size, whatever N and however non-convex 
 fixed point the proximal term and its gradient vanish and the agent's stationarity is that of J_r (the MFC
 criterion), with ``a = K_r c`` (the dual criterion).
 
-Where the features contract the kernel's feature map ``phi`` (Nystrom features, ``K_r = I``:
-:attr:`mfcx.FeatureMap.contracted_kernel`), ``||zeta(x) - zeta(x^0)|| <= ||phi(x) - phi(x^0)||``, and the agent's
-term is the kernel's own squared distance ``K(x, x) - 2 K(x, x^0) + K(x^0, x^0)`` to its previous positions
-instead: a larger bound, still exact with zero gradient at ``theta^0`` (the same fixed points), at one kernel value
-per step instead of all r features (:meth:`mfcx.KernelExpansion.proximity`; an evaluation for 50 quadrotors with
-100 landmarks: 1.1 ms against 4.7 ms with the features, and 1.0 ms without the term).
+``metric = "kernel"``: where the features contract the kernel's feature map ``phi`` (Nystrom features,
+``K_r = I``: :attr:`mfcx.FeatureMap.contracted_kernel`), ``||zeta(x) - zeta(x^0)|| <= ||phi(x) - phi(x^0)||``,
+and the agent's term may be the kernel's own squared distance ``K(x, x) - 2 K(x, x^0) + K(x^0, x^0)`` to its
+previous positions instead: a larger bound, still exact with zero gradient at ``theta^0`` (the same fixed points),
+at one kernel value per step instead of all r features (:meth:`mfcx.KernelExpansion.proximity`; an evaluation for
+50 quadrotors with 100 landmarks: 1.3 ms against 4.8 ms, ``benchmarks/proximal.py``). Not the default: the looser
+bound needs lower weights, which ``restart`` = 1.2 does not allow (the float64 20-quadrotor solve with the error
+target ran out of 400 updates), and with ``restart`` = 2, which lets them, 100 quadrotors (seed 3) oscillated
+(dual residual near 1.6 after 200 updates; 64 updates with the defaults).
 
 With many agents the bound is loose (one agent's change moves ``c`` by 1/N of it, the bound charges it fully), so
 the plain or accelerated dual loop is faster there; with few agents, where the dual loop can stall on a duality
@@ -31,14 +34,9 @@ The weight adapts: the bound with weight 1 is safe but slow (its steps are short
 updates), and with no proximal term the loop is the undamped ``a = K_r c``, which oscillates. So the loop starts
 at ``weight`` and multiplies it by ``shrink`` after every iterate at which J_r fell and the dual residual did
 not grow by more than ``restart`` times, and by ``grow`` (never above 1, where descent is guaranteed again) after
-any other. Measured (three settings tried, on quad-20 and quad-50, float64, the features' norm as the proximal
-term): growing only when J_r rose took 52 and 77 updates, (shrink, grow) = (0.7, 2) took 78 and 117, the
-defaults (0.5, 4) with the dual-residual test 72 and 68, at the lowest exact J of the three. With the kernel
-distance (a looser bound, so the weight must go lower) a dual-residual growth of 1.2 counted most shrinks as
-failures: the weight alternated between 1 and 0.5 and the float64 20-quadrotor solve with the error target ran
-out of 400 updates; ``restart`` = 2 took 100 there, and 120 / 101 / 145 (20 agents, seeds 0-2) and 145 / 129
-(50 agents, seeds 0-1) in float32, where 1.2 took 157 / 96 / more than 200 and 101 / 130; (shrink, grow) =
-(0.8, 1.5) took 81 in float64 but more than 200 at 50 agents, seed 0 (two settings tried besides the old). Its state (prices, weight, last J_r and dual
+any other. Measured (three settings tried, on quad-20 and quad-50, float64): growing only when J_r rose took
+52 and 77 updates, (shrink, grow) = (0.7, 2) took 78 and 117, the defaults (0.5, 4) with the dual-residual test
+72 and 68, at the lowest exact J of the three. Its state (prices, weight, last J_r and dual
 residual) is checkpointed like any loop's.
 """
 
@@ -53,6 +51,9 @@ from jax import Array
 from .. import _validate as v
 from .._problem import Problem
 from ._protocol import Measures, OuterLoop
+
+#: the proximal term's distance: the K_r norm of the feature change, or the kernel's own (see the module docstring)
+METRICS = ("features", "kernel")
 
 
 class JacobiState(NamedTuple):
@@ -77,13 +78,16 @@ class ProximalJacobi(OuterLoop):
         grow: ``w`` is multiplied by this, up to 1, after any other iterate.
         restart: the dual residual's growth factor that counts as a failed step.
         min_weight: the smallest ``w`` (with no proximal term the loop is the undamped ``a = K_r c``).
+        metric: ``"features"`` (the K_r norm of the agent's feature change) or ``"kernel"`` (the kernel's distance
+            to its previous positions: Nystrom features only, cheaper per evaluation, a looser bound).
     """
 
     weight: float = eqx.field(default=1.0, static=True)
     shrink: float = eqx.field(default=0.5, static=True)
     grow: float = eqx.field(default=4.0, static=True)
-    restart: float = eqx.field(default=2.0, static=True)
+    restart: float = eqx.field(default=1.2, static=True)
     min_weight: float = eqx.field(default=1e-3, static=True)
+    metric: str = eqx.field(default="features", static=True)
 
     def __check_init__(self) -> None:
         v.positive("outer.weight", self.weight)
@@ -94,6 +98,12 @@ class ProximalJacobi(OuterLoop):
             raise ValueError(f"outer.grow: expected a number of at least 1, got {self.grow!r}")
         if not self.restart >= 1:
             raise ValueError(f"outer.restart: expected a number of at least 1, got {self.restart!r}")
+        if self.metric not in METRICS:
+            raise ValueError(f"outer.metric: expected one of {METRICS}, got {self.metric!r}")
+
+    @property
+    def kernel_distance(self) -> bool:
+        return self.metric == "kernel"
 
     def anchor_weight(self, state: JacobiState) -> Array:
         return state.weight

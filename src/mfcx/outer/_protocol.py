@@ -63,6 +63,12 @@ class OuterLoop(eqx.Module):
         its primal step from (:class:`mfcx.AgentProblem`'s ``anchor``)."""
         return None
 
+    @property
+    def kernel_distance(self) -> bool:
+        """True: the agents' proximal term is the kernel's distance to their previous positions instead of the
+        K_r norm of their feature change (:class:`mfcx.ProximalJacobi`'s ``metric = "kernel"``)."""
+        return False
+
     def stage(self, state: object) -> int:
         """Which stage of the loop produced the prices of ``state`` (1 for a loop of one stage; recorded)."""
         return 1
