@@ -105,6 +105,13 @@ class ProximalJacobi(OuterLoop):
     def kernel_distance(self) -> bool:
         return self.metric == "kernel"
 
+    def describe(self) -> dict:
+        """Every field, ``metric`` only when it is not the features' (checkpoints of the default are unchanged)."""
+        out = super().describe()
+        if self.metric == "features":
+            del out["metric"]
+        return out
+
     def anchor_weight(self, state: JacobiState) -> Array:
         return state.weight
 
