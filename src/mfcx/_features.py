@@ -348,7 +348,7 @@ class KernelExpansion(eqx.Module):
     features: FeatureMap
     K_r: Array
     centers: Array | None = None
-    # K_r is the identity (read once, from its values): its norm is then the Euclidean one, with no r x r product
+    # K_r is the identity (read once, from its values): what the kernel distance of ``proximity`` needs
     unit_metric: bool = eqx.field(default=False, static=True)
 
     def __init__(self, features: FeatureMap, K_r: object = None, centers: object = None):
@@ -415,10 +415,7 @@ class KernelExpansion(eqx.Module):
         return kernel
 
     def sq_norm(self, d: Array) -> Array:
-        """``d^T K_r d`` over the last axis of feature differences ``d`` (..., r) (the Euclidean norm when K_r = I:
-        no r x r product, which made the descent loop's proximal term cost 2x the features themselves)."""
-        if self.unit_metric:
-            return jnp.sum(d * d, axis=-1)
+        """``d^T K_r d`` over the last axis of feature differences ``d`` (..., r)."""
         return jnp.sum(d * (d @ self.K_r.astype(d.dtype)), axis=-1)
 
     def kernel(self, x: Array, y: Array, k: Array | int | None = None) -> Array:
