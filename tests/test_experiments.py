@@ -178,3 +178,52 @@ def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkey
     monkeypatch.setattr(ex, "solve_config", real_solve)
     ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True})
     assert ex._Cache(cache).load("estimate-seed1-N6", "the-tag", (10, 100)) is None
+
+
+def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkeypatch):
+    """``reuse_overrides`` (``--reuse-set``) reach the primal-only reuses alone: the estimates keep the preset's
+    solver, and the fresh agents' reuses get the override (here iLQR) and the chosen seeds."""
+    from types import SimpleNamespace
+
+    from mfcx import _experiments as ex
+
+    seen = {"estimates": [], "reuses": []}
+
+    def fake_estimate(cfg, exact):  # the estimate's config is what is checked; its a is never compared here
+        seen["estimates"].append((cfg.solver.primal, cfg.problem.seed))
+        problem = ex.build_problem(cfg)
+        sol = SimpleNamespace(a=np.zeros((problem.n, problem.r)))
+        return problem, sol, {"converged": True, "outer_iterations": 1}
+
+    def stop_at_reuse(problem, a, x0, cfg, progress=None):
+        seen["reuses"].append((cfg.solver.primal, cfg.problem.seed))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ex, "solve_config", fake_estimate)
+    monkeypatch.setattr(ex, "reuse", stop_at_reuse)
+    with pytest.raises(KeyboardInterrupt):
+        ex.run_reuse(
+            tmp_path / "r", quick=True, force=False, quiet=True, plots=False, seeds=(7,),
+            reuse_overrides=('solver.primal="ilqr"',),
+        )  # fmt: skip
+    assert seen["estimates"] == [("lbfgs", 7), ("lbfgs", 7)]  # N = 6 and 10, the preset's solver
+    assert seen["reuses"] == [("ilqr", 10_007)]  # the fresh agents' seed
+    with pytest.raises(ValueError, match="only for the reuse experiment"):
+        ex.run_experiment("quad-1k", tmp_path / "q", quick=True, seeds=(1,))
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragments"),
+    [
+        (["experiment", "quad-1k", "--seeds", "1,2"], ("--seeds and --reuse-set", "quad-1k")),
+        (["experiment", "reuse", "--seeds", "1,x"], ("--seeds", "integers")),
+        (["experiment", "reuse", "--seeds", "1,1"], ("--seeds", "distinct")),
+        (["experiment", "reuse", "--reuse-set", "problem.agents=5"], ("--reuse-set problem.agents", "solver.*")),
+    ],
+)
+def test_reuse_experiment_options_are_refused_where_they_do_not_apply(tmp_path, argv, fragments):
+    from helpers import assert_one_line_refusal, cli_in_process
+
+    rc, err, _ = cli_in_process([*argv, "--out", str(tmp_path / "x")])
+    assert_one_line_refusal(rc, err, *fragments)
+    assert not (tmp_path / "x").exists()

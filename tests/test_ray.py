@@ -12,6 +12,7 @@ import dataclasses
 import os
 import signal
 
+import jax
 import numpy as np
 import pytest
 
@@ -28,9 +29,6 @@ N_AGENTS = 12
 
 @pytest.fixture(scope="module", autouse=True)
 def _ray_session():
-    # the actors inherit this process's environment when Ray starts: its compilation cache too
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", ENV["JAX_COMPILATION_CACHE_DIR"])
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     yield
     ray.shutdown()
 
@@ -61,6 +59,14 @@ def test_a_solve_on_two_ray_workers_equals_the_local_one(case):
     _same(sol, local)  # float64: the same bits (the issue asks 1e-9 relative)
     pids = backend.actor_pids()
     assert len(set(pids)) == 2 and os.getpid() not in pids  # two worker processes did the work
+    # a local cluster's workers use the driver's precision and persistent compilation cache (conftest's): a later
+    # solve of the same shapes (a streamed reuse's next shard) loads its programs instead of compiling them again
+    driver = {
+        "x64": True,
+        "compilation_cache_dir": jax.config.jax_compilation_cache_dir,
+        "min_compile_time_s": float(jax.config.jax_persistent_cache_min_compile_time_secs),
+    }
+    assert driver["compilation_cache_dir"] and backend.worker_settings() == [driver, driver]
     # a reuse of that a, primal only with every agent's own stopping rule, too
     reuse = dataclasses.replace(solver, outer=mfcx.Reuse(), stop="agents", max_outer=4)
     _same(

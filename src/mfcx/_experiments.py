@@ -17,7 +17,7 @@ import numpy as np
 
 from . import _io
 from . import _run_files as rd
-from ._config import RunConfig
+from ._config import RunConfig, apply_overrides
 from ._fit import FitConfig, fit_features
 from ._kernels import GaussianKernel, InverseMultiquadricKernel
 from ._pipeline import coupled_solve, reuse, solve_config, solve_in_dir
@@ -223,6 +223,7 @@ def run_reuse(
     sizes=(100, 400, 800, 1000),
     test_agents: int = 1000,
     seeds=(1, 2, 3, 4),
+    reuse_overrides: tuple[str, ...] = (),
 ) -> dict:
     """Estimate a with N agents, re-solve the primal for the same fresh agents with each a (paper Fig. 6, 8).
 
@@ -233,7 +234,8 @@ def run_reuse(
     both rules and ``||a*_N - a*_ref|| / ||a*_ref||``, ref the largest N; and, for a*_ref, the difference between
     its two reuses (what stopping at the averaged criterion leaves in the trajectories). All estimates share the
     config's features (the Nystrom prior; ``expansion.tol = 0``): a's of different feature maps could not be
-    compared entry by entry.
+    compared entry by entry. ``reuse_overrides`` (``--reuse-set``: ``solver.*`` and ``backend.*`` items, as for
+    ``mfcx reuse --set``) change the reuses' settings alone, e.g. ``solver.primal="ilqr"``.
 
     Finished work is kept in ``.NAME.cache`` beside ``out`` (each estimate's a and summary, each seed's result,
     checked against the problem and solver settings): a run killed or interrupted goes on from there when run
@@ -250,6 +252,7 @@ def run_reuse(
         for seed in seeds:
             test_seed = 10_000 + seed
             test_cfg = with_agents(base if not quick else _quick(base, test_agents), test_agents, seed=test_seed)
+            test_cfg = apply_overrides(test_cfg, list(reuse_overrides))
             averaged_cfg = replace(test_cfg, solver=replace(test_cfg.solver, stop="averaged"))
             problem = build_problem(test_cfg)
             a_star, estimates = {}, {}
@@ -322,6 +325,8 @@ def run_reuse(
             "test_agents": test_agents,
             "seeds": list(seeds),
             "reuse_rule": {"stop": "agents", "tol": test_cfg.solver.tol},
+            "reuse_overrides": list(reuse_overrides),
+            "reuse_primal": test_cfg.solver.primal,
             "per_seed": per_seed,
             **stats,
             "reference_averaged_vs_agents": float(np.mean([s["reference_averaged_vs_agents"] for s in per_seed])),
@@ -433,8 +438,19 @@ def _reuse_line(result: dict, sizes) -> str:
 
 
 def run_experiment(
-    name: str, out: Path, *, quick: bool = False, force: bool = False, quiet: bool = False, plots: bool = True
+    name: str,
+    out: Path,
+    *,
+    quick: bool = False,
+    force: bool = False,
+    quiet: bool = False,
+    plots: bool = True,
+    **reuse_options,
 ) -> dict:
+    """Run experiment ``name`` into ``out``; ``reuse_options`` (``seeds``, ``reuse_overrides``) are the reuse
+    experiment's own (:func:`run_reuse`), refused for the others."""
+    if reuse_options and name != "reuse":
+        raise ValueError(f"experiment {name}: options {sorted(reuse_options)} are only for the reuse experiment")
     if name == "di-1k":
         return run_solve_case(name, "double-integrator", 1000, out, quick=quick, force=force, quiet=quiet, plots=plots)
     if name == "quad-1k":
@@ -444,7 +460,7 @@ def run_experiment(
     if name == "coupled-vs-pd":
         return run_coupled_vs_pd(out, quick=quick, force=force, quiet=quiet, plots=plots)
     if name == "reuse":
-        return run_reuse(out, quick=quick, force=force, quiet=quiet, plots=plots)
+        return run_reuse(out, quick=quick, force=force, quiet=quiet, plots=plots, **reuse_options)
     if name == "interaction-timing":
         rows = run_interaction_timing(
             out, sizes=(100, 300) if quick else (100, 1_000, 10_000, 100_000), force=force, plots=plots, quiet=quiet

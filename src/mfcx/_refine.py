@@ -24,7 +24,7 @@ from jax import Array
 
 from ._config import ExpansionConfig
 from ._features import KernelExpansion
-from ._interaction import kernel_relative_error
+from ._interaction import kernel_relative_error, mean_features
 from ._nystrom import fit_nystrom_steps
 from ._primal_dual import Solution
 from ._problem import Problem
@@ -75,10 +75,7 @@ def consistent_prices(expansion: KernelExpansion, positions: np.ndarray) -> np.n
     pos = jnp.asarray(positions)
     steps = jnp.arange(1, pos.shape[1] + 1)
     # one step at a time: a step's features of all agents, (N, r), are the largest array
-    c = jax.lax.map(
-        lambda xk: jnp.mean(jax.vmap(lambda p: expansion.zeta(p, xk[1]))(xk[0]), axis=0),
-        (jnp.swapaxes(pos, 0, 1), steps),
-    )
+    c = jax.lax.map(lambda xk: mean_features(expansion, xk[0], xk[1]), (jnp.swapaxes(pos, 0, 1), steps))
     return np.asarray(c @ expansion.K_r.astype(c.dtype), dtype=np.float64)
 
 

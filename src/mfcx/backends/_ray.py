@@ -49,7 +49,7 @@ def _keys(tree: object) -> object:
 class _Shard:
     """One shard's actor: its blocks of every resident array, by key, and the compiled programs."""
 
-    def __init__(self, x64: bool, cores: tuple[int, ...] | None, nice: int | None):
+    def __init__(self, x64: bool, cores: tuple[int, ...] | None, nice: int | None, cache: tuple | None = None):
         if cores:  # before jax: XLA sizes its thread pool from the affinity
             os.sched_setaffinity(0, cores)
         if nice is not None:  # Ray starts its workers at nice 15: on a busy machine they would all but stop
@@ -60,11 +60,24 @@ class _Shard:
         import jax
 
         jax.config.update("jax_enable_x64", x64)
+        if cache is not None:  # the driver's persistent compilation cache: a later solve's programs load from it
+            jax.config.update("jax_compilation_cache_dir", cache[0])
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", cache[1])
         self.arrays: dict[str, object] = {}
         self.programs: dict[int, tuple] = {}
 
     def pid(self) -> int:
         return os.getpid()
+
+    def jax_settings(self) -> dict:
+        """What this worker's JAX was set to (precision, compilation cache): for a check against the driver's."""
+        import jax
+
+        return {
+            "x64": bool(jax.config.jax_enable_x64),
+            "compilation_cache_dir": jax.config.jax_compilation_cache_dir,
+            "min_compile_time_s": float(jax.config.jax_persistent_cache_min_compile_time_secs),
+        }
 
     def put(self, items: dict) -> None:
         import jax
@@ -126,6 +139,17 @@ class _Shard:
         return write_shard(Path(folder), name, arrays, (start * plan.block, start * plan.block + rows))
 
 
+def _compilation_cache() -> tuple[str, float] | None:
+    """The driver's persistent compilation cache (its folder and the shortest compile it keeps), or None.
+
+    Each solve prepares its programs again (a streamed reuse: once per shard of agents); with the cache a worker
+    loads what an earlier solve of the same shapes compiled instead of compiling it again."""
+    folder = jax.config.jax_compilation_cache_dir
+    if not folder:
+        return None
+    return str(folder), float(jax.config.jax_persistent_cache_min_compile_time_secs)
+
+
 @dataclass
 class _Session:
     """The Ray connection and the shards' actors of one :class:`RayBackend` configuration (shared by its solves),
@@ -184,8 +208,13 @@ class _Session:
         import ray
 
         remote = ray.remote(num_cpus=self.cpus_per_worker, max_restarts=0)(_Shard)
-        local = not self.address  # a local cluster's workers run at the driver's priority
-        actor = remote.remote(self.x64, self._cores(i), os.getpriority(os.PRIO_PROCESS, 0) if local else None)
+        local = not self.address  # a local cluster's workers run at the driver's priority and share its cache
+        actor = remote.remote(
+            self.x64,
+            self._cores(i),
+            os.getpriority(os.PRIO_PROCESS, 0) if local else None,
+            _compilation_cache() if local else None,
+        )
         try:
             ray.get(actor.pid.remote(), timeout=START_TIMEOUT_S)  # started (or the error now)
         except ray.exceptions.GetTimeoutError:
@@ -331,6 +360,10 @@ class RayBackend(Backend):
     def actor_pids(self) -> list[int]:
         """The process ids of the shards' actors (for tests that kill one)."""
         return self.session.call_all("pid", lambda i: (), journaled=False)
+
+    def worker_settings(self) -> list[dict]:
+        """Each shard's actor's JAX settings (precision, compilation cache): a local cluster's are the driver's."""
+        return self.session.call_all("jax_settings", lambda i: (), journaled=False)
 
     @property
     def replacements(self) -> int:

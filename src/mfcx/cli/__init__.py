@@ -189,6 +189,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("name", help="di-1k, quad-1k, quad-5k, coupled-vs-pd, reuse, interaction-timing, kernel-fit")
     s.add_argument("--quick", action="store_true", help="toy size (smoke test)")
     s.add_argument("--no-plots", action="store_true")
+    s.add_argument("--seeds", help="reuse: the seeds, e.g. 1,2,3,4 (the default)")
+    s.add_argument(
+        "--reuse-set",
+        action="append",
+        metavar="KEY=VALUE",
+        help='reuse: a solver.* or backend.* key of the primal-only reuses, e.g. solver.primal="ilqr" (the '
+        "estimates keep the preset's solver)",
+    )
     common_out(s)
     s.set_defaults(func=cmd_experiment)
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 
 from .. import cli as _cli  # the package: see "Patching" in its docstring
-from ._common import _can_draw, _floats, _ints, _mode, _out_dir, _write_history_log, _write_meta
+from ._common import UsageError, _can_draw, _floats, _ints, _mode, _out_dir, _write_history_log, _write_meta
+from ._reuse import check_reuse_keys
 
 
 def cmd_fit_kernel(args: argparse.Namespace) -> int:
@@ -73,15 +74,37 @@ def cmd_interaction_timing(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seeds(text: str) -> tuple[int, ...]:
+    """``--seeds``: distinct non-negative integers, comma-separated."""
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise UsageError(f"--seeds: expected comma-separated integers, got {text!r}") from None
+    if any(x < 0 for x in out) or len(set(out)) != len(out):
+        raise UsageError(f"--seeds: expected distinct integers >= 0, got {text!r}")
+    return out
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     from .._experiments import EXPERIMENTS, run_experiment
 
     if args.name not in EXPERIMENTS:
         raise ValueError(f"experiment: unknown experiment {args.name!r} (expected one of {', '.join(EXPERIMENTS)})")
+    options: dict = {}
+    if args.seeds is not None or args.reuse_set:
+        if args.name != "reuse":
+            raise UsageError(f"--seeds and --reuse-set: only for the reuse experiment, not {args.name!r}")
+        if args.seeds is not None:
+            options["seeds"] = _seeds(args.seeds)
+        if args.reuse_set:
+            check_reuse_keys(args.reuse_set, "--reuse-set")
+            options["reuse_overrides"] = tuple(args.reuse_set)
     out = _out_dir(args, args.name)
     plots = not args.no_plots and _can_draw()
     _cli.configure_jax("float32")
-    result = run_experiment(args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=plots)
+    result = run_experiment(
+        args.name, out, quick=args.quick, force=args.force, quiet=args.quiet, plots=plots, **options
+    )
     _write_meta(out, None)
     for k, val in result.items():
         if isinstance(val, (int, float, str, bool)):

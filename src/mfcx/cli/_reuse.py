@@ -18,14 +18,20 @@ def _reuse_overrides(cfg, items: list[str]):
     (the problem, kernel, features and expansion are those the reused a was computed for)."""
     from .._config import apply_overrides
 
+    check_reuse_keys(items)
+    return apply_overrides(cfg, items)
+
+
+def check_reuse_keys(items: list[str], flag: str = "--set") -> None:
+    """Refuses an item outside ``solver.*`` and ``backend.*`` (a reuse solves the agents of the problem its a was
+    computed for)."""
     for item in items:
         key = item.split("=", 1)[0].strip()
         if key.split(".")[0] not in REUSE_SECTIONS:
             raise UsageError(
-                f"--set {key}: a reuse may change only solver.* and backend.* keys (the problem, kernel, features "
+                f"{flag} {key}: a reuse may change only solver.* and backend.* keys (the problem, kernel, features "
                 "and expansion are those of the run whose a is reused)"
             )
-    return apply_overrides(cfg, items)
 
 
 def _streamed_meta(run: Path) -> dict | None:
