@@ -210,6 +210,12 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
     assert seen["reuses"] == [("ilqr", 10_007)]  # the fresh agents' seed
     with pytest.raises(ValueError, match="only for the reuse experiment"):
         ex.run_experiment("quad-1k", tmp_path / "q", quick=True, seeds=(1,))
+    seen["estimates"].clear()
+    with pytest.raises(ValueError, match=r"solver\.primal"):  # refused before any estimate, nothing written
+        ex.run_reuse(
+            tmp_path / "bad", quick=True, force=False, quiet=True, plots=False, reuse_overrides=("solver.primal=1",)
+        )
+    assert seen["estimates"] == [] and not (tmp_path / "bad").exists()
 
 
 @pytest.mark.parametrize(

@@ -245,6 +245,7 @@ def run_reuse(
     if quick:
         sizes, test_agents, seeds = (6, 10), 10, seeds[:1]
     base = replace(base, expansion=replace(base.expansion, tol=0.0))
+    apply_overrides(base, list(reuse_overrides))  # a bad item is refused here, before anything is solved or written
     ref_n = sizes[-1]
     cache = _Cache(out.parent / f".{out.name}.cache")
     per_seed, a_store, trajs = [], {}, {}
