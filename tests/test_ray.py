@@ -9,6 +9,7 @@ blocks, and so the partial sums and every iterate, are the same whatever holds t
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import signal
 
@@ -77,7 +78,6 @@ def test_a_solve_on_two_ray_workers_equals_the_local_one(case):
 def test_a_worker_killed_mid_solve_is_replaced_and_the_solve_ends_as_if_uninterrupted(case):
     problem, x0, solver, local = case
     backend = mfcx.RayBackend(workers=2)
-    before = backend.replacements
     killed = []
 
     def kill_at_iteration_2(rec: dict) -> None:
@@ -87,9 +87,45 @@ def test_a_worker_killed_mid_solve_is_replaced_and_the_solve_ends_as_if_uninterr
             killed.append(pid)
 
     sol = dataclasses.replace(solver, backend=backend).solve(problem, x0, callback=kill_at_iteration_2)
-    assert killed and backend.replacements == before + 1
+    assert killed and backend.replacements == 1  # this solve's own count (a new solve starts at 0)
     assert killed[0] not in backend.actor_pids()  # a new process holds shard 1 now
     _same(sol, local)
+
+
+def test_after_a_checkpoint_a_replacement_replays_from_it_and_the_solve_ends_as_if_uninterrupted(case, tmp_path):
+    """Each checkpoint cuts the driver's journal: a replacement loads its shard's file of the last checkpoint
+    and replays only what came after it (here: the checkpoint after update 2, the kill after update 3). 11
+    agents: the killed shard holds the last block, padded by one lane, which its file does not hold."""
+    problem, _, solver, _ = case
+    x0 = np.asarray(problem.initial.sample(N_AGENTS - 1, 0))
+    local = solver.solve(problem, x0)
+    backend = mfcx.RayBackend(workers=2)
+    solver = dataclasses.replace(solver, backend=backend)
+    ck = mfcx.Checkpointer.for_solve(tmp_path / "ck.npz", problem, solver, every=2)
+    seen = {}
+
+    def kill_at_iteration_3(rec: dict) -> None:
+        if rec["iteration"] == 3 and not seen:
+            journal = backend.session.journal
+            seen["cuts"] = backend.session.cuts
+            seen["kinds"] = [e[0] for e in journal]
+            os.kill(backend.actor_pids()[1], signal.SIGKILL)
+
+    sol = solver.solve(problem, x0, callback=kill_at_iteration_3, checkpoint=ck)
+    assert backend.replacements == 1
+    _same(sol, local)  # float64: the same bits as the local solve
+    # the journal the replacement replayed: the programs, the initial states, the checkpoint's file, then the
+    # runs of update 3 alone (its primal step and its MFC pass), not the solve's whole history
+    assert seen["cuts"] >= 1
+    kinds = [k for k in seen["kinds"] if k != "free"]
+    assert "load" in kinds and kinds.count("put") == 1, kinds
+    after = kinds[kinds.index("load") + 1 :]
+    assert after.count("run") == 2 and set(kinds[: kinds.index("load")]) <= {"prepare", "put"}, kinds
+    # the solve is over and holds nothing on the workers: its journal goes (it held the placed initial states)
+    session = backend.session
+    gc.collect()
+    session.flush()
+    assert not session.live and session.journal == []
 
 
 def test_a_worker_that_cannot_come_back_ends_the_solve_with_a_clear_error(case):

@@ -147,6 +147,21 @@ def write_shard(folder: Path, name: str, arrays: Mapping[str, np.ndarray], agent
     return {"file": name, "agents": [int(agents[0]), int(agents[1])], "sha256": digest}
 
 
+def read_shard_file(folder: Path, entry: dict) -> dict[str, np.ndarray]:
+    """The arrays of a shard file that :func:`write_shard` wrote, checked against what it returned (``entry``:
+    the file, its agents, its SHA-256 and ``"arrays"``, each entry's shape and dtype kind)."""
+    file = Path(folder) / entry["file"]
+    if not file.is_file():
+        raise ValueError(f"{file}: the shard file is gone (a checkpoint removed since it was written)")
+    if _io.file_digest(file) != entry["sha256"]:
+        raise ValueError(f"{file}: not the shard file that was written (its SHA-256 differs)")
+    schema = {k: (tuple(shape), kind) for k, (shape, kind) in entry["arrays"].items()}
+    arrays, meta = _io.read_npz(file, SHARD_FORMAT, schema, versions=(SHARD_VERSION,))
+    if meta.get("agents") != entry["agents"]:
+        raise ValueError(f"{file}: agents: expected {entry['agents']}, got {meta.get('agents')!r}")
+    return arrays
+
+
 def _host_writer(state: Snapshot, ranges: list[tuple[int, int]]) -> AgentWriter:
     """The writer of a snapshot whose per-agent arrays are on the host: one shard per agent range."""
 

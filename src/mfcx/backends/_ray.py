@@ -14,13 +14,14 @@ starts a replacement, sends it its shard's placed blocks and replays that shard'
 results depend only on its own inputs and the broadcast values, so the replay gives the same bits and the solve
 goes on as if nothing had happened (the other shards wait). An actor that cannot be replaced
 (``max_replacements`` used up, or the cluster refuses) ends the solve with :class:`WorkerLost`, naming the shard;
-the solve's last checkpoint is then the place to resume from. The replay re-runs the shard's whole history: its
-cost grows with the solve's length (a journal cut at shard checkpoints is not implemented).
+the solve's last checkpoint is then the place to resume from. Each checkpoint cuts the journal
+(:meth:`_Session.cut`): a replacement loads its shard's file of the last checkpoint and replays what came after.
 """
 
 from __future__ import annotations
 
 import atexit
+import gc
 import itertools
 import os
 import uuid
@@ -42,8 +43,12 @@ class Resident:
     key: str
 
 
+def _resident(x: object) -> bool:
+    return isinstance(x, Resident)
+
+
 def _keys(tree: object) -> object:
-    return jax.tree.map(lambda r: r.key, tree, is_leaf=lambda x: isinstance(x, Resident))
+    return jax.tree.map(lambda r: r.key, tree, is_leaf=_resident)
 
 
 class _Shard:
@@ -90,9 +95,10 @@ class _Shard:
             self.arrays.pop(key, None)
 
     def _resolve(self, keys: object) -> object:
+        """Resident arrays by key; a shape spec (a program prepared again in a replacement) stands for itself."""
         import jax
 
-        return jax.tree.map(lambda k: self.arrays[k], keys)
+        return jax.tree.map(lambda k: self.arrays[k] if isinstance(k, str) else k, keys)
 
     def prepare(self, pid: int, fn, n_args: int, donate: tuple, keys: tuple, shared: tuple, count, mask):
         # ``fn`` arrives through Ray's own transport from this solve's driver (never read from a file)
@@ -109,7 +115,10 @@ class _Shard:
         self.programs[pid] = (compiled, count, mask, donate)
         kept, _ = jax.eval_shape(program, count, mask, *args, *shared)
         leaves, treedef = jax.tree.flatten(kept)
-        return jax.tree.unflatten(treedef, list(range(len(leaves))))  # the kept outputs' structure, leaves numbered
+        skeleton = jax.tree.unflatten(treedef, list(range(len(leaves))))  # the kept outputs' structure, numbered
+        # the arguments' shapes: what a replacement prepares the same program from, once these arrays are gone
+        specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), args)
+        return skeleton, specs
 
     def run(self, pid: int, keys: tuple, shared: tuple, out: str) -> dict:
         import jax
@@ -136,7 +145,27 @@ class _Shard:
 
         arrays = {k: plan.rows(np.asarray(self.arrays[key]), start) for k, key in keys.items()}
         rows = next(iter(arrays.values())).shape[0]  # this shard's real agents
-        return write_shard(Path(folder), name, arrays, (start * plan.block, start * plan.block + rows))
+        entry = write_shard(Path(folder), name, arrays, (start * plan.block, start * plan.block + rows))
+        return entry | {"arrays": {k: (list(x.shape), x.dtype.kind) for k, x in arrays.items()}}
+
+    def load(self, folder: str, entry: dict, keys: dict, blocks: int, block: int) -> None:
+        """A replacement's start after a journal cut: the resident arrays ``keys`` (entry name -> key) from this
+        shard's file of the last checkpoint (``entry``: what :meth:`write` returned), as ``blocks`` blocks of
+        ``block`` agents (a padded last block gets copies of the shard's first agent: padding lanes are masked
+        out of every reduction and never touch a real agent's lane)."""
+        from pathlib import Path
+
+        import jax
+
+        from mfcx._checkpoint import read_shard_file
+
+        arrays = read_shard_file(Path(folder), entry)
+        for name, key in keys.items():
+            rows = arrays[name]
+            pad = blocks * block - rows.shape[0]
+            if pad:
+                rows = np.concatenate([rows, np.repeat(rows[:1], pad, axis=0)])
+            self.arrays[key] = jax.device_put(rows.reshape(blocks, block, *rows.shape[1:]))
 
 
 def _compilation_cache() -> tuple[str, float] | None:
@@ -166,6 +195,8 @@ class _Session:
     live: set = field(default_factory=set)  # keys the driver holds
     pending: list = field(default_factory=list)  # keys the driver let go of, to free in the actors
     replacements: int = 0
+    cuts: int = 0  # journal cuts at checkpoints (see :meth:`cut`)
+    consumed: set = field(default_factory=set)  # live keys whose buffers a program was given (donated): gone
 
     def connect(self) -> None:
         try:
@@ -245,13 +276,20 @@ class _Session:
         for actor in self.actors:
             ray.kill(actor)
         self.actors, self.journal, self.pending, self.live = [], [], [], set()
+        self.consumed = set()
 
     def resident(self, key: str) -> Resident:
         """The driver's handle of ``key``: when it is garbage, the key is freed in the actors (at the next call)."""
         r = Resident(key)
         self.live.add(key)
-        weakref.finalize(r, self.pending.append, key)
+        # through the session, not ``self.pending.append``: flush replaces that list, and a finaliser bound to an
+        # old one would leave its key live for good (the journal then never started afresh)
+        weakref.finalize(r, self.let_go, key)
         return r
+
+    def let_go(self, key: str) -> None:
+        """The driver no longer holds ``key``: freed in the actors at the next call."""
+        self.pending.append(key)
 
     def flush(self) -> None:
         """Frees in the actors the keys the driver let go of; with nothing live the journal starts afresh."""
@@ -259,11 +297,33 @@ class _Session:
             return
         keys, self.pending = list(self.pending), []
         self.live.difference_update(keys)
+        self.consumed.difference_update(keys)
         if not self.live:  # nothing a replacement would need: a new journal (and a new solve's replacements)
             self.journal, self.replacements = [], 0
         else:
             self.journal.append(("free", keys))
         self.call_all("free", lambda i: (keys,), journaled=bool(self.live))
+
+    def cut(self, folder: str, entries: list[dict], keys: dict, layout: list[tuple[int, int]]) -> None:
+        """The journal after a checkpoint whose shard files (``entries``, shard by shard) hold the resident arrays
+        ``keys``: the programs (prepared again from their shapes), the placements the files do not hold (the
+        initial states), and a load of each shard's file, then what follows. A replacement then replays the
+        solve from its last checkpoint instead of from its start, and the driver lets go of the placed blocks
+        it no longer needs. Not cut when a live array is in neither (nothing is lost: the journal stays whole)."""
+        gc.collect()  # arrays of an earlier solve held only by reference cycles are let go of now (pending)
+        written = set(keys.values())
+        placed = {e[1] for e in self.journal if e[0] == "put"}
+        live = self.live - set(self.pending) - self.consumed
+        if not live <= written | placed:
+            return
+        kept_puts = [e for e in self.journal if e[0] == "put" and e[1] in live - written]
+        prepares = [e for e in self.journal if e[0] == "prepare"]
+
+        def load_args(i):
+            return (folder, entries[i], keys, *layout[i])
+
+        self.journal = [*prepares, *kept_puts, ("load", load_args)]
+        self.cuts += 1
 
     def call_all(self, method: str, args_of, *, journaled: bool = True) -> list:
         """``method`` on every shard at once (``args_of(i)``: shard i's arguments). A dead actor is replaced, the
@@ -286,7 +346,13 @@ class _Session:
         import ray
 
         if self.replacements >= self.max_replacements:
-            self.actors[i], self.journal, self.live, self.pending = None, [], set(), []  # a later solve starts afresh
+            self.actors[i], self.journal, self.live, self.pending, self.consumed = (
+                None,
+                [],
+                set(),
+                [],
+                set(),
+            )  # a later solve starts afresh
             raise WorkerLost(
                 f"backend: the worker of shard {i} died and the {self.max_replacements} replacement(s) allowed are "
                 "used up; resume the run from its last checkpoint"
@@ -295,7 +361,7 @@ class _Session:
         try:
             actor = self._new_actor(i)
         except Exception as exc:
-            self.actors[i], self.journal, self.live, self.pending = None, [], set(), []
+            self.actors[i], self.journal, self.live, self.pending, self.consumed = None, [], set(), [], set()
             raise WorkerLost(f"backend: the worker of shard {i} died and could not be started again ({exc})") from None
         self.actors[i] = actor
         for kind, *payload in journal:
@@ -304,7 +370,7 @@ class _Session:
                 ray.get(actor.put.remote({key: parts[i]}))
             elif kind == "free":
                 ray.get(actor.free.remote(payload[0]))
-            else:  # "prepare" / "run": the shard's own arguments
+            else:  # "prepare" / "run" / "load": the shard's own arguments
                 ray.get(getattr(actor, kind).remote(*payload[0](i)))
 
 
@@ -406,11 +472,13 @@ class RayBackend(Backend):
         s = self.session
         ranges = self.ranges(plan)
         keys = {k: r.key for k, r in named.items()}
-        return s.call_all(
+        entries = s.call_all(
             "write",
             lambda i: (str(folder), f"{prefix}-{i:04d}.npz", keys, plan, ranges[i][0]),
             journaled=False,
         )
+        s.cut(str(folder), entries, keys, [(b - a, plan.block) for a, b in ranges])
+        return [{k: v for k, v in e.items() if k != "arrays"} for e in entries]
 
     def prepare(
         self, plan: BlockPlan, fn: PerAgent, args: tuple, shared: tuple, *, donate: tuple[int, ...] = ()
@@ -428,11 +496,16 @@ class RayBackend(Backend):
         shared0 = _host(shared)
         keys0 = _keys(args)
 
+        specs: list = [keys0] * len(ranges)  # each shard's arguments: their keys, then their shapes
+        n_args, donated = len(args), tuple(donate)  # the journal's entry must not hold the arguments themselves
+
         def prepare_args(i):
-            return (pid, fn_ref, len(args), tuple(donate), keys0, shared0, counts[i], masks[i])
+            return (pid, fn_ref, n_args, donated, specs[i], shared0, counts[i], masks[i])
 
         s.journal.append(("prepare", prepare_args))
-        skeleton = s.call_all("prepare", prepare_args)[0]
+        made = s.call_all("prepare", prepare_args)
+        skeleton = made[0][0]
+        specs[:] = [shapes for _, shapes in made]  # a replay prepares from the shapes: the keys may be gone
 
         def run(args: tuple, shared: tuple):
             s.flush()
@@ -444,6 +517,7 @@ class RayBackend(Backend):
 
             s.journal.append(("run", run_args))
             partials = s.call_all("run", run_args)
+            s.consumed.update(r.key for i in donate for r in jax.tree.leaves(args[i], is_leaf=_resident))
             kept = jax.tree.map(lambda j: s.resident(f"{out}:{j}"), skeleton)
             return kept, {k: np.concatenate([p[k] for p in partials]) for k in partials[0]}
 
