@@ -1,7 +1,7 @@
 """The catalogues that solver tests run over: adding a primal solver, an outer loop or a backend here adds it to
 every parametrised test (batched equals alone, the linear-quadratic optimum, bit-exact resume).
 
-Entries are classes; a test makes one with its own budget (``iterations=...`` for primal solvers) and, for an
+Entries are classes (or, for a solver made of others, a function of the same arguments); a test makes one with its own budget (``iterations=...`` for primal solvers) and, for an
 outer loop, with the settings the test names for that class (none: the loop's defaults).
 """
 
@@ -9,10 +9,18 @@ import pytest
 
 import mfcx
 
+
+def switch(iterations: int) -> mfcx.Switch:
+    """L-BFGS for the first 7 dual updates, then iLQR, each with the test's budget: the resume tests stop after
+    update 6, so that the resumed solve starts in L-BFGS's phase and compiles iLQR's program at the switch."""
+    return mfcx.Switch(first=mfcx.LBFGS(iterations=iterations), then=mfcx.ILQR(iterations=iterations), after=7)
+
+
 PRIMAL_SOLVERS = [
     pytest.param(mfcx.LBFGS, id="lbfgs"),
     pytest.param(mfcx.ZoomLBFGS, id="zoom-lbfgs"),
     pytest.param(mfcx.ILQR, id="ilqr"),
+    pytest.param(switch, id="switch"),
 ]
 # the solvers whose iterates are the same bits on every backend. Every solver gives the same bits on one device
 # and on in-process shards (the same single-device program); across device counts (the SPMD program over two
@@ -34,6 +42,11 @@ BACKENDS = [
     pytest.param(lambda: mfcx.LocalBackend(), id="local-all-devices"),
     pytest.param(lambda: mfcx.InProcessShards(shards=3), id="3-shards"),
 ]
+
+
+def slow_for(params: list, *ids: str) -> list:
+    """``params`` with those whose id is one of ``ids`` marked slow (run by `pytest -m slow`, not by default)."""
+    return [pytest.param(*p.values, id=p.id, marks=pytest.mark.slow) if p.id in ids else p for p in params]
 
 
 def outer_loop(cls: type, settings: dict | None = None) -> mfcx.OuterLoop:

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop
+from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop, switch
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
 from mfcx._agent import agent_cost
@@ -290,14 +290,14 @@ SWITCH_AFTER_RESUME = {mfcx.Fallback: {"patience": 6, "progress": 1e-9}}
 
 
 def _resume_cases() -> list:
-    """Run by default: both shipped primal solvers (L-BFGS, iLQR) with the default outer loop (Fallback: the
+    """Run by default: the shipped primal solvers (L-BFGS, iLQR, L-BFGS then iLQR) with the default outer loop (Fallback: the
     largest state, holding an AndersonDual and a ProximalJacobi state, with its switch and restart after the
     resume), and L-BFGS with Reuse; the other pairs (optax's zoom L-BFGS, the paper's ProximalDual, whose state is
     ``a`` alone, ...) by `pytest -m slow` (each case is mostly compilation: 15-45 s on 2 cores)."""
     cases = []
     for p in PRIMAL_SOLVERS:
         for o in REUSE_TOO:
-            shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR)
+            shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR, switch)
             default = (shipped and o.values[0] is mfcx.Fallback) or (
                 p.values[0] is mfcx.LBFGS and o.values[0] is mfcx.Reuse
             )

@@ -57,6 +57,7 @@ TABLES = (
     "solver.lbfgs",
     "solver.zoom_lbfgs",
     "solver.ilqr",
+    "solver.switch",
     "solver.fallback",
     "solver.anderson",
     "solver.jacobi",
@@ -68,6 +69,8 @@ ANDERSON = "solver.anderson"  # memory 1 to 100; restart >= 1 (1 itself allowed)
 JACOBI = "solver.jacobi"  # shrink in (0, 1]; grow, restart >= 1 (1 itself allowed)
 FALLBACK = "solver.fallback"  # first, then: a loop other than fallback; patience 1 to 10^6; progress in (0, 1]
 LOOPS = ("anderson", "jacobi", "proximal")  # the outer loops a fallback may run (not itself)
+SWITCH = "solver.switch"  # first, then: a primal solver other than switch; after 0 to 10^7
+PRIMAL_PARTS = ("lbfgs", "zoom_lbfgs", "ilqr")  # the primal solvers a switch may run (not itself)
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
 POSITIVE += ["features.spread", "backend.cpus_per_worker"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
@@ -102,6 +105,7 @@ INTS = {
     f"{ILQR}.ladder": (1, 8),
     f"{ANDERSON}.memory": (1, 100),
     f"{FALLBACK}.patience": (1, 1_000_000),
+    f"{SWITCH}.after": (0, 10_000_000),
 }
 DYNAMICS = ("double-integrator", "quadrotor")
 CHOICES = {
@@ -111,7 +115,7 @@ CHOICES = {
     "kernel.type": ("gaussian", "imq"),
     "features.type": ("nystrom", "neural", "rff"),
     "solver.precision": ("float32", "float64"),
-    "solver.primal": ("lbfgs", "zoom_lbfgs", "ilqr"),
+    "solver.primal": (*PRIMAL_PARTS, "switch"),
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
@@ -119,6 +123,8 @@ CHOICES = {
     "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,
+    f"{SWITCH}.first": PRIMAL_PARTS,
+    f"{SWITCH}.then": PRIMAL_PARTS,
 }
 VECTORS = ("problem.x_mean", "problem.target")  # one number per state dimension
 STEPS = ("solver.lbfgs.steps", f"{ILQR}.steps")  # 1 to 64 positive step lengths
@@ -163,6 +169,7 @@ def test_the_fuzz_knows_every_config_field():
     assert sorted(TABLES) == sorted(set(TABLE_CLASSES) - set(SECTIONS))  # and a new table its name
     assert sorted(CHOICES["solver.primal"]) == sorted(PRIMALS) and sorted(CHOICES["solver.outer"]) == sorted(OUTERS)
     assert sorted(LOOPS) == sorted(set(OUTERS) - {"fallback"})  # a fallback runs any loop but itself
+    assert sorted(PRIMAL_PARTS) == sorted(set(PRIMALS) - {"switch"})  # a switch runs any primal solver but itself
 
 
 def _nest(key: str, value: object) -> dict:
@@ -809,7 +816,7 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     field(f"{JACOBI}.metric", st.sampled_from(CHOICES[f"{JACOBI}.metric"]))
     field("backend.type", st.sampled_from(CHOICES["backend.type"]))
     field(ADDRESS, st.sampled_from(["", "auto", "10.0.0.1:6379", "ray://head:10001"]))
-    for key in (f"{FALLBACK}.first", f"{FALLBACK}.then"):  # the same loop twice is allowed
+    for key in (f"{FALLBACK}.first", f"{FALLBACK}.then", f"{SWITCH}.first", f"{SWITCH}.then"):  # twice allowed
         field(key, st.sampled_from(CHOICES[key]))
     # the cross-field rules, on the values chosen so far
     if expected["problem"]["obstacles"] == "none":
@@ -974,7 +981,10 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
             "solver.zoom_lbfgs.iterations: expected at least one primal iteration",
         ),
         ({"solver": {"lbfgs": {"steps": []}}}, "solver.lbfgs.steps: expected a list of 1 to 64 positive"),
-        ({"solver": {"primal": "newton"}}, "solver.primal: expected one of lbfgs, zoom_lbfgs, ilqr, got 'newton'"),
+        (
+            {"solver": {"primal": "newton"}},
+            "solver.primal: expected one of lbfgs, zoom_lbfgs, ilqr, switch, got 'newton'",
+        ),
         (
             {"solver": {"ilqr": {"iterations": 0}}},
             "solver.ilqr.iterations: expected an integer from 1 to 1000000, got 0",
@@ -1114,10 +1124,9 @@ def test_config_tables_have_the_fields_of_their_solvers(name):
     ``tol`` (0 from a config: every agent spends its budget): the two cannot drift apart."""
     choice = (PRIMALS | OUTERS)[name]
     cls = choice.build.target()
-    nested = getattr(choice.build, "nested", ())  # fields naming another outer loop: its class, built from its table
-    mine = [
-        (f.name, OUTERS[f.default].build.target() if f.name in nested else f.default) for f in fields(choice.config)
-    ]
+    nested = getattr(choice.build, "nested", ())  # fields naming another loop (solver): its class, from its table
+    named = PRIMALS if getattr(choice.build, "primal", False) else OUTERS
+    mine = [(f.name, named[f.default].build.target() if f.name in nested else f.default) for f in fields(choice.config)]
     theirs = [(f.name, f.default_factory if f.name in nested else f.default) for f in fields(cls) if f.name != "tol"]
     assert mine == theirs, (name, cls)
     assert choice.build(choice.config()).describe() == cls().describe()  # the table's defaults: the class's
@@ -1132,8 +1141,11 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
         "lbfgs": ["steps=[1.0, 0.3]"],
         "zoom_lbfgs": ["linesearch_steps=7"],
         "ilqr": ["steps=[1.0, 0.1]", "mu_min=1e-4", "mu_max=1e4", "mu_factor=4", "ladder=3"],
+        "switch": ['first="zoom_lbfgs"', 'then="lbfgs"', "after=3"],
     }[primal]
-    mine = [f"solver.primal={primal}", f"solver.{primal}.iterations=4", *(f"solver.{primal}.{t}" for t in table)]
+    mine = [f"solver.primal={primal}", *(f"solver.{primal}.{t}" for t in table)]
+    mine += ["solver.lbfgs.iterations=5", "solver.zoom_lbfgs.iterations=6"] if primal == "switch" else []
+    mine += [f"solver.{primal}.iterations=4"] if primal != "switch" else []
     # every outer table set, with different values: the chosen one is built from its own table only (a fallback's
     # two loops from theirs)
     anderson = ["gamma=4", "memory=7", "restart=1", "regularisation=1e-6"]  # restart = 1: the bound itself
@@ -1152,6 +1164,8 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
         "lbfgs": mfcx.LBFGS(iterations=4, steps=(1.0, 0.3)),
         "zoom_lbfgs": mfcx.ZoomLBFGS(iterations=4, linesearch_steps=7),
         "ilqr": mfcx.ILQR(iterations=4, steps=(1.0, 0.1), mu_min=1e-4, mu_max=1e4, mu_factor=4.0, tol=0.0, ladder=3),
+        # a switch's two solvers, each from its own table
+        "switch": mfcx.Switch(first=mfcx.ZoomLBFGS(iterations=6), then=mfcx.LBFGS(iterations=5), after=3),
     }
     want_outer = {
         "proximal": mfcx.ProximalDual(gamma=3.0),

@@ -152,8 +152,18 @@ def test_primal_dual_matches_linear_solve(reference):
 SWEPT_OUTER = {mfcx.ProximalDual: {"gamma": 50.0}}
 
 
-@pytest.mark.parametrize("outer", OUTER_LOOPS)
-@pytest.mark.parametrize("primal", PRIMAL_SOLVERS)
+def _lq_cases() -> list:
+    """Every primal solver with every outer loop; L-BFGS then iLQR (two solvers each run here with every loop) with
+    the default loop alone by default, with the others by `pytest -m slow`."""
+    cases = []
+    for p in PRIMAL_SOLVERS:
+        for o in OUTER_LOOPS:
+            marks = (pytest.mark.slow,) if p.id == "switch" and o.values[0] is not mfcx.Fallback else ()
+            cases.append(pytest.param(p.values[0], o.values[0], id=f"{p.id}-{o.id}", marks=marks))
+    return cases
+
+
+@pytest.mark.parametrize(("primal", "outer"), _lq_cases())
 def test_every_primal_solver_and_outer_loop_reaches_the_lq_optimum(primal, outer):
     """Each primal solver of the catalogue (60 inner iterations: the agents' problems are 24-dimensional convex
     quadratics) with each outer loop reaches the independent linear solve's optimum to 1e-6 (relative)."""
@@ -166,6 +176,26 @@ def test_every_primal_solver_and_outer_loop_reaches_the_lq_optimum(primal, outer
     assert sol.converged, sol.final
     theta_star = _exact_optimum(problem, x0)
     assert np.linalg.norm(sol.theta - theta_star) <= 1e-6 * np.linalg.norm(theta_star)
+
+
+def test_the_switch_runs_its_first_solver_then_the_other_by_dual_update():
+    """``Switch(LBFGS, ILQR, after=3)``: dual updates 1-3 are L-BFGS's (the same records as an L-BFGS solve, to
+    round-off: the program differs only in the carried iLQR state), and update 4 is iLQR's, which is exact in one
+    iteration on this LQ problem: every agent's own gradient at the prices it answered falls from the L-BFGS
+    updates' size to round-off (measured at their first, with 2 L-BFGS iterations per update: far above it)."""
+    problem = _lq_problem()
+    x0 = problem.initial.sample(N, seed=1)
+    lbfgs = mfcx.LBFGS(iterations=2)
+    switch = mfcx.Switch(first=lbfgs, then=mfcx.ILQR(iterations=1), after=3)
+    sol = mfcx.PrimalDual(primal=switch, tol=1e-300, max_outer=4).solve(problem, x0)
+    alone = mfcx.PrimalDual(primal=lbfgs, tol=1e-300, max_outer=3).solve(problem, x0)
+    for key in ("objective_Jr", "worst_agent_grad_norm", "dual_residual"):
+        np.testing.assert_allclose(
+            [h[key] for h in sol.history[:3]], [h[key] for h in alone.history], rtol=1e-12, err_msg=key
+        )
+    worst = [h["worst_agent_grad_norm"] for h in sol.history]
+    assert min(worst[:3]) > 1e-3 * worst[0], worst  # L-BFGS's two iterations leave the agents far from stationary
+    assert worst[3] <= 1e-9 * worst[0], worst  # iLQR's one Gauss-Newton iteration solves each LQ agent exactly
 
 
 def test_default_settings_reach_the_lq_optimum():

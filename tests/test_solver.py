@@ -9,7 +9,7 @@ import pytest
 import scipy.optimize
 
 import mfcx
-from catalogue import BACKENDS, PRIMAL_SOLVERS
+from catalogue import BACKENDS, PRIMAL_SOLVERS, slow_for, switch
 from helpers import Recorder
 from mfcx._dual import dual_matrix
 from mfcx.backends import BlockPlan
@@ -98,7 +98,7 @@ def _small_quadrotor(n_steps=10, r=16):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("make_primal", PRIMAL_SOLVERS)
+@pytest.mark.parametrize("make_primal", slow_for(PRIMAL_SOLVERS, "switch"))  # its two solvers: each tested here
 def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     """The vmapped, blocked primal step on any backend gives each agent what solving it alone gives."""
     problem = _small_quadrotor()
@@ -122,7 +122,9 @@ def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     alone = jax.jit(lambda x, th, aa: solver.minimise(mfcx.AgentProblem(problem, x, aa), th))
     for i in range(n_agents):
         theta_i = np.asarray(alone(jnp.asarray(x0[i]), jnp.asarray(theta0[i]), a))
-        np.testing.assert_allclose(batched[i], theta_i, rtol=0, atol=5e-11 if make_primal is mfcx.ILQR else 1e-11)
+        np.testing.assert_allclose(
+            batched[i], theta_i, rtol=0, atol=5e-11 if make_primal in (mfcx.ILQR, switch) else 1e-11
+        )
 
 
 def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):

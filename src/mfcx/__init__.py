@@ -84,6 +84,7 @@ from .outer import Reuse as Reuse
 from .primal import ILQR as ILQR
 from .primal import LBFGS as LBFGS
 from .primal import PrimalSolver as PrimalSolver
+from .primal import Switch as Switch
 from .primal import ZoomLBFGS as ZoomLBFGS
 
 __version__ = "0.1.0"

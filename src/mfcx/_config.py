@@ -284,6 +284,24 @@ class ILQRConfig:
 
 
 @dataclass(frozen=True)
+class SwitchConfig:
+    """``[solver.switch]``: :class:`mfcx.primal.Switch`: the primal solver ``first`` for the first ``after`` dual
+    updates of a solve, then ``then`` from the controls it reached (each with the settings of its own table)."""
+
+    KEY: ClassVar[str] = "solver.switch"
+    first: str = "lbfgs"  # the primal solver of the first dual updates
+    then: str = "ilqr"  # the primal solver after them
+    after: int = 10  # dual updates of `first` (0: `then` from the start)
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        solvers = tuple(name for name in PRIMALS if name != "switch")
+        _choice(f"{key}.first", self.first, solvers)
+        _choice(f"{key}.then", self.then, solvers)
+        _int(f"{key}.after", self.after, 0, 10_000_000)
+
+
+@dataclass(frozen=True)
 class ProximalConfig:
     """``[solver.proximal]``: :class:`mfcx.outer.ProximalDual` (the paper's proximal dual step)."""
 
@@ -380,15 +398,19 @@ class Builder:
 
 @dataclass(frozen=True)
 class NestedBuilder(Builder):
-    """A loop whose fields ``nested`` name other outer loops: each built from its own table of the solver config."""
+    """A loop (or a primal solver: ``primal``) whose fields ``nested`` name other outer loops (primal solvers): each
+    built from its own table of the solver config."""
 
     nested: tuple[str, ...] = ()
+    primal: bool = False
 
     def __call__(self, settings: object, solver: SolverConfig | None = None) -> object:
         solver = SolverConfig() if solver is None else solver
         kwargs = {f.name: getattr(settings, f.name) for f in fields(settings)}
         for name in self.nested:
-            kwargs[name] = OUTERS[kwargs[name]].build(getattr(solver, kwargs[name]), solver)
+            kwargs[name] = (PRIMALS if self.primal else OUTERS)[kwargs[name]].build(
+                getattr(solver, kwargs[name]), solver
+            )
         return self.target()(**kwargs)
 
 
@@ -405,6 +427,7 @@ PRIMALS: dict[str, Choice] = {
     "lbfgs": Choice(LBFGSConfig, Builder(".primal", "LBFGS")),
     "zoom_lbfgs": Choice(ZoomLBFGSConfig, Builder(".primal", "ZoomLBFGS")),
     "ilqr": Choice(ILQRConfig, Builder(".primal", "ILQR")),
+    "switch": Choice(SwitchConfig, NestedBuilder(".primal", "Switch", nested=("first", "then"), primal=True)),
 }
 OUTERS: dict[str, Choice] = {
     "fallback": Choice(FallbackConfig, NestedBuilder(".outer", "Fallback", nested=("first", "then"))),
@@ -433,7 +456,7 @@ class SolverConfig:
     """``[solver]``: the primal solver and outer loop by name (their settings in the tables of those names), the
     stopping rule and the batching."""
 
-    primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search) or "ilqr" (per-agent iLQR); settings in [solver.NAME]
+    primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search), "ilqr" (per-agent iLQR) or "switch" (one of them for the first dual updates, another after them); settings in [solver.NAME]
     outer: str = "fallback"  # "fallback" (anderson, then jacobi if its dual residual stalls), "anderson" (the proximal step, Anderson-accelerated), "jacobi" (descent on J_r, a proximal term on each agent's features) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
     tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
@@ -446,6 +469,7 @@ class SolverConfig:
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
     ilqr: ILQRConfig = field(default_factory=ILQRConfig)  # settings of primal = "ilqr"
+    switch: SwitchConfig = field(default_factory=SwitchConfig)  # settings of primal = "switch"
     fallback: FallbackConfig = field(default_factory=FallbackConfig)  # settings of outer = "fallback"
     anderson: AndersonConfig = field(default_factory=AndersonConfig)  # settings of outer = "anderson"
     jacobi: JacobiConfig = field(default_factory=JacobiConfig)  # settings of outer = "jacobi"
@@ -469,7 +493,7 @@ class SolverConfig:
                 )
 
     @property
-    def primal_settings(self) -> LBFGSConfig | ZoomLBFGSConfig | ILQRConfig:
+    def primal_settings(self) -> LBFGSConfig | ZoomLBFGSConfig | ILQRConfig | SwitchConfig:
         """The table of the chosen primal solver."""
         return getattr(self, self.primal)
 

@@ -183,7 +183,7 @@ def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
     ``reuse``: the stopping rule ``"auto"`` is that of a reuse (every agent's own gradient) instead of a solve's
     (the paper's averaged gradient).
     """
-    primal = PRIMALS[cfg.primal].build(cfg.primal_settings)
+    primal = PRIMALS[cfg.primal].build(cfg.primal_settings, cfg)
     outer = OUTERS[cfg.outer].build(cfg.outer_settings, cfg)
     stop = cfg.stop if cfg.stop != "auto" else ("agents" if reuse else "averaged")
     return PrimalDual(

@@ -313,11 +313,14 @@ class PrimalDual:
         if kernel_distance:
             problem.expansion.distance_kernel()  # a ValueError naming solver.jacobi.metric where there is none
 
-        def primal_step(x, th, mem, a, weight):
-            anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th), kernel_distance)
-            agent = AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight, kernel_distance)
-            th, mem = primal.step(agent, th, mem)
-            return (th, mem), *_agent_measures(problem, x, th, a, tol)
+        def primal_step_of(solver):  # the primal step of one of the solver's phases
+            def primal_step(x, th, mem, a, weight):
+                anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th), kernel_distance)
+                agent = AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight, kernel_distance)
+                th, mem = solver.step(agent, th, mem)
+                return (th, mem), *_agent_measures(problem, x, th, a, tol)
+
+            return primal_step
 
         def mfc_pass(x, th, kc):  # every agent at the prices K_r c of its swarm's mean features
             summed, maxed = _agent_measures(problem, x, th, kc, tol)
@@ -353,18 +356,20 @@ class PrimalDual:
                 out_def, [jnp.asarray(x, dtype if x.dtype.kind == "f" else None) for x in resume.outer]
             )
         shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
-        programs: dict[bool, Callable] = {}  # with and without the agents' proximal term (ProximalJacobi)
+        # one per (the agents' proximal term on or off (ProximalJacobi), the primal solver's phase (Switch))
+        programs: dict[tuple[bool, int], Callable] = {}
         late_compile = [0.0]  # a later stage's program compiles when the stage starts: its time, reported apart
 
-        def primal_program(args: tuple, shared_args: tuple) -> Callable:
-            anchored = shared_args[1] is not None
-            if anchored not in programs:
+        def primal_program(args: tuple, shared_args: tuple, it: int) -> Callable:
+            key = (shared_args[1] is not None, primal.phase(it))
+            if key not in programs:
                 t = time.perf_counter()
-                programs[anchored] = be.prepare(plan, primal_step, args, shared_args, donate=(2,))
+                step = primal_step_of(primal.in_phase(key[1]))
+                programs[key] = be.prepare(plan, step, args, shared_args, donate=(2,))
                 late_compile[0] += time.perf_counter() - t
-            return programs[anchored]
+            return programs[key]
 
-        primal_program((xs, theta, memory), shared(ostate))
+        primal_program((xs, theta, memory), shared(ostate), 1 if resume is None else len(resume.history) + 1)
         late_compile[0] = 0.0  # that one is part of compile_time below
         run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
@@ -386,7 +391,7 @@ class PrimalDual:
             theta, memory, ostate = state
             a, weight = shared(ostate)
             args = (xs, theta, memory)
-            (theta, memory), parts = primal_program(args, (a, weight))(args, (a, weight))
+            (theta, memory), parts = primal_program(args, (a, weight), it)(args, (a, weight))
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
             at_kc = combine(run_mfc((xs, theta), (kc,))[1])

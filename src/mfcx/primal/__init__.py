@@ -8,4 +8,6 @@ from ._ilqr import ILQRState as ILQRState
 from ._lbfgs import LBFGS as LBFGS
 from ._lbfgs import CurvatureMemory as CurvatureMemory
 from ._protocol import PrimalSolver as PrimalSolver
+from ._switch import Switch as Switch
+from ._switch import SwitchState as SwitchState
 from ._zoom import ZoomLBFGS as ZoomLBFGS

@@ -41,6 +41,15 @@ class PrimalSolver(eqx.Module):
     def step(self, fun: Callable[[Array], Array], theta: Array, state: object) -> tuple[Array, object]:
         """One inner budget on ``fun`` from ``theta`` with ``state``: (new controls, new state)."""
 
+    def phase(self, iteration: int) -> int:
+        """Which of the solver's phases runs dual update ``iteration`` (1, 2, ...): 0 for a solver of one phase.
+        The primal-dual loop compiles one program per phase (:class:`mfcx.primal.Switch` has two)."""
+        return 0
+
+    def in_phase(self, phase: int) -> PrimalSolver:
+        """The solver whose ``step`` runs in ``phase`` (itself for a solver of one phase), with this one's state."""
+        return self
+
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""
         return self.step(fun, theta0, self.init(theta0))[0]
