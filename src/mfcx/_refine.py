@@ -201,11 +201,12 @@ def stage_runner(
         keep = KeepLast(None if checkpointer is None else checkpointer(problem))
         seen = [0 if resume is None else resume.iteration]
         check = [False]
-        stage_solver = continued_solver(solver, loop_stage)
+        stage_solver = continued_solver(solver, loop_stage, offset[0])
+        relabel = stage_solver.outer is not solver.outer
 
         def on_record(rec: dict) -> None:
             seen[0] = rec["iteration"]
-            if stage_solver is not solver:
+            if relabel:
                 rec = rec | {"outer_stage": loop_stage}
             if callback is not None:  # numbered and timed on from the stages before
                 callback(
@@ -228,7 +229,7 @@ def stage_runner(
             checkpoint=keep,
             should_stop=stop,
         )
-        if stage_solver is not solver:  # the stage numbers of the loop it continues
+        if relabel:  # the stage numbers of the loop it continues
             sol = replace(sol, history=[rec | {"outer_stage": loop_stage} for rec in sol.history])
             sol = replace(sol, final=sol.final | {"outer_stage": loop_stage})
         return sol, keep.last, check[0] and sol.stop_reason == "interrupted"
@@ -236,11 +237,15 @@ def stage_runner(
     return run
 
 
-def continued_solver(solver, loop_stage: int):
-    """The solver of a stage after a refit made while the outer loop was in ``loop_stage``: the same solver with
-    :meth:`mfcx.OuterLoop.continued`'s loop (itself unless the loop says otherwise)."""
-    outer = solver.outer.continued(loop_stage)
-    return solver if outer is solver.outer else replace(solver, outer=outer)
+def continued_solver(solver, loop_stage: int, done: int = 0):
+    """The solver of a stage after a refit made while the outer loop was in ``loop_stage``, ``done`` dual updates
+    into the solve: the same solver with :meth:`mfcx.OuterLoop.continued`'s loop and
+    :meth:`mfcx.PrimalSolver.continued`'s primal solver (each itself unless it says otherwise; a continued primal
+    solver keeps its state's shape, so that the stage's checkpoints have the same template)."""
+    outer, primal = solver.outer.continued(loop_stage), solver.primal.continued(done)
+    if outer is solver.outer and primal is solver.primal:
+        return solver
+    return replace(solver, outer=outer, primal=primal)
 
 
 def loop_stage_of(sol: Solution) -> int:

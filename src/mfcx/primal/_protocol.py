@@ -50,6 +50,11 @@ class PrimalSolver(eqx.Module):
         """The solver whose ``step`` runs in ``phase`` (itself for a solver of one phase), with this one's state."""
         return self
 
+    def continued(self, done: int) -> PrimalSolver:
+        """The solver of a stage that starts after ``done`` dual updates of the same solve (after a refit of the
+        expansion, :mod:`mfcx._refine`, whose stage counts its updates from 1 again): itself by default."""
+        return self
+
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""
         return self.step(fun, theta0, self.init(theta0))[0]

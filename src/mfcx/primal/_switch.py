@@ -14,6 +14,7 @@ batched ``lax.cond`` would run both branches for every agent). Both solvers' sta
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
 import equinox as eqx
@@ -63,6 +64,10 @@ class Switch(PrimalSolver):
 
     def in_phase(self, phase: int) -> PrimalSolver:
         return _Phase(self, phase)
+
+    def continued(self, done: int) -> Switch:
+        """After ``done`` dual updates the switch comes ``done`` updates earlier (at once if they were more)."""
+        return self if done == 0 else replace(self, after=max(self.after - done, 0))
 
     def step(self, fun, theta: Array, state: SwitchState) -> tuple[Array, SwitchState]:
         theta, state = _Phase(self, 0).step(fun, theta, state)
