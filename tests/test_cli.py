@@ -106,7 +106,7 @@ def test_reuse_solves_fresh_agents(tmp_path, quad_run):
     assert (
         'primal = "ilqr"' in stored
         and "max_outer = 1\n" in stored
-        and 'primal = "lbfgs"' in (quad_run / "config.toml").read_text()
+        and 'primal = "auto"' in (quad_run / "config.toml").read_text()
     )
     assert len((out / "history.csv").read_text().strip().splitlines()) == 2  # the header and the one pass
     with (

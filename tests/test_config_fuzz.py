@@ -115,7 +115,7 @@ CHOICES = {
     "kernel.type": ("gaussian", "imq"),
     "features.type": ("nystrom", "neural", "rff"),
     "solver.precision": ("float32", "float64"),
-    "solver.primal": (*PRIMAL_PARTS, "switch"),
+    "solver.primal": ("auto", *PRIMAL_PARTS, "switch"),
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
@@ -167,7 +167,9 @@ PRESET_LIST = ", ".join(PRESETS)
 def test_the_fuzz_knows_every_config_field():
     assert sorted(FIELD_KEYS) == sorted(SCHEMA)  # a new field needs its ranges here
     assert sorted(TABLES) == sorted(set(TABLE_CLASSES) - set(SECTIONS))  # and a new table its name
-    assert sorted(CHOICES["solver.primal"]) == sorted(PRIMALS) and sorted(CHOICES["solver.outer"]) == sorted(OUTERS)
+    assert sorted(CHOICES["solver.primal"]) == sorted({"auto", *PRIMALS}) and sorted(CHOICES["solver.outer"]) == sorted(
+        OUTERS
+    )
     assert sorted(LOOPS) == sorted(set(OUTERS) - {"fallback"})  # a fallback runs any loop but itself
     assert sorted(PRIMAL_PARTS) == sorted(set(PRIMALS) - {"switch"})  # a switch runs any primal solver but itself
 
@@ -983,7 +985,7 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ({"solver": {"lbfgs": {"steps": []}}}, "solver.lbfgs.steps: expected a list of 1 to 64 positive"),
         (
             {"solver": {"primal": "newton"}},
-            "solver.primal: expected one of lbfgs, zoom_lbfgs, ilqr, switch, got 'newton'",
+            "solver.primal: expected one of auto, lbfgs, zoom_lbfgs, ilqr, switch, got 'newton'",
         ),
         (
             {"solver": {"ilqr": {"iterations": 0}}},
@@ -1195,7 +1197,16 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     di = build_solver(PRESETS["double-integrator"].solver)
     assert di.primal.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
     assert build_solver(PRESETS["quadrotor"].solver).primal.describe() == mfcx.LBFGS(iterations=20).describe()
+    # primal = "auto" (the presets' and the default): a reuse runs L-BFGS with the preset's table, then iLQR
+    di_reuse = build_solver(PRESETS["double-integrator"].solver, reuse=True).primal
+    assert di_reuse.describe() == mfcx.Switch(first=mfcx.LBFGS(iterations=250, gd_iterations=750)).describe()
+    assert di_reuse.describe()["then"] == mfcx.ILQR().describe() and di_reuse.describe()["after"] == 10
+    for named in ("lbfgs", "ilqr"):  # a primal solver named is the solve's and the reuse's
+        cfg = apply_overrides(PRESETS["quadrotor"], [f"solver.primal={named}"]).solver
+        assert build_solver(cfg, reuse=True).primal.describe() == build_solver(cfg).primal.describe()
+        assert type(build_solver(cfg).primal).__name__ == {"lbfgs": "LBFGS", "ilqr": "ILQR"}[named]
     for preset in PRESETS.values():
+        assert preset.solver.primal == "auto"
         assert build_solver(preset.solver).outer.describe() == mfcx.Fallback().describe()
         assert mfcx.Fallback().describe()["first"] == mfcx.AndersonDual().describe()
         assert mfcx.Fallback().describe()["then"] == mfcx.ProximalJacobi().describe()

@@ -190,13 +190,13 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
     seen = {"estimates": [], "reuses": []}
 
     def fake_estimate(cfg, exact):  # the estimate's config is what is checked; its a is never compared here
-        seen["estimates"].append((cfg.solver.primal, cfg.problem.seed))
+        seen["estimates"].append((cfg.solver.primal_name(), cfg.problem.seed))
         problem = ex.build_problem(cfg)
         sol = SimpleNamespace(a=np.zeros((problem.n, problem.r)))
         return problem, sol, {"converged": True, "outer_iterations": 1}
 
     def stop_at_reuse(problem, a, x0, cfg, progress=None):
-        seen["reuses"].append((cfg.solver.primal, cfg.problem.seed))
+        seen["reuses"].append((cfg.solver.primal_name(reuse=True), cfg.problem.seed))
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ex, "solve_config", fake_estimate)

@@ -14,6 +14,7 @@ import functools
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -196,6 +197,33 @@ def test_the_switch_runs_its_first_solver_then_the_other_by_dual_update():
     worst = [h["worst_agent_grad_norm"] for h in sol.history]
     assert min(worst[:3]) > 1e-3 * worst[0], worst  # L-BFGS's two iterations leave the agents far from stationary
     assert worst[3] <= 1e-9 * worst[0], worst  # iLQR's one Gauss-Newton iteration solves each LQ agent exactly
+
+
+def test_the_default_reuse_solver_answers_the_optimums_prices_with_the_optimum():
+    """A reuse's default primal solver (``solver.primal = "auto"``: L-BFGS for 10 passes, then iLQR), given the
+    prices of the closed-form optimum (``K_r c`` of its own features), gives every agent its optimal controls: at
+    the saddle point each agent's best response to ``a*`` is its part of ``theta*``."""
+    from mfcx._presets import build_solver
+
+    problem = _lq_problem()
+    x0 = problem.initial.sample(N, seed=1)
+    theta_star = _exact_optimum(problem, x0)
+    states = jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(jnp.asarray(x0), jnp.asarray(theta_star))
+    c = np.mean(np.asarray(jax.vmap(jax.vmap(problem.expansion.features))(states[:, 1:, :3])), axis=0)
+    a_star = c @ np.asarray(problem.expansion.K_r)
+    cfg = mfcx.preset("quadrotor")
+    solver = build_solver(cfg.solver, reuse=True)
+    assert isinstance(solver.primal, mfcx.Switch) and solver.stop == "agents"
+    assert solver.primal.first == mfcx.LBFGS(iterations=20) and solver.primal.then == mfcx.ILQR()
+    # with the preset's 20 L-BFGS iterations one pass solves these 24-dimensional quadratics; with 1 per pass the
+    # L-BFGS phase does not, and iLQR's first pass (exact on LQ) finishes them
+    for iterations, passes in ((20, 1), (1, solver.primal.after + 1)):
+        cfg_i = replace(cfg.solver, lbfgs=replace(cfg.solver.lbfgs, iterations=iterations))
+        solver = replace(build_solver(cfg_i, reuse=True), outer=mfcx.Reuse(), tol=1e-9)
+        sol = solver.solve(problem, x0, a0=a_star)
+        assert sol.converged and sol.final["unconverged_agents"] == 0, sol.final
+        assert sol.outer_iterations == passes
+        np.testing.assert_allclose(sol.theta, theta_star, rtol=0, atol=1e-8 * np.abs(theta_star).max())
 
 
 def test_default_settings_reach_the_lq_optimum():

@@ -448,6 +448,10 @@ MOVED = {
 
 
 STOPS = ("auto", "averaged", "agents")
+# solver.primal = "auto": the paper's L-BFGS for a solve; for a reuse, whose rule asks every agent to converge, L-BFGS
+# then iLQR (measured on 1,000 fresh quadrotors: L-BFGS alone used its 200 passes unconverged, iLQR alone met the
+# rule but in other local minima, 1.1 % higher J_r; README, "Both primal solvers")
+AUTO_PRIMAL = {"solve": "lbfgs", "reuse": "switch"}
 FINISHES = ("iterate", "mean_field")
 
 
@@ -456,7 +460,7 @@ class SolverConfig:
     """``[solver]``: the primal solver and outer loop by name (their settings in the tables of those names), the
     stopping rule and the batching."""
 
-    primal: str = "lbfgs"  # "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search), "ilqr" (per-agent iLQR) or "switch" (one of them for the first dual updates, another after them); settings in [solver.NAME]
+    primal: str = "auto"  # "auto" (lbfgs for a solve, switch for a reuse), "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search), "ilqr" (per-agent iLQR) or "switch" (one of them for the first dual updates, another after them); settings in [solver.NAME]
     outer: str = "fallback"  # "fallback" (anderson, then jacobi if its dual residual stalls), "anderson" (the proximal step, Anderson-accelerated), "jacobi" (descent on J_r, a proximal term on each agent's features) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
     tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
@@ -476,7 +480,7 @@ class SolverConfig:
     proximal: ProximalConfig = field(default_factory=ProximalConfig)  # settings of outer = "proximal"
 
     def __post_init__(self) -> None:
-        _choice("solver.primal", self.primal, tuple(PRIMALS))
+        _choice("solver.primal", self.primal, ("auto", *PRIMALS))
         _choice("solver.outer", self.outer, tuple(OUTERS))
         _number("solver.tol", self.tol)
         _number("solver.rtol", self.rtol, strict=False)
@@ -492,10 +496,15 @@ class SolverConfig:
                     f"solver.{name}: expected a {choice.config.__name__}, got {_show(getattr(self, name))}"
                 )
 
+    def primal_name(self, reuse: bool = False) -> str:
+        """The primal solver a solve (``reuse``: a reuse) runs: ``primal``, with ``"auto"`` resolved
+        (:data:`AUTO_PRIMAL`)."""
+        return AUTO_PRIMAL["reuse" if reuse else "solve"] if self.primal == "auto" else self.primal
+
     @property
     def primal_settings(self) -> LBFGSConfig | ZoomLBFGSConfig | ILQRConfig | SwitchConfig:
-        """The table of the chosen primal solver."""
-        return getattr(self, self.primal)
+        """The table of the primal solver a solve runs."""
+        return getattr(self, self.primal_name())
 
     @property
     def outer_settings(self) -> FallbackConfig | AndersonConfig | JacobiConfig | ProximalConfig:

@@ -44,7 +44,7 @@ def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
         replace(
             cfg,
             problem=replace(cfg.problem, n=min(cfg.problem.n, QUICK_STEPS)),
-            solver=replace(s, max_outer=outer, **{s.primal: budget}),
+            solver=replace(s, max_outer=outer, **{s.primal_name(): budget}),
         ),
         agents,
     )
@@ -327,7 +327,7 @@ def run_reuse(
             "seeds": list(seeds),
             "reuse_rule": {"stop": "agents", "tol": test_cfg.solver.tol},
             "reuse_overrides": list(reuse_overrides),
-            "reuse_primal": test_cfg.solver.primal,
+            "reuse_primal": test_cfg.solver.primal_name(reuse=True),
             "per_seed": per_seed,
             **stats,
             "reference_averaged_vs_agents": float(np.mean([s["reference_averaged_vs_agents"] for s in per_seed])),

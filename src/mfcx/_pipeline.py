@@ -73,14 +73,23 @@ def solver_for(cfg: RunConfig, *, reuse: bool = False) -> PrimalDual:
 
 
 def stop_rule(solver: PrimalDual) -> dict:
-    """The summary's record of the primal stopping rule (``stop``: ``"averaged"`` or ``"agents"``, with its
-    ``quantile``): which criterion ``converged`` refers to (both are always reported: ``primal_grad_norm`` and
-    ``unconverged_agents`` / ``worst_agent_grad_norm``)."""
+    """The summary's record of the primal solver that ran (``primal_solver``: ``solver.primal = "auto"`` is a
+    solve's L-BFGS or a reuse's L-BFGS then iLQR) and of the stopping rule (``stop``: ``"averaged"`` or
+    ``"agents"``, with its ``quantile``): which criterion ``converged`` refers to (both are always reported:
+    ``primal_grad_norm`` and ``unconverged_agents`` / ``worst_agent_grad_norm``)."""
     return (
-        {"stop": solver.stop}
+        {"primal_solver": primal_label(solver.primal), "stop": solver.stop}
         | ({"stop_quantile": solver.quantile} if solver.stop == "agents" else {})
         | ({"finish": solver.finish} if not solver.outer.needs_prices else {})
     )
+
+
+def primal_label(primal) -> str:
+    """A primal solver in a few words for the summary: its class, and a switch's two solvers and turn."""
+    settings = primal.describe()
+    if "first" in settings and "then" in settings and "after" in settings:
+        return f"{settings['first']['type']} for {settings['after']} updates, then {settings['then']['type']}"
+    return settings["type"]
 
 
 def summarise(

@@ -42,7 +42,7 @@ PRESETS: dict[str, RunConfig] = {
         problem=ProblemConfig(),
         kernel=KernelConfig(alpha1=5e4),
         features=FeaturesConfig(),
-        solver=SolverConfig(primal="lbfgs", lbfgs=LBFGSConfig(iterations=20)),
+        solver=SolverConfig(lbfgs=LBFGSConfig(iterations=20)),
     ),
     "double-integrator": RunConfig(
         name="double-integrator",
@@ -56,7 +56,7 @@ PRESETS: dict[str, RunConfig] = {
         ),
         kernel=KernelConfig(alpha1=2e5),
         features=FeaturesConfig(),
-        solver=SolverConfig(primal="lbfgs", lbfgs=LBFGSConfig(iterations=250, gd_iterations=750)),
+        solver=SolverConfig(lbfgs=LBFGSConfig(iterations=250, gd_iterations=750)),
     ),
 }
 
@@ -181,9 +181,11 @@ def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
     (:data:`mfcx._config.PRIMALS`, :data:`mfcx._config.OUTERS`), each from its own table; the tables of the
     names not chosen play no part. The per-agent primal ``tol`` keeps its default (0: every agent spends its budget).
     ``reuse``: the stopping rule ``"auto"`` is that of a reuse (every agent's own gradient) instead of a solve's
-    (the paper's averaged gradient).
+    (the paper's averaged gradient), and the primal solver ``"auto"`` a reuse's (L-BFGS, then iLQR: ``switch``)
+    instead of a solve's (the paper's L-BFGS).
     """
-    primal = PRIMALS[cfg.primal].build(cfg.primal_settings, cfg)
+    name = cfg.primal_name(reuse)
+    primal = PRIMALS[name].build(getattr(cfg, name), cfg)
     outer = OUTERS[cfg.outer].build(cfg.outer_settings, cfg)
     stop = cfg.stop if cfg.stop != "auto" else ("agents" if reuse else "averaged")
     return PrimalDual(
