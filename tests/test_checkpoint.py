@@ -490,6 +490,8 @@ def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path,
     full = tmp_path / "full"
     res = mfcx_cli("reuse", str(reference_dir), *args, "--out", str(full), "--quiet")
     assert res.returncode == 0, res.stderr
+    summary = json.loads((full / "summary.json").read_text())  # the reuse's default solver (solver.primal auto)
+    assert summary["primal_solver"] == "LBFGS for 10 updates, then ILQR", summary["primal_solver"]
     out = tmp_path / "cut"
     proc = _start("reuse", str(reference_dir), *args, "--out", str(out), "--quiet")
     _wait_for(out / "checkpoint.npz", proc)

@@ -101,7 +101,7 @@ def test_reuse_solves_fresh_agents(tmp_path, quad_run):
     res = mfcx("reuse", str(quad_run), "--agents", "6", "--seed", "3", *sets, "--out", str(out), "--quiet")
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["agents"] == 6
+    assert summary["agents"] == 6 and summary["primal_solver"] == "ILQR"
     stored = (out / "config.toml").read_text()
     assert (
         'primal = "ilqr"' in stored

@@ -25,6 +25,7 @@ from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
 from ._refine import Stage, continued_solver, solve_to_tolerance, solve_with_target, stage_runner
 from .outer import Reuse
+from .primal import Switch
 
 SUMMARY_KEYS = (
     "converged",
@@ -86,10 +87,9 @@ def stop_rule(solver: PrimalDual) -> dict:
 
 def primal_label(primal) -> str:
     """A primal solver in a few words for the summary: its class, and a switch's two solvers and turn."""
-    settings = primal.describe()
-    if "first" in settings and "then" in settings and "after" in settings:
-        return f"{settings['first']['type']} for {settings['after']} updates, then {settings['then']['type']}"
-    return settings["type"]
+    if isinstance(primal, Switch):
+        return f"{primal_label(primal.first)} for {primal.after} updates, then {primal_label(primal.then)}"
+    return type(primal).__name__
 
 
 def summarise(
