@@ -487,6 +487,7 @@ def test_progress_plain_lines_and_log(tmp_path):
 
 def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path, reference_dir):
     args = ["--agents", "24", "--seed", "5", "--checkpoint-every", "1", "--no-plots", "--no-exact"]
+    args += ["--set", "solver.max_outer=14"]  # past the default reuse solver's switch to iLQR after pass 10
     full = tmp_path / "full"
     res = mfcx_cli("reuse", str(reference_dir), *args, "--out", str(full), "--quiet")
     assert res.returncode == 0, res.stderr
