@@ -147,15 +147,17 @@ def write_shard(folder: Path, name: str, arrays: Mapping[str, np.ndarray], agent
     return {"file": name, "agents": [int(agents[0]), int(agents[1])], "sha256": digest}
 
 
-def read_shard_file(folder: Path, entry: dict) -> dict[str, np.ndarray]:
-    """The arrays of a shard file that :func:`write_shard` wrote, checked against what it returned (``entry``:
-    the file, its agents, its SHA-256 and ``"arrays"``, each entry's shape and dtype kind)."""
+def read_shard_file(folder: Path, entry: dict, schema: dict | None = None, where: object = None) -> dict:
+    """The arrays of a shard file that :func:`write_shard` wrote, checked against its index entry (``entry``: the
+    file, its agents, its SHA-256 and, when ``schema`` is not given, ``"arrays"``: each entry's shape and dtype
+    kind). ``where``: what the errors name as the file's owner (a checkpoint's path)."""
     file = Path(folder) / entry["file"]
+    if schema is None:
+        schema = {k: (tuple(shape), kind) for k, (shape, kind) in entry["arrays"].items()}
     if not file.is_file():
-        raise ValueError(f"{file}: the shard file is gone (a checkpoint removed since it was written)")
-    if _io.file_digest(file) != entry["sha256"]:
-        raise ValueError(f"{file}: not the shard file that was written (its SHA-256 differs)")
-    schema = {k: (tuple(shape), kind) for k, (shape, kind) in entry["arrays"].items()}
+        raise ValueError(f"{where or folder}: shard file {file} is missing")
+    if _io.file_digest(file) != entry.get("sha256"):
+        raise ValueError(f"{file}: not the shard this checkpoint wrote (its SHA-256 differs from the index's)")
     arrays, meta = _io.read_npz(file, SHARD_FORMAT, schema, versions=(SHARD_VERSION,))
     if meta.get("agents") != entry["agents"]:
         raise ValueError(f"{file}: agents: expected {entry['agents']}, got {meta.get('agents')!r}")
@@ -332,21 +334,13 @@ _FOLDER_NAME = re.compile(r"[\w.-]+\.shards")
 
 def _read_shard(path: Path, folder: Path, entry: dict, template: Template) -> dict[str, np.ndarray]:
     """One shard file of the checkpoint ``path``, checked against its index entry and the template."""
-    file = folder / entry["file"]
     rows = entry["agents"][1] - entry["agents"][0]
     schema: dict = {"theta": ((rows, "n", "q"), "f"), "best.theta": ((rows, "n", "q"), "f")}
     if template.start:
         schema["start"] = ((rows, "n", "q"), "f")
     for i, (shape, kind) in enumerate(template.primal):
         schema[f"primal.{i}"] = ((rows, *shape), kind)
-    if not file.is_file():
-        raise ValueError(f"{path}: shard file {file} is missing")
-    if _io.file_digest(file) != entry.get("sha256"):
-        raise ValueError(f"{file}: not the shard this checkpoint wrote (its SHA-256 differs from the index's)")
-    arrays, meta = _io.read_npz(file, SHARD_FORMAT, schema, versions=(SHARD_VERSION,))
-    if meta.get("agents") != entry["agents"]:
-        raise ValueError(f"{file}: agents: expected {entry['agents']}, got {meta.get('agents')!r}")
-    return arrays
+    return read_shard_file(folder, entry, schema, where=path)
 
 
 @dataclass(frozen=True)
