@@ -38,20 +38,22 @@ def toy_quad_run(tmp_path_factory):
 
 # The files whose tests take longest (measured: minutes each on 2 cores), handed out first: with --dist loadfile
 # a worker takes a whole file, so a long file collected last runs alone at the end while the other worker idles.
-LONG_FILES = (  # seconds of each file's tests in one default run on 2 cores (this release)
-    "test_checkpoint.py",  # 249
-    "test_refine_runs.py",  # 142
-    "test_experiments.py",  # 133
-    "test_linear_quadratic.py",  # 127
-    "test_solver.py",  # 120
-    "test_ray.py",  # 105
-    "test_ilqr.py",  # 89
-    "test_outer_loops.py",  # 82
-    "test_stream.py",  # 73
-    "test_nystrom.py",  # 56
-    "test_cli.py",  # 53
-    "test_plots.py",  # 47
-    "test_x0.py",  # 45
+LONG_FILES = (  # seconds of each file's tests in one default run on 2 cores (this release, on a slow day)
+    "test_checkpoint.py",  # 388
+    "test_linear_quadratic.py",  # 208
+    "test_ray.py",  # 203
+    "test_solver.py",  # 158
+    "test_experiments.py",  # 154
+    "test_refine_runs.py",  # 150
+    "test_stream.py",  # 138
+    "test_ilqr.py",  # 125
+    "test_outer_loops.py",  # 106
+    "test_nystrom.py",  # 96
+    "test_plots.py",  # 86
+    "test_cli.py",  # 76
+    "test_x0.py",  # 76
+    "test_report.py",  # 68
+    "test_stop_rule.py",  # 63
 )
 
 

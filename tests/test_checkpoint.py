@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop, switch
+from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
 from mfcx._agent import agent_cost
@@ -215,6 +215,7 @@ def test_sigkill_between_the_temporary_checkpoint_and_its_rename_keeps_the_old_o
     assert _tmp_files(out) == []  # the resume removed what the killed writer left behind
 
 
+@pytest.mark.slow  # 35 s; by default a SIGINT stops and resumes a real reuse process (below) and SIGTERM a solve
 def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, reference):
     out = tmp_path / "run"
     proc = _start("solve", "quadrotor", *LONG, "--out", str(out))
@@ -290,14 +291,16 @@ SWITCH_AFTER_RESUME = {mfcx.Fallback: {"patience": 6, "progress": 1e-9}}
 
 
 def _resume_cases() -> list:
-    """Run by default: the shipped primal solvers (L-BFGS, iLQR, L-BFGS then iLQR) with the default outer loop (Fallback: the
-    largest state, holding an AndersonDual and a ProximalJacobi state, with its switch and restart after the
-    resume), and L-BFGS with Reuse; the other pairs (optax's zoom L-BFGS, the paper's ProximalDual, whose state is
-    ``a`` alone, ...) by `pytest -m slow` (each case is mostly compilation: 15-45 s on 2 cores)."""
+    """Run by default: the shipped primal solvers (L-BFGS, iLQR) with the default outer loop (Fallback: the largest
+    state, holding an AndersonDual and a ProximalJacobi state, with its switch and restart after the resume), and
+    L-BFGS with Reuse; the other pairs (L-BFGS then iLQR, optax's zoom L-BFGS, the paper's ProximalDual, whose
+    state is ``a`` alone, ...) by `pytest -m slow` (each case is mostly compilation: 15-45 s on 2 cores). The
+    switch's resume runs by default from the command line: the checkpointed reuse below resumes the default reuse
+    solver, L-BFGS then iLQR, and goes past its switch."""
     cases = []
     for p in PRIMAL_SOLVERS:
         for o in REUSE_TOO:
-            shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR, switch)
+            shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR)
             default = (shipped and o.values[0] is mfcx.Fallback) or (
                 p.values[0] is mfcx.LBFGS and o.values[0] is mfcx.Reuse
             )

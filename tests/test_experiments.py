@@ -122,9 +122,9 @@ def check_kernel_fit(out, stdout: str) -> None:
         pytest.param("quad-1k", marks=pytest.mark.slow),
         pytest.param("quad-5k", marks=pytest.mark.slow),
         "coupled-vs-pd",
-        # the reuse experiment runs in full (its estimates, reuses and results, checked by check_reuse) in
-        # test_an_interrupted_reuse_experiment_goes_on_from_its_cache; its command line by `pytest -m slow`
-        pytest.param("reuse", marks=pytest.mark.slow),
+        # the reuse experiment's command line, its estimates, reuses and results (check_reuse); its cache after an
+        # interruption by `pytest -m slow` (test_an_interrupted_reuse_experiment_goes_on_from_its_cache)
+        "reuse",
         "interaction-timing",
         "kernel-fit",
     ],
@@ -147,6 +147,7 @@ def test_every_experiment_runs_at_toy_size(tmp_path, name):
     assert f"results                          {out}" in res.stdout
 
 
+@pytest.mark.slow  # two reuse experiments (80 s on 2 cores); the experiment itself runs by default (above)
 def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkeypatch):
     """A reuse experiment stopped after its estimates (here: the first reuse raises) keeps them in its cache; run
     again, it takes them from there (no solve) and ends with the same metrics as a run that was never stopped."""

@@ -52,8 +52,17 @@ def test_ilqr_is_exact_in_one_iteration_on_the_lq_agent():
     np.testing.assert_allclose(np.asarray(got), theta_star, rtol=0, atol=1e-9 * np.abs(theta_star).max())
 
 
-@pytest.mark.parametrize("anchored", [False, "features", "kernel", "neural"])
-@pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])
+# every anchor on both presets; the quadrotor's "features" and "kernel" anchors (each metric is also checked on
+# the double integrator here, by default) by `pytest -m slow`
+MODEL_CASES = [
+    pytest.param(preset, anchored, id=f"{preset}-{anchored}", marks=slow)
+    for preset in ("quadrotor", "double-integrator")
+    for anchored in (False, "features", "kernel", "neural")
+    for slow in [(pytest.mark.slow,) if preset == "quadrotor" and anchored in ("features", "kernel") else ()]
+]
+
+
+@pytest.mark.parametrize(("preset", "anchored"), MODEL_CASES)
 def test_the_model_differentiates_the_features_in_positions_to_the_full_hessian(preset, anchored):
     """``linearise`` takes the features' derivatives in the position coordinates alone
     (:meth:`mfcx.AgentProblem.stage_derivatives`): its gradients and Hessians equal ``jax.grad``/``jax.hessian`` of
@@ -147,7 +156,7 @@ def test_the_riccati_step_is_the_newton_step_of_the_gauss_newton_model():
     assert float(expected) == pytest.approx(float(g @ newton), rel=1e-8)
 
 
-@pytest.mark.parametrize("seed", [3, 4])
+@pytest.mark.parametrize("seed", [3, pytest.param(4, marks=pytest.mark.slow)])  # seed 4: -m slow
 def test_ilqr_matches_a_tight_lbfgs_solve_of_the_same_quadrotor_agent(seed):
     """The per-agent minimum: iLQR's cost within 1e-8 (relative) of 2,000 L-BFGS iterations from the same start,
     and a gradient near zero (measured: costs equal to 1e-14, gradient norms 2e-6 and 1e-12 after 60 iterations).

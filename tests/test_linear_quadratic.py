@@ -154,12 +154,14 @@ SWEPT_OUTER = {mfcx.ProximalDual: {"gamma": 50.0}}
 
 
 def _lq_cases() -> list:
-    """Every primal solver with every outer loop; L-BFGS then iLQR (two solvers each run here with every loop) with
-    the default loop alone by default, with the others by `pytest -m slow`."""
+    """Every primal solver with every outer loop. L-BFGS then iLQR (two solvers each run here with every loop) and
+    optax's zoom L-BFGS (not a default anywhere) with the default loop alone by default, with the others by
+    `pytest -m slow`."""
     cases = []
     for p in PRIMAL_SOLVERS:
         for o in OUTER_LOOPS:
-            marks = (pytest.mark.slow,) if p.id == "switch" and o.values[0] is not mfcx.Fallback else ()
+            second = p.id in ("switch", "zoom-lbfgs") and o.values[0] is not mfcx.Fallback
+            marks = (pytest.mark.slow,) if second else ()
             cases.append(pytest.param(p.values[0], o.values[0], id=f"{p.id}-{o.id}", marks=marks))
     return cases
 

@@ -183,6 +183,7 @@ def test_an_unconverged_solve_returns_its_best_iterate():
     assert "best_iteration" not in stopped.final
 
 
+@pytest.mark.slow  # an option, not a default (23 s on 2 cores)
 def test_the_kernel_metric_needs_features_that_contract_the_kernel():
     """``metric = "kernel"`` with the paper's network: a clear error naming the setting, before any work; with
     Nystrom features a short solve runs, with the same first update as the features' metric (the loop's first

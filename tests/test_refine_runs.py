@@ -122,6 +122,7 @@ SWITCHED = {
 }
 
 
+@pytest.mark.slow  # 90 s on 2 cores; the refit's resume by default: test_a_crash_between_stages_resumes_...
 def test_a_refit_after_the_switch_goes_on_with_the_descent_loop_and_resumes_bit_for_bit(tmp_path):
     cfg = from_dict(SWITCHED, PRESETS["quadrotor"])
     problem, sol, summary = solve_in_dir(cfg, tmp_path / "ref", exact=False)

@@ -97,8 +97,18 @@ def _small_quadrotor(n_steps=10, r=16):
     return mfcx.build_problem(cfg)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("make_primal", slow_for(PRIMAL_SOLVERS, "switch"))  # its two solvers: each tested here
+def _batched_cases() -> list:
+    """Every primal solver on every backend, but L-BFGS then iLQR (its two solvers: each tested here) and optax's
+    zoom L-BFGS (not a default anywhere) on the first backend alone by default, on the others by `pytest -m slow`."""
+    cases = []
+    for p in slow_for(PRIMAL_SOLVERS, "switch"):
+        for i, b in enumerate(BACKENDS):
+            marks = (*p.marks, *((pytest.mark.slow,) if p.id == "zoom-lbfgs" and i > 0 else ()))
+            cases.append(pytest.param(p.values[0], b.values[0], id=f"{p.id}-{b.id}", marks=marks))
+    return cases
+
+
+@pytest.mark.parametrize(("make_primal", "backend"), _batched_cases())
 def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     """The vmapped, blocked primal step on any backend gives each agent what solving it alone gives."""
     problem = _small_quadrotor()
@@ -148,7 +158,7 @@ STALLS = pytest.mark.xfail(
 )
 
 
-@pytest.mark.parametrize("alpha1", [1e3, pytest.param(2e3, marks=STALLS)])
+@pytest.mark.parametrize("alpha1", [1e3, pytest.param(2e3, marks=(STALLS, pytest.mark.slow))])  # the stall: -m slow
 def test_primal_dual_and_coupled_agree_at_small_N(alpha1):
     """Same stationary point from both methods (the double integrator: convex private costs, mild interaction).
 

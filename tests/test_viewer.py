@@ -360,6 +360,7 @@ def test_page_draws_and_the_slider_redraws(browser, quad_run, quad_page):
     assert severe(browser) == []
 
 
+@pytest.mark.slow  # the 5,000-agent page is also loaded and timed by benchmarks/viewer.py
 def test_5000_agents_51_steps_load_and_redraw(browser, tmp_path):
     """At 5,000 agents x 51 steps the page loads and each slider move redraws once, to that step's positions and
     colours (how fast is benchmarks/viewer.py's business: 0.44 s median there, 0.5-0.9 s beside other tests)."""
