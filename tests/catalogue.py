@@ -44,6 +44,21 @@ BACKENDS = [
 ]
 
 
+def _slow_if(condition: bool) -> tuple:
+    return (pytest.mark.slow,) if condition else ()
+
+
+def pairs(firsts: list, seconds: list, slow=lambda first, second: False) -> list:
+    """Every (first, second) pair of two catalogues as one parameter, id ``"first-second"``, with both entries'
+    marks, and marked slow (run by `pytest -m slow`, not by default) where ``slow(first, second)`` holds (called
+    with the two ParameterSets)."""
+    return [
+        pytest.param(*a.values, *b.values, id=f"{a.id}-{b.id}", marks=(*a.marks, *b.marks, *_slow_if(slow(a, b))))
+        for a in firsts
+        for b in seconds
+    ]
+
+
 def slow_for(params: list, *ids: str) -> list:
     """``params`` with those whose id is one of ``ids`` marked slow (run by `pytest -m slow`, not by default)."""
     return [pytest.param(*p.values, id=p.id, marks=pytest.mark.slow) if p.id in ids else p for p in params]

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop
+from catalogue import BIT_REPRODUCIBLE, PRIMAL_SOLVERS, REUSE_TOO, outer_loop, pairs
 from helpers import ENV
 from helpers import mfcx as mfcx_cli
 from mfcx._agent import agent_cost
@@ -297,16 +297,12 @@ def _resume_cases() -> list:
     state is ``a`` alone, ...) by `pytest -m slow` (each case is mostly compilation: 15-45 s on 2 cores). The
     switch's resume runs by default from the command line: the checkpointed reuse below resumes the default reuse
     solver, L-BFGS then iLQR, and goes past its switch."""
-    cases = []
-    for p in PRIMAL_SOLVERS:
-        for o in REUSE_TOO:
-            shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR)
-            default = (shipped and o.values[0] is mfcx.Fallback) or (
-                p.values[0] is mfcx.LBFGS and o.values[0] is mfcx.Reuse
-            )
-            marks = () if default else (pytest.mark.slow,)
-            cases.append(pytest.param(p.values[0], o.values[0], id=f"{p.id}-{o.id}", marks=marks))
-    return cases
+
+    def default(p, o) -> bool:
+        shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR)
+        return (shipped and o.values[0] is mfcx.Fallback) or (p.values[0] is mfcx.LBFGS and o.values[0] is mfcx.Reuse)
+
+    return pairs(PRIMAL_SOLVERS, REUSE_TOO, slow=lambda p, o: not default(p, o))
 
 
 @pytest.mark.parametrize(("primal", "outer"), _resume_cases())

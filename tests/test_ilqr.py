@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import mfcx
+from catalogue import pairs
 from mfcx._agent import rollout as mfcx_rollout
 from mfcx._agent import step_anchors
 from mfcx.primal._ilqr import _rollout, backward, linearise
@@ -54,12 +55,11 @@ def test_ilqr_is_exact_in_one_iteration_on_the_lq_agent():
 
 # every anchor on both presets; the quadrotor's "features" and "kernel" anchors (each metric is also checked on
 # the double integrator here, by default) by `pytest -m slow`
-MODEL_CASES = [
-    pytest.param(preset, anchored, id=f"{preset}-{anchored}", marks=slow)
-    for preset in ("quadrotor", "double-integrator")
-    for anchored in (False, "features", "kernel", "neural")
-    for slow in [(pytest.mark.slow,) if preset == "quadrotor" and anchored in ("features", "kernel") else ()]
-]
+MODEL_CASES = pairs(
+    [pytest.param(p, id=p) for p in ("quadrotor", "double-integrator")],
+    [pytest.param(a, id=str(a)) for a in (False, "features", "kernel", "neural")],
+    slow=lambda p, a: p.id == "quadrotor" and a.id in ("features", "kernel"),
+)
 
 
 @pytest.mark.parametrize(("preset", "anchored"), MODEL_CASES)

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from catalogue import OUTER_LOOPS, PRIMAL_SOLVERS, outer_loop
+from catalogue import OUTER_LOOPS, PRIMAL_SOLVERS, outer_loop, pairs
 from helpers import Recorder
 from mfcx._agent import agent_cost
 from mfcx.backends import BlockPlan
@@ -153,20 +153,16 @@ def test_primal_dual_matches_linear_solve(reference):
 SWEPT_OUTER = {mfcx.ProximalDual: {"gamma": 50.0}}
 
 
-def _lq_cases() -> list:
-    """Every primal solver with every outer loop. L-BFGS then iLQR (two solvers each run here with every loop) and
-    optax's zoom L-BFGS (not a default anywhere) with the default loop alone by default, with the others by
-    `pytest -m slow`."""
-    cases = []
-    for p in PRIMAL_SOLVERS:
-        for o in OUTER_LOOPS:
-            second = p.id in ("switch", "zoom-lbfgs") and o.values[0] is not mfcx.Fallback
-            marks = (pytest.mark.slow,) if second else ()
-            cases.append(pytest.param(p.values[0], o.values[0], id=f"{p.id}-{o.id}", marks=marks))
-    return cases
+# every primal solver with every outer loop; L-BFGS then iLQR (two solvers each run here with every loop) and
+# optax's zoom L-BFGS (not a default anywhere) with the default loop alone by default, the others by `pytest -m slow`
+LQ_CASES = pairs(
+    PRIMAL_SOLVERS,
+    OUTER_LOOPS,
+    slow=lambda p, o: p.id in ("switch", "zoom-lbfgs") and o.values[0] is not mfcx.Fallback,
+)
 
 
-@pytest.mark.parametrize(("primal", "outer"), _lq_cases())
+@pytest.mark.parametrize(("primal", "outer"), LQ_CASES)
 def test_every_primal_solver_and_outer_loop_reaches_the_lq_optimum(primal, outer):
     """Each primal solver of the catalogue (60 inner iterations: the agents' problems are 24-dimensional convex
     quadratics) with each outer loop reaches the independent linear solve's optimum to 1e-6 (relative)."""

@@ -9,7 +9,7 @@ import pytest
 import scipy.optimize
 
 import mfcx
-from catalogue import BACKENDS, PRIMAL_SOLVERS, slow_for, switch
+from catalogue import BACKENDS, PRIMAL_SOLVERS, pairs, slow_for, switch
 from helpers import Recorder
 from mfcx._dual import dual_matrix
 from mfcx.backends import BlockPlan
@@ -97,18 +97,14 @@ def _small_quadrotor(n_steps=10, r=16):
     return mfcx.build_problem(cfg)
 
 
-def _batched_cases() -> list:
-    """Every primal solver on every backend, but L-BFGS then iLQR (its two solvers: each tested here) and optax's
-    zoom L-BFGS (not a default anywhere) on the first backend alone by default, on the others by `pytest -m slow`."""
-    cases = []
-    for p in slow_for(PRIMAL_SOLVERS, "switch"):
-        for i, b in enumerate(BACKENDS):
-            marks = (*p.marks, *((pytest.mark.slow,) if p.id == "zoom-lbfgs" and i > 0 else ()))
-            cases.append(pytest.param(p.values[0], b.values[0], id=f"{p.id}-{b.id}", marks=marks))
-    return cases
+# every primal solver on every backend, but L-BFGS then iLQR (its two solvers: each tested here) and optax's zoom
+# L-BFGS (not a default anywhere) on the first backend alone by default, on the others by `pytest -m slow`
+BATCHED_CASES = pairs(
+    slow_for(PRIMAL_SOLVERS, "switch"), BACKENDS, slow=lambda p, b: p.id == "zoom-lbfgs" and b.id != BACKENDS[0].id
+)
 
 
-@pytest.mark.parametrize(("make_primal", "backend"), _batched_cases())
+@pytest.mark.parametrize(("make_primal", "backend"), BATCHED_CASES)
 def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     """The vmapped, blocked primal step on any backend gives each agent what solving it alone gives."""
     problem = _small_quadrotor()
