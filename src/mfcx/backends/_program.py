@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 
 from ._blocks import block_partials
@@ -24,16 +25,24 @@ def block_program(fn: PerAgent, n_args: int) -> Callable:
     def program(count, mask, *rest):
         agent_args, shared_args = rest[:n_args], rest[n_args:]
 
-        def block(i):
+        def block(i, mask, agent_args, shared_args):
             m = jax.lax.dynamic_index_in_dim(mask, i, keepdims=False)
             one = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), agent_args)
             kept, summed, maxed = jax.vmap(lambda *ag: fn(*ag, *shared_args))(*one)
             return kept, block_partials(summed, maxed, m)
 
-        def body(i, out):
-            return jax.tree.map(lambda o, r: jax.lax.dynamic_update_index_in_dim(o, r, i, 0), out, block(i))
+        # The block is traced ONCE, for its output shapes and its body together, and the loop runs that jaxpr: a
+        # block traced again inside the loop (after an eval_shape for the shapes) doubled every solve's tracing.
+        inputs = (jax.ShapeDtypeStruct((), jnp.result_type(count)), mask, agent_args, shared_args)  # i: count's type
+        traced, shapes = jax.make_jaxpr(block, return_shape=True)(*inputs)
+        run_block = jax.extend.core.jaxpr_as_fun(traced)
+        out_def = jax.tree.structure(shapes)
 
-        blank = jax.tree.map(lambda s: jnp.zeros((mask.shape[0], *s.shape), s.dtype), jax.eval_shape(block, 0))
+        def body(i, out):
+            one = jax.tree.unflatten(out_def, run_block(*jax.tree.leaves((i, mask, agent_args, shared_args))))
+            return jax.tree.map(lambda o, r: jax.lax.dynamic_update_index_in_dim(o, r, i, 0), out, one)
+
+        blank = jax.tree.map(lambda s: jnp.zeros((mask.shape[0], *s.shape), s.dtype), shapes)
         return jax.lax.fori_loop(0, count, body, blank)
 
     return program
