@@ -8,6 +8,11 @@ os.environ.setdefault("MFCX_COMPILATION_CACHE", "off")
 # small programs that then run for milliseconds. Measured on 2 cores, the whole run: 790 s against 901 s. The
 # results are the same programs' (the tests' tolerances hold either way); `XLA_FLAGS= pytest` compiles as users do.
 # Set before JAX starts, and inherited by the command-line tests' subprocesses.
+# Not also --xla_cpu_use_fusion_emitters=false: measured, it cuts a toy solve's time by about 40 % and (with
+# block_program's single trace) the whole run from 1,122 to 907 s, an hour apart; but its fusions differ between
+# a batched and a single-agent program and between backends in the last bits, which seven tests of bit-identical
+# iterates (test_solver, test_ray, the LQ reuse) catch. Users compile with XLA's defaults, which give the same
+# bits, and those tests must check that.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 _OWN_CACHE = "MFCX_TEST_JAX_CACHE" not in os.environ  # helpers makes the session's cache folder, shared by workers
 
