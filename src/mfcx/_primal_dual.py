@@ -322,9 +322,8 @@ class PrimalDual:
 
             return primal_step
 
-        def mfc_pass(x, th, kc):  # every agent at the prices K_r c of its swarm's mean features
-            summed, maxed = _agent_measures(problem, x, th, kc, tol)
-            return None, {"sq_mfc": summed["sq"], "unconverged_mfc": summed["unconverged"]}, {"sq_mfc": maxed["sq"]}
+        def measure_pass(x, th, prices):  # every agent's measures at given prices: K_r c (the MFC pass), or 0 (a0)
+            return None, *_agent_measures(problem, x, th, prices, tol)
 
         feature_mean = jax.jit(lambda feats: (feats / n_agents, (feats / n_agents) @ K_r))
         measures = jax.jit(lambda tot, sq_mfc, a, c, kc: _measures(problem, n_agents, tot, sq_mfc, a, c, kc))
@@ -338,13 +337,12 @@ class PrimalDual:
         if outer.may_restart:  # the controls a restart goes back to (theta itself is never donated)
             start = theta if resume is None else be.place(plan, np.asarray(resume.start), dtype)
         init_memory = be.prepare(plan, lambda th: (primal.init(th), {}, {}), (theta,), ())
+        # one program for both passes over the swarm at given prices (a program fewer to trace and compile)
+        run_measures = be.prepare(plan, measure_pass, (xs, theta), (zero,))
         if resume is None:
             memory = init_memory((theta,), ())[0]
             if a0 is None:
-                run = be.prepare(
-                    plan, lambda x, th, a: (None, *_agent_measures(problem, x, th, a, tol)), (xs, theta), (zero,)
-                )
-                a0 = np.asarray(feature_mean(combine(run((xs, theta), (zero,))[1])["feats"])[1])
+                a0 = np.asarray(feature_mean(combine(run_measures((xs, theta), (zero,))[1])["feats"])[1])
             a0 = jnp.asarray(v.finite_array("a", a0, (problem.n, problem.r)), dtype)
             ostate = outer.init(problem, a0)
         else:
@@ -371,7 +369,6 @@ class PrimalDual:
 
         primal_program((xs, theta, memory), shared(ostate), 1 if resume is None else len(resume.history) + 1)
         late_compile[0] = 0.0  # that one is part of compile_time below
-        run_mfc = be.prepare(plan, mfc_pass, (xs, theta), (zero,))
         compile_time = time.perf_counter() - t_compile
 
         history0 = [] if resume is None else resume.history[:1]  # the first record: the relative criteria's scale
@@ -394,8 +391,8 @@ class PrimalDual:
             (theta, memory), parts = primal_program(args, (a, weight), it)(args, (a, weight))
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
-            at_kc = combine(run_mfc((xs, theta), (kc,))[1])
-            m = measures(tot, at_kc["sq_mfc"], a, c, kc)
+            at_kc = combine(run_measures((xs, theta), (kc,))[1])
+            m = measures(tot, at_kc["sq"], a, c, kc)
             rec = {
                 "primal_grad_norm": float(m.primal),
                 "dual_residual": float(m.dual),
@@ -421,9 +418,9 @@ class PrimalDual:
                 pair = rec | {
                     "primal_grad_norm": rec["mfc_grad_norm"],
                     "dual_residual": float(dual_residual(kc, c, K_r)),
-                    "worst_agent_grad_norm": float(np.sqrt(at_kc["max_sq_mfc"])),
+                    "worst_agent_grad_norm": float(np.sqrt(at_kc["max_sq"])),
                     "lagrangian": rec["objective_Jr"],
-                    "unconverged_agents": int(at_kc["unconverged_mfc"]),
+                    "unconverged_agents": int(at_kc["unconverged"]),
                     "mean_field_prices": 1,
                 }
                 kc_norm = float(jnp.max(jnp.linalg.norm(kc, axis=-1))) if self.rtol else 0.0
