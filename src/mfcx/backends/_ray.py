@@ -111,9 +111,9 @@ class _Shard:
         jitted = jax.jit(program, donate_argnums=tuple(2 + i for i in donate))
         count, mask = jnp.asarray(count), jnp.asarray(mask)
         args = self._resolve(keys)
-        compiled = jitted.lower(count, mask, *args, *shared).compile()
-        self.programs[pid] = (compiled, count, mask, donate)
-        kept, _ = jax.eval_shape(program, count, mask, *args, *shared)
+        lowered = jitted.lower(count, mask, *args, *shared)
+        self.programs[pid] = (lowered.compile(), count, mask, donate)
+        kept, _ = lowered.out_info  # the outputs' shapes from the trace just made (not a second trace)
         leaves, treedef = jax.tree.flatten(kept)
         skeleton = jax.tree.unflatten(treedef, list(range(len(leaves))))  # the kept outputs' structure, numbered
         # the arguments' shapes: what a replacement prepares the same program from, once these arrays are gone
