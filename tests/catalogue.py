@@ -44,16 +44,17 @@ BACKENDS = [
 ]
 
 
-def _slow_if(condition: bool) -> tuple:
-    return (pytest.mark.slow,) if condition else ()
-
-
 def pairs(firsts: list, seconds: list, slow=lambda first, second: False) -> list:
     """Every (first, second) pair of two catalogues as one parameter, id ``"first-second"``, with both entries'
     marks, and marked slow (run by `pytest -m slow`, not by default) where ``slow(first, second)`` holds (called
     with the two ParameterSets)."""
     return [
-        pytest.param(*a.values, *b.values, id=f"{a.id}-{b.id}", marks=(*a.marks, *b.marks, *_slow_if(slow(a, b))))
+        pytest.param(
+            *a.values,
+            *b.values,
+            id=f"{a.id}-{b.id}",
+            marks=(*a.marks, *b.marks, *((pytest.mark.slow,) if slow(a, b) else ())),
+        )
         for a in firsts
         for b in seconds
     ]
