@@ -206,3 +206,45 @@ def test_the_line_search_never_increases_an_agents_cost(obstacles, ladder):
 def test_ilqr_refuses_an_objective_without_stages():
     with pytest.raises(ValueError, match="ILQR needs the agent's problem in stages"):
         mfcx.ILQR().minimise(lambda th: jnp.sum(th**2), jnp.zeros((3, 2)))
+
+
+@pytest.mark.parametrize("solver", [mfcx.LBFGS(iterations=24), mfcx.ILQR(iterations=8)], ids=lambda s: type(s).__name__)
+def test_a_per_agent_tol_stops_each_agent_on_its_own_whatever_its_batch(solver):
+    """``tol`` > 0 (what a reuse runs with): three quadrotor agents in one vmapped batch. The first starts at its
+    own minimiser (within tol): it takes no step and keeps its solver state, bit for bit. Each agent ends where it
+    ends alone (the batch's loop runs on until its last agent stops; a stopped agent is left as it was), and the
+    agent that stops mid-budget ends within tol at another point than the full budget would have taken it to."""
+    problem = _small_quadrotor(10)
+    rng = np.random.default_rng(5)
+    a = jnp.asarray(rng.normal(size=(problem.n, problem.r)) * 3.0)
+    x0 = jnp.asarray(problem.initial.sample(3, seed=2))
+    hover = jnp.broadcast_to(jnp.asarray([9.81, 0.0, 0.0, 0.0]), (problem.n, 4))
+    agent = lambda x: mfcx.AgentProblem(problem, x, a)  # noqa: E731
+    grad_norm = lambda x, th: float(jnp.linalg.norm(jax.grad(agent(x))(th)))  # noqa: E731
+
+    def step(s, x, th, st):
+        return s.step(agent(x), th, st)
+
+    full = replace(solver, tol=0.0)
+    minimiser = jax.jit(lambda th: mfcx.ILQR(iterations=40).minimise(agent(x0[0]), th))(hover)
+    # tol: a little above what agent 1 reaches after a third of the budget without a tol (so that it stops
+    # mid-budget, and not on a knife edge that the batch's round-off could decide otherwise)
+    third = jax.jit(lambda th: replace(full, iterations=solver.iterations // 3).minimise(agent(x0[1]), th))(hover)
+    tol = max(grad_norm(x0[1], third) * (1 + 1e-6), 2 * grad_norm(x0[0], minimiser))
+    solver = replace(solver, tol=tol)
+    starts = jnp.stack([minimiser, hover, hover])
+    states = jax.vmap(solver.init)(starts)
+    batched, batched_states = jax.jit(jax.vmap(lambda x, th, st: step(solver, x, th, st)))(x0, starts, states)
+    for i in range(3):
+        one = jax.tree.map(lambda leaf, i=i: leaf[i], states)
+        alone, alone_state = jax.jit(lambda x, th, st: step(solver, x, th, st))(x0[i], starts[i], one)
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(alone), rtol=1e-9, atol=1e-9)
+        for got, want in zip(jax.tree.leaves(batched_states), jax.tree.leaves(alone_state), strict=True):
+            np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want), rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(batched[0]), np.asarray(minimiser))  # no step: the start, bit for bit
+    for got, want in zip(jax.tree.leaves(batched_states), jax.tree.leaves(states), strict=True):
+        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+    assert grad_norm(x0[1], batched[1]) <= tol * (1 + 1e-9)
+    budget, _ = jax.jit(lambda th, st: step(full, x0[1], th, st))(hover, solver.init(hover))
+    assert float(jnp.max(jnp.abs(budget - batched[1]))) > 1e-6  # it did stop: the full budget goes further
+    assert float(agent(x0[1])(batched[1])) < float(agent(x0[1])(hover))

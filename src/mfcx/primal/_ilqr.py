@@ -24,8 +24,9 @@ One iteration for ONE agent (:class:`mfcx.AgentProblem`: ``z_{k+1} = f_k(z_k, u_
 
 The exact gradient of the cost with respect to the controls (``l_u + B^T lambda'`` with the costate
 ``lambda = l_z + A^T lambda'``) is computed in the same backward pass: an agent whose gradient norm is at most
-``tol`` takes no step. The iteration count is fixed (``lax.scan``), so a vmapped batch costs the same for every
-agent. On a linear-quadratic agent (linear dynamics, quadratic costs, affine features) with ``mu = 0`` the first
+``tol`` takes no step and stops (with ``tol`` > 0 it is checked before the first iteration too). The budget is
+fixed and the same for every agent; a vmapped batch runs until its last agent has stopped or spent it, and a
+stopped agent is left as it was, so each agent's result does not depend on the agents beside it. On a linear-quadratic agent (linear dynamics, quadratic costs, affine features) with ``mu = 0`` the first
 full step is the exact minimiser.
 
 At a face of the paper's box-gated obstacles (an indicator times a Gaussian), the gate's derivative is zero:
@@ -198,6 +199,14 @@ def forward(agent, zs: Array, us: Array, k: Array, K: Array, alpha: Array) -> tu
     return u_new, jnp.sum(costs) + cost_n(z_n)
 
 
+def _within(fun, us: Array, tol: float) -> Array:
+    """Whether the agent's gradient at ``us`` is already within ``tol`` (then it takes no iteration at all). Checked
+    only for ``tol > 0``, at the cost of one value and gradient: with tol 0 an agent never stops early."""
+    if tol <= 0:
+        return jnp.zeros((), bool)
+    return jnp.linalg.norm(jax.grad(fun)(us)) <= tol
+
+
 class ILQR(PrimalSolver):
     """Per-agent iLQR with a parallel line search and an adaptive Levenberg-Marquardt term (see the module).
 
@@ -243,7 +252,7 @@ class ILQR(PrimalSolver):
 
         ladder = self.mu_factor ** jnp.arange(self.ladder, dtype=theta.dtype)
 
-        def iteration(carry, _):
+        def iteration(carry):
             us, mu = carry
             zs = _rollout(f, fun.x0, us)
             cost = _total(cost_k, cost_n, zs, us)
@@ -269,7 +278,14 @@ class ILQR(PrimalSolver):
             shrunk = jnp.where(mu / self.mu_factor < self.mu_min, 0.0, mu / self.mu_factor)
             grown = jnp.clip(jnp.maximum(mu * self.mu_factor, self.mu_min), 0.0, self.mu_max)
             mu_new = jnp.where(ok, shrunk, jnp.where(moving, grown, mu))
-            return (us_new, mu_new.astype(mu.dtype)), None
+            return us_new, mu_new.astype(mu.dtype), ~moving
 
-        (theta, mu), _ = jax.lax.scan(iteration, (theta, state.mu), None, length=self.iterations)
+        # A while loop, not a fixed count: an agent whose gradient is within tol takes no step and keeps its mu, a
+        # fixed point to the last bit, so it is settled; under vmap the loop runs until every agent of the block
+        # has settled (or the budget is spent), and the result is that of the full budget.
+        _, theta, mu, _ = jax.lax.while_loop(
+            lambda c: (c[0] < self.iterations) & ~c[3],
+            lambda c: (c[0] + 1, *iteration(c[1:3])),
+            (0, theta, state.mu, _within(fun, theta, self.tol)),
+        )
         return theta, ILQRState(mu=mu)

@@ -2,14 +2,16 @@
 
 A primal solver (:class:`PrimalSolver`) is an object with ``init(theta) -> state`` and ``step(fun, theta,
 state) -> (theta, state)`` for ONE agent (one inner budget per call); the caller batches it with ``vmap`` so
-that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the stacked sum of all agents). Inner iteration counts are fixed, so a
-vmapped batch costs the same whatever the agents do; an agent whose gradient norm is already at or below
-``tol`` takes no further steps.
+that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the stacked sum of all agents). Inner budgets are fixed iteration counts; an
+agent whose gradient norm is at or below ``tol`` stops. With :class:`LBFGS` and :class:`ILQR` a vmapped batch (a block of agents) ends as soon
+as all its agents have stopped or spent the budget (:class:`ZoomLBFGS` runs its count out): with ``tol`` 0 (a solve's default) every agent spends it, with a
+reuse's ``tol`` (the stopping rule's) a block of converged agents costs little.
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -54,6 +56,11 @@ class PrimalSolver(eqx.Module):
         """The solver of a stage that starts after ``done`` dual updates of the same solve (after a refit of the
         expansion, :mod:`mfcx._refine`, whose stage counts its updates from 1 again): itself by default."""
         return self
+
+    def stopping_at(self, tol: float) -> PrimalSolver:
+        """The same solver with every agent stopping once its own gradient norm is at most ``tol`` (a reuse's
+        stopping rule sets it: :func:`mfcx.build_solver`); a solver without a ``tol`` is returned as it is."""
+        return dataclasses.replace(self, tol=tol) if "tol" in {f.name for f in dataclasses.fields(self)} else self
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""

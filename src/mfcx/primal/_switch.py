@@ -69,6 +69,9 @@ class Switch(PrimalSolver):
         """After ``done`` dual updates the switch comes ``done`` updates earlier (at once if they were more)."""
         return self if done == 0 else replace(self, after=max(self.after - done, 0))
 
+    def stopping_at(self, tol: float) -> Switch:
+        return replace(self, first=self.first.stopping_at(tol), then=self.then.stopping_at(tol))
+
     def step(self, fun, theta: Array, state: SwitchState) -> tuple[Array, SwitchState]:
         theta, state = _Phase(self, 0).step(fun, theta, state)
         return _Phase(self, 1).step(fun, theta, state)
