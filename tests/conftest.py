@@ -11,7 +11,7 @@ os.environ.setdefault("MFCX_COMPILATION_CACHE", "off")
 # Not also --xla_cpu_use_fusion_emitters=false: measured, it cuts a toy solve's time by about 40 % and (with
 # block_program's single trace) the whole run from 1,122 to 907 s, an hour apart; but its fusions differ between
 # a batched and a single-agent program and between backends in the last bits, which seven tests catch: four
-# Ray-equals-local tests (bit for bit), two batched-equals-alone tests (then to 1e-11: 4e-11 apart) and the LQ reuse
+# Ray-equals-local tests (bit for bit), two batched-equals-alone tests (to 1e-11: 4e-11 apart) and the LQ reuse
 # (one more pass). Users compile with XLA's defaults, which give the same bits, and those tests must check that.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 _OWN_CACHE = "MFCX_TEST_JAX_CACHE" not in os.environ  # helpers makes the session's cache folder, shared by workers

@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from helpers import JaxReached, assert_one_line_refusal, cli_in_process, mfcx
 from mfcx import cli
 from mfcx._config import NAME_PATTERN, OUTERS, PRIMALS, SECTIONS, RunConfig, apply_overrides, from_dict, load_toml
-from mfcx._presets import AGENT_STOP, PRESETS, build_solver
+from mfcx._presets import PRESETS, build_solver
 
 SEED = int(os.environ.get("MFCX_FUZZ_SEED", "20250613"))
 SETTINGS = {
@@ -1199,16 +1199,12 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     assert di.primal.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
     assert build_solver(PRESETS["quadrotor"].solver).primal.describe() == mfcx.LBFGS(iterations=20).describe()
     # primal = "auto" (the presets' and the default): a reuse runs L-BFGS with the preset's table, then iLQR
-    # (each agent stopping inside the agents' rule's tol: AGENT_STOP * solver.tol)
-    stop = AGENT_STOP * PRESETS["double-integrator"].solver.tol
     di_reuse = build_solver(PRESETS["double-integrator"].solver, reuse=True).primal
-    want_reuse = mfcx.Switch(first=mfcx.LBFGS(iterations=250, gd_iterations=750, tol=stop), then=mfcx.ILQR(tol=stop))
-    assert di_reuse.describe() == want_reuse.describe()
-    assert di_reuse.describe()["after"] == 10
-    for named in ("lbfgs", "ilqr"):  # a primal solver named is the solve's and the reuse's (stopping at its tol)
+    assert di_reuse.describe() == mfcx.Switch(first=mfcx.LBFGS(iterations=250, gd_iterations=750)).describe()
+    assert di_reuse.describe()["then"] == mfcx.ILQR().describe() and di_reuse.describe()["after"] == 10
+    for named in ("lbfgs", "ilqr"):  # a primal solver named is the solve's and the reuse's
         cfg = apply_overrides(PRESETS["quadrotor"], [f"solver.primal={named}"]).solver
-        reused = build_solver(cfg, reuse=True).primal
-        assert reused.describe() == build_solver(cfg).primal.stopping_at(AGENT_STOP * cfg.tol).describe()
+        assert build_solver(cfg, reuse=True).primal.describe() == build_solver(cfg).primal.describe()
         assert type(build_solver(cfg).primal).__name__ == {"lbfgs": "LBFGS", "ilqr": "ILQR"}[named]
     for preset in PRESETS.values():
         assert preset.solver.primal == "auto"

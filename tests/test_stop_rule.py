@@ -8,6 +8,8 @@ them) to be below ``tol`` on its own gradient. Truth: each agent's gradient reco
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,7 +19,8 @@ import mfcx
 from mfcx._agent import agent_cost
 from mfcx._config import from_dict
 from mfcx._pipeline import build_problem, solver_for
-from mfcx._presets import AGENT_STOP, PRESETS, with_agents
+from mfcx._presets import PRESETS, with_agents
+from mfcx._primal_dual import AGENT_STOP
 
 N_AGENTS = 32
 TOL = 0.5  # the paper's
@@ -81,15 +84,22 @@ def test_the_config_default_is_the_averaged_rule_for_a_solve_and_the_agents_rule
     chosen = from_dict({"solver": {"stop": "agents", "quantile": 0.9}}, cfg)
     assert solver_for(chosen).stop == "agents" and solver_for(chosen).quantile == 0.9
     assert solver_for(from_dict({"solver": {"stop": "averaged"}}, cfg), reuse=True).stop == "averaged"
-    # under the agents' rule a reuse's agents each stop inside its tol (their prices are fixed); a solve's never do
-    reuse = solver_for(cfg, reuse=True).primal
-    assert reuse.first.tol == reuse.then.tol == AGENT_STOP * cfg.solver.tol and 0 < AGENT_STOP < 1
-    assert solver_for(cfg).primal.tol == 0.0
+    # under the agents' rule a reuse's agents each stop inside its tol (their prices are fixed), whatever tol the
+    # solver is given; a solve's never do, nor a reuse's under the averaged rule
+    reuse = solver_for(cfg, reuse=True)
+    assert reuse.primal.first.tol == reuse.primal.then.tol == 0.0  # the solver as configured ...
+    ran = reuse.agents_primal()  # ... and as its agents run it
+    assert ran.first.tol == ran.then.tol == AGENT_STOP * cfg.solver.tol and 0 < AGENT_STOP < 1
+    assert replace(reuse, tol=1e-9).agents_primal().then.tol == AGENT_STOP * 1e-9
+    assert reuse.settings()["primal"] == ran.describe()  # a checkpoint made without the stop is refused
+    assert solver_for(cfg).agents_primal().tol == 0.0
+    assert solver_for(from_dict({"solver": {"stop": "averaged"}}, cfg), reuse=True).agents_primal().first.tol == 0.0
+    ilqr = solver_for(from_dict({"solver": {"primal": "ilqr"}}, cfg), reuse=True)
+    assert ilqr.agents_primal().tol == AGENT_STOP * 0.5
+    assert replace(ilqr, primal=mfcx.ILQR(tol=0.1)).agents_primal().tol == 0.1  # a tol of its own is kept
     # and in smaller blocks (a block of stopped agents ends its loop early), a solve in the usual ones
     assert (solver_for(cfg, reuse=True).chunk, solver_for(cfg).chunk) == (cfg.solver.reuse_chunk, cfg.solver.chunk)
     assert cfg.solver.reuse_chunk < cfg.solver.chunk
-    assert solver_for(from_dict({"solver": {"stop": "averaged"}}, cfg), reuse=True).primal.first.tol == 0.0
-    assert solver_for(from_dict({"solver": {"primal": "ilqr"}}, cfg), reuse=True).primal.tol == AGENT_STOP * 0.5
 
 
 @pytest.mark.parametrize(

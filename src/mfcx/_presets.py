@@ -176,28 +176,19 @@ def build_problem(
     )
 
 
-AGENT_STOP = 0.9  # a reuse's per-agent primal tol, as a share of its stopping rule's tol (build_solver)
-
-
 def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
     """The :class:`PrimalDual` solver a config describes: the primal solver and the outer loop it names
     (:data:`mfcx._config.PRIMALS`, :data:`mfcx._config.OUTERS`), each from its own table; the tables of the
     names not chosen play no part. ``reuse``: the stopping rule ``"auto"`` is that of a reuse (every agent's own
     gradient) instead of a solve's (the paper's averaged gradient), and the primal solver ``"auto"`` a reuse's
     (L-BFGS, then iLQR: ``switch``) instead of a solve's (the paper's L-BFGS).
-
-    The per-agent primal ``tol``: in a solve 0 (every agent spends its budget: the prices move, measured no
-    faster with a tol); in a reuse under the agents' rule :data:`AGENT_STOP` times the rule's ``tol``, so that an
-    agent that meets the rule stops (its prices are fixed: further steps would only refine it inside the
-    tolerance), a little inside the rule's ``tol`` so that round-off between the solver's gradient and the
-    measured one cannot leave an agent stopped just outside it.
+    A reuse runs in blocks of ``reuse_chunk`` agents (its agents each stop on their own:
+    :meth:`mfcx.PrimalDual.agents_primal`).
     """
     name = cfg.primal_name(reuse)
     primal = PRIMALS[name].build(getattr(cfg, name), cfg)
     outer = OUTERS[cfg.outer].build(cfg.outer_settings, cfg)
     stop = cfg.stop if cfg.stop != "auto" else ("agents" if reuse else "averaged")
-    if reuse and stop == "agents":
-        primal = primal.stopping_at(AGENT_STOP * cfg.tol)
     return PrimalDual(
         primal=primal,
         outer=outer,

@@ -132,6 +132,7 @@ def _measures(problem: Problem, n_agents: int, tot: dict, sq_mfc: Array, a: Arra
 
 
 STOP_RULES = ("averaged", "agents")  # the primal criterion of :class:`PrimalDual` (its ``stop``)
+AGENT_STOP = 0.9  # a reuse's per-agent primal tol under the agents' rule, as a share of tol (PrimalDual.agents_primal)
 # which pairs (theta, a) :class:`PrimalDual` tests and returns (its ``finish``)
 FINISH_RULES = ("iterate", "mean_field")
 
@@ -204,12 +205,23 @@ class PrimalDual:
         if self.finish not in FINISH_RULES:
             raise ValueError(f"solver.finish: expected one of {', '.join(FINISH_RULES)}, got {self.finish!r}")
 
+    def agents_primal(self) -> PrimalSolver:
+        """The primal solver the agents run: :attr:`primal`, except in a reuse (the prices fixed) under the agents'
+        rule, where every agent stops once its own gradient norm is at most :data:`AGENT_STOP` times ``tol``
+        (:meth:`mfcx.primal.PrimalSolver.stopping_at`; a solver given a ``tol`` of its own keeps it). Such an agent
+        meets the rule, and further steps would only refine it inside the tolerance; a little inside it, so that
+        round-off between the solver's gradient and the measured one cannot leave an agent stopped just outside.
+        In a solve the prices move and every agent spends its budget (measured no faster with a per-agent tol)."""
+        if self.outer.needs_prices and self.stop == "agents":
+            return self.primal.stopping_at(AGENT_STOP * self.tol)
+        return self.primal
+
     def settings(self) -> dict:
         """The settings that determine the iterates (recorded in, and checked against, checkpoints): the backend
         is not one of them."""
         return (
             {
-                "primal": self.primal.describe(),
+                "primal": self.agents_primal().describe(),
                 "outer": self.outer.describe(),
                 "tol": self.tol,
                 "rtol": self.rtol,
@@ -295,7 +307,7 @@ class PrimalDual:
         if x0.ndim != 2 or x0.shape[1] != problem.dynamics.state_dim:
             raise ValueError(f"initial.states: expected shape (N, {problem.dynamics.state_dim}), got {x0.shape}")
         n_agents = x0.shape[0]
-        outer, primal, be, tol = self.outer, self.primal, self.backend, self.tol
+        outer, primal, be, tol = self.outer, self.agents_primal(), self.backend, self.tol
         if outer.needs_prices and a0 is None:
             raise ValueError(f"a: the outer loop {type(outer).__name__} (a reuse) needs the prices a")
         if resume is not None:

@@ -24,10 +24,11 @@ One iteration for ONE agent (:class:`mfcx.AgentProblem`: ``z_{k+1} = f_k(z_k, u_
 
 The exact gradient of the cost with respect to the controls (``l_u + B^T lambda'`` with the costate
 ``lambda = l_z + A^T lambda'``) is computed in the same backward pass: an agent whose gradient norm is at most
-``tol`` takes no step and stops (with ``tol`` > 0 it is checked before the first iteration too). The budget is
-fixed and the same for every agent; a vmapped batch runs until its last agent has stopped or spent it, and a
-stopped agent is left as it was, so each agent's result does not depend on the agents beside it. On a linear-quadratic agent (linear dynamics, quadratic costs, affine features) with ``mu = 0`` the first
-full step is the exact minimiser.
+``tol`` takes no step and stops (with ``tol`` > 0 it is checked before the first iteration too). The budget is a
+fixed iteration count, the same for every agent; a vmapped batch runs until its last agent has stopped or spent
+it (with ``tol`` > 0 a while loop; with 0, the default, the fixed count of a scan), and a stopped agent is left as
+it was, so each agent's result does not depend on the agents beside it. On a linear-quadratic agent (linear
+dynamics, quadratic costs, affine features) with ``mu = 0`` the first full step is the exact minimiser.
 
 At a face of the paper's box-gated obstacles (an indicator times a Gaussian), the gate's derivative is zero:
 iLQR sees the Gaussian's gradient and Hessian inside the box and nothing outside it, and the cost jumps at the
@@ -200,10 +201,8 @@ def forward(agent, zs: Array, us: Array, k: Array, K: Array, alpha: Array) -> tu
 
 
 def _within(fun, us: Array, tol: float) -> Array:
-    """Whether the agent's gradient at ``us`` is already within ``tol`` (then it takes no iteration at all). Checked
-    only for ``tol > 0``, at the cost of one value and gradient: with tol 0 an agent never stops early."""
-    if tol <= 0:
-        return jnp.zeros((), bool)
+    """Whether the agent's gradient at ``us`` is already within ``tol`` (then it takes no iteration at all), at the
+    cost of one value and gradient."""
     return jnp.linalg.norm(jax.grad(fun)(us)) <= tol
 
 
@@ -280,12 +279,17 @@ class ILQR(PrimalSolver):
             mu_new = jnp.where(ok, shrunk, jnp.where(moving, grown, mu))
             return us_new, mu_new.astype(mu.dtype), ~moving
 
-        # A while loop, not a fixed count: an agent whose gradient is within tol takes no step and keeps its mu, a
-        # fixed point to the last bit, so it is settled; under vmap the loop runs until every agent of the block
-        # has settled (or the budget is spent), and the result is that of the full budget.
-        _, theta, mu, _ = jax.lax.while_loop(
-            lambda c: (c[0] < self.iterations) & ~c[3],
-            lambda c: (c[0] + 1, *iteration(c[1:3])),
-            (0, theta, state.mu, _within(fun, theta, self.tol)),
-        )
+        if self.tol <= 0:  # every agent spends the budget: a fixed count
+            (theta, mu), _ = jax.lax.scan(
+                lambda c, _: (iteration(c)[:2], None), (theta, state.mu), None, self.iterations
+            )
+        else:
+            # A while loop: an agent whose gradient is within tol takes no step and keeps its mu, a fixed point to
+            # the last bit, so it has stopped; under vmap the loop runs until every agent of the block has stopped
+            # (or the budget is spent), and the result is that of the full budget.
+            _, theta, mu, _ = jax.lax.while_loop(
+                lambda c: (c[0] < self.iterations) & ~c[3],
+                lambda c: (c[0] + 1, *iteration(c[1:3])),
+                (0, theta, state.mu, _within(fun, theta, self.tol)),
+            )
         return theta, ILQRState(mu=mu)

@@ -104,7 +104,7 @@ def _candidate_descent(
         # Armijo with a round-off allowance (as in Hager & Zhang's approximate Wolfe test), so that the search
         # keeps making progress when the decrease is below the resolution of the objective's value
         slack = 16 * jnp.finfo(dtype).eps * jnp.abs(val)
-        ok = (trial[best] <= val + 1e-4 * alphas[best] * slope + slack) & (trial[best] < val + slack)
+        ok = (trial[best] <= val + 1e-4 * alphas[best] * slope + slack) & (trial[best] < val + slack) & (gnorm > tol)
         x_new = jnp.where(ok, x + alphas[best] * d, x)
         val_new, g_new = vg(x_new)
         s_vec, y_vec = x_new - x, g_new - g
@@ -119,15 +119,18 @@ def _candidate_descent(
         k = k + store.astype(k.dtype)
         return x_new, jnp.where(ok, val_new, val), jnp.where(ok, g_new, g), S, Y, rho, valid, k, gamma
 
-    # A while loop, not a fixed count: an agent whose gradient norm is within ``tol`` stops (its state, memory
-    # included, is kept for the next call). Under vmap the loop runs until every agent of the block has stopped or
-    # spent the budget, and a stopped agent's state is left as it was, so each agent's result is that of its own
-    # loop whatever the agents beside it, and a block whose agents have all stopped ends early.
-    _, out = jax.lax.while_loop(
-        lambda ic: (ic[0] < iterations) & ~(jnp.linalg.norm(ic[1][2]) <= tol),
-        lambda ic: (ic[0] + 1, body(ic[0], ic[1])),
-        (0, carry),
-    )
+    if tol <= 0:  # every agent spends the budget: a fixed count
+        out = jax.lax.fori_loop(0, iterations, body, carry)
+    else:
+        # A while loop: an agent whose gradient norm is within ``tol`` stops (its state, memory included, is kept
+        # for the next call). Under vmap the loop runs until every agent of the block has stopped or spent the
+        # budget, and a stopped agent's state is left as it was, so each agent's result is that of its own loop
+        # whatever the agents beside it, and a block whose agents have all stopped ends early.
+        _, out = jax.lax.while_loop(
+            lambda ic: (ic[0] < iterations) & ~(jnp.linalg.norm(ic[1][2]) <= tol),
+            lambda ic: (ic[0] + 1, body(ic[0], ic[1])),
+            (0, carry),
+        )
     return out[0].reshape(shape), CurvatureMemory(*out[3:])
 
 

@@ -2,10 +2,12 @@
 
 A primal solver (:class:`PrimalSolver`) is an object with ``init(theta) -> state`` and ``step(fun, theta,
 state) -> (theta, state)`` for ONE agent (one inner budget per call); the caller batches it with ``vmap`` so
-that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the stacked sum of all agents). Inner budgets are fixed iteration counts; an
-agent whose gradient norm is at or below ``tol`` stops. With :class:`LBFGS` and :class:`ILQR` a vmapped batch (a block of agents) ends as soon
-as all its agents have stopped or spent the budget (:class:`ZoomLBFGS` runs its count out): with ``tol`` 0 (a solve's default) every agent spends it, with a
-reuse's ``tol`` (the stopping rule's) a block of converged agents costs little.
+that every agent carries its own optimiser state and line search and converges on its own (no L-BFGS over the
+stacked sum of all agents). Inner budgets are fixed iteration counts; an agent whose gradient norm is at or below
+``tol`` stops. With :class:`LBFGS` and :class:`ILQR` a vmapped batch (a block of agents) ends as soon as all its
+agents have stopped or spent the budget (:class:`ZoomLBFGS` runs its count out): with ``tol`` 0 (a solve's
+default) every agent spends it, with a reuse's ``tol`` (inside its stopping rule's) a block of converged agents
+costs little.
 """
 
 from __future__ import annotations
@@ -25,10 +27,9 @@ class PrimalSolver(eqx.Module):
     """The primal-solver protocol: ONE agent's approximate minimiser of a smooth scalar function of its controls.
 
     ``init(theta)`` makes the solver's state (a pytree; None when nothing is carried), and ``step(fun, theta,
-    state)`` spends one inner budget (a fixed number of iterations, so that a vmapped batch costs the same for
-    every agent) and returns the new controls and state. The primal-dual loop calls ``step`` once per dual update
-    and carries the state from one to the next; the checkpoint stores its leaves. ``minimise`` is one ``step``
-    from a fresh state.
+    state)`` spends one inner budget (a fixed number of iterations, fewer for an agent that stops at ``tol``) and
+    returns the new controls and state. The primal-dual loop calls ``step`` once per dual update and carries the
+    state from one to the next; the checkpoint stores its leaves. ``minimise`` is one ``step`` from a fresh state.
 
     ``fun`` is the agent's objective, a callable of its controls (n, q). In a solve it is an
     :class:`mfcx.AgentProblem`, which is also that agent's problem in stages (``dynamics``, ``stage_cost``,
@@ -58,9 +59,12 @@ class PrimalSolver(eqx.Module):
         return self
 
     def stopping_at(self, tol: float) -> PrimalSolver:
-        """The same solver with every agent stopping once its own gradient norm is at most ``tol`` (a reuse's
-        stopping rule sets it: :func:`mfcx.build_solver`); a solver without a ``tol`` is returned as it is."""
-        return dataclasses.replace(self, tol=tol) if "tol" in {f.name for f in dataclasses.fields(self)} else self
+        """The same solver with every agent stopping once its own gradient norm is at most ``tol`` (a reuse under
+        the agents' rule: :meth:`mfcx.PrimalDual.agents_primal`). A solver with a ``tol`` of its own (> 0), or
+        without the field, is returned as it is."""
+        if getattr(self, "tol", None) != 0:
+            return self
+        return dataclasses.replace(self, tol=tol)
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""
