@@ -77,6 +77,26 @@ def test_a_quantile_lets_that_share_of_agents_stop_the_reuse(swarm):
     assert np.sum(g > tol) == counts[-1] > 0
 
 
+@pytest.mark.parametrize(("primal", "passes"), [(mfcx.LBFGS(), 9), (mfcx.ILQR(), 6)], ids=["lbfgs", "ilqr"])
+def test_a_reuse_leaves_its_stopped_agents_out_of_the_blocks_with_the_same_result(swarm, monkeypatch, primal, passes):
+    """Under the agents' rule the agents within the per-agent tol are packed out of the blocks (Packed); the
+    result is that of every block running every agent (stopped agents are a fixed point of the solver's step),
+    history and controls. In blocks of 4 agents, so that moving agents share blocks with stopped ones."""
+    problem, x0, a = swarm
+    reuse = replace(_reuse("agents", max_outer=passes), primal=primal, chunk=4)
+    assert reuse.agents_primal().skips_stopped
+    packed = reuse.solve(problem, x0, a0=a)
+    monkeypatch.setattr(type(primal), "skips_stopped", property(lambda self: False))
+    assert not reuse.agents_primal().skips_stopped
+    every = reuse.solve(problem, x0, a0=a)
+    counts = [r["unconverged_agents"] for r in packed.history]
+    assert 0 < min(counts) < N_AGENTS and len(counts) > 2, counts  # it packed some passes
+    np.testing.assert_allclose(packed.theta, every.theta, rtol=1e-12, atol=1e-12)
+    for ours, theirs in zip(packed.history, every.history, strict=True):
+        for key in ("objective_Jr", "primal_grad_norm", "worst_agent_grad_norm", "unconverged_agents"):
+            np.testing.assert_allclose(ours[key], theirs[key], rtol=1e-12, err_msg=key)
+
+
 def test_the_config_default_is_the_averaged_rule_for_a_solve_and_the_agents_rule_for_a_reuse():
     cfg = PRESETS["quadrotor"]
     assert cfg.solver.stop == "auto"

@@ -34,7 +34,7 @@ from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
-from .backends import Backend, BlockPlan, LocalBackend, combine
+from .backends import Backend, BlockPlan, LocalBackend, Packed, combine
 from .outer import Fallback, Measures, OuterLoop
 from .primal import LBFGS, PrimalSolver
 
@@ -326,13 +326,22 @@ class PrimalDual:
             problem.expansion.distance_kernel()  # a ValueError naming solver.jacobi.metric where there is none
 
         def primal_step_of(solver):  # the primal step of one of the solver's phases
-            def primal_step(x, th, mem, a, weight):
+            def agent_of(x, th, a, weight):
                 anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th), kernel_distance)
-                agent = AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight, kernel_distance)
-                th, mem = solver.step(agent, th, mem)
+                return AgentProblem(problem, x, a, anchor, 1.0 if weight is None else weight, kernel_distance)
+
+            def primal_step(x, th, mem, a, weight):
+                th, mem = solver.step(agent_of(x, th, a, weight), th, mem)
                 return (th, mem), *_agent_measures(problem, x, th, a, tol)
 
-            return primal_step
+            if not solver.skips_stopped:
+                return primal_step
+            # the agents within the solver's tol are left out of its blocks (their measures: a pass of their own)
+            return Packed(
+                primal_step,
+                moving=lambda x, th, mem, a, weight: solver.moving(agent_of(x, th, a, weight), th, mem),
+                idle=lambda x, th, mem, a, weight: (th, mem),
+            )
 
         def measure_pass(x, th, prices):  # every agent's measures at given prices: K_r c (the MFC pass), or 0 (a0)
             return None, *_agent_measures(problem, x, th, prices, tol)
@@ -401,6 +410,8 @@ class PrimalDual:
             a, weight = shared(ostate)
             args = (xs, theta, memory)
             (theta, memory), parts = primal_program(args, (a, weight), it)(args, (a, weight))
+            if not parts:  # a packed primal step (Packed): the agents' measures at a, over the unpacked blocks
+                parts = run_measures((xs, theta), (a,))[1]
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
             at_kc = combine(run_measures((xs, theta), (kc,))[1])

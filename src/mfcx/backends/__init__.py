@@ -5,6 +5,7 @@ from ._blocks import BlockPlan as BlockPlan
 from ._blocks import block_partials as block_partials
 from ._blocks import combine as combine
 from ._local import LocalBackend as LocalBackend
+from ._program import Packed as Packed
 from ._protocol import Backend as Backend
 from ._protocol import BackendUnavailable as BackendUnavailable
 from ._protocol import WorkerLost as WorkerLost

@@ -241,6 +241,10 @@ class ILQR(PrimalSolver):
         v.nonnegative("primal.tol", self.tol)
         v.positive_int("primal.ladder", self.ladder)
 
+    @property
+    def skips_stopped(self) -> bool:
+        return self.tol > 0  # an agent within tol takes no iteration: its controls and mu are kept
+
     def init(self, theta: Array) -> ILQRState:
         return ILQRState(mu=jnp.zeros((), theta.dtype))
 

@@ -163,6 +163,10 @@ class LBFGS(PrimalSolver):
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
+    @property
+    def skips_stopped(self) -> bool:
+        return self.tol > 0  # an agent within tol takes no iteration: its controls and memory are kept
+
     def init(self, theta: Array) -> CurvatureMemory:
         return CurvatureMemory.empty(self.memory, theta.size, theta.dtype)
 

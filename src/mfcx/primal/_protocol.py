@@ -7,7 +7,8 @@ stacked sum of all agents). Inner budgets are fixed iteration counts; an agent w
 ``tol`` stops. With :class:`LBFGS` and :class:`ILQR` a vmapped batch (a block of agents) ends as soon as all its
 agents have stopped or spent the budget (:class:`ZoomLBFGS` runs its count out): with ``tol`` 0 (a solve's
 default) every agent spends it, with a reuse's ``tol`` (inside its stopping rule's) a block of converged agents
-costs little.
+costs little, and the primal-dual loop packs the agents still moving into full blocks (:attr:`skips_stopped`,
+:class:`mfcx.backends.Packed`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 from jax import Array
 
 from .. import _validate as v
@@ -65,6 +68,18 @@ class PrimalSolver(eqx.Module):
         if getattr(self, "tol", None) != 0:
             return self
         return dataclasses.replace(self, tol=tol)
+
+    @property
+    def skips_stopped(self) -> bool:
+        """True when :meth:`step` leaves an agent whose gradient norm is at most ``tol`` (> 0) exactly as it is,
+        controls and state: a batch may then leave such agents out (:class:`mfcx.backends.Packed`). False by
+        default (a solver that says nothing runs every agent)."""
+        return False
+
+    def moving(self, fun: Callable[[Array], Array], theta: Array, state: object) -> Array:
+        """Whether :meth:`step` may change this agent (a boolean scalar): its gradient norm above ``tol``. Only
+        meaningful where :attr:`skips_stopped` holds."""
+        return jnp.linalg.norm(jax.grad(fun)(theta)) > self.tol
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""

@@ -72,6 +72,13 @@ class Switch(PrimalSolver):
     def stopping_at(self, tol: float) -> Switch:
         return replace(self, first=self.first.stopping_at(tol), then=self.then.stopping_at(tol))
 
+    @property
+    def skips_stopped(self) -> bool:
+        return self.first.skips_stopped and self.then.skips_stopped
+
+    def moving(self, fun, theta: Array, state: SwitchState) -> Array:
+        return self.first.moving(fun, theta, state.first) | self.then.moving(fun, theta, state.then)
+
     def step(self, fun, theta: Array, state: SwitchState) -> tuple[Array, SwitchState]:
         theta, state = _Phase(self, 0).step(fun, theta, state)
         return _Phase(self, 1).step(fun, theta, state)
@@ -85,6 +92,16 @@ class _Phase(PrimalSolver):
 
     def init(self, theta: Array) -> SwitchState:
         return self.switch.init(theta)
+
+    def _solver(self) -> PrimalSolver:
+        return self.switch.first if self.index == 0 else self.switch.then
+
+    @property
+    def skips_stopped(self) -> bool:
+        return self._solver().skips_stopped
+
+    def moving(self, fun, theta: Array, state: SwitchState) -> Array:
+        return self._solver().moving(fun, theta, state.first if self.index == 0 else state.then)
 
     def step(self, fun, theta: Array, state: SwitchState) -> tuple[Array, SwitchState]:
         if self.index == 0:
