@@ -466,7 +466,7 @@ class SolverConfig:
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
     stop: str = "auto"  # primal criterion: "averaged" (the paper's norm of the agent-averaged gradient), "agents" (a share `quantile` of the agents each with its own gradient norm <= tol) or "auto" (averaged for a solve, agents for a reuse)
-    quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; in float32 a few of 300 quadrotors rose above 0.5 again after reaching it, so every agent was never met)
+    quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; 0.99 lets go the 1 % that a reuse's budget leaves far above tol: README, "Stopping rule")
     finish: str = "iterate"  # pairs (theta, a) the stop rule tests: "iterate" (the paper's: the controls with the prices they answered) or "mean_field" (also the controls with the prices K_r c of their own mean features, where the dual residual is 0 and the primal criterion is the MFC one; returned when it meets them: fewer updates, but with the averaged criteria it stops further from the minimum the larger N is)
     chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
     reuse_chunk: int = 32  # the same in a reuse: smaller, because there a block whose agents have all met the tolerance stops early (README, "Each agent stops on its own")

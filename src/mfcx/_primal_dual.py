@@ -161,8 +161,8 @@ class PrimalDual:
             or ``"agents"`` (a share ``quantile`` of the agents each have their own gradient norm <= ``tol``:
             a larger swarm is not stopped earlier). The dual and MFC criteria are the same under both.
         quantile: the share of agents the ``"agents"`` rule asks to be converged (1: every agent; the default 0.99
-            because in float32 a few agents near the tolerance go above it again: measured on a 300-quadrotor
-            reuse, the count of agents above 0.5 fell to 1 after 66 passes and rose to 13 by pass 116).
+            lets go the 1 % that a reuse's budget leaves far above tol: a 1,000-quadrotor reuse ended with 10, the
+            worst at 445; before a reuse's agents stopped on their own, agents near tol also went above it again).
         finish: which pairs the stopping rule tests. ``"iterate"`` (the paper's, the default):
             ``(theta^{k+1}, a^k)``, the controls with the prices they answered. ``"mean_field"`` also tests
             ``(theta^{k+1}, K_r c^{k+1})``, the controls with the prices their own mean features give (the dual
