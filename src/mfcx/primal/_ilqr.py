@@ -200,12 +200,6 @@ def forward(agent, zs: Array, us: Array, k: Array, K: Array, alpha: Array) -> tu
     return u_new, jnp.sum(costs) + cost_n(z_n)
 
 
-def _within(fun, us: Array, tol: float) -> Array:
-    """Whether the agent's gradient at ``us`` is already within ``tol`` (then it takes no iteration at all), at the
-    cost of one value and gradient."""
-    return jnp.linalg.norm(jax.grad(fun)(us)) <= tol
-
-
 class ILQR(PrimalSolver):
     """Per-agent iLQR with a parallel line search and an adaptive Levenberg-Marquardt term (see the module).
 
@@ -294,6 +288,6 @@ class ILQR(PrimalSolver):
             _, theta, mu, _ = jax.lax.while_loop(
                 lambda c: (c[0] < self.iterations) & ~c[3],
                 lambda c: (c[0] + 1, *iteration(c[1:3])),
-                (0, theta, state.mu, _within(fun, theta, self.tol)),
+                (0, theta, state.mu, ~self.moving(fun, theta, state)),  # within tol: no iteration at all
             )
         return theta, ILQRState(mu=mu)

@@ -77,9 +77,10 @@ class PrimalSolver(eqx.Module):
         return False
 
     def moving(self, fun: Callable[[Array], Array], theta: Array, state: object) -> Array:
-        """Whether :meth:`step` may change this agent (a boolean scalar): its gradient norm above ``tol``. Only
-        meaningful where :attr:`skips_stopped` holds."""
-        return jnp.linalg.norm(jax.grad(fun)(theta)) > self.tol
+        """Whether :meth:`step` may change this agent (a boolean scalar): its gradient norm not within ``tol`` (a
+        non-finite one counts as moving), at the cost of one value and gradient. Only meaningful where
+        :attr:`skips_stopped` holds."""
+        return ~(jnp.linalg.norm(jax.grad(fun)(theta)) <= self.tol)
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""
