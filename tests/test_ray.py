@@ -128,6 +128,33 @@ def test_after_a_checkpoint_a_replacement_replays_from_it_and_the_solve_ends_as_
     assert not session.live and session.journal == []
 
 
+def test_a_switching_reuse_survives_a_worker_killed_after_its_turn_with_the_one_device_result(case):
+    """The reuse's default primal (L-BFGS, then iLQR) past its turn on Ray: the second phase is another
+    compiled program, and a replacement for a worker killed after the turn replays both phases' runs from the
+    journal. Truth: the same reuse on ONE local device, to the last bit (float64); a Ray worker runs one-device
+    programs. The local backend's two-device mesh gives iLQR's steps other last bits (XLA compiles its small
+    batched products differently inside a multi-device program), within the issue's 1e-9 relative."""
+    problem, x0, solver, local = case
+    primal = mfcx.Switch(first=mfcx.LBFGS(iterations=3), then=mfcx.ILQR(iterations=2), after=2)
+    reuse = dataclasses.replace(solver, primal=primal, outer=mfcx.Reuse(), stop="agents", tol=1e-9, max_outer=4)
+    one = dataclasses.replace(reuse, backend=mfcx.LocalBackend(devices=1)).solve(problem, x0, a0=local.a)
+    assert len(one.history) == 4  # both phases ran: 2 passes of L-BFGS, then 2 of iLQR
+    backend = mfcx.RayBackend(workers=2)
+    killed = []
+
+    def kill_after_the_turn(rec: dict) -> None:
+        if rec["iteration"] == 3 and not killed:
+            killed.append(backend.actor_pids()[0])
+            os.kill(killed[0], signal.SIGKILL)
+
+    sol = dataclasses.replace(reuse, backend=backend).solve(problem, x0, a0=local.a, callback=kill_after_the_turn)
+    assert killed and backend.replacements == 1
+    _same(sol, one)
+    two = reuse.solve(problem, x0, a0=local.a)  # this session's two CPU devices
+    np.testing.assert_allclose(two.theta, one.theta, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(two.a, one.a, rtol=1e-9, atol=0)
+
+
 def test_a_worker_that_cannot_come_back_ends_the_solve_with_a_clear_error(case):
     problem, x0, solver, _ = case
     backend = mfcx.RayBackend(workers=2, max_replacements=0)
