@@ -10,8 +10,12 @@ max, and the share of the total squared difference carried by the 10 % most diff
 carried by a few agents is agents taking another local minimum of their own (non-convex) problem, not a small
 change of every trajectory.
 
+``--tols 0.5,0.05``: the reuses at each of these per-agent tolerances (``solver.tol``; up to 600 passes below the
+default 0.5), each compared as above, and the a*_ref reuses of each tolerance against the first's: how much of
+the difference is the stopping rule rather than a.
+
     python benchmarks/reuse_basins.py [--seed 1] [--estimate 100] [--ref 1000] [--test-agents 1000]
-        [--primal ilqr|lbfgs] [--out FILE]
+        [--primal ilqr|lbfgs|switch] [--tols 0.5] [--out FILE]
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ def main() -> int:
     ap.add_argument("--ref", type=int, default=1000)
     ap.add_argument("--test-agents", type=int, default=1000)
     ap.add_argument("--primal", default="ilqr")
+    ap.add_argument("--tols", default="0.5", help="comma-separated per-agent tolerances of the reuses")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "reuse-basins.json"))
     args = ap.parse_args()
     from mfcx.cli import configure_jax
@@ -40,6 +45,7 @@ def main() -> int:
     from mfcx._pipeline import reuse, solve_config
     from mfcx._presets import PRESETS, with_agents
 
+    tols = [float(t) for t in args.tols.split(",")]
     base = PRESETS["quadrotor"]
     base = replace(base, expansion=replace(base.expansion, tol=0.0))
     result: dict = {"seed": args.seed, "primal": args.primal, "test_agents": args.test_agents, "runs": {}}
@@ -51,27 +57,52 @@ def main() -> int:
             "outer_iterations": len(sol.history),
             "wall_time_s": sol.wall_time_s,
         }
-        test = with_agents(base, args.test_agents, seed=10_000 + args.seed)
-        test = replace(test, solver=replace(test.solver, primal=args.primal))
         x0 = problem.initial.sample(args.test_agents, 10_000 + args.seed)
-        again = reuse(problem, sol.a, x0, test)
-        solved[n] = (np.asarray(sol.a), again.states)
-        result["runs"][f"reuse of a*_{n}"] = {
-            "converged": again.converged,
-            "passes": len(again.history),
-            "wall_time_s": again.wall_time_s,
-            "unconverged_agents": again.final.get("unconverged_agents"),
-            "objective_Jr": again.final.get("objective_Jr"),
+        for tol in tols:
+            test = with_agents(base, args.test_agents, seed=10_000 + args.seed)
+            passes = test.solver.max_outer if tol >= 0.5 else max(test.solver.max_outer, 600)
+            test = replace(test, solver=replace(test.solver, primal=args.primal, tol=tol, max_outer=passes))
+            again = reuse(problem, sol.a, x0, test)
+            solved[n, tol] = (np.asarray(sol.a), np.asarray(again.states))
+            name = f"reuse of a*_{n}" + ("" if len(tols) == 1 else f" at tol {tol:g}")
+            result["runs"][name] = {
+                "converged": again.converged,
+                "passes": len(again.history),
+                "wall_time_s": again.wall_time_s,
+                "unconverged_agents": again.final.get("unconverged_agents"),
+                "worst_agent_grad_norm": again.final.get("worst_agent_grad_norm"),
+                "objective_Jr": again.final.get("objective_Jr"),
+            }
+            print(name, result["runs"][name], file=sys.stderr, flush=True)
+    compared = {}
+    for tol in tols:
+        (a_n, z_n), (a_ref, z_ref) = solved[args.estimate, tol], solved[args.ref, tol]
+        compared[tol] = _compare(z_n, z_ref) | {
+            "a_difference": float(np.linalg.norm(a_n - a_ref) / np.linalg.norm(a_ref))
         }
-        print(n, result["runs"][f"reuse of a*_{n}"], file=sys.stderr, flush=True)
-    (a_n, z_n), (a_ref, z_ref) = solved[args.estimate], solved[args.ref]
+    if len(tols) == 1:
+        result |= compared[tols[0]]
+    else:
+        result["by_tol"] = {f"{t:g}": c for t, c in compared.items()}
+        z_first = solved[args.ref, tols[0]][1]
+        result[f"a*_ref reused at each tol against tol {tols[0]:g}"] = {
+            f"{t:g}": _compare(solved[args.ref, t][1], z_first)["trajectory_difference"] for t in tols[1:]
+        }
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def _compare(z_n, z_ref) -> dict:
+    """The trajectory difference of ``z_n`` from ``z_ref`` (agents, steps, d) and how it is spread over the agents."""
+    import numpy as np
+
     per_agent = np.linalg.norm((z_n - z_ref).reshape(len(z_ref), -1), axis=1) / np.linalg.norm(
         z_ref.reshape(len(z_ref), -1), axis=1
     )
     sq = np.sort(np.sum((z_n - z_ref).reshape(len(z_ref), -1) ** 2, axis=1))[::-1]
     top = max(1, len(sq) // 10)
-    result |= {
-        "a_difference": float(np.linalg.norm(a_n - a_ref) / np.linalg.norm(a_ref)),
+    return {
         "trajectory_difference": float(np.linalg.norm(z_n - z_ref) / np.linalg.norm(z_ref)),
         "per_agent": {
             "median": float(np.median(per_agent)),
@@ -80,9 +111,6 @@ def main() -> int:
             "top10_share_of_squared_difference": float(sq[:top].sum() / sq.sum()),
         },
     }
-    Path(args.out).write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
-    return 0
 
 
 if __name__ == "__main__":
