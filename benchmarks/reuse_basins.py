@@ -10,8 +10,8 @@ max, and the share of the total squared difference carried by the 10 % most diff
 carried by a few agents is agents taking another local minimum of their own (non-convex) problem, not a small
 change of every trajectory.
 
-``--tols 0.5,0.05``: the reuses at each of these per-agent tolerances (``solver.tol``; up to 600 passes below the
-default 0.5), each compared as above, and the a*_ref reuses of each tolerance against the first's: how much of
+``--tols 0.5,0.05``: the reuses at each of these per-agent tolerances (``solver.tol``, within the preset's pass
+budget), each compared as above, and the a*_ref reuses of each tolerance against the first's: how much of
 the difference is the stopping rule rather than a.
 
     python benchmarks/reuse_basins.py [--seed 1] [--estimate 100] [--ref 1000] [--test-agents 1000]
@@ -49,7 +49,7 @@ def main() -> int:
     base = PRESETS["quadrotor"]
     base = replace(base, expansion=replace(base.expansion, tol=0.0))
     result: dict = {"seed": args.seed, "primal": args.primal, "test_agents": args.test_agents, "runs": {}}
-    solved = {}
+    a_star, solved = {}, {}
     for n in (args.estimate, args.ref):
         problem, sol, _ = solve_config(with_agents(base, n, seed=args.seed), exact=False)
         result["runs"][f"estimate N={n}"] = {
@@ -57,13 +57,13 @@ def main() -> int:
             "outer_iterations": len(sol.history),
             "wall_time_s": sol.wall_time_s,
         }
+        a_star[n] = np.asarray(sol.a)
         x0 = problem.initial.sample(args.test_agents, 10_000 + args.seed)
         for tol in tols:
             test = with_agents(base, args.test_agents, seed=10_000 + args.seed)
-            passes = test.solver.max_outer if tol >= 0.5 else max(test.solver.max_outer, 600)
-            test = replace(test, solver=replace(test.solver, primal=args.primal, tol=tol, max_outer=passes))
+            test = replace(test, solver=replace(test.solver, primal=args.primal, tol=tol))
             again = reuse(problem, sol.a, x0, test)
-            solved[n, tol] = (np.asarray(sol.a), np.asarray(again.states))
+            solved[n, tol] = np.asarray(again.states)
             name = f"reuse of a*_{n}" + ("" if len(tols) == 1 else f" at tol {tol:g}")
             result["runs"][name] = {
                 "converged": again.converged,
@@ -74,19 +74,17 @@ def main() -> int:
                 "objective_Jr": again.final.get("objective_Jr"),
             }
             print(name, result["runs"][name], file=sys.stderr, flush=True)
-    compared = {}
-    for tol in tols:
-        (a_n, z_n), (a_ref, z_ref) = solved[args.estimate, tol], solved[args.ref, tol]
-        compared[tol] = _compare(z_n, z_ref) | {
-            "a_difference": float(np.linalg.norm(a_n - a_ref) / np.linalg.norm(a_ref))
-        }
+    a_difference = float(np.linalg.norm(a_star[args.estimate] - a_star[args.ref]) / np.linalg.norm(a_star[args.ref]))
+    compared = {
+        t: _compare(solved[args.estimate, t], solved[args.ref, t]) | {"a_difference": a_difference} for t in tols
+    }
     if len(tols) == 1:
         result |= compared[tols[0]]
     else:
         result["by_tol"] = {f"{t:g}": c for t, c in compared.items()}
-        z_first = solved[args.ref, tols[0]][1]
         result[f"a*_ref reused at each tol against tol {tols[0]:g}"] = {
-            f"{t:g}": _compare(solved[args.ref, t][1], z_first)["trajectory_difference"] for t in tols[1:]
+            f"{t:g}": _compare(solved[args.ref, t], solved[args.ref, tols[0]])["trajectory_difference"]
+            for t in tols[1:]
         }
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))

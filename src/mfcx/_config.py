@@ -469,7 +469,7 @@ class SolverConfig:
     quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; 0.99 lets go the 1 % that a reuse's budget leaves far above tol: README, "Stopping rule")
     finish: str = "iterate"  # pairs (theta, a) the stop rule tests: "iterate" (the paper's: the controls with the prices they answered) or "mean_field" (also the controls with the prices K_r c of their own mean features, where the dual residual is 0 and the primal criterion is the MFC one; returned when it meets them: fewer updates, but with the averaged criteria it stops further from the minimum the larger N is)
     chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
-    reuse_chunk: int = 32  # the same in a reuse: smaller, because there a block whose agents have all met the tolerance stops early (README, "Each agent stops on its own")
+    reuse_chunk: int = 32  # the same in a reuse: smaller, because there the moving agents are packed into full blocks and a block stops once its agents have all met the tolerance (timed on quadrotor and double-integrator reuses: README, "Each agent stops on its own")
     precision: str = "float32"  # "float32" or "float64"
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
