@@ -98,6 +98,22 @@ def main() -> int:
             t0 = time.perf_counter()
             refit = mfcx.refit_expansion(problem, states, r)
             yield f"Nystrom r={r} per step on the swarm (the refit)", refit, time.perf_counter() - t0
+        hermite_cfg = replace(cfg, features=replace(cfg.features, type="hermite", file="", r=100))
+        t0 = time.perf_counter()
+        hermite = build_problem(hermite_cfg)
+        yield "Hermite prior r=100 (initial cloud's measure), reference path", hermite, time.perf_counter() - t0
+        t0 = time.perf_counter()
+        shared = mfcx.fit_hermite(problem.kernel, centred, 100)
+        t_shared = time.perf_counter() - t0
+        yield (
+            "Hermite r=100, the swarm's measure, its mean path",
+            replace(problem, expansion=mfcx.KernelExpansion(shared, None, mean_path)),
+            t_shared,
+        )
+        for r in (50, 100, 150):
+            t0 = time.perf_counter()
+            refit = mfcx.refit_expansion(hermite, states, r)
+            yield f"Hermite r={r} per step, the swarm's measures (a refit)", refit, time.perf_counter() - t0
 
     base_cost = None
     cases = [("quad-1k", args.quad), ("di-1k", args.di)]
@@ -137,7 +153,11 @@ def main() -> int:
         x0 = exact_sol.x0
         j_exact = exact_objective(problem, x0, exact_sol.theta)
         coupled = {"exact_kernel_J": j_exact, "rows": []}
-        for name, typ in (("network (paper's)", "neural"), ("Nystrom prior r=100 (default)", "nystrom")):
+        for name, typ in (
+            ("network (paper's)", "neural"),
+            ("Nystrom prior r=100 (default)", "nystrom"),
+            ("Hermite prior r=100", "hermite"),
+        ):
             c = replace(cfg, features=replace(cfg.features, type=typ))
             pb, sol = coupled_solve(c, "expanded")
             j = exact_objective(pb, sol.x0, sol.theta)

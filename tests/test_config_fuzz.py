@@ -114,7 +114,7 @@ CHOICES = {
     "problem.scheme": ("euler", "rk4"),
     "problem.obstacles": ("none", "paper", "offset", "smooth"),
     "kernel.type": ("gaussian", "imq"),
-    "features.type": ("nystrom", "neural", "rff"),
+    "features.type": ("nystrom", "neural", "rff", "hermite"),
     "solver.precision": ("float32", "float64"),
     "solver.primal": ("auto", *PRIMAL_PARTS, "switch"),
     "solver.outer": ("fallback", *LOOPS),
@@ -369,6 +369,16 @@ INCONSISTENT = st.one_of(
             {"kernel": {"type": "imq"}, "features": {"type": "rff", "r": 10}},
             'features.type: "rff" (random Fourier features) needs kernel.type = "gaussian"',
         )
+    ),
+    st.just(
+        (
+            {"kernel": {"type": "imq"}, "features": {"type": "hermite"}},
+            'features.type: "hermite" (the Gaussian kernel\'s Mercer eigenfunctions) needs kernel.type = "gaussian"',
+        )
+    ),
+    st.just(({"features": {"type": "rff", "file": "w.npz"}}, "features.file: a weights file is read by")),
+    st.integers(10_001, 100_000).map(
+        lambda r: ({"features": {"type": "hermite", "r": r}}, "features.r: expected at most 10000 Hermite features")
     ),
     # the shipped network fits the Gaussian kernel with sigma = 1 (Nystrom features, the default, fit any kernel)
     st.just(({"kernel": {"type": "imq"}, "features": {"type": "neural"}}, "features.file: expected a weights file")),
@@ -829,11 +839,14 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     mu_min = value(f"{ILQR}.mu_min")
     field(f"{ILQR}.mu_max", _at_least(mu_min), keep=value(f"{ILQR}.mu_max") >= mu_min)
     gaussian = expected["kernel"]["type"] == "gaussian"
-    kinds = ("nystrom", "neural", "rff") if gaussian else ("nystrom", "neural")
+    kinds = ("nystrom", "neural", "rff", "hermite") if gaussian else ("nystrom", "neural")
     kind = field("features.type", st.sampled_from(kinds), keep=expected["features"]["type"] in kinds)
     if kind == "rff":
         field("features.r", st.integers(1, 50_000).map(lambda k: 2 * k), keep=expected["features"]["r"] % 2 == 0)
-        field("features.file", st.text(max_size=30).filter(lambda s: "\0" not in s))  # unused: any path text
+        field("features.file", st.just(""), keep=not expected["features"]["file"])  # only the network reads one
+    elif kind == "hermite":
+        field("features.r", _int_in(2, 10_000), keep=expected["features"]["r"] <= 10_000)
+        field("features.file", st.just(""), keep=not expected["features"]["file"])
     elif kind == "nystrom":  # any kernel, any r; no weights file (refused: it is the network's)
         field("features.r", _int_in(2, 100_000))
         field("features.file", st.just(""), keep=not expected["features"]["file"])

@@ -37,6 +37,9 @@ from ._features import RandomFourierFeatures as RandomFourierFeatures
 from ._fit import FitConfig as FitConfig
 from ._fit import fit_features as fit_features
 from ._grid import TimeGrid as TimeGrid
+from ._hermite import HermiteFeatures as HermiteFeatures
+from ._hermite import fit_hermite as fit_hermite
+from ._hermite import fit_hermite_steps as fit_hermite_steps
 from ._initial import GaussianInitial as GaussianInitial
 from ._initial import GivenStates as GivenStates
 from ._interaction import PAIRS as PAIRS

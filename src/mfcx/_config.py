@@ -26,7 +26,8 @@ import tomli_w
 DYNAMICS = ("double-integrator", "quadrotor")
 OBSTACLES = ("none", "paper", "offset", "smooth")
 KERNEL_TYPES = ("gaussian", "imq")
-FEATURE_TYPES = ("nystrom", "neural", "rff")
+FEATURE_TYPES = ("nystrom", "neural", "rff", "hermite")
+MAX_HERMITE = 10_000  # Hermite features: 3-D multi-indices of degree < 40 on every axis hold 64,000
 PRECISIONS = ("float32", "float64")
 PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an interaction sums (mfcx._interaction)
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
@@ -147,14 +148,16 @@ class KernelConfig:
 
 @dataclass(frozen=True)
 class FeaturesConfig:
-    # "nystrom" (the kernel at landmarks placed on the swarm), "neural" (the paper's fitted network) or "rff"
-    # (random Fourier features, Gaussian kernel only)
+    # "nystrom" (the kernel at landmarks placed on the swarm), "neural" (the paper's fitted network), "rff"
+    # (random Fourier features) or "hermite" (the kernel's Mercer eigenfunctions for a Gaussian measure on the
+    # swarm); the last two for the Gaussian kernel only
     type: str = "nystrom"
     file: str = ""  # weights file of neural features; "" = the shipped weights for the Gaussian kernel
-    r: int = 100  # number of Nystrom landmarks or random Fourier features (neural: the file's)
+    r: int = 100  # number of Nystrom landmarks, random Fourier or Hermite features (neural: the file's)
     centred: bool = True  # centre the features on the straight path from the start mean to the target
-    # Nystrom before any solve: landmarks on the initial cloud (centred on its mean) scaled by this factor, which
-    # anticipates the spreading of the swarm by the repulsion; a refinement ([expansion]) replaces them
+    # Nystrom (Hermite) before any solve: landmarks on (the measure of) the initial cloud, centred on its mean and
+    # scaled by this factor, which anticipates the spreading of the swarm by the repulsion; a refinement
+    # ([expansion]) replaces them
     spread: float = 1.5
     seed: int = 0  # seed of the random Fourier features and of the Nystrom landmarks
 
@@ -167,12 +170,15 @@ class FeaturesConfig:
             raise ValueError(f"features.centred: expected true or false, got {_show(self.centred)}")
         _number("features.spread", self.spread)
         _int("features.seed", self.seed, 0, MAX_SEED)
+        if self.type == "hermite" and self.r > MAX_HERMITE:
+            raise ValueError(f"features.r: expected at most {MAX_HERMITE} Hermite features, got {self.r}")
         if self.type == "rff" and self.r % 2:
             raise ValueError(f"features.r: expected an even number for random Fourier features, got {self.r}")
-        if self.type == "nystrom" and self.file:
+        if self.type != "neural" and self.file:
             raise ValueError(
-                'features.file: a weights file is read by features.type = "neural", got features.type = "nystrom" '
-                '(the default): set features.type = "neural" to use it'
+                f'features.file: a weights file is read by features.type = "neural", got features.type = "{self.type}"'
+                + (" (the default)" if self.type == "nystrom" else "")
+                + ': set features.type = "neural" to use it'
             )
 
 
@@ -573,9 +579,10 @@ class RunConfig:
             if not isinstance(getattr(self, key), cls):
                 raise ValueError(f"{key}: expected a {cls.__name__}, got {_show(getattr(self, key))}")
         k, f = self.kernel, self.features
-        if f.type == "rff" and k.type != "gaussian":
+        if f.type in ("rff", "hermite") and k.type != "gaussian":
+            what = "random Fourier features" if f.type == "rff" else "the Gaussian kernel's Mercer eigenfunctions"
             raise ValueError(
-                f'features.type: "rff" (random Fourier features) needs kernel.type = "gaussian", got kernel.type = {k.type!r}'
+                f'features.type: "{f.type}" ({what}) needs kernel.type = "gaussian", got kernel.type = {k.type!r}'
             )
         if f.type == "neural" and not f.file and not (k.type == "gaussian" and k.sigma == 1.0):
             raise ValueError(

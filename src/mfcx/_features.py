@@ -97,7 +97,7 @@ class DotPrices(PricedFeatures):
     a: Array
 
     def __call__(self, x: Array, k: Array | int) -> Array:
-        return jnp.dot(self.a[k - 1], self.features(x))
+        return jnp.dot(self.a[k - 1], self.features.at(x, k))
 
 
 class NetworkPrices(PricedFeatures):

@@ -25,6 +25,7 @@ from ._costs import ControlEnergy, Obstacles, QuadraticTerminal, ZeroStateCost, 
 from ._dynamics import DoubleIntegrator, Quadrotor
 from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourierFeatures
 from ._grid import TimeGrid
+from ._hermite import fit_hermite
 from ._initial import GaussianInitial, GivenStates, InitialDistribution
 from ._kernels import GaussianKernel, InverseMultiquadricKernel, Kernel
 from ._nystrom import fit_nystrom
@@ -144,12 +145,15 @@ def build_problem(
     dynamics = DoubleIntegrator() if p.dynamics == "double-integrator" else Quadrotor(mass=p.mass, gravity=p.gravity)
     kernel = build_kernel(cfg.kernel)
     initial = build_initial(p)
-    if features is None and cfg.features.type == "nystrom":
+    if features is None and cfg.features.type in ("nystrom", "hermite"):
         f = cfg.features
         pts = prior_points(initial, dynamics.position_dim, f.spread, f.seed)
         if not f.centred or not kernel.translation_invariant:
             pts = pts + np.asarray(p.x_mean[: dynamics.position_dim])  # uncentred: the cloud where it starts
-        features = fit_nystrom(kernel, pts, min(f.r, pts.shape[0]), f.seed, float32_values=True)
+        if f.type == "hermite":  # the measure of the same scaled cloud (float32 values: as the Nystrom prior)
+            features = fit_hermite(kernel, pts, f.r, float32_values=True)
+        else:
+            features = fit_nystrom(kernel, pts, min(f.r, pts.shape[0]), f.seed, float32_values=True)
     elif features is None:
         features = build_features(cfg.features, kernel)
     if centers is FROM_CONFIG:

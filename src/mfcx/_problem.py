@@ -71,8 +71,9 @@ class Problem:
             raise ValueError(f"state_cost.position_dim: expected {pdim}, got {pos_dim}")
         steps = getattr(self.expansion.features, "steps", None)
         if steps is not None and steps != self.grid.n:
+            what = "landmarks" if hasattr(self.expansion.features, "landmarks") else "measures"
             raise ValueError(
-                f"features.landmarks: expected landmarks for {self.grid.n} time steps (the grid's n), got {steps}"
+                f"features.{what}: expected {what} for {self.grid.n} time steps (the grid's n), got {steps}"
             )
         if self.expansion.centers is not None:
             if self.expansion.centers.shape != (self.grid.n, pdim):

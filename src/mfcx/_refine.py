@@ -24,6 +24,7 @@ from jax import Array
 
 from ._config import ExpansionConfig
 from ._features import KernelExpansion
+from ._hermite import HermiteFeatures, fit_hermite_steps
 from ._interaction import kernel_relative_error, mean_features
 from ._nystrom import fit_nystrom_steps
 from ._primal_dual import Solution
@@ -54,11 +55,15 @@ def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int =
     :data:`MAX_FIT_AGENTS` agents, a fixed subsample):
     every step's landmarks cover the swarm where it is then, so no reference path is needed (any kernel). Its
     arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of a float64 run is the
-    same map when a float32 session reuses it."""
+    same map when a float32 session reuses it. Hermite features stay Hermite: ``r`` of them per step, for the
+    Gaussian measure of the swarm around that step (:func:`mfcx.fit_hermite_steps`, float32 values too)."""
     pos = positions_of(problem, states)
     if pos.shape[0] > MAX_FIT_AGENTS:
         pos = pos[np.sort(np.random.default_rng(seed).choice(pos.shape[0], MAX_FIT_AGENTS, replace=False))]
-    features = fit_nystrom_steps(problem.kernel, pos, r, seed, float32_values=True)
+    if isinstance(problem.expansion.features, HermiteFeatures):
+        features = fit_hermite_steps(problem.kernel, pos, r, float32_values=True)
+    else:
+        features = fit_nystrom_steps(problem.kernel, pos, r, seed, float32_values=True)
     return replace(problem, expansion=KernelExpansion(features))
 
 

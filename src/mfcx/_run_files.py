@@ -28,6 +28,7 @@ import numpy as np
 
 from . import _io
 from ._features import FeatureMap, KernelExpansion, NeuralFeatures, RandomFourierFeatures
+from ._hermite import HermiteFeatures
 from ._kernels import Kernel, kernel_from_description
 from ._nystrom import NystromFeatures
 from ._problem import Problem
@@ -128,8 +129,16 @@ def feature_arrays(features: FeatureMap) -> tuple[dict[str, np.ndarray], dict]:
     if isinstance(features, NystromFeatures):
         arrays = {"landmarks": np.asarray(features.landmarks, np.float64), "W": np.asarray(features.W, np.float64)}
         return arrays, {"type": "nystrom", "per_step": features.stepwise, "kernel": features.kernel.describe()}
+    if isinstance(features, HermiteFeatures):
+        arrays = {
+            "centre": np.asarray(features.centre, np.float64),
+            "scale": np.asarray(features.scale, np.float64),
+            "index": np.asarray(features.index, np.int64),
+        }
+        return arrays, {"type": "hermite", "per_step": features.stepwise, "kernel": features.kernel.describe()}
     raise ValueError(
-        f"features: a {type(features).__name__} cannot be stored in a run directory (nystrom, neural or rff only)"
+        f"features: a {type(features).__name__} cannot be stored in a run directory "
+        "(nystrom, neural, rff or hermite only)"
     )
 
 
@@ -156,15 +165,33 @@ FEATURE_SCHEMAS: dict[str, dict] = {
         "features.landmarks": (("n", "landmarks", "dim"), "f"),
         "features.W": (("n", "r", "landmarks"), "f"),
     },
+    "hermite": {
+        "features.centre": (("dim",), "f"),
+        "features.scale": (("dim",), "f"),
+        "features.index": (("r", "dim"), "i"),
+    },
+    "hermite-steps": {
+        "features.centre": (("n", "dim"), "f"),
+        "features.scale": (("n", "dim"), "f"),
+        "features.index": (("n", "r", "dim"), "i"),
+    },
 }
 
 
 def expansion_schema(path: Path) -> dict:
     """The entries an expansion's file must hold, by the feature type its entries show (``centers`` optional)."""
     names = _io.entry_names(path)
-    kind = "neural" if "features.w1" in names else "nystrom" if "features.landmarks" in names else "rff"
-    if kind == "nystrom" and _io.read_meta(path).get("features", {}).get("per_step"):
-        kind = "nystrom-steps"
+    kind = (
+        "neural"
+        if "features.w1" in names
+        else "nystrom"
+        if "features.landmarks" in names
+        else "hermite"
+        if "features.index" in names
+        else "rff"
+    )
+    if kind in ("nystrom", "hermite") and _io.read_meta(path).get("features", {}).get("per_step"):
+        kind = f"{kind}-steps"
     schema = dict(FEATURE_SCHEMAS[kind]) | {"K_r": (("r", "r"), "f")}
     if "centers" in names:
         schema["centers"] = ((None, "dim"), "f")
@@ -175,8 +202,8 @@ def build_feature_map(path: Path, arrays: dict[str, np.ndarray], fmeta: object, 
     """The feature map of a file's ``features.*`` entries and metadata (``kernel``: the run's, for Nystrom)."""
     import jax.numpy as jnp
 
-    if not isinstance(fmeta, dict) or fmeta.get("type") not in ("nystrom", "neural", "rff"):
-        raise ValueError(f"{path}: features: expected type 'nystrom', 'neural' or 'rff'")
+    if not isinstance(fmeta, dict) or fmeta.get("type") not in ("nystrom", "neural", "rff", "hermite"):
+        raise ValueError(f"{path}: features: expected type 'nystrom', 'neural', 'rff' or 'hermite'")
     try:
         if fmeta["type"] == "neural":
             return NeuralFeatures(
@@ -186,12 +213,15 @@ def build_feature_map(path: Path, arrays: dict[str, np.ndarray], fmeta: object, 
                 lower=tuple(float(x) for x in fmeta.get("lower", ())),
                 upper=tuple(float(x) for x in fmeta.get("upper", ())),
             )
-        if fmeta["type"] == "nystrom":
+        if fmeta["type"] in ("nystrom", "hermite"):
             if kernel is None:  # the built-in kernel it records (a custom kernel must be given)
                 kernel = kernel_from_description(fmeta.get("kernel"))
             if fmeta.get("kernel") != kernel.describe():
-                raise ValueError(
-                    f"the landmarks were placed for the kernel {fmeta.get('kernel')}, not {kernel.describe()}"
+                what = "landmarks were placed" if fmeta["type"] == "nystrom" else "eigenfunctions are"
+                raise ValueError(f"the {what} for the kernel {fmeta.get('kernel')}, not {kernel.describe()}")
+            if fmeta["type"] == "hermite":
+                return HermiteFeatures(
+                    arrays["features.centre"], arrays["features.scale"], arrays["features.index"], kernel
                 )
             return NystromFeatures(jnp.asarray(arrays["features.landmarks"]), jnp.asarray(arrays["features.W"]), kernel)
         return RandomFourierFeatures(omega=jnp.asarray(arrays["features.omega"]), alpha=float(fmeta["alpha"]))

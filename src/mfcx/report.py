@@ -137,11 +137,14 @@ def _kernel_figure(cfg, problem):
 
     exp = problem.expansion
     step = max(1, problem.n // 2)
-    if getattr(exp.features, "stepwise", False):  # Nystrom landmarks per step: the slice through their middle
-        center = np.asarray(exp.features.landmarks[step - 1]).mean(axis=0)
+    if getattr(exp.features, "stepwise", False):  # landmarks (a measure) per step: the slice through their middle
+        if hasattr(exp.features, "landmarks"):
+            center, what = np.asarray(exp.features.landmarks[step - 1]).mean(axis=0), "landmarks"
+        else:
+            center, what = np.asarray(exp.features.centre[step - 1]), "measure"
         if exp.centers is not None:
             center = center + np.asarray(exp.centers[step - 1])
-        title = f"{cfg.name}, landmarks of step {step}"
+        title = f"{cfg.name}, {what} of step {step}"
         return plots.kernel_slice(problem.kernel, exp, center=center, step=step, title=title)
     if exp.centers is not None:
         center = np.asarray(exp.centers[step - 1])
