@@ -185,3 +185,23 @@ def test_a_hermite_run_refits_hermite_on_the_swarm_and_reuses_from_its_directory
     rcfg = with_agents(rcfg, 4, 3)
     rsol = reuse(rproblem, a, rproblem.initial.sample(4, 3), rcfg)
     assert np.all(np.isfinite(np.asarray(rsol.states))) and rsol.history
+
+
+@pytest.mark.parametrize("per_step", [False, True])
+def test_the_folded_priced_field_is_the_dot_product_of_the_prices_and_the_features(per_step):
+    rng = np.random.default_rng(8)
+    kernel = GaussianKernel(alpha=3.0, sigma=1.1)
+    pos = rng.normal(size=(300, 4, 3)) * np.array([1.0, 1.5, 0.7]) + np.arange(4)[None, :, None]
+    f = fit_hermite_steps(kernel, pos, 35) if per_step else fit_hermite(kernel, pos.reshape(-1, 3), 35)
+    a = jnp.asarray(rng.normal(size=(4, 35)))
+    priced = f.priced(a)
+    xs = jnp.asarray(rng.normal(size=(4, 3)) + 1.0)
+    ks = jnp.arange(1, 5)
+    plain = jax.vmap(lambda x, k: jnp.dot(a[k - 1], f.at(x, k)))
+    np.testing.assert_allclose(np.asarray(priced.along(xs)), np.asarray(plain(xs, ks)), rtol=1e-11, atol=1e-13)
+    g_priced = jax.vmap(jax.grad(priced))(xs, ks)
+    g_plain = jax.vmap(jax.grad(lambda x, k: jnp.dot(a[k - 1], f.at(x, k))))(xs, ks)
+    np.testing.assert_allclose(np.asarray(g_priced), np.asarray(g_plain), rtol=1e-10, atol=1e-13)
+    _, hess = priced.derivatives(xs[1], 2)
+    plain_hess = jax.hessian(lambda x: jnp.dot(a[1], f.at(x, 2)))(xs[1])
+    np.testing.assert_allclose(np.asarray(hess), np.asarray(plain_hess), rtol=1e-10, atol=1e-12)

@@ -36,7 +36,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._features import FeatureMap, _array_digest
+from ._features import FeatureMap, PricedFeatures, _array_digest
 from ._kernels import GaussianKernel, Kernel
 
 #: the largest 1-D degree a fit considers on any axis (the r largest products never need more for r <= 1,000
@@ -145,28 +145,31 @@ class HermiteFeatures(FeatureMap):
         """The number of time steps the per-step measures are for (None: one shared measure)."""
         return int(self.index.shape[0]) if self.stepwise else None
 
+    def _step(self, k: Array | int | None) -> tuple[Array, Array, Array]:
+        """The measure (centre, scale) and multi-indices of step ``k`` (None or a shared map: the only ones)."""
+        if k is None or not self.stepwise:
+            return self.centre, self.scale, self.index
+        return self.centre[k - 1], self.scale[k - 1], self.index[k - 1]
+
     def _features(self, x: Array, centre: Array, scale: Array, index: Array) -> Array:
-        x = jnp.asarray(x)
-        dt = x.dtype
-        eps2 = 1.0 / (2.0 * self.kernel.sigma**2)
-        a2 = 1.0 / (2.0 * scale.astype(dt) ** 2)
-        beta2 = jnp.sqrt(1.0 + 4.0 * eps2 / a2)
-        delta2 = 0.5 * a2 * (beta2 - 1.0)
-        den = a2 + delta2 + eps2
-        q = eps2 / den
-        u = x - centre.astype(dt)
-        t = jnp.sqrt(a2 * beta2) * u
-        # g_n = exp(-delta^2 u^2) H_n(t) / sqrt(2^n n!), by its three-term recurrence (per axis)
-        g = [jnp.exp(-delta2 * u * u)]
-        if self.degree > 1:
-            g.append(np.sqrt(2.0) * t * g[0])
-        for n in range(1, self.degree - 1):
-            g.append(np.sqrt(2.0 / (n + 1)) * t * g[n] - np.sqrt(n / (n + 1)) * g[n - 1])
-        G = jnp.stack(g)  # (degree, dim)
-        n = jnp.arange(self.degree, dtype=dt)[:, None]
-        phi = jnp.sqrt(jnp.sqrt(a2 / den) * jnp.sqrt(beta2)) * q ** (0.5 * n) * G  # sqrt(lambda_n) phi_n, (degree, dim)
-        cols = phi[index, jnp.arange(self.dim)]  # (r, dim): the axis-d factor of feature j
+        phi = axis_tables(jnp.asarray(x), centre, scale, self.kernel.sigma, self.degree)  # (degree, dim)
+        # feature j's factor on axis d, phi[index[j, d], d], as a one-hot product (a gather's derivative is a
+        # scatter; with gathers, the features' mean and the plain priced field cost 5-11x the network's)
+        pick = (index[..., None] == jnp.arange(self.degree)).astype(phi.dtype)  # (r, dim, degree)
+        cols = jnp.einsum("jdn,nd->jd", pick, phi)
         return np.sqrt(self.kernel.alpha) * jnp.prod(cols, axis=-1)
+
+    def priced(self, a: Array) -> HermitePrices:
+        """The field ``a_k^T zeta_k(x)`` with ``a`` folded into a dense coefficient tensor over the axes' degrees
+        per step, (n, degree, .., degree): evaluating it contracts the axes' tables one by one (degree^dim
+        products, 512 for r = 100 in 3-D) instead of forming the r features."""
+        a = jnp.asarray(a)
+        n = a.shape[0]
+        index = jnp.broadcast_to(self.index, (n, *self.index.shape[-2:]))
+        steps = jnp.broadcast_to(jnp.arange(n)[:, None], index.shape[:2])
+        coef = jnp.zeros((n, *([self.degree] * self.dim)), a.dtype)
+        coef = coef.at[(steps, *jnp.moveaxis(index, -1, 0))].add(np.sqrt(self.kernel.alpha) * a)
+        return HermitePrices(self.centre, self.scale, coef, self.kernel.sigma)
 
     def __call__(self, x: Array) -> Array:
         if self.stepwise:
@@ -176,7 +179,7 @@ class HermiteFeatures(FeatureMap):
     def at(self, x: Array, k: Array | int) -> Array:
         if not self.stepwise:
             return self(x)
-        return self._features(x, self.centre[k - 1], self.scale[k - 1], self.index[k - 1])
+        return self._features(x, *self._step(k))
 
     @property
     def contracted_kernel(self) -> Kernel:
@@ -196,6 +199,48 @@ class HermiteFeatures(FeatureMap):
             "kernel": self.kernel.describe(),
             "weights_sha256": _array_digest(self.centre, self.scale, self.index),
         }
+
+
+def axis_tables(x: Array, centre: Array, scale: Array, sigma: float, degree: int) -> Array:
+    """``sqrt(lambda_n) phi_n(x_d)`` for n < ``degree`` on every axis d: shape (degree, dim), the 1-D factors of
+    every feature (see the module; ``scale`` the measure's standard deviations, ``sigma`` the kernel's width)."""
+    dt = x.dtype
+    eps2 = 1.0 / (2.0 * sigma**2)
+    a2 = 1.0 / (2.0 * scale.astype(dt) ** 2)
+    beta2 = jnp.sqrt(1.0 + 4.0 * eps2 / a2)
+    delta2 = 0.5 * a2 * (beta2 - 1.0)
+    den = a2 + delta2 + eps2
+    u = x - centre.astype(dt)
+    t = jnp.sqrt(a2 * beta2) * u
+    # g_n = exp(-delta^2 u^2) H_n(t) / sqrt(2^n n!), by its three-term recurrence (per axis)
+    g = [jnp.exp(-delta2 * u * u)]
+    if degree > 1:
+        g.append(np.sqrt(2.0) * t * g[0])
+    for n in range(1, degree - 1):
+        g.append(np.sqrt(2.0 / (n + 1)) * t * g[n] - np.sqrt(n / (n + 1)) * g[n - 1])
+    n = jnp.arange(degree, dtype=dt)[:, None]
+    return jnp.sqrt(jnp.sqrt(a2 / den) * jnp.sqrt(beta2)) * (eps2 / den) ** (0.5 * n) * jnp.stack(g)
+
+
+class HermitePrices(PricedFeatures):
+    """``a_k^T zeta_k(x)`` of Hermite features: the coefficient tensor ``coef_k`` (degree, .., degree) contracted
+    with the axes' tables of ``x`` (:func:`axis_tables`), shared or per-step measures (``centre``, ``scale``)."""
+
+    centre: Array
+    scale: Array
+    coef: Array
+    sigma: float = eqx.field(static=True)
+
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        x = jnp.asarray(x)
+        stepwise = self.centre.ndim == 2
+        centre = self.centre[k - 1] if stepwise else self.centre
+        scale = self.scale[k - 1] if stepwise else self.scale
+        phi = axis_tables(x, centre, scale, self.sigma, self.coef.shape[1])
+        out = self.coef[k - 1].astype(x.dtype)
+        for d in range(x.shape[0]):
+            out = jnp.tensordot(phi[:, d], out, axes=1)
+        return out
 
 
 def fit_hermite(
