@@ -32,6 +32,13 @@ def main() -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "expansions.json"))
     ap.add_argument("--no-coupled", action="store_true", help="skip the coupled 20-quadrotor comparison")
     ap.add_argument("--quad-network", help="also measure on this quadrotor run (e.g. a solve with the network)")
+    ap.add_argument(
+        "--fit-network",
+        type=int,
+        default=0,
+        metavar="ITERATIONS",
+        help="also fit the paper's network on each swarm's same-step pairs (the paper's schedule: 50000)",
+    )
     args = ap.parse_args()
     from mfcx.cli import configure_jax
 
@@ -98,6 +105,22 @@ def main() -> int:
             t0 = time.perf_counter()
             refit = mfcx.refit_expansion(problem, states, r)
             yield f"Nystrom r={r} per step on the swarm (the refit)", refit, time.perf_counter() - t0
+        if args.fit_network:
+            # the paper's network and loss, fitted on same-step pairs of this swarm about its mean path
+            x, y = mfcx.swarm_pairs(pos, 100_000, centers=mean_path, local_sigma=problem.kernel.length_scale)
+            fit = mfcx.FitConfig(
+                lower=tuple(np.minimum(x.min(0), y.min(0))),
+                upper=tuple(np.maximum(x.max(0), y.max(0))),
+                iterations=args.fit_network,
+                decay_every=max(1, args.fit_network // 5),
+            )
+            t0 = time.perf_counter()
+            net_fit, _ = mfcx.fit_features(problem.kernel, fit, pairs=(x, y))
+            yield (
+                f"network fitted on the swarm's pairs ({args.fit_network} iterations), its mean path",
+                replace(problem, expansion=mfcx.KernelExpansion(net_fit, None, mean_path)),
+                time.perf_counter() - t0,
+            )
         hermite_cfg = replace(cfg, features=replace(cfg.features, type="hermite", file="", r=100))
         t0 = time.perf_counter()
         hermite = build_problem(hermite_cfg)

@@ -5,6 +5,7 @@ they are derived (kd-tree pair minima, numpy distances and percentiles, the kern
 numpy from dual.npz), and the animation's frames with the trajectories. The files are checked too: written, of
 the expected pixel size (PNG), well-formed (SVG), with the expected number of frames (GIF)."""
 
+import atexit
 import csv
 import dataclasses
 import functools
@@ -52,6 +53,7 @@ def toy_config(preset: str = "quadrotor", agents: int = AGENTS):
 def toy_runs() -> dict[str, Path]:
     """Three real toy run directories, made once per test process: primal-dual, coupled, and reuse of the first."""
     base = Path(tempfile.mkdtemp(prefix="mfcx-test-plots-"))
+    atexit.register(shutil.rmtree, base, ignore_errors=True)  # a cached helper, not a fixture: removed at exit
     cfg = toy_config()
     problem, sol, summary = solve_config(cfg)
     pd = write_run(base / "pd", cfg, problem, sol, summary, force=False, command=["mfcx", "solve", "quadrotor"])

@@ -36,6 +36,7 @@ from ._features import PricedFeatures as PricedFeatures
 from ._features import RandomFourierFeatures as RandomFourierFeatures
 from ._fit import FitConfig as FitConfig
 from ._fit import fit_features as fit_features
+from ._fit import swarm_pairs as swarm_pairs
 from ._grid import TimeGrid as TimeGrid
 from ._hermite import HermiteFeatures as HermiteFeatures
 from ._hermite import fit_hermite as fit_hermite

@@ -234,10 +234,41 @@ def validation_pairs(kernel: Kernel, config: FitConfig) -> tuple[np.ndarray, np.
     return np.concatenate([x_loc, x_uni]), np.concatenate([y_loc, y_uni]), n
 
 
+def swarm_pairs(
+    positions: object,
+    n: int,
+    *,
+    centers: object = None,
+    local_fraction: float = 0.2,
+    local_sigma: float = 1.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` pairs where a swarm flies: two different agents of ``positions`` (N, steps, dim) at the same step
+    (minus that step's ``centers`` row, (steps, dim), when given), a ``local_fraction`` of them replaced by
+    ``y = x + local_sigma N(0, I)`` as :func:`sample_pairs` does. The training pool of
+    :func:`fit_features` (``pairs=``) for features fitted on the swarm's own distribution."""
+    pos = np.asarray(v.finite_array("positions", positions, (None, None, None)), dtype=np.float64)
+    agents, steps, dim = pos.shape
+    if agents < 2:
+        raise ValueError(f"positions: expected at least 2 agents, got {agents}")
+    if centers is not None:
+        pos = pos - np.asarray(v.finite_array("centers", centers, (steps, dim)), dtype=np.float64)[None]
+    n = v.positive_int("fit.samples", n)
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, agents, n)
+    j = (i + rng.integers(1, agents, n)) % agents
+    k = rng.integers(0, steps, n)
+    x, y = pos[i, k], pos[j, k]
+    n_local = round(v.nonnegative("fit.local_fraction", local_fraction) * n)
+    y[:n_local] = x[:n_local] + local_sigma * rng.standard_normal((n_local, dim))
+    return x, y
+
+
 def fit_features(
     kernel: Kernel,
     config: FitConfig = FitConfig(),
     *,
+    pairs: tuple[object, object] | None = None,
     progress: Callable[[int, float], None] | None = None,
     report_every: int = 1000,
 ) -> tuple[NeuralFeatures, FitReport]:
@@ -248,6 +279,8 @@ def fit_features(
     Args:
         kernel: the interaction kernel; features are fitted to ``kernel.normalised()``.
         config: fit settings.
+        pairs: the training pool ``(x, y)``, two (M, dim) arrays (e.g. :func:`swarm_pairs`), instead of
+            ``config.samples`` pairs of the fit box; the box still sets the network's start and the validation.
         progress: called as ``progress(iteration, loss)`` every ``report_every`` iterations.
         report_every: iterations per compiled chunk (``lax.scan``); the last chunk is shortened to end
             at ``config.iterations``.
@@ -260,7 +293,12 @@ def fit_features(
     report_every = v.positive_int("report_every", report_every)
     sigma = kernel.length_scale
     rng = np.random.default_rng(config.seed)
-    px, py = sample_pairs(rng, config.samples, lower, upper, config.local_fraction, config.local_scale * sigma)
+    if pairs is None:
+        px, py = sample_pairs(rng, config.samples, lower, upper, config.local_fraction, config.local_scale * sigma)
+    else:
+        px = v.finite_array("fit.pairs", pairs[0], (None, kernel.dim))
+        py = v.finite_array("fit.pairs", pairs[1], (px.shape[0], kernel.dim))
+    pool = int(px.shape[0])
     px, py = jnp.asarray(px, jnp.float32), jnp.asarray(py, jnp.float32)
     kn = kernel.normalised()
     key = jax.random.PRNGKey(config.seed)
@@ -276,7 +314,7 @@ def fit_features(
 
     def step(carry, k):
         model, st = carry
-        idx = jax.random.randint(k, (config.batch,), 0, config.samples)
+        idx = jax.random.randint(k, (config.batch,), 0, pool)
         loss, grads = jax.value_and_grad(loss_fn)(model, px[idx], py[idx])
         updates, st = opt.update(grads, st, model)
         return (optax.apply_updates(model, updates), st), loss
