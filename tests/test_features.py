@@ -286,3 +286,48 @@ def test_gaussian_kernel_normalised_is_the_fit_target():
     k = GaussianKernel(alpha=5e4)
     x, y = np.array([0.0, 1.0, 2.0]), np.array([0.5, 0.5, 0.5])
     assert float(k.normalised()(jnp.asarray(x), jnp.asarray(y))) == pytest.approx(_gauss(x, y), rel=1e-14)
+
+
+def test_swarm_pairs_are_two_agents_of_one_step_about_its_centre():
+    from mfcx import swarm_pairs
+
+    agents, steps = 7, 5
+    rng = np.random.default_rng(0)
+    centers = rng.normal(size=(steps, 3))
+    # agent i at step k sits at centers[k] + (i, k, 0): a pair's offsets name its agents and its step
+    pos = centers[None] + np.stack(
+        [*np.meshgrid(np.arange(agents), np.arange(steps), indexing="ij"), np.zeros((agents, steps))], -1
+    )
+    x, y = swarm_pairs(pos, 4000, centers=centers, local_fraction=0.25, local_sigma=0.3, seed=1)
+    n_local = 1000
+    np.testing.assert_array_equal(x[:, 1], np.round(x[:, 1]))  # whole step numbers: the centre is taken off
+    far = slice(n_local, None)
+    assert np.all(x[far, 1] == y[far, 1]) and np.all(x[far, 0] != y[far, 0])  # same step, different agents
+    assert set(np.unique(x[:, 1])) == set(range(steps)) and set(np.unique(y[far, 0])) == set(range(agents))
+    d = y[:n_local] - x[:n_local]
+    assert abs(d.std() - 0.3) < 0.02 and abs(d.mean()) < 0.03
+    with pytest.raises(ValueError, match=r"positions: expected at least 2 agents"):
+        swarm_pairs(pos[:1], 10)
+
+
+def test_a_network_fitted_on_a_swarms_pairs_is_more_accurate_there_than_one_fitted_on_the_box():
+    """The same short fit (the paper's loss) on the pairs of a compact cloud against the box's uniform pool:
+    measured on fresh pairs of that cloud against the exact kernel."""
+    from mfcx import FitConfig, fit_features, swarm_pairs
+
+    kernel = GaussianKernel(alpha=4.0)
+    rng = np.random.default_rng(2)
+    cloud = rng.normal(size=(400, 3, 3)) * 0.6  # 400 agents, 3 steps, a kernel width across
+    cfg = FitConfig(hidden=20, r=10, iterations=800, decay_every=300, samples=10_000, validation_pairs=200)
+    box_net, _ = fit_features(kernel, cfg)
+    swarm_net, _ = fit_features(kernel, cfg, pairs=swarm_pairs(cloud, 20_000, seed=3))
+    x, y = swarm_pairs(cloud, 3000, local_fraction=0.0, seed=4)
+    exact = np.asarray(jax.vmap(kernel)(jnp.asarray(x), jnp.asarray(y)))
+
+    def rms(net):
+        approx = np.sum(np.asarray(jax.vmap(net)(jnp.asarray(x)) * jax.vmap(net)(jnp.asarray(y))), axis=1)
+        return np.sqrt(np.mean((approx - exact) ** 2))
+
+    assert rms(swarm_net) < 0.5 * rms(box_net), (rms(swarm_net), rms(box_net))
+    with pytest.raises(ValueError, match=r"fit.pairs"):
+        fit_features(kernel, cfg, pairs=(np.zeros((5, 3)), np.zeros((4, 3))))
