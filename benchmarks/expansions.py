@@ -73,6 +73,12 @@ def main() -> int:
             times.append(time.perf_counter() - t0)
         return 1e3 * statistics.median(times)
 
+    def timed(fn):
+        """``(fn(), seconds it took)``."""
+        t0 = time.perf_counter()
+        out = fn()
+        return out, time.perf_counter() - t0
+
     def variants(cfg, problem, states):
         """(name, problem with that expansion, fit seconds) for every expansion compared."""
         pos = states[:, 1:, :3]
@@ -93,18 +99,30 @@ def main() -> int:
         yield "Nystrom prior r=100 (default before a solve), reference path", prior, time.perf_counter() - t0
         centred = (pos - mean_path).reshape(-1, 3)
         pick = np.random.default_rng(0).choice(centred.shape[0], min(20_000, centred.shape[0]), replace=False)
-        t0 = time.perf_counter()
-        shared = mfcx.fit_nystrom(problem.kernel, centred[pick], 100)
-        t_shared = time.perf_counter() - t0
-        yield (
-            "Nystrom r=100 on the swarm, mean path",
-            replace(problem, expansion=mfcx.KernelExpansion(shared, None, mean_path)),
-            t_shared,
+        hermite_cfg = replace(cfg, features=replace(cfg.features, type="hermite", file="", r=100))
+        hermite, t_prior = timed(lambda: build_problem(hermite_cfg))
+        families = (  # (prior's problem (refits stay in the family), fit on the centred swarm, shared / refit names)
+            (
+                problem,
+                lambda: mfcx.fit_nystrom(problem.kernel, centred[pick], 100),
+                "Nystrom r=100 on the swarm, mean path",
+                "Nystrom r={} per step on the swarm (the refit)",
+            ),
+            (
+                hermite,
+                lambda: mfcx.fit_hermite(problem.kernel, centred, 100),
+                "Hermite r=100, the swarm's measure, its mean path",
+                "Hermite r={} per step, the swarm's measures (a refit)",
+            ),
         )
-        for r in (50, 100, 150):
-            t0 = time.perf_counter()
-            refit = mfcx.refit_expansion(problem, states, r)
-            yield f"Nystrom r={r} per step on the swarm (the refit)", refit, time.perf_counter() - t0
+        for prior, fit_shared, shared_name, refit_name in families:
+            if prior is hermite:
+                yield "Hermite prior r=100 (initial cloud's measure), reference path", hermite, t_prior
+            shared, t_shared = timed(fit_shared)
+            yield shared_name, replace(problem, expansion=mfcx.KernelExpansion(shared, None, mean_path)), t_shared
+            for r in (50, 100, 150):
+                refit, t_refit = timed(lambda r=r, prior=prior: mfcx.refit_expansion(prior, states, r))
+                yield refit_name.format(r), refit, t_refit
         if args.fit_network:
             # the paper's network and loss, fitted on same-step pairs of this swarm about its mean path
             x, y = mfcx.swarm_pairs(pos, 100_000, centers=mean_path, local_sigma=problem.kernel.length_scale)
@@ -114,29 +132,12 @@ def main() -> int:
                 iterations=args.fit_network,
                 decay_every=max(1, args.fit_network // 5),
             )
-            t0 = time.perf_counter()
-            net_fit, _ = mfcx.fit_features(problem.kernel, fit, pairs=(x, y))
+            (net_fit, _), t_fit = timed(lambda: mfcx.fit_features(problem.kernel, fit, pairs=(x, y)))
             yield (
                 f"network fitted on the swarm's pairs ({args.fit_network} iterations), its mean path",
                 replace(problem, expansion=mfcx.KernelExpansion(net_fit, None, mean_path)),
-                time.perf_counter() - t0,
+                t_fit,
             )
-        hermite_cfg = replace(cfg, features=replace(cfg.features, type="hermite", file="", r=100))
-        t0 = time.perf_counter()
-        hermite = build_problem(hermite_cfg)
-        yield "Hermite prior r=100 (initial cloud's measure), reference path", hermite, time.perf_counter() - t0
-        t0 = time.perf_counter()
-        shared = mfcx.fit_hermite(problem.kernel, centred, 100)
-        t_shared = time.perf_counter() - t0
-        yield (
-            "Hermite r=100, the swarm's measure, its mean path",
-            replace(problem, expansion=mfcx.KernelExpansion(shared, None, mean_path)),
-            t_shared,
-        )
-        for r in (50, 100, 150):
-            t0 = time.perf_counter()
-            refit = mfcx.refit_expansion(hermite, states, r)
-            yield f"Hermite r={r} per step, the swarm's measures (a refit)", refit, time.perf_counter() - t0
 
     base_cost = None
     cases = [("quad-1k", args.quad), ("di-1k", args.di)]

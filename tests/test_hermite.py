@@ -202,6 +202,8 @@ def test_the_folded_priced_field_is_the_dot_product_of_the_prices_and_the_featur
     g_priced = jax.vmap(jax.grad(priced))(xs, ks)
     g_plain = jax.vmap(jax.grad(lambda x, k: jnp.dot(a[k - 1], f.at(x, k))))(xs, ks)
     np.testing.assert_allclose(np.asarray(g_priced), np.asarray(g_plain), rtol=1e-10, atol=1e-13)
-    _, hess = priced.derivatives(xs[1], 2)
-    plain_hess = jax.hessian(lambda x: jnp.dot(a[1], f.at(x, 2)))(xs[1])
-    np.testing.assert_allclose(np.asarray(hess), np.asarray(plain_hess), rtol=1e-10, atol=1e-12)
+    for k in (1, 3):  # the closed-form derivatives (iLQR's model) against automatic differentiation
+        grad, hess = priced.derivatives(xs[k - 1], k)
+        np.testing.assert_allclose(np.asarray(grad), np.asarray(g_plain[k - 1]), rtol=1e-10, atol=1e-13)
+        plain_hess = jax.hessian(lambda x, k=k: jnp.dot(a[k - 1], f.at(x, k)))(xs[k - 1])
+        np.testing.assert_allclose(np.asarray(hess), np.asarray(plain_hess), rtol=1e-10, atol=1e-12)

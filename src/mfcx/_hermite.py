@@ -201,9 +201,10 @@ class HermiteFeatures(FeatureMap):
         }
 
 
-def axis_tables(x: Array, centre: Array, scale: Array, sigma: float, degree: int) -> Array:
+def axis_tables(x: Array, centre: Array, scale: Array, sigma: float, degree: int, order: int = 0) -> Array:
     """``sqrt(lambda_n) phi_n(x_d)`` for n < ``degree`` on every axis d: shape (degree, dim), the 1-D factors of
-    every feature (see the module; ``scale`` the measure's standard deviations, ``sigma`` the kernel's width)."""
+    every feature (see the module; ``scale`` the measure's standard deviations, ``sigma`` the kernel's width).
+    ``order`` 1 or 2: also their first (and second) derivatives in ``x_d``, stacked first: (1 + order, degree, dim)."""
     dt = x.dtype
     eps2 = 1.0 / (2.0 * sigma**2)
     a2 = 1.0 / (2.0 * scale.astype(dt) ** 2)
@@ -211,15 +212,38 @@ def axis_tables(x: Array, centre: Array, scale: Array, sigma: float, degree: int
     delta2 = 0.5 * a2 * (beta2 - 1.0)
     den = a2 + delta2 + eps2
     u = x - centre.astype(dt)
-    t = jnp.sqrt(a2 * beta2) * u
+    c = jnp.sqrt(a2 * beta2)
+    t = c * u
     # g_n = exp(-delta^2 u^2) H_n(t) / sqrt(2^n n!), by its three-term recurrence (per axis)
     g = [jnp.exp(-delta2 * u * u)]
     if degree > 1:
         g.append(np.sqrt(2.0) * t * g[0])
     for n in range(1, degree - 1):
         g.append(np.sqrt(2.0 / (n + 1)) * t * g[n] - np.sqrt(n / (n + 1)) * g[n - 1])
+    tables = [g]
+    # d/du of exp(-delta^2 u^2) h_n(c u), with h_n' = sqrt(2n) h_{n-1}: g_n' = -2 delta^2 u g_n + c sqrt(2n) g_{n-1}
+    for _ in range(order):
+        prev = tables[-1]
+        lower = tables[-2] if len(tables) > 1 else None
+        nxt = []
+        for n in range(degree):
+            term = -2.0 * delta2 * u * prev[n] + (c * np.sqrt(2.0 * n) * prev[n - 1] if n else 0.0)
+            if lower is not None:  # the derivative of -2 delta^2 u: once more, -2 delta^2 g_n
+                term = term - 2.0 * delta2 * lower[n]
+            nxt.append(term)
+        tables.append(nxt)
     n = jnp.arange(degree, dtype=dt)[:, None]
-    return jnp.sqrt(jnp.sqrt(a2 / den) * jnp.sqrt(beta2)) * (eps2 / den) ** (0.5 * n) * jnp.stack(g)
+    weight = jnp.sqrt(jnp.sqrt(a2 / den) * jnp.sqrt(beta2)) * (eps2 / den) ** (0.5 * n)
+    out = jnp.stack([weight * jnp.stack(tab) for tab in tables])
+    return out if order else out[0]
+
+
+def _contract(coef: Array, columns: list[Array]) -> Array:
+    """``coef`` (degree, .., degree) contracted with one column (degree,) per axis, first axis first."""
+    out = coef
+    for col in columns:
+        out = jnp.tensordot(col, out, axes=1)
+    return out
 
 
 class HermitePrices(PricedFeatures):
@@ -231,16 +255,33 @@ class HermitePrices(PricedFeatures):
     coef: Array
     sigma: float = eqx.field(static=True)
 
-    def __call__(self, x: Array, k: Array | int) -> Array:
-        x = jnp.asarray(x)
+    def _tables(self, x: Array, k: Array | int, order: int) -> Array:
         stepwise = self.centre.ndim == 2
         centre = self.centre[k - 1] if stepwise else self.centre
         scale = self.scale[k - 1] if stepwise else self.scale
-        phi = axis_tables(x, centre, scale, self.sigma, self.coef.shape[1])
-        out = self.coef[k - 1].astype(x.dtype)
-        for d in range(x.shape[0]):
-            out = jnp.tensordot(phi[:, d], out, axes=1)
-        return out
+        return axis_tables(x, centre, scale, self.sigma, self.coef.shape[1], order)
+
+    def __call__(self, x: Array, k: Array | int) -> Array:
+        x = jnp.asarray(x)
+        phi = self._tables(x, k, 0)
+        return _contract(self.coef[k - 1].astype(x.dtype), [phi[:, d] for d in range(x.shape[0])])
+
+    def derivatives(self, x: Array, k: Array | int) -> tuple[Array, Array]:
+        """In closed form: the field is a product over the axes, so ``d/dx_d`` swaps axis d's table for its
+        derivative's (the second derivative's on the Hessian's diagonal, two first derivatives off it)."""
+        x = jnp.asarray(x)
+        dim = x.shape[0]
+        tabs = self._tables(x, k, 2)  # (3, degree, dim): values, first and second derivatives
+        coef = self.coef[k - 1].astype(x.dtype)
+
+        def term(orders: dict[int, int]) -> Array:
+            return _contract(coef, [tabs[orders.get(d, 0), :, d] for d in range(dim)])
+
+        grad = jnp.stack([term({d: 1}) for d in range(dim)])
+        hess = jnp.stack(
+            [jnp.stack([term({d: 2} if d == e else {d: 1, e: 1}) for e in range(dim)]) for d in range(dim)]
+        )
+        return grad, hess
 
 
 def fit_hermite(
