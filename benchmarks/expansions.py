@@ -33,6 +33,13 @@ def main() -> int:
     ap.add_argument("--no-coupled", action="store_true", help="skip the coupled 20-quadrotor comparison")
     ap.add_argument("--quad-network", help="also measure on this quadrotor run (e.g. a solve with the network)")
     ap.add_argument(
+        "--rff-sizes",
+        type=lambda text: [int(x) for x in text.split(",")],
+        default=[100, 200],
+        help="numbers of random Fourier features to measure, comma-separated (default 100,200)",
+    )
+    ap.add_argument("--rff-draws", type=int, default=1, help="random draws of each size (seeds 0, 1, ..)")
+    ap.add_argument(
         "--fit-network",
         type=int,
         default=0,
@@ -91,9 +98,11 @@ def main() -> int:
             replace(net, expansion=mfcx.KernelExpansion(net.expansion.features, None, mean_path)),
             0.0,
         )
-        for r in (100, 200):
-            rff = mfcx.RandomFourierFeatures.sample(jax.random.PRNGKey(0), r, alpha=problem.kernel.alpha)
-            yield f"random Fourier, r={r}", replace(problem, expansion=mfcx.KernelExpansion(rff)), 0.0
+        for r in args.rff_sizes:
+            for draw in range(args.rff_draws):  # draw 0: PRNGKey(0), the row of earlier runs
+                rff = mfcx.RandomFourierFeatures.sample(jax.random.PRNGKey(draw), r, alpha=problem.kernel.alpha)
+                name = f"random Fourier, r={r}" + (f", draw {draw}" if draw else "")
+                yield name, replace(problem, expansion=mfcx.KernelExpansion(rff)), 0.0
         t0 = time.perf_counter()
         prior = build_problem(replace(cfg, features=replace(cfg.features, type="nystrom", file="", r=100)))
         yield "Nystrom prior r=100 (default before a solve), reference path", prior, time.perf_counter() - t0
