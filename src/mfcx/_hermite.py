@@ -39,8 +39,8 @@ from . import _validate as v
 from ._features import FeatureMap, PricedFeatures, _array_digest
 from ._kernels import GaussianKernel, Kernel
 
-#: the largest 1-D degree a fit considers on any axis (the r largest products never need more for r <= 1,000
-#: unless one axis is far narrower than the kernel)
+#: the largest 1-D degree a fit considers on any axis (the r largest products need more only along an axis whose
+#: measure is many kernel widths wide, q close to 1; there the kept set is the largest products below this degree)
 MAX_DEGREE = 40
 #: a measure width is floored at this fraction of the kernel's (a swarm collapsed onto a point along an axis)
 MIN_SCALE = 1e-3
