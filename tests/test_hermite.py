@@ -207,3 +207,49 @@ def test_the_folded_priced_field_is_the_dot_product_of_the_prices_and_the_featur
         np.testing.assert_allclose(np.asarray(grad), np.asarray(g_plain[k - 1]), rtol=1e-10, atol=1e-13)
         plain_hess = jax.hessian(lambda x, k=k: jnp.dot(a[k - 1], f.at(x, k)))(xs[k - 1])
         np.testing.assert_allclose(np.asarray(hess), np.asarray(plain_hess), rtol=1e-10, atol=1e-12)
+
+
+def test_the_certificate_catches_a_misplaced_measure_and_the_hermite_refit_fixes_it():
+    """A Hermite map whose measure sits far from a drifting swarm: the error against the exact O(N^2) interaction is
+    large; the refit (per-step measures of the swarm, still Hermite) brings it under the target."""
+    from mfcx._refine import expansion_error, refit_expansion
+    from test_nystrom import _Problem, _swarm
+
+    kernel = GaussianKernel(alpha=10.0)
+    pos = _swarm(80, 6)  # drifts 5 kernel widths along z
+    states = np.concatenate([np.zeros((80, 1, 3)), pos], axis=1)
+    bad = KernelExpansion(fit_hermite(kernel, np.random.default_rng(0).normal(size=(500, 3)) * 0.5 - [0, 0, 2], 40))
+    err_bad = expansion_error(_Problem(kernel, bad), states)
+    assert err_bad["interaction_rel_error_max"] > 0.5, err_bad
+    refined = refit_expansion(_Problem(kernel, bad), states, 60)
+    feats = refined.expansion.features
+    assert isinstance(feats, HermiteFeatures) and feats.stepwise and feats.steps == 6 and feats.r == 60
+    err_good = expansion_error(refined, states)
+    assert err_good["interaction_rel_error_max"] < 0.05 and err_good["pair_rel_error"] < 0.05, err_good
+
+
+def test_mapped_prices_give_the_same_forces_when_more_eigenfunctions_are_kept():
+    """The same measure with more terms keeps the old terms (the largest products first), so it spans the old
+    field: the mapped ``a`` gives the same field and forces at positions the map never saw."""
+    from mfcx._refine import map_prices
+    from test_nystrom import _swarm
+
+    rng = np.random.default_rng(9)
+    kernel = GaussianKernel(alpha=7.0)
+    pos = _swarm(80, 5)
+    old = KernelExpansion(fit_hermite_steps(kernel, pos, 20))
+    new = KernelExpansion(fit_hermite_steps(kernel, pos, 35))
+    for k in range(5):  # the new index sets begin with the old ones
+        np.testing.assert_array_equal(np.asarray(new.features.index[k, :20]), np.asarray(old.features.index[k]))
+    a = rng.normal(size=(5, 20))
+    a_new = map_prices(old, new, a, pos[:40])
+    held = jnp.asarray(pos[40:])
+    ks = jnp.arange(1, 6)
+
+    def field_and_force(exp, prices):
+        priced = exp.priced(jnp.asarray(prices))
+        return jax.vmap(lambda xs: jax.vmap(jax.value_and_grad(priced))(xs, ks))(held)
+
+    (f_old, g_old), (f_new, g_new) = field_and_force(old, a), field_and_force(new, a_new)
+    np.testing.assert_allclose(f_new, f_old, rtol=1e-6, atol=1e-7 * np.abs(f_old).max())
+    np.testing.assert_allclose(g_new, g_old, rtol=1e-6, atol=1e-7 * np.abs(g_old).max())
