@@ -232,7 +232,7 @@ def test_mapped_prices_give_the_same_forces_when_more_eigenfunctions_are_kept():
     """The same measure with more terms keeps the old terms (the largest products first), so it spans the old
     field: the mapped ``a`` gives the same field and forces at positions the map never saw."""
     from mfcx._refine import map_prices
-    from test_nystrom import _swarm
+    from test_nystrom import _swarm, assert_same_forces
 
     rng = np.random.default_rng(9)
     kernel = GaussianKernel(alpha=7.0)
@@ -242,14 +242,4 @@ def test_mapped_prices_give_the_same_forces_when_more_eigenfunctions_are_kept():
     for k in range(5):  # the new index sets begin with the old ones
         np.testing.assert_array_equal(np.asarray(new.features.index[k, :20]), np.asarray(old.features.index[k]))
     a = rng.normal(size=(5, 20))
-    a_new = map_prices(old, new, a, pos[:40])
-    held = jnp.asarray(pos[40:])
-    ks = jnp.arange(1, 6)
-
-    def field_and_force(exp, prices):
-        priced = exp.priced(jnp.asarray(prices))
-        return jax.vmap(lambda xs: jax.vmap(jax.value_and_grad(priced))(xs, ks))(held)
-
-    (f_old, g_old), (f_new, g_new) = field_and_force(old, a), field_and_force(new, a_new)
-    np.testing.assert_allclose(f_new, f_old, rtol=1e-6, atol=1e-7 * np.abs(f_old).max())
-    np.testing.assert_allclose(g_new, g_old, rtol=1e-6, atol=1e-7 * np.abs(g_old).max())
+    assert_same_forces(old, a, new, map_prices(old, new, a, pos[:40]), pos[40:])

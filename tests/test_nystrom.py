@@ -145,16 +145,21 @@ def test_mapped_prices_give_the_same_forces_across_a_change_of_features():
     a = rng.normal(size=(5, 25))
     a_new = map_prices(old, new, a, pos[:40])
     assert a_new.shape == (5, 40)
-    held = jnp.asarray(pos[40:])
-    ks = jnp.arange(1, 6)
+    assert_same_forces(old, a, new, a_new, pos[40:])
+
+
+def assert_same_forces(old, a, new, a_new, held, rtol=1e-6):
+    """The priced fields ``old`` with ``a`` and ``new`` with ``a_new`` and their gradients (the forces) agree at the
+    positions ``held`` (N, n, dim), every step."""
+    ks = jnp.arange(1, held.shape[1] + 1)
 
     def field_and_force(exp, prices):
         priced = exp.priced(jnp.asarray(prices))
-        return jax.vmap(lambda xs: jax.vmap(jax.value_and_grad(priced))(xs, ks))(held)
+        return jax.vmap(lambda xs: jax.vmap(jax.value_and_grad(priced))(xs, ks))(jnp.asarray(held))
 
     (f_old, g_old), (f_new, g_new) = field_and_force(old, a), field_and_force(new, a_new)
-    np.testing.assert_allclose(f_new, f_old, rtol=1e-6, atol=1e-7 * np.abs(f_old).max())
-    np.testing.assert_allclose(g_new, g_old, rtol=1e-6, atol=1e-7 * np.abs(g_old).max())
+    np.testing.assert_allclose(f_new, f_old, rtol=rtol, atol=0.1 * rtol * np.abs(f_old).max())
+    np.testing.assert_allclose(g_new, g_old, rtol=rtol, atol=0.1 * rtol * np.abs(g_old).max())
 
 
 def _float32(module):
