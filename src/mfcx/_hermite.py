@@ -28,8 +28,6 @@ expansion in that measure's mean square (Mercer truncation), with no fit: ``feat
 
 from __future__ import annotations
 
-import itertools
-
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -44,6 +42,13 @@ from ._kernels import GaussianKernel, Kernel
 MAX_DEGREE = 40
 #: a measure width is floored at this fraction of the kernel's (a swarm collapsed onto a point along an axis)
 MIN_SCALE = 1e-3
+
+
+def _require_gaussian(kernel: Kernel) -> None:
+    if not isinstance(kernel, GaussianKernel):
+        raise ValueError(
+            f"features.type: Hermite features are the Gaussian kernel's eigenfunctions, got {type(kernel).__name__}"
+        )
 
 
 def mercer_rates(kernel: GaussianKernel, scale: object) -> tuple[np.ndarray, np.ndarray]:
@@ -64,7 +69,7 @@ def mercer_indices(q: object, r: int) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     r = v.positive_int("features.r", r)
     cap = min(r, MAX_DEGREE)
-    grid = np.array(list(itertools.product(range(cap), repeat=q.shape[0])), dtype=np.int64)
+    grid = np.indices((cap,) * q.shape[0]).reshape(q.shape[0], -1).T
     if grid.shape[0] < r:
         raise ValueError(f"features.r: at most {grid.shape[0]} Hermite features in {q.shape[0]}-D, got {r}")
     score = grid @ -np.log(q)
@@ -97,10 +102,7 @@ class HermiteFeatures(FeatureMap):
     degree: int = eqx.field(static=True)  # 1 + the largest 1-D degree in ``index``
 
     def __init__(self, centre: object, scale: object, index: object, kernel: Kernel):
-        if not isinstance(kernel, GaussianKernel):
-            raise ValueError(
-                f"features.type: Hermite features are the Gaussian kernel's eigenfunctions, got {type(kernel).__name__}"
-            )
+        _require_gaussian(kernel)
         idx = np.asarray(index)
         if idx.ndim not in (2, 3) or idx.shape[-1] != kernel.dim:
             raise ValueError(
@@ -290,10 +292,7 @@ def fit_hermite(
     """Hermite features of ``kernel`` for the Gaussian measure of ``points`` (M, dim): their mean and ``spread``
     times their per-axis standard deviation; the ``r`` multi-indices of largest eigenvalue (``float32_values``: see
     :func:`_measure_of`)."""
-    if not isinstance(kernel, GaussianKernel):
-        raise ValueError(
-            f"features.type: Hermite features are the Gaussian kernel's eigenfunctions, got {type(kernel).__name__}"
-        )
+    _require_gaussian(kernel)
     pts = np.asarray(v.finite_array("points", points, (None, kernel.dim)), dtype=np.float64)
     v.positive("features.spread", spread)
     c, s = _measure_of(pts, spread, kernel.sigma, float32_values)
@@ -307,10 +306,7 @@ def fit_hermite_steps(
     """Hermite features with a measure per step: at step ``k`` the mean and ``spread`` times the per-axis standard
     deviation of the positions ``positions`` ((N, n, dim)) of steps ``k - window .. k + window``, and that
     measure's ``r`` multi-indices of largest eigenvalue."""
-    if not isinstance(kernel, GaussianKernel):
-        raise ValueError(
-            f"features.type: Hermite features are the Gaussian kernel's eigenfunctions, got {type(kernel).__name__}"
-        )
+    _require_gaussian(kernel)
     pos = np.asarray(v.finite_array("positions", positions, (None, None, kernel.dim)), dtype=np.float64)
     v.positive("features.spread", spread)
     cs, ss, idx = [], [], []
