@@ -197,15 +197,19 @@ def test_the_folded_priced_field_is_the_dot_product_of_the_prices_and_the_featur
     priced = f.priced(a)
     xs = jnp.asarray(rng.normal(size=(4, 3)) + 1.0)
     ks = jnp.arange(1, 5)
-    plain = jax.vmap(lambda x, k: jnp.dot(a[k - 1], f.at(x, k)))
+    plain = jax.jit(jax.vmap(lambda x, k: jnp.dot(a[k - 1], f.at(x, k))))
     np.testing.assert_allclose(np.asarray(priced.along(xs)), np.asarray(plain(xs, ks)), rtol=1e-11, atol=1e-13)
-    g_priced = jax.vmap(jax.grad(priced))(xs, ks)
-    g_plain = jax.vmap(jax.grad(lambda x, k: jnp.dot(a[k - 1], f.at(x, k))))(xs, ks)
+    g_priced = jax.jit(jax.vmap(jax.grad(priced)))(xs, ks)
+    g_plain = jax.jit(jax.vmap(jax.grad(lambda x, k: jnp.dot(a[k - 1], f.at(x, k)))))(xs, ks)
     np.testing.assert_allclose(np.asarray(g_priced), np.asarray(g_plain), rtol=1e-10, atol=1e-13)
-    for k in (1, 3):  # the closed-form derivatives (iLQR's model) against automatic differentiation
-        grad, hess = priced.derivatives(xs[k - 1], k)
+    # the closed-form derivatives (iLQR's model) against automatic differentiation, in one program (op by op,
+    # each primitive compiled on its own: several times slower)
+    closed_and_plain = jax.jit(
+        lambda x, k: (*priced.derivatives(x, k), jax.hessian(lambda p: jnp.dot(a[k - 1], f.at(p, k)))(x))
+    )
+    for k in (1, 3):
+        grad, hess, plain_hess = closed_and_plain(xs[k - 1], jnp.asarray(k))
         np.testing.assert_allclose(np.asarray(grad), np.asarray(g_plain[k - 1]), rtol=1e-10, atol=1e-13)
-        plain_hess = jax.hessian(lambda x, k=k: jnp.dot(a[k - 1], f.at(x, k)))(xs[k - 1])
         np.testing.assert_allclose(np.asarray(hess), np.asarray(plain_hess), rtol=1e-10, atol=1e-12)
 
 

@@ -86,20 +86,26 @@ def test_the_model_differentiates_the_features_in_positions_to_the_full_hessian(
         assert anchor.shape == (problem.n, problem.dynamics.position_dim if by_kernel else problem.r)
     agent = mfcx.AgentProblem(problem, x0, a, anchor, 0.7, by_kernel)
     theta = jnp.asarray(rng.normal(size=(problem.n, q)) * 2.0)
-    zs = _rollout(agent.dynamics, agent.x0, theta)
-    m = linearise(agent, zs, theta)
-    ks = jnp.arange(problem.n)
-    gz, gu = jax.vmap(jax.grad(agent.stage_cost, argnums=(0, 1)))(zs[:-1], theta, ks)
-    (hzz, _), (huz, huu) = jax.vmap(jax.hessian(agent.stage_cost, argnums=(0, 1)))(zs[:-1], theta, ks)
-    pairs = [
-        (m.lz, gz),
-        (m.lu, gu),
-        (m.lzz, hzz),
-        (m.luz, huz),
-        (m.luu, huu),
-        (m.vz, jax.grad(agent.terminal_cost)(zs[-1])),
-        (m.vzz, jax.hessian(agent.terminal_cost)(zs[-1])),
-    ]
+
+    @jax.jit  # one program for the model and its automatic-differentiation truth (eager dispatch: 2-3x slower)
+    def model_and_truth(agent, theta):
+        zs = _rollout(agent.dynamics, agent.x0, theta)
+        m = linearise(agent, zs, theta)
+        ks = jnp.arange(problem.n)
+        gz, gu = jax.vmap(jax.grad(agent.stage_cost, argnums=(0, 1)))(zs[:-1], theta, ks)
+        (hzz, _), (huz, huu) = jax.vmap(jax.hessian(agent.stage_cost, argnums=(0, 1)))(zs[:-1], theta, ks)
+        return [
+            (m.lz, gz),
+            (m.lu, gu),
+            (m.lzz, hzz),
+            (m.luz, huz),
+            (m.luu, huu),
+            (m.vz, jax.grad(agent.terminal_cost)(zs[-1])),
+            (m.vzz, jax.hessian(agent.terminal_cost)(zs[-1])),
+        ]
+
+    pairs = model_and_truth(agent, theta)
+    hzz = pairs[2][1]
     assert float(jnp.max(jnp.abs(hzz[1:, :3, :3]))) > 0  # the position block carries the interaction
     for got, want in pairs:
         np.testing.assert_allclose(

@@ -298,11 +298,11 @@ def test_priced_derivatives_equal_automatic_differentiation(index):
     assert len(fields) == 9
     name, priced = fields[index]
     rng = np.random.default_rng(index)
+    # one program for both (op by op, each primitive compiled and dispatched on its own: several times slower)
+    both = jax.jit(lambda x, k: (*priced.derivatives(x, k), jax.grad(priced)(x, k), jax.hessian(priced)(x, k)))
     for k in range(1, n + 1):
         for x in rng.normal(size=(5, 3)) * 1.5:
-            x = jnp.asarray(x)
-            g, H = priced.derivatives(x, k)
-            g_ref, H_ref = jax.grad(priced)(x, k), jax.hessian(priced)(x, k)
+            g, H, g_ref, H_ref = both(jnp.asarray(x), jnp.asarray(k))
             scale = float(jnp.max(jnp.abs(H_ref))) + float(jnp.max(jnp.abs(g_ref)))
             np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-11, atol=1e-13 * scale, err_msg=name)
             np.testing.assert_allclose(np.asarray(H), np.asarray(H_ref), rtol=1e-11, atol=1e-13 * scale, err_msg=name)

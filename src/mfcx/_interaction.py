@@ -184,25 +184,29 @@ def kernel_relative_error(
     i = rng.integers(0, n_agents, pairs)
     j = (i + rng.integers(1, n_agents, pairs)) % n_agents
     k = rng.integers(0, n_steps, pairs)
-    x, y = positions[i, k], positions[j, k]
-    exact = jax.vmap(kernel)(x, y)
-    approx = jax.vmap(expansion.kernel)(x, y, jnp.asarray(k) + 1)
-    diff = approx - exact
-    sub = (
-        positions
-        if n_agents <= max_agents_exact
-        else positions[np.sort(rng.choice(n_agents, max_agents_exact, replace=False))]
-    )
+    sub = None if n_agents <= max_agents_exact else np.sort(rng.choice(n_agents, max_agents_exact, replace=False))
 
-    def per_step(step):
-        p = sub[:, step]
-        return exact_interaction(kernel, p, block=block), expanded_interaction(expansion, p, step + 1)
+    # one program (op by op, the same work took 2-4x longer: every primitive compiled and dispatched on its own)
+    @jax.jit
+    def measure(positions: Array, i: Array, j: Array, k: Array) -> Array:
+        x, y = positions[i, k], positions[j, k]
+        exact = jax.vmap(kernel)(x, y)
+        diff = jax.vmap(expansion.kernel)(x, y, k + 1) - exact
+        agents = positions if sub is None else positions[sub]
 
-    f_exact, f_r = jax.lax.map(per_step, jnp.arange(n_steps))
-    rel = jnp.abs(f_r - f_exact) / jnp.maximum(jnp.abs(f_exact), 1e-300)
+        def per_step(step):
+            p = agents[:, step]
+            return exact_interaction(kernel, p, block=block), expanded_interaction(expansion, p, step + 1)
+
+        f_exact, f_r = jax.lax.map(per_step, jnp.arange(n_steps))
+        rel = jnp.abs(f_r - f_exact) / jnp.maximum(jnp.abs(f_exact), 1e-300)
+        pair_rel = jnp.linalg.norm(diff) / jnp.maximum(jnp.linalg.norm(exact), 1e-300)
+        return jnp.stack([pair_rel, jnp.max(jnp.abs(diff)), jnp.mean(rel), jnp.max(rel)])
+
+    pair_rel, max_abs, rel_mean, rel_max = np.asarray(measure(positions, *map(jnp.asarray, (i, j, k)))).tolist()
     return {
-        "pair_rel_error": float(jnp.linalg.norm(diff) / jnp.maximum(jnp.linalg.norm(exact), 1e-300)),
-        "pair_max_abs_error": float(jnp.max(jnp.abs(diff)) / max(kernel.weight, 1e-300)),
-        "interaction_rel_error_mean": float(jnp.mean(rel)),
-        "interaction_rel_error_max": float(jnp.max(rel)),
+        "pair_rel_error": pair_rel,
+        "pair_max_abs_error": max_abs / max(kernel.weight, 1e-300),
+        "interaction_rel_error_mean": rel_mean,
+        "interaction_rel_error_max": rel_max,
     }

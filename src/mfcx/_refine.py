@@ -107,17 +107,22 @@ def map_prices(
     pos = jnp.asarray(positions)
     if pos.shape[0] > MAX_MAP_AGENTS:
         pos = pos[np.linspace(0, pos.shape[0] - 1, MAX_MAP_AGENTS).round().astype(int)]
-    priced = old.priced(jnp.asarray(a))
 
-    def one_step(xs: Array, k: Array) -> tuple[Array, Array]:
-        target_v, target_g = jax.vmap(jax.value_and_grad(lambda p: priced(p, k)))(xs)
-        phi, jac = jax.vmap(lambda p: _field_rows(new, p, k, length_scale))(xs)
-        return (
-            jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])]),
-            jnp.concatenate([target_v, length_scale * target_g.reshape(-1)]),
-        )
+    @jax.jit  # one program: op by op, the rows of quad-1k's refit took 4 s, most of it compiling each primitive
+    def all_rows(pos: Array, a: Array) -> tuple[Array, Array]:
+        priced = old.priced(a)
 
-    rows, targets = jax.vmap(one_step, in_axes=(1, 0))(pos, jnp.arange(1, pos.shape[1] + 1))
+        def one_step(xs: Array, k: Array) -> tuple[Array, Array]:
+            target_v, target_g = jax.vmap(jax.value_and_grad(lambda p: priced(p, k)))(xs)
+            phi, jac = jax.vmap(lambda p: _field_rows(new, p, k, length_scale))(xs)
+            return (
+                jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])]),
+                jnp.concatenate([target_v, length_scale * target_g.reshape(-1)]),
+            )
+
+        return jax.vmap(one_step, in_axes=(1, 0))(pos, jnp.arange(1, pos.shape[1] + 1))
+
+    rows, targets = all_rows(pos, jnp.asarray(a))
     rcond = max(rows.shape[1:]) * float(jnp.finfo(rows.dtype).eps)
     rows, targets = np.asarray(rows, np.float64), np.asarray(targets, np.float64)
     out = np.zeros((rows.shape[0], new.r)) if prior is None else np.array(prior, np.float64)
