@@ -52,6 +52,7 @@ LONG_FILES = (  # seconds of each file's tests in one default run on 2 cores (th
     "test_refine_runs.py",  # 150
     "test_stream.py",  # 138
     "test_ilqr.py",  # 125
+    "test_hermite.py",  # 95
     "test_outer_loops.py",  # 106
     "test_nystrom.py",  # 96
     "test_plots.py",  # 86

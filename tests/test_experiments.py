@@ -121,7 +121,9 @@ def check_kernel_fit(out, stdout: str) -> None:
         # `pytest -m slow`
         pytest.param("quad-1k", marks=pytest.mark.slow),
         pytest.param("quad-5k", marks=pytest.mark.slow),
-        "coupled-vs-pd",
+        # 23-31 s on 2 cores: by `pytest -m slow` (its two solvers' command lines run by default in test_commands
+        # and test_cli; benchmarks/solve.py runs the comparison itself)
+        pytest.param("coupled-vs-pd", marks=pytest.mark.slow),
         # the reuse experiment's command line, its estimates, reuses and results (check_reuse); its cache after an
         # interruption by `pytest -m slow` (test_an_interrupted_reuse_experiment_goes_on_from_its_cache)
         "reuse",

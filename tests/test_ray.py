@@ -128,6 +128,9 @@ def test_after_a_checkpoint_a_replacement_replays_from_it_and_the_solve_ends_as_
     assert not session.live and session.journal == []
 
 
+# 50-56 s on 2 cores, by `pytest -m slow`: a real worker kill and its replacement stay in the default run (killed
+# mid-solve; replayed from a checkpoint), and the switching reuse's resume too (test_checkpoint, the command line)
+@pytest.mark.slow
 def test_a_switching_reuse_survives_a_worker_killed_after_its_turn_with_the_one_device_result(case):
     """The reuse's default primal (L-BFGS, then iLQR) past its turn on Ray: the second phase is another
     compiled program, and a replacement for a worker killed after the turn replays both phases' runs from the

@@ -77,7 +77,13 @@ def test_a_quantile_lets_that_share_of_agents_stop_the_reuse(swarm):
     assert np.sum(g > tol) == counts[-1] > 0
 
 
-@pytest.mark.parametrize(("primal", "passes"), [(mfcx.LBFGS(), 9), (mfcx.ILQR(), 6)], ids=["lbfgs", "ilqr"])
+# iLQR's case (15-19 s on 2 cores) by `pytest -m slow`; by default iLQR's packed blocks run in the checkpointed
+# reuse of test_checkpoint (the default reuse solver past its switch to iLQR, resumed to the uninterrupted bits)
+@pytest.mark.parametrize(
+    ("primal", "passes"),
+    [(mfcx.LBFGS(), 9), pytest.param(mfcx.ILQR(), 6, marks=pytest.mark.slow)],
+    ids=["lbfgs", "ilqr"],
+)
 def test_a_reuse_leaves_its_stopped_agents_out_of_the_blocks_with_the_same_result(swarm, monkeypatch, primal, passes):
     """Under the agents' rule the agents within the per-agent tol are packed out of the blocks (Packed); the
     result is that of every block running every agent (stopped agents are a fixed point of the solver's step),
