@@ -154,3 +154,38 @@ def test_a_refit_after_the_switch_goes_on_with_the_descent_loop_and_resumes_bit_
     assert [h["outer_stage"] for h in again.history] == [h["outer_stage"] for h in sol.history]
     for key in ("theta", "a", "states"):
         np.testing.assert_allclose(getattr(again, key), getattr(sol, key), rtol=0, atol=1e-12)
+
+
+def test_a_stage_that_goes_on_after_a_met_check_has_the_uninterrupted_iterates_and_compiles_nothing_again(
+    monkeypatch,
+):
+    """A target that every expansion meets (tol 10), checked every 2 updates: the stage stops after updates 2 and 4
+    for the check and goes on from its own snapshot. Truth: the same solve with no check in between, to the last
+    bit (float64). The continued stages take the per-agent programs the first one compiled
+    (``PrimalDual.solve(programs=...)``): the backend prepares each of them once."""
+    from mfcx._pipeline import solve_config
+    from mfcx.backends import LocalBackend
+
+    prepared = []
+    original = LocalBackend.prepare
+    monkeypatch.setattr(
+        LocalBackend,
+        "prepare",
+        lambda self, plan, fn, *a, **k: prepared.append(plan) or original(self, plan, fn, *a, **k),
+    )
+    settings = {"precision": "float64", "max_outer": 6, "tol": 1e-9, "lbfgs": {"iterations": 3}}
+    base = {"problem": {"agents": 8, "n": 8}, "solver": settings}
+    checked = from_dict(base | {"expansion": {"tol": 10.0, "check_every": 2}}, PRESETS["quadrotor"])
+    _, sol, summary = solve_config(checked, exact=False)
+    with_checks = len(prepared)
+    assert summary["expansion_stage_iterations"] == [6] and summary["expansion"]["refinements"] == 0
+    prepared.clear()
+    plain = from_dict(base | {"expansion": {"tol": 10.0, "check_every": 0}}, PRESETS["quadrotor"])
+    _, ref, _ = solve_config(plain, exact=False)
+    assert len(sol.history) == len(ref.history) == 6
+    for got, want in zip(sol.history, ref.history, strict=True):
+        for key in ("primal_grad_norm", "dual_residual", "objective_Jr"):
+            assert got[key] == want[key], key
+    np.testing.assert_array_equal(sol.theta, ref.theta)
+    np.testing.assert_array_equal(sol.a, ref.a)
+    assert with_checks == len(prepared)  # three segments of the stage, the programs of one

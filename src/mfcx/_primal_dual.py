@@ -114,6 +114,16 @@ def _agent_measures(problem: Problem, x: Array, theta: Array, a: Array, tol: flo
     return summed, {"sq": sq}
 
 
+def _hashable(obj: object) -> object:
+    """``obj`` itself as part of a cache key when it hashes (a frozen dataclass of settings: equal settings, one
+    key), else its identity."""
+    try:
+        hash(obj)
+    except TypeError:
+        return ("id", id(obj))
+    return obj
+
+
 def _measures(problem: Problem, n_agents: int, tot: dict, sq_mfc: Array, a: Array, c: Array, kc: Array) -> Measures:
     """The criteria from the swarm's totals (:func:`mfcx.backends.combine`); norms as in the paper."""
     h, K_r = problem.grid.h, problem.expansion.K_r.astype(a.dtype)
@@ -282,6 +292,7 @@ class PrimalDual:
         resume: Snapshot | None = None,
         checkpoint: Checkpointer | None = None,
         should_stop: Callable[[], bool] | None = None,
+        programs: dict | None = None,
     ) -> Solution:
         """Run the primal-dual iterations from initial states ``x0`` (N, d).
 
@@ -294,6 +305,10 @@ class PrimalDual:
             checkpoint: write the loop state every ``checkpoint.every`` iterations and when stopping early.
             should_stop: polled after each iteration; True stops the solve there (``stop_reason``
                 ``"interrupted"``) after a final checkpoint.
+            programs: a cache of the per-agent programs (a dict, empty at first) that later solves of the SAME
+                problem object, swarm size and primal settings take instead of tracing and compiling them again
+                (a stage that goes on after a check of the expansion); used with :class:`mfcx.LocalBackend` only,
+                emptied when another problem comes.
 
         A solve that reaches ``max_outer`` unconverged returns the iterate with the lowest J_r it saw, with the
         prices that iterate answered (``final`` is that iterate's record plus ``"best_iteration"``, when it is not
@@ -357,9 +372,25 @@ class PrimalDual:
         start = None
         if outer.may_restart:  # the controls a restart goes back to (theta itself is never donated)
             start = theta if resume is None else be.place(plan, np.asarray(resume.start), dtype)
-        init_memory = be.prepare(plan, lambda th: (primal.init(th), {}, {}), (theta,), ())
+        reuse_programs = programs is not None and isinstance(be, LocalBackend)
+        if reuse_programs and programs.get("problem") is not problem:
+            programs.clear()  # the compiled programs of another problem (e.g. before a refit) are let go
+            programs["problem"] = problem
+
+        def prepare(name, fn, args: tuple, shared_args: tuple, donate: tuple[int, ...] = ()) -> Callable:
+            """``be.prepare``, or the same program compiled by an earlier solve of this problem (``programs``): every
+            program closes over the problem, the primal solver, tol and the loop's metric, and has the plan's
+            shapes, all in the key."""
+            if not reuse_programs:
+                return be.prepare(plan, fn, args, shared_args, donate=donate)
+            key = (name, plan, str(dtype), tol, kernel_distance, _hashable(primal), _hashable(be), donate)
+            if key not in programs:
+                programs[key] = be.prepare(plan, fn, args, shared_args, donate=donate)
+            return programs[key]
+
+        init_memory = prepare("init", lambda th: (primal.init(th), {}, {}), (theta,), ())
         # one program for both passes over the swarm at given prices (a program fewer to trace and compile)
-        run_measures = be.prepare(plan, measure_pass, (xs, theta), (zero,))
+        run_measures = prepare("measures", measure_pass, (xs, theta), (zero,))
         if resume is None:
             memory = init_memory((theta,), ())[0]
             if a0 is None:
@@ -376,17 +407,17 @@ class PrimalDual:
             )
         shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
         # one per (the agents' proximal term on or off (ProximalJacobi), the primal solver's phase (Switch))
-        programs: dict[tuple[bool, int], Callable] = {}
+        primal_programs: dict[tuple[bool, int], Callable] = {}
         late_compile = [0.0]  # a later stage's program compiles when the stage starts: its time, reported apart
 
         def primal_program(args: tuple, shared_args: tuple, it: int) -> Callable:
             key = (shared_args[1] is not None, primal.phase(it))
-            if key not in programs:
+            if key not in primal_programs:
                 t = time.perf_counter()
                 step = primal_step_of(primal.in_phase(key[1]))
-                programs[key] = be.prepare(plan, step, args, shared_args, donate=(2,))
+                primal_programs[key] = prepare(("primal", *key), step, args, shared_args, donate=(2,))
                 late_compile[0] += time.perf_counter() - t
-            return programs[key]
+            return primal_programs[key]
 
         primal_program((xs, theta, memory), shared(ostate), 1 if resume is None else len(resume.history) + 1)
         late_compile[0] = 0.0  # that one is part of compile_time below
@@ -501,7 +532,7 @@ class PrimalDual:
             # out of budget: the iterate with the lowest J_r, with the prices it answered
             theta, a = best["theta"], best["a"]
             final = history[best["iteration"] - 1] | {"best_iteration": best["iteration"]}
-        states = be.prepare(plan, lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
+        states = prepare("states", lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
         return Solution(
             theta=be.gather(plan, theta),
             a=np.asarray(a),

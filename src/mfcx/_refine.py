@@ -197,6 +197,7 @@ def stage_runner(
     continue from), stopping after iteration ``stop_at`` for a check of the expansion; the callback sees iterations
     and times counted on from ``offset`` (the stages before: their iterations and seconds). ``checkpointer(problem)``
     makes the stage's checkpointer; ``a_default`` is the ``a0`` when none is given (a reuse's fixed prices)."""
+    programs: dict = {}  # the compiled per-agent programs of the current problem (PrimalDual.solve's cache)
 
     def run(
         problem: Problem,
@@ -238,6 +239,7 @@ def stage_runner(
             resume=resume,
             checkpoint=keep,
             should_stop=stop,
+            programs=programs,  # a stage that goes on after a check compiles nothing again
         )
         if relabel:  # the stage numbers of the loop it continues
             sol = replace(sol, history=[rec | {"outer_stage": loop_stage} for rec in sol.history])
