@@ -43,6 +43,7 @@ from jax import Array
 
 from . import _validate as v
 from ._features import ACTIVATIONS, NeuralFeatures
+from ._interaction import same_step_pairs
 from ._kernels import Kernel
 
 
@@ -255,9 +256,7 @@ def swarm_pairs(
         pos = pos - np.asarray(v.finite_array("centers", centers, (steps, dim)), dtype=np.float64)[None]
     n = v.positive_int("fit.samples", n)
     rng = np.random.default_rng(seed)
-    i = rng.integers(0, agents, n)
-    j = (i + rng.integers(1, agents, n)) % agents
-    k = rng.integers(0, steps, n)
+    i, j, k = same_step_pairs(rng, agents, steps, n)
     x, y = pos[i, k], pos[j, k]
     n_local = round(v.nonnegative("fit.local_fraction", local_fraction) * n)
     y[:n_local] = x[:n_local] + local_sigma * rng.standard_normal((n_local, dim))

@@ -280,9 +280,9 @@ class HermitePrices(PricedFeatures):
             return _contract(coef, [tabs[orders.get(d, 0), :, d] for d in range(dim)])
 
         grad = jnp.stack([term({d: 1}) for d in range(dim)])
-        hess = jnp.stack(
-            [jnp.stack([term({d: 2} if d == e else {d: 1, e: 1}) for e in range(dim)]) for d in range(dim)]
-        )
+        # the Hessian is symmetric: each off-diagonal contraction once, mirrored
+        upper = {(d, e): term({d: 2} if d == e else {d: 1, e: 1}) for d in range(dim) for e in range(d, dim)}
+        hess = jnp.stack([jnp.stack([upper[min(d, e), max(d, e)] for e in range(dim)]) for d in range(dim)])
         return grad, hess
 
 

@@ -155,6 +155,14 @@ def expanded_pair_sum(feats: Array, K_r: Array, pairs: Pairs = "all") -> Array:
     return 0.5 * pair_normaliser(n, pairs) * (n * n * total - self_sum)
 
 
+def same_step_pairs(rng: np.random.Generator, n_agents: int, n_steps: int, n: int) -> tuple[np.ndarray, ...]:
+    """``n`` index triples ``(i, j, k)`` drawn uniformly: two different agents ``i != j`` of ``n_agents`` at one
+    step ``k`` of ``n_steps`` (the pairs the certificate measures, and :func:`mfcx.swarm_pairs` fits on)."""
+    i = rng.integers(0, n_agents, n)
+    j = (i + rng.integers(1, n_agents, n)) % n_agents
+    return i, j, rng.integers(0, n_steps, n)
+
+
 def kernel_relative_error(
     kernel: Kernel,
     expansion: KernelExpansion,
@@ -181,9 +189,7 @@ def kernel_relative_error(
     if n_agents < 2:
         raise ValueError(f"positions: expected at least 2 agents, got {n_agents}")
     rng = np.random.default_rng(seed)
-    i = rng.integers(0, n_agents, pairs)
-    j = (i + rng.integers(1, n_agents, pairs)) % n_agents
-    k = rng.integers(0, n_steps, pairs)
+    i, j, k = same_step_pairs(rng, n_agents, n_steps, pairs)
     sub = None if n_agents <= max_agents_exact else np.sort(rng.choice(n_agents, max_agents_exact, replace=False))
 
     # one program (op by op, the same work took 2-4x longer: every primitive compiled and dispatched on its own)
