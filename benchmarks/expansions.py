@@ -9,6 +9,10 @@ paper's network measured in the same process. Then the coupled J_r solve at 20 q
 against the coupled exact-kernel solve from the same start (exact J compared).
 
     python benchmarks/expansions.py --quad RUN_DIR --di RUN_DIR [--out FILE] [--no-coupled]
+    python benchmarks/expansions.py --coupled-only [--out FILE]
+
+The coupled rows solve J_r twice per expansion: with no refit (``expansion.tol = 0``) and with the default error
+target (checked when L-BFGS converges, refitted on the swarm and solved on from there when missed).
 
 Make the run directories with the default solver, e.g. ``mfcx solve quadrotor --no-plots --out runs/q1k`` and
 ``mfcx solve double-integrator --agents 1000 --set solver.max_outer=15 --no-plots --out runs/di1k`` (the double
@@ -27,8 +31,9 @@ from pathlib import Path
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quad", required=True, help="run directory of a quadrotor solve (its trajectories)")
-    ap.add_argument("--di", required=True, help="run directory of a double-integrator solve")
+    ap.add_argument("--quad", help="run directory of a quadrotor solve (its trajectories)")
+    ap.add_argument("--di", help="run directory of a double-integrator solve")
+    ap.add_argument("--coupled-only", action="store_true", help="only the coupled 20-quadrotor comparison")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "expansions.json"))
     ap.add_argument("--no-coupled", action="store_true", help="skip the coupled 20-quadrotor comparison")
     ap.add_argument("--quad-network", help="also measure on this quadrotor run (e.g. a solve with the network)")
@@ -47,6 +52,8 @@ def main() -> int:
         help="also fit the paper's network on each swarm's same-step pairs (the paper's schedule: 50000)",
     )
     args = ap.parse_args()
+    if not args.coupled_only and (args.quad is None or args.di is None):
+        ap.error("--quad and --di are required (or --coupled-only)")
     from mfcx.cli import configure_jax
 
     configure_jax("float32")
@@ -149,8 +156,8 @@ def main() -> int:
             )
 
     base_cost = None
-    cases = [("quad-1k", args.quad), ("di-1k", args.di)]
-    if args.quad_network:
+    cases = [] if args.coupled_only else [("quad-1k", args.quad), ("di-1k", args.di)]
+    if args.quad_network and not args.coupled_only:
         cases.append(("quad-1k, network's solution", args.quad_network))
     for label, run in cases:
         run = Path(run)
@@ -182,7 +189,7 @@ def main() -> int:
         from mfcx._pipeline import coupled_solve
 
         cfg = with_agents(PRESETS["quadrotor"], 20)
-        problem, exact_sol = coupled_solve(cfg, "exact")
+        problem, exact_sol, _ = coupled_solve(cfg, "exact")
         x0 = exact_sol.x0
         j_exact = exact_objective(problem, x0, exact_sol.theta)
         coupled = {"exact_kernel_J": j_exact, "rows": []}
@@ -191,13 +198,31 @@ def main() -> int:
             ("Nystrom prior r=100 (default)", "nystrom"),
             ("Hermite prior r=100", "hermite"),
         ):
-            c = replace(cfg, features=replace(cfg.features, type=typ))
-            pb, sol = coupled_solve(c, "expanded")
-            j = exact_objective(pb, sol.x0, sol.theta)
-            coupled["rows"].append({"expansion": name, "exact_J": j, "above_exact_kernel_optimum": j / j_exact - 1})
-            print(
-                f"coupled J_r, 20 quadrotors, {name}: exact J {j:.2f} vs {j_exact:.2f} ({100 * (j / j_exact - 1):+.2f} %)"
-            )
+            for target in ("no refit", "error target"):  # expansion.tol = 0, then the default target
+                c = replace(cfg, features=replace(cfg.features, type=typ))
+                if target == "no refit":
+                    c = replace(c, expansion=replace(c.expansion, tol=0.0))
+                pb, sol, report = coupled_solve(c, "expanded")
+                j = exact_objective(pb, sol.x0, sol.theta)
+                refits = report.get("expansion", {}).get("refinements", 0)
+                coupled["rows"].append(
+                    {
+                        "expansion": name,
+                        "target": target,
+                        "refits": refits,
+                        "iterations": sol.outer_iterations,
+                        "wall_time_s": sol.wall_time_s,
+                        "interaction_rel_error_max": (report.get("kernel_rel_error") or {}).get(
+                            "interaction_rel_error_max"
+                        ),
+                        "exact_J": j,
+                        "above_exact_kernel_optimum": j / j_exact - 1,
+                    }
+                )
+                print(
+                    f"coupled J_r, 20 quadrotors, {name}, {target} ({refits} refits, {sol.outer_iterations} "
+                    f"iterations): exact J {j:.2f} vs {j_exact:.2f} ({100 * (j / j_exact - 1):+.2f} %)"
+                )
         results["coupled_20"] = coupled
         save()
     return 0

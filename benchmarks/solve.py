@@ -94,7 +94,7 @@ def main() -> int:
                     if method == "primal-dual":
                         _, sol, _ = solve_config(replace(cfg), exact=False)
                     else:
-                        _, sol = coupled_solve(cfg, method.split("-")[1], max_iterations=20_000)
+                        _, sol, _ = coupled_solve(cfg, method.split("-")[1], max_iterations=20_000)
                     times.append(sol.wall_time_s)
                     conv.append(sol.converged)
                 row[method] = {

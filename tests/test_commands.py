@@ -198,7 +198,12 @@ def test_coupled_command_line(tmp_path, cli):
         "objective",
         "grad_norm",
         "wall_time_s",
+        "expansion_stage",
     ]
+    # the error target (the default 0.05) is checked when L-BFGS converges: 3 iterations do not, so nothing was
+    # refitted, and the error reported is the prior's along this solution
+    assert {int(r["expansion_stage"]) for r in rows} == {0} and summary["expansion"]["refinements"] == 0
+    assert summary["kernel_rel_error"] == pytest.approx(mfcx.expansion_error(problem, z["states"]), rel=1e-4)
     # each row is measured before its step: the first at the start controls (the preset's initial control, the
     # same for every agent and step), and the final value is below the last row's
     from mfcx._primal_dual import initial_controls

@@ -57,7 +57,7 @@ def toy_runs() -> dict[str, Path]:
     cfg = toy_config()
     problem, sol, summary = solve_config(cfg)
     pd = write_run(base / "pd", cfg, problem, sol, summary, force=False, command=["mfcx", "solve", "quadrotor"])
-    problem, csol = coupled_solve(cfg, "expanded", max_iterations=3)
+    problem, csol, _ = coupled_solve(cfg, "expanded", max_iterations=3)
     csummary = summarise(problem, csol) | {"form": "expanded", **csol.final}
     coupled = write_run(
         base / "coupled", cfg, problem, csol, csummary, force=False, command=["mfcx", "coupled", "quadrotor"]

@@ -187,7 +187,7 @@ def run_coupled_vs_pd(
                     if method == "primal-dual":
                         _, sol, _ = solve_config(cfg, exact=False)
                     else:
-                        _, sol = coupled_solve(cfg, method.split("-")[1], max_iterations=20 if quick else 20_000)
+                        _, sol, _ = coupled_solve(cfg, method.split("-")[1], max_iterations=20 if quick else 20_000)
                     if best is None or sol.wall_time_s < best.wall_time_s:
                         best = sol
                 row[method] = {

@@ -350,7 +350,11 @@ def coupled_solve(
     max_iterations: int = 5000,
     progress=None,
     pairs: str = "all",
-) -> tuple[Problem, Solution]:
+) -> tuple[Problem, Solution, dict]:
+    """The coupled baseline on the problem a config describes, with its own agents and seed: (the last problem,
+    the solution, the error target's summary entries). The expanded form (``J_r``) keeps the config's error target
+    (``[expansion]``: checked when L-BFGS converges, refitted and solved on from the current controls when missed,
+    :func:`mfcx._refine.solve_with_target`); the exact form has no expansion (its entries are empty)."""
     problem = build_problem(cfg)
     x0 = problem.initial.sample(cfg.problem.agents, cfg.problem.seed)
     solver = Coupled(
@@ -359,7 +363,7 @@ def coupled_solve(
         max_iterations=max_iterations,
         pairs=pairs,  # type: ignore[arg-type]
     )
-    return problem, solver.solve(problem, x0, callback=progress)
+    return solve_with_target(solver, problem, x0, cfg.expansion, callback=progress)
 
 
 def _read_meta(out: Path) -> dict:

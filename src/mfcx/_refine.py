@@ -7,8 +7,9 @@ worst step's relative error exceeds the target, :func:`refit_expansion` places N
 (:mod:`mfcx._nystrom`) of every time step on the swarm's positions around that step, :func:`map_prices` carries
 ``a`` over to the new features (the agents then feel the same interaction forces), and the solve continues from
 the current controls as a new stage; on target, the same stage goes on from its snapshot. :func:`solve_to_tolerance`
-is that loop, :func:`stage_runner` runs one stage of a :class:`mfcx.PrimalDual`, :func:`solve_with_target` is the
-Python entry point. Agents stay independent given the broadcast prices: the refit and the map use the positions
+is that loop, :func:`stage_runner` runs one stage of a :class:`mfcx.PrimalDual` and :func:`coupled_stage_runner`
+one of the coupled baseline's ``J_r`` form (:class:`mfcx.Coupled`), :func:`solve_with_target` is the Python entry
+point for both. Agents stay independent given the broadcast prices: the refit and the map use the positions
 the solve already gathers, between outer iterations.
 """
 
@@ -23,6 +24,7 @@ import numpy as np
 from jax import Array
 
 from ._config import ExpansionConfig
+from ._coupled import Coupled
 from ._features import KernelExpansion
 from ._hermite import HermiteFeatures, fit_hermite_steps
 from ._interaction import kernel_relative_error, mean_features
@@ -249,6 +251,40 @@ def stage_runner(
     return run
 
 
+def coupled_stage_runner(
+    solver: Coupled, x0: np.ndarray, *, callback: Callable[[dict], None] | None = None
+) -> Callable[..., StageRun]:
+    """The ``solve_stage`` of :func:`solve_to_tolerance` for the coupled baseline: one L-BFGS over all agents'
+    controls from ``theta0`` (None: the start controls) with the iterations left of the shared budget, on the
+    stage's problem (``J_r`` with its expansion). An L-BFGS run has no snapshot to go on from, so the coupled solve
+    is checked when it converges, not during it (``stop_at`` and ``resume`` are not used; ``a0`` neither: the
+    coupled objective has no prices). Records are numbered and timed on from ``offset``, as in
+    :func:`stage_runner`."""
+    if solver.form != "expanded":
+        raise ValueError(f"coupled.form: an error target needs the expanded form (J_r), got {solver.form!r}")
+
+    def run(
+        problem: Problem,
+        theta0,
+        a0,
+        budget: int,
+        resume=None,
+        stop_at: int | None = None,
+        offset: tuple[int, float] = (0, 0.0),
+        loop_stage: int = 1,
+    ) -> StageRun:
+        def on_record(rec: dict) -> None:
+            if callback is not None:
+                callback(
+                    rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
+                )
+
+        sol = replace(solver, max_iterations=max(budget, 1)).solve(problem, x0, theta0=theta0, callback=on_record)
+        return sol, None, False
+
+    return run
+
+
 def continued_solver(solver, loop_stage: int, done: int = 0):
     """The solver of a stage after a refit made while the outer loop was in ``loop_stage``, ``done`` dual updates
     into the solve: the same solver with :meth:`mfcx.OuterLoop.continued`'s loop and
@@ -360,6 +396,7 @@ def solve_to_tolerance(
     refinements: list[dict] | None = None,
     start: tuple[np.ndarray, np.ndarray] | None = None,
     resume=None,
+    carry_prices: bool = True,
 ) -> tuple[Problem, Solution, dict]:
     """Solve, measure the expansion along the solution, refine and continue until it meets ``config.tol``.
 
@@ -371,6 +408,7 @@ def solve_to_tolerance(
     done)`` is called with each refined problem and its stage's start before that stage is solved (a run directory
     stores them). ``done``/``refinements``/``start``/``resume``: the finished stages, the refinements, the current
     stage's start and its snapshot, of an interrupted run (a resume of the given, refined, ``problem``).
+    ``carry_prices=False``: a solver without prices (the coupled baseline) skips the map of ``a`` at a refit.
     Returns (the last problem, the merged solution (:func:`merge_stages`), the summary's entries (:func:`report`)).
     """
     done = list(done or [])
@@ -400,7 +438,7 @@ def solve_to_tolerance(
             # the next stage's loop goes on where this one was (OuterLoop.continued); a later stage of the loop
             # starts from the current iterate's own prices, the first from the mapped ones
             loop_stage = loop_stage_of(sol)
-            new, a0 = refine(problem, sol, config, len(steps), mapped=loop_stage == 1)
+            new, a0 = refine(problem, sol, config, len(steps), mapped=carry_prices and loop_stage == 1)
             steps.append(
                 {
                     "error_before": error,
@@ -440,9 +478,18 @@ def solve_to_tolerance(
 def solve_with_target(
     solver, problem: Problem, x0: np.ndarray, target: ExpansionConfig | None = None, *, callback=None
 ) -> tuple[Problem, Solution, dict]:
-    """``solver.solve(problem, x0)`` (a :class:`mfcx.PrimalDual`) with the expansion's error target ``target``
-    (default :class:`ExpansionConfig`'s): checks, refits and continues as :func:`solve_to_tolerance` says, the
-    stages sharing ``solver.max_outer``. Returns (the last problem, its merged solution, the summary's entries
-    of the target (:func:`report`))."""
+    """``solver.solve(problem, x0)`` with the expansion's error target ``target`` (default
+    :class:`ExpansionConfig`'s): checks, refits and continues as :func:`solve_to_tolerance` says. A
+    :class:`mfcx.PrimalDual`'s stages share ``solver.max_outer``; a :class:`mfcx.Coupled` of the expanded form
+    (``J_r``) is checked when it converges, its stages sharing ``solver.max_iterations`` (the exact form has no
+    expansion to check: it is solved once, and the target's entries are empty). Returns (the last problem, its
+    merged solution, the summary's entries of the target (:func:`report`))."""
+    target = target or ExpansionConfig()
+    if isinstance(solver, Coupled):
+        if solver.form == "exact":
+            return problem, solver.solve(problem, x0, callback=callback), {}
+        run = coupled_stage_runner(solver, x0, callback=callback)
+        every_convergence = replace(target, check_every=0)  # no snapshot of L-BFGS to go on from after a check
+        return solve_to_tolerance(problem, every_convergence, solver.max_iterations, run, carry_prices=False)
     run = stage_runner(solver, x0, callback=callback)
-    return solve_to_tolerance(problem, target or ExpansionConfig(), solver.max_outer, run)
+    return solve_to_tolerance(problem, target, solver.max_outer, run)

@@ -37,11 +37,11 @@ def cmd_coupled(args: argparse.Namespace) -> int:
         progress.note(
             f"mfcx coupled ({args.form}, pairs {args.pairs}): {cfg.name}, {cfg.problem.agents} agents, one L-BFGS over all"
         )
-        problem, sol = coupled_solve(
+        problem, sol, target = coupled_solve(
             cfg, args.form, max_iterations=args.max_iterations, progress=progress, pairs=args.pairs
         )
         summary = (
-            summarise(problem, sol)
+            summarise(problem, sol, target=target)
             | {
                 "form": args.form,
                 "pairs": args.pairs,
