@@ -2,8 +2,10 @@
 against this machine's matmul rate measured in the same run.
 
 Pieces, for all N agents at once (vmap, jitted, float32 by default, one CPU device unless --devices):
-  features fwd        zeta_k(p) for every agent and step (the 3 -> 100 -> 50 network, the bulk of the FLOPs)
+  features fwd        zeta_k(p) for every agent and step (the preset's features: Nystrom, 100 landmarks shared by
+                      the steps, the bulk of the FLOPs), by the solver's path (KernelExpansion.zeta_along)
   features fwd+bwd    the same with its vector-Jacobian product
+  ... per-step        the same two after a refit (100 landmarks of their own per step, placed on the rollout)
   rollout             the scan over the n steps of the dynamics
   value+grad          one agent_cost value and gradient (what an L-BFGS iteration needs once, plus 5 values)
   lbfgs iteration     one L-BFGS iteration of the primal step (the parallel line search included)
@@ -54,7 +56,6 @@ def main() -> int:
     theta = jnp.broadcast_to(jnp.asarray([9.81, 0.0, 0.0, 0.0], dtype), (n_agents, n, 4))
     states = jax.jit(jax.vmap(lambda x, th: rollout(problem, x, th)))(x0, theta)
     pos = positions(problem, states[:, 1:])
-    ks = jnp.arange(1, n + 1)
     # a random cotangent (with ones, XLA folds the backward pass's first product into a constant)
     cotangent = jnp.asarray(np.random.default_rng(1).normal(size=(n_agents, n, problem.r)), dtype)
 
@@ -62,7 +63,7 @@ def main() -> int:
         return mfcx.AgentProblem(problem, x, a)
 
     def zeta_all(p):
-        return jax.vmap(lambda pp: jax.vmap(problem.expansion.zeta)(pp, ks))(p)
+        return jax.vmap(problem.expansion.zeta_along)(p)  # the solver's path (mfcx._agent.step_features)
 
     def measure(name, fn, *xs):
         compiled = jax.jit(fn).lower(*xs).compile()
@@ -82,9 +83,19 @@ def main() -> int:
     _, _, mm_time = measure("matmul 1024", lambda u, w: u @ w, m, m)
     peak = 2 * 1024**3 / mm_time
 
+    # the features after a refit: landmarks of their own per step, placed on these positions (mfcx._refine)
+    from mfcx._refine import refit_expansion
+
+    refitted = refit_expansion(problem, np.asarray(states), problem.r)
+
+    def zeta_all_steps(p):
+        return jax.vmap(refitted.expansion.zeta_along)(p)
+
     rows = [
         measure("features fwd", zeta_all, pos),
         measure("features fwd+bwd", lambda p, w: jax.vjp(zeta_all, p)[1](w), pos, cotangent),
+        measure("features fwd, per-step landmarks", zeta_all_steps, pos),
+        measure("  the same, fwd+bwd", lambda p, w: jax.vjp(zeta_all_steps, p)[1](w), pos, cotangent),
         measure("rollout", jax.vmap(lambda x, th: rollout(problem, x, th)), x0, theta),
         measure("value+grad", jax.vmap(lambda x, th: jax.value_and_grad(agent(x))(th)), x0, theta),
         measure("lbfgs iteration", jax.vmap(lambda x, th: mfcx.LBFGS(iterations=1).minimise(agent(x), th)), x0, theta),
@@ -112,10 +123,10 @@ def main() -> int:
         ],
     }
     print(f"matmul rate (1024 x 1024, {args.precision}): {peak / 1e9:.1f} GFLOP/s; {n_agents} agents, n = {n}")
-    print(f"{'piece':<20} {'GFLOP':>9} {'time s':>9} {'GFLOP/s':>9} {'of matmul':>10}")
+    print(f"{'piece':<34} {'GFLOP':>9} {'time s':>9} {'GFLOP/s':>9} {'of matmul':>10}")
     for r in out["rows"]:
         print(
-            f"{r['piece']:<20} {r['gflop']:9.3f} {r['time_s']:9.4f} {r['gflops_per_s']:9.2f} "
+            f"{r['piece']:<34} {r['gflop']:9.3f} {r['time_s']:9.4f} {r['gflops_per_s']:9.2f} "
             f"{100 * r['fraction_of_matmul']:9.1f}%"
         )
     path = Path(args.out)

@@ -331,3 +331,57 @@ def test_a_network_fitted_on_a_swarms_pairs_is_more_accurate_there_than_one_fitt
     assert rms(swarm_net) < 0.5 * rms(box_net), (rms(swarm_net), rms(box_net))
     with pytest.raises(ValueError, match=r"fit.pairs"):
         fit_features(kernel, cfg, pairs=(np.zeros((5, 3)), np.zeros((4, 3))))
+
+
+# ---------------------------------------------------------------- one agent's features along its path
+
+
+def _maps_along():
+    """Every feature map of mfcx, shared and per step, on a radial and a custom kernel."""
+    from mfcx import CustomKernel, InverseMultiquadricKernel
+    from mfcx._hermite import fit_hermite, fit_hermite_steps
+    from mfcx._nystrom import fit_nystrom, fit_nystrom_steps
+
+    rng = np.random.default_rng(5)
+    n, gauss = 7, GaussianKernel(alpha=2.0, sigma=1.3)
+    cloud = rng.normal(size=(40, n, 3)) * 2.0
+    flat = cloud.reshape(-1, 3)
+    custom = CustomKernel(fn=lambda x, y: jnp.exp(-jnp.sum(jnp.abs(x - y))), identity="laplace-l1")
+    imq = InverseMultiquadricKernel(alpha=1.0, c=1.0, beta=0.5)
+    return n, {
+        "network": NeuralFeatures.init(jax.random.PRNGKey(0), hidden=16, r=9),
+        "random Fourier": RandomFourierFeatures.sample(jax.random.PRNGKey(1), 12, alpha=2.0, sigma=1.3),
+        "custom": CustomFeatures(fn=lambda x: jnp.concatenate([x, x**2]), n_features=6, identity="quad"),
+        "Nystrom shared": fit_nystrom(gauss, flat, 15),
+        "Nystrom per step": fit_nystrom_steps(gauss, cloud, 12),
+        "Nystrom per step, inverse multiquadric": fit_nystrom_steps(imq, cloud, 12),
+        "Nystrom per step, custom kernel": fit_nystrom_steps(custom, cloud, 10),
+        "Nystrom shared, custom kernel": fit_nystrom(custom, flat, 10),
+        "Hermite shared": fit_hermite(gauss, flat, 10),
+        "Hermite per step": fit_hermite_steps(gauss, cloud, 10),
+    }
+
+
+@pytest.mark.parametrize("centred", [False, True])
+def test_features_along_a_path_are_the_features_of_each_step(centred):
+    """``zeta_along`` (all steps at once, the solver's path) against the map at each step on its own, float64,
+    with and without the expansion's centres, and its vector-Jacobian product against that of the steps."""
+    n, maps = _maps_along()
+    rng = np.random.default_rng(6)
+    xs = jnp.asarray(rng.normal(size=(n, 3)) * 2.0)
+    cot = jnp.asarray(rng.normal(size=(n, 1)))
+    for name, feats in maps.items():
+        centers = jnp.asarray(rng.normal(size=(n, 3))) if centred else None
+        ex = KernelExpansion(feats, centers=centers)
+        steps = jnp.arange(1, n + 1)
+
+        def one_by_one(p, ex=ex, steps=steps):
+            return jax.vmap(ex.zeta)(p, steps)
+
+        along = jax.jit(lambda p, ex=ex: ex.zeta_along(p))(xs)
+        assert along.shape == (n, ex.r), name
+        np.testing.assert_allclose(along, one_by_one(xs), rtol=1e-12, atol=1e-12, err_msg=name)
+        c = jnp.broadcast_to(cot, along.shape)
+        g_along = jax.vjp(ex.zeta_along, xs)[1](c)[0]
+        g_steps = jax.vjp(one_by_one, xs)[1](c)[0]
+        np.testing.assert_allclose(g_along, g_steps, rtol=1e-10, atol=1e-11, err_msg=name)

@@ -40,9 +40,9 @@ def positions(problem: Problem, states: Array) -> Array:
 
 
 def step_features(problem: Problem, states: Array) -> Array:
-    """``zeta_k(p(z_k))`` for k = 1..n, from states ``z_0 .. z_n``: shape (n, r)."""
-    ks = jnp.arange(1, problem.n + 1)
-    return jax.vmap(problem.expansion.zeta)(positions(problem, states[1:]), ks)
+    """``zeta_k(p(z_k))`` for k = 1..n, from states ``z_0 .. z_n``: shape (n, r) (all steps at once:
+    :meth:`mfcx.KernelExpansion.zeta_along`)."""
+    return problem.expansion.zeta_along(positions(problem, states[1:]))
 
 
 def step_interaction(problem: Problem, states: Array, a: Array) -> Array:
@@ -69,8 +69,10 @@ def step_anchors(problem: Problem, states: Array, kernel_distance: bool = False)
     """What the descent loop's proximal term keeps of an agent's states ``z_0 .. z_n`` at steps 1..n
     (:meth:`mfcx.KernelExpansion.anchor_point`): its features (n, r), or (``kernel_distance``) its positions (n,
     dim)."""
-    ks = jnp.arange(1, problem.n + 1)
     pos = positions(problem, states[1:])
+    if not kernel_distance:
+        return problem.expansion.zeta_along(pos)  # anchor_point's features, all steps at once
+    ks = jnp.arange(1, problem.n + 1)
     return jax.vmap(lambda x, k: problem.expansion.anchor_point(x, k, kernel_distance))(pos, ks)
 
 
@@ -78,10 +80,12 @@ def feature_proximity(problem: Problem, states: Array, anchor: Array, kernel_dis
     """``(h/2) sum_k d_k`` for an agent's states ``z_0 .. z_n`` and the :func:`step_anchors` ``anchor`` of its
     previous outer iterate (:class:`mfcx.ProximalJacobi`): ``d_k`` bounds ``(zeta_k - zeta^0_k)^T K_r (zeta_k -
     zeta^0_k)`` and is it unless ``kernel_distance`` (:meth:`mfcx.KernelExpansion.proximity`)."""
-    ks = jnp.arange(1, problem.n + 1)
-    d = jax.vmap(lambda x, an, k: problem.expansion.proximity(x, an, k, kernel_distance))(
-        positions(problem, states[1:]), anchor, ks
-    )
+    pos = positions(problem, states[1:])
+    if kernel_distance:
+        ks = jnp.arange(1, problem.n + 1)
+        d = jax.vmap(lambda x, an, k: problem.expansion.proximity(x, an, k, kernel_distance))(pos, anchor, ks)
+    else:  # proximity's K_r norm of the feature change, the features of all steps at once
+        d = problem.expansion.sq_norm(problem.expansion.zeta_along(pos) - anchor)
     return 0.5 * problem.grid.h * jnp.sum(d)
 
 

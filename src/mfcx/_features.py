@@ -53,6 +53,13 @@ class FeatureMap(eqx.Module):
         of its own per step (:class:`mfcx.NystromFeatures` with per-step landmarks)."""
         return self(x)
 
+    def along(self, xs: Array) -> Array:
+        """``zeta_k(x_k)`` for positions ``xs`` (n, dim) at the steps k = 1..n: shape (n, r), one agent's features
+        along its path. The maps of mfcx write it as matrix products over the steps (under ``vmap`` over agents one
+        product for the whole swarm, where a ``vmap`` of :meth:`at` leaves XLA a matrix-vector product per agent
+        and step: 2-3x slower for Nystrom features on this CPU); others take the ``vmap`` of :meth:`at`."""
+        return jax.vmap(self.at)(xs, jnp.arange(1, xs.shape[0] + 1))
+
     def priced(self, a: Array) -> PricedFeatures:
         """The interaction term of prices ``a`` (n, r) as one scalar field per step: ``(x, k) -> a_k^T zeta(x)``
         (``k`` 1-based). Maps with a linear output layer override it to fold ``a`` into that layer."""
@@ -172,6 +179,10 @@ class NeuralFeatures(FeatureMap):
         act = ACTIVATIONS[self.activation]
         return self.scale * (self.w2 @ act(self.w1 @ x + self.b1) + self.b2)
 
+    def along(self, xs: Array) -> Array:
+        act = ACTIVATIONS[self.activation]
+        return self.scale * (act(xs @ self.w1.T + self.b1) @ self.w2.T + self.b2)
+
     def priced(self, a: Array) -> NetworkPrices:
         a = jnp.asarray(a)
         return NetworkPrices(
@@ -289,6 +300,11 @@ class RandomFourierFeatures(FeatureMap):
         m = self.omega.shape[0]
         return jnp.sqrt(self.alpha / m) * jnp.concatenate([jnp.cos(proj), jnp.sin(proj)])
 
+    def along(self, xs: Array) -> Array:
+        proj = xs @ self.omega.T
+        m = self.omega.shape[0]
+        return jnp.sqrt(self.alpha / m) * jnp.concatenate([jnp.cos(proj), jnp.sin(proj)], axis=-1)
+
     def describe(self) -> dict:
         return super().describe() | {"alpha": self.alpha, "omega_sha256": _array_digest(self.omega)}
 
@@ -375,6 +391,11 @@ class KernelExpansion(eqx.Module):
         if k is None:
             return self.features(x)
         return self.features.at(x if self.centers is None else x - self.centers[k - 1], k)
+
+    def zeta_along(self, xs: Array) -> Array:
+        """``zeta_k(x_k)`` for one agent's positions ``xs`` (n, dim) at the steps k = 1..n, centres included:
+        (n, r), by :meth:`FeatureMap.along` (equal to a ``vmap`` of :meth:`zeta` over the steps, tested)."""
+        return self.features.along(xs if self.centers is None else xs - self.centers)
 
     def priced(self, a: Array) -> PricedFeatures:
         """``(x, k) -> a_k^T zeta_k(x)`` for prices ``a`` (n, r), centres included (see :meth:`FeatureMap.priced`)."""

@@ -153,6 +153,19 @@ class NystromFeatures(FeatureMap):
             return self(x)
         return self.W[k - 1] @ kernel_columns(self.kernel, self.landmarks[k - 1], x)
 
+    def along(self, xs: Array) -> Array:
+        """The kernel's columns of all n steps at once (squared distances from one product for a radial kernel,
+        as :func:`kernel_block`), then ``W`` (or each step's ``W_k``) as a product over the steps."""
+        if not self.stepwise:
+            return kernel_block(self.kernel, self.landmarks, xs) @ self.W.T
+        if isinstance(self.kernel, RadialKernel):
+            z = self.landmarks  # step k's position against step k's landmarks: (n, m) squared distances
+            d2 = jnp.sum(xs * xs, -1)[:, None] + jnp.sum(z * z, -1) - 2.0 * jnp.einsum("kd,kmd->km", xs, z)
+            cols = self.kernel.profile(jnp.maximum(d2, 0.0))
+        else:
+            cols = jax.vmap(lambda z, x: kernel_columns(self.kernel, z, x))(self.landmarks, xs)
+        return jnp.einsum("krm,km->kr", self.W, cols)
+
     @property
     def contracted_kernel(self) -> Kernel:
         """``zeta_k = W_k k(Z_k, .)`` is the kernel's feature map projected on the landmarks' span (a contraction
