@@ -222,9 +222,7 @@ def stage_runner(
             if relabel:
                 rec = rec | {"outer_stage": loop_stage}
             if callback is not None:  # numbered and timed on from the stages before
-                callback(
-                    rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
-                )
+                callback(_counted_on(rec, offset))
 
         def stop() -> bool:
             if should_stop is not None and should_stop():
@@ -251,6 +249,11 @@ def stage_runner(
     return run
 
 
+def _counted_on(rec: dict, offset: tuple[int, float]) -> dict:
+    """A stage's record numbered and timed on from ``offset`` (the iterations and seconds of the stages before)."""
+    return rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
+
+
 def coupled_stage_runner(
     solver: Coupled, x0: np.ndarray, *, callback: Callable[[dict], None] | None = None
 ) -> Callable[..., StageRun]:
@@ -263,22 +266,8 @@ def coupled_stage_runner(
     if solver.form != "expanded":
         raise ValueError(f"coupled.form: an error target needs the expanded form (J_r), got {solver.form!r}")
 
-    def run(
-        problem: Problem,
-        theta0,
-        a0,
-        budget: int,
-        resume=None,
-        stop_at: int | None = None,
-        offset: tuple[int, float] = (0, 0.0),
-        loop_stage: int = 1,
-    ) -> StageRun:
-        def on_record(rec: dict) -> None:
-            if callback is not None:
-                callback(
-                    rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
-                )
-
+    def run(problem: Problem, theta0, a0, budget: int, resume=None, stop_at=None, offset=(0, 0.0), loop_stage=1):
+        on_record = None if callback is None else lambda rec: callback(_counted_on(rec, offset))
         sol = replace(solver, max_iterations=max(budget, 1)).solve(problem, x0, theta0=theta0, callback=on_record)
         return sol, None, False
 
