@@ -87,6 +87,7 @@ def test_a_converged_coupled_solve_above_its_target_refits_and_goes_on_from_its_
     np.testing.assert_allclose(sol.a, kc, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow  # 16 s; the refit's mechanics stay in the default run, benchmarks/expansions.py --coupled-only
 def test_the_target_brings_the_coupled_J_r_solution_toward_the_exact_kernel_one():
     """The pipeline's coupled solve with a target the prior misses against the same solve with no target, both
     scored by the exact-kernel objective and compared with the coupled exact-kernel solve from the same start

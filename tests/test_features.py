@@ -375,13 +375,13 @@ def test_features_along_a_path_are_the_features_of_each_step(centred):
         ex = KernelExpansion(feats, centers=centers)
         steps = jnp.arange(1, n + 1)
 
-        def one_by_one(p, ex=ex, steps=steps):
-            return jax.vmap(ex.zeta)(p, steps)
+        @jax.jit  # one program per map (op by op, the ten maps' autodiff took about 15 s)
+        def both(p, c, ex=ex, steps=steps):
+            along, back_along = jax.vjp(ex.zeta_along, p)
+            one_by_one, back_steps = jax.vjp(lambda q: jax.vmap(ex.zeta)(q, steps), p)
+            return along, one_by_one, back_along(c)[0], back_steps(c)[0]
 
-        along = jax.jit(lambda p, ex=ex: ex.zeta_along(p))(xs)
+        along, one_by_one, g_along, g_steps = both(xs, jnp.broadcast_to(cot, (n, ex.r)))
         assert along.shape == (n, ex.r), name
-        np.testing.assert_allclose(along, one_by_one(xs), rtol=1e-12, atol=1e-12, err_msg=name)
-        c = jnp.broadcast_to(cot, along.shape)
-        g_along = jax.vjp(ex.zeta_along, xs)[1](c)[0]
-        g_steps = jax.vjp(one_by_one, xs)[1](c)[0]
+        np.testing.assert_allclose(along, one_by_one, rtol=1e-12, atol=1e-12, err_msg=name)
         np.testing.assert_allclose(g_along, g_steps, rtol=1e-10, atol=1e-11, err_msg=name)
