@@ -140,13 +140,16 @@ def next_landmarks(problem: Problem, config: ExpansionConfig, done: int) -> int:
 
 
 def refine(
-    problem: Problem, sol: Solution, config: ExpansionConfig, done: int, *, mapped: bool = True
-) -> tuple[Problem, np.ndarray]:
+    problem: Problem, sol: Solution, config: ExpansionConfig, done: int, *, mapped: bool = True, prices: bool = True
+) -> tuple[Problem, np.ndarray | None]:
     """Refinement ``done + 1`` after the solution ``sol``: (the problem with refitted features, the first prices
     of the next stage): ``mapped``, the solution's ``a`` carried over (:func:`map_prices`, held at the current
     swarm's :func:`consistent_prices` where the agents' field leaves it free); otherwise those prices alone (the
-    start of a loop that prices the current iterate, :class:`mfcx.ProximalJacobi`)."""
+    start of a loop that prices the current iterate, :class:`mfcx.ProximalJacobi`); ``prices=False``: none (a
+    solver without prices, the coupled baseline)."""
     new = refit_expansion(problem, sol.states, next_landmarks(problem, config, done), seed=done)
+    if not prices:
+        return new, None
     pos = positions_of(problem, sol.states)
     a_kc = consistent_prices(new.expansion, pos)
     if not mapped:
@@ -397,7 +400,8 @@ def solve_to_tolerance(
     done)`` is called with each refined problem and its stage's start before that stage is solved (a run directory
     stores them). ``done``/``refinements``/``start``/``resume``: the finished stages, the refinements, the current
     stage's start and its snapshot, of an interrupted run (a resume of the given, refined, ``problem``).
-    ``carry_prices=False``: a solver without prices (the coupled baseline) skips the map of ``a`` at a refit.
+    ``carry_prices=False``: a solver without prices (the coupled baseline) gets no prices at a refit (neither the map
+    of ``a`` nor ``K_r c``).
     Returns (the last problem, the merged solution (:func:`merge_stages`), the summary's entries (:func:`report`)).
     """
     done = list(done or [])
@@ -427,7 +431,7 @@ def solve_to_tolerance(
             # the next stage's loop goes on where this one was (OuterLoop.continued); a later stage of the loop
             # starts from the current iterate's own prices, the first from the mapped ones
             loop_stage = loop_stage_of(sol)
-            new, a0 = refine(problem, sol, config, len(steps), mapped=carry_prices and loop_stage == 1)
+            new, a0 = refine(problem, sol, config, len(steps), mapped=loop_stage == 1, prices=carry_prices)
             steps.append(
                 {
                     "error_before": error,
