@@ -31,35 +31,57 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 @pytest.fixture(scope="session")
 def toy_quad_run(tmp_path_factory):
-    """ONE real toy quadrotor run (6 agents, 8 steps, 2 dual updates, figures drawn), solved once per session by
-    the command line. Read-only: tests that damage or extend it work on a copy."""
+    """ONE real toy quadrotor run (6 agents, 8 steps, 2 dual updates, figures drawn), solved once per test session
+    by the command line: the first xdist worker to need it solves it under a file lock in the folder the workers
+    share, the other reads it (measured: about 25 s of a worker's time on 2 cores). Read-only: tests that damage or
+    extend it work on a copy."""
+    import fcntl
+
     from helpers import TOY, mfcx
 
-    out = tmp_path_factory.mktemp("toy-run") / "quad"
-    res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", *TOY)
-    assert res.returncode == 0, res.stderr
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent  # the session's folder, above each worker's own
+    out = shared / "toy-run" / "quad"
+    out.parent.mkdir(exist_ok=True)
+    with open(shared / "toy-run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not (out / "summary.json").is_file():  # (the lock is held until the run is complete)
+            res = mfcx("solve", "quadrotor", "--agents", "6", "--out", str(out), "--quiet", "--force", *TOY)
+            assert res.returncode == 0, res.stderr
     return out
 
 
-# The files whose tests take longest (measured: minutes each on 2 cores), handed out first: with --dist loadfile
-# a worker takes a whole file, so a long file collected last runs alone at the end while the other worker idles.
-LONG_FILES = (  # seconds of each file's tests in one default run on 2 cores (this release, on a slow day)
-    "test_checkpoint.py",  # 388
-    "test_linear_quadratic.py",  # 208
-    "test_ray.py",  # 203
-    "test_solver.py",  # 158
-    "test_experiments.py",  # 154
-    "test_refine_runs.py",  # 150
-    "test_stream.py",  # 138
-    "test_ilqr.py",  # 125
-    "test_hermite.py",  # 95
-    "test_outer_loops.py",  # 106
-    "test_nystrom.py",  # 96
-    "test_plots.py",  # 86
-    "test_cli.py",  # 76
-    "test_x0.py",  # 76
-    "test_report.py",  # 68
-    "test_stop_rule.py",  # 63
+# The files by the time their tests took, longest first (measured: one default run on 2 cores, this release), handed
+# out in that order: with --dist loadfile a worker takes a whole file, so a long file handed out last runs alone at
+# the end while the other worker idles (longest first keeps the two workers' ends close). Files not listed go last.
+LONG_FILES = (  # seconds of each file's tests
+    "test_checkpoint.py",  # 259
+    "test_linear_quadratic.py",  # 142
+    "test_ray.py",  # 135
+    "test_ilqr.py",  # 110
+    "test_stream.py",  # 108
+    "test_solver.py",  # 83
+    "test_outer_loops.py",  # 82
+    "test_refine_runs.py",  # 80
+    "test_experiments.py",  # 76
+    "test_plots.py",  # 57
+    "test_stop_rule.py",  # 48
+    "test_commands.py",  # 47
+    "test_x0.py",  # 42
+    "test_cli.py",  # 38
+    "test_hermite.py",  # 38
+    "test_nystrom.py",  # 38
+    "test_interaction.py",  # 31
+    "test_bare_install.py",  # 29
+    "test_report.py",  # 28
+    "test_features.py",  # 26
+    "test_config_fuzz.py",  # 26
+    "test_viewer.py",  # 24
+    "test_readme.py",  # 24
+    "test_hostile_files.py",  # 24
+    "test_agent_problem.py",  # 20
+    "test_coupled_target.py",  # 17
 )
 
 

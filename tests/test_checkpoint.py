@@ -32,14 +32,16 @@ from mfcx._presets import PRESETS
 from mfcx._progress import Progress, RunLog, estimate_remaining
 from mfcx._run_files import load_solution
 
-# a float64 quadrotor solve long enough (tol unreachable) to be killed in the middle
+# a float64 quadrotor solve long enough (tol unreachable) to be killed in the middle: LONG_OUTER outer iterations
+# take about 5 s on 2 busy cores (measured: 100 took about 10 s)
+LONG_OUTER = 50
 LONG = [
     "--agents",
     "24",
     "--set",
     "solver.precision=float64",
     "--set",
-    "solver.max_outer=100",
+    f"solver.max_outer={LONG_OUTER}",
     "--set",
     "solver.lbfgs.iterations=4",
     "--set",
@@ -141,19 +143,18 @@ def test_sigkill_at_a_random_moment_then_resume_gives_the_uninterrupted_result(t
     proc.wait(timeout=60)
     ck = _meta(out / "checkpoint.npz")
     print(f"killed {delay:.3f} s after the first checkpoint; the checkpoint holds iteration {ck['iteration']}")
-    # 100 outer iterations take about 10 s on 2 busy cores (measured): 0.4 s after the first checkpoint the run
-    # is still going
+    # 0.4 s after the first checkpoint the run is still going (LONG_OUTER iterations take about 5 s)
     assert not (out / "summary.json").exists()
     # whatever instant the kill hit, the checkpoint is whole and readable, and at most the one file being
     # written when the process died is left as a temporary file
-    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] < 100
+    assert ck["format"] == "mfcx.checkpoint" and 1 <= ck["iteration"] < LONG_OUTER
     assert len(_tmp_files(out)) <= 1, _tmp_files(out)
     res = mfcx_cli("solve", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
     _assert_same_iterates(out, reference)
     assert _tmp_files(out) == []
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["outer_iterations"] == 100 and summary["stopped"] == "max_outer"
+    assert summary["outer_iterations"] == LONG_OUTER and summary["stopped"] == "max_outer"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["resumed"][0]["from_iteration"] == ck["iteration"]
 
@@ -227,7 +228,7 @@ def test_sigint_stops_after_the_iteration_with_checkpoint_and_summary(tmp_path, 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["converged"] is False and summary["stopped"] == "interrupted"
     done = summary["outer_iterations"]
-    assert 1 <= done < 100
+    assert 1 <= done < LONG_OUTER
     assert summary["checkpoint_iteration"] == done
     ck = json.loads(str(np.load(out / "checkpoint.npz", allow_pickle=False)["__meta__"]))
     assert ck["iteration"] == done and len(ck["history"]) == done
@@ -486,19 +487,21 @@ def test_progress_plain_lines_and_log(tmp_path):
 
 def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path, reference_dir):
     args = ["--agents", "24", "--seed", "5", "--checkpoint-every", "1", "--no-plots", "--no-exact"]
-    args += ["--set", "solver.max_outer=14"]  # past the default reuse solver's switch to iLQR after pass 10
+    # the default reuse solver (L-BFGS, then iLQR), its switch brought forward from pass 10 to 4: the resume crosses it
+    args += ["--set", "solver.max_outer=7", "--set", "solver.switch.after=4"]
     full = tmp_path / "full"
     res = mfcx_cli("reuse", str(reference_dir), *args, "--out", str(full), "--quiet")
     assert res.returncode == 0, res.stderr
     summary = json.loads((full / "summary.json").read_text())  # the reuse's default solver (solver.primal auto)
-    assert summary["primal_solver"] == "LBFGS for 10 updates, then ILQR", summary["primal_solver"]
+    assert summary["primal_solver"] == "LBFGS for 4 updates, then ILQR", summary["primal_solver"]
     out = tmp_path / "cut"
     proc = _start("reuse", str(reference_dir), *args, "--out", str(out), "--quiet")
     _wait_for(out / "checkpoint.npz", proc)
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=120)
     assert proc.returncode == 130
-    assert json.loads((out / "summary.json").read_text())["stopped"] == "interrupted"
+    cut = json.loads((out / "summary.json").read_text())
+    assert cut["stopped"] == "interrupted" and cut["outer_iterations"] < 4, cut  # stopped before the switch
     res = mfcx_cli("reuse", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
     ref, _ = load_solution(full / "solution.npz")

@@ -149,6 +149,10 @@ def test_hermite_features_refuse_what_they_cannot_represent():
         mercer_indices(np.array([0.5]), 50)
 
 
+# 29 s on 2 cores, by `pytest -m slow`: Hermite features are an option; their refit, folded field, certificate and
+# mapped prices are tested by default (below and above), the run directory's refit and reuse with the default
+# features (tests/test_refine_runs.py)
+@pytest.mark.slow
 def test_a_hermite_run_refits_hermite_on_the_swarm_and_reuses_from_its_directory(tmp_path):
     """``features.type = "hermite"``: the prior is the initial cloud's measure on the reference path; a refit (a
     target no expansion meets) gives per-step measures; the run directory stores them and the reuse reads back the

@@ -226,7 +226,8 @@ def test_a_per_agent_tol_stops_each_agent_on_its_own_whatever_its_batch(solver):
     x0 = jnp.asarray(problem.initial.sample(3, seed=2))
     hover = jnp.broadcast_to(jnp.asarray([9.81, 0.0, 0.0, 0.0]), (problem.n, 4))
     agent = lambda x: mfcx.AgentProblem(problem, x, a)  # noqa: E731
-    grad_norm = lambda x, th: float(jnp.linalg.norm(jax.grad(agent(x))(th)))  # noqa: E731
+    norm = jax.jit(lambda x, th: jnp.linalg.norm(jax.grad(agent(x))(th)))
+    grad_norm = lambda x, th: float(norm(x, th))  # noqa: E731
 
     def step(s, x, th, st):
         return s.step(agent(x), th, st)
@@ -241,9 +242,10 @@ def test_a_per_agent_tol_stops_each_agent_on_its_own_whatever_its_batch(solver):
     starts = jnp.stack([minimiser, hover, hover])
     states = jax.vmap(solver.init)(starts)
     batched, batched_states = jax.jit(jax.vmap(lambda x, th, st: step(solver, x, th, st)))(x0, starts, states)
+    step_alone = jax.jit(lambda x, th, st: step(solver, x, th, st))  # one program for the three agents
     for i in range(3):
         one = jax.tree.map(lambda leaf, i=i: leaf[i], states)
-        alone, alone_state = jax.jit(lambda x, th, st: step(solver, x, th, st))(x0[i], starts[i], one)
+        alone, alone_state = step_alone(x0[i], starts[i], one)
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(alone), rtol=1e-9, atol=1e-9)
         for got, want in zip(jax.tree.leaves(batched_states), jax.tree.leaves(alone_state), strict=True):
             np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want), rtol=1e-9, atol=1e-9)

@@ -195,6 +195,9 @@ def test_mfc_criterion_is_the_gradient_of_J_r():
         assert h["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=5e-15)
 
 
+# 21 s on 2 cores, by `pytest -m slow`: the default run's reuse truths are the LQ optimum's prices answered with the
+# optimum (tests/test_linear_quadratic.py) and the CLI reuse resumed to the uninterrupted result (test_checkpoint)
+@pytest.mark.slow
 def test_reuse_reproduces_controls_of_a_converged_solve():
     """A reuse of the converged a, from the solve's own start (zero controls), reproduces its controls.
 

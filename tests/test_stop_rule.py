@@ -22,7 +22,7 @@ from mfcx._pipeline import build_problem, solver_for
 from mfcx._presets import PRESETS, with_agents
 from mfcx._primal_dual import AGENT_STOP
 
-N_AGENTS = 32
+N_AGENTS = 16
 TOL = 0.5  # the paper's
 MF_AGENTS, MF_SEED = 100, 3  # the mean-field pair's test (quad-100 of benchmarks/outer.py)
 
