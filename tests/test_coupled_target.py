@@ -1,5 +1,6 @@
-"""The expansion's error target in the coupled baseline's J_r form: checked when L-BFGS converges, refitted on the
-swarm, solved on from the same controls.
+"""The expansion's error target in the coupled baseline's J_r form: checked when L-BFGS converges and every
+``expansion.coupled_check_every`` iterations of a run that has not, refitted on the swarm, solved on from the same
+controls.
 
 Truths: automatic differentiation of the whole objective (``mfcx.coupled_objective``) at the controls a stage
 started from and ended at, the exact-kernel certificate recomputed on the returned trajectories, a refit made
@@ -41,7 +42,8 @@ def test_a_converged_coupled_solve_above_its_target_refits_and_goes_on_from_its_
     cfg = from_dict(CONFIG, PRESETS["quadrotor"])
     problem = build_problem(cfg)
     x0 = problem.initial.sample(6, 0)
-    target = replace(cfg.expansion, tol=1e-9, refinements=1)  # out of reach: exactly one refit
+    # out of reach: exactly one refit, when L-BFGS converges (no check during the run)
+    target = replace(cfg.expansion, tol=1e-9, refinements=1, check_every=0)
     seen: list[tuple] = []
     solver = mfcx.Coupled(form="expanded", tol=1.0, max_iterations=2000)
     last, sol, report = solve_to_tolerance(
@@ -85,6 +87,55 @@ def test_a_converged_coupled_solve_above_its_target_refits_and_goes_on_from_its_
     # the coupled solution's a is the prices of its own mean features under the refitted expansion
     kc = consistent_prices(last.expansion, positions_of(last, sol.states))
     np.testing.assert_allclose(sol.a, kc, rtol=1e-10, atol=1e-12)
+
+
+def test_an_unconverged_coupled_run_is_checked_on_its_way_and_goes_on_from_the_checked_controls():
+    """A run that cannot converge (tol 1e-9) in its 50 iterations, checked every 20: a met target (tol 10) lets it
+    go on from the controls of each check, its records numbered and timed on; a missed one (1e-9, one refit)
+    refits at iteration 20 on the trajectories of the controls reached there and solves the rest from them."""
+    cfg = from_dict(CONFIG, PRESETS["quadrotor"])
+    problem = build_problem(cfg)
+    x0 = problem.initial.sample(6, 0)
+    solver = mfcx.Coupled(form="expanded", tol=1e-9, max_iterations=50)
+    met = replace(cfg.expansion, tol=10.0, refinements=1, coupled_check_every=20)
+    _, sol, report = mfcx.solve_with_target(solver, problem, x0, met)
+    assert report["expansion"]["met"] and report["expansion"]["refinements"] == 0
+    assert report["expansion_stage_iterations"] == [50] and not sol.converged
+    assert [h["iteration"] for h in sol.history] == list(range(1, 51))
+    walls = [h["wall_time_s"] for h in sol.history]
+    assert walls == sorted(walls)  # the clock goes on across the checks
+    # each segment goes on from the controls the one before returned: its first record is measured there (the
+    # segment's best iterate; L-BFGS may have accepted an increase after it)
+    one = replace(solver, max_iterations=20).solve(problem, x0)
+    value, grad = _grad_norm(problem, x0, one.theta)
+    assert sol.history[20]["objective"] == pytest.approx(value, rel=1e-12)
+    assert sol.history[20]["grad_norm"] == pytest.approx(grad, rel=1e-9)
+    assert [h["objective"] for h in sol.history[:20]] == [h["objective"] for h in one.history]
+    # a missed target: one refit at the first check, on the trajectories of its controls
+    missed = replace(met, tol=1e-9)
+    seen: list[tuple] = []
+    runner = coupled_stage_runner(solver, x0)
+    last, sol, report = solve_to_tolerance(
+        problem,
+        replace(missed, check_every=missed.coupled_check_every),
+        solver.max_iterations,
+        runner,
+        on_refine=lambda new, theta0, a0, steps, done: seen.append((np.asarray(theta0), a0)),
+        carry_prices=False,
+    )
+    assert report["expansion_stage_iterations"] == [20, 30] and report["expansion"]["refinements"] == 1
+    assert len(seen) == 1 and seen[0][1] is None  # no prices: the coupled objective has none
+    np.testing.assert_array_equal(seen[0][0], one.theta)
+    states0 = np.asarray(jax.vmap(lambda x, th: mfcx.rollout(problem, x, th))(x0, one.theta))
+    again = refit_expansion(problem, states0, problem.r, seed=0)
+    np.testing.assert_array_equal(
+        np.asarray(last.expansion.features.landmarks), np.asarray(again.expansion.features.landmarks)
+    )
+    assert sol.history[20]["objective"] == pytest.approx(_grad_norm(last, x0, one.theta)[0], rel=1e-12)
+    # the public entry point runs the same
+    _, public, public_report = mfcx.solve_with_target(solver, problem, x0, missed)
+    assert public_report["expansion_stage_iterations"] == [20, 30]
+    np.testing.assert_array_equal(public.theta, sol.theta)
 
 
 @pytest.mark.slow  # 16 s; the refit's mechanics stay in the default run, benchmarks/expansions.py --coupled-only

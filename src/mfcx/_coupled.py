@@ -122,7 +122,12 @@ class Coupled:
         *,
         theta0: np.ndarray | None = None,
         callback: Callable[[dict], None] | None = None,
+        history: list[dict] | None = None,
     ) -> Solution:
+        """Minimise from ``theta0`` (None: the start controls). ``history``: the records of iterations already
+        done by an earlier run of this solve, which this one goes on from (``theta0``, its controls): its
+        iterations count towards ``max_iterations``, and the count and the clock go on from them (L-BFGS's memory
+        starts afresh)."""
         dtype = jnp.result_type(float)
         x = jnp.asarray(x0, dtype)
         n_agents = x.shape[0]
@@ -160,6 +165,7 @@ class Coupled:
             ((theta, state), (theta, np.inf, 0)),
             max_steps=self.max_iterations,
             exhausted=RESULTS.max_iterations,
+            history=history,
             callback=callback,
         )
         (theta, _), (best_theta, best_value, best_it) = driven.state

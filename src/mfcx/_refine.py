@@ -25,6 +25,7 @@ from jax import Array
 
 from ._config import ExpansionConfig
 from ._coupled import Coupled
+from ._driver import RESULTS
 from ._features import KernelExpansion
 from ._hermite import HermiteFeatures, fit_hermite_steps
 from ._interaction import kernel_relative_error, mean_features
@@ -257,22 +258,40 @@ def _counted_on(rec: dict, offset: tuple[int, float]) -> dict:
     return rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
 
 
+@dataclass(frozen=True)
+class CoupledSegment:
+    """Where a coupled stage stopped for a check: its controls and the records of its iterations so far."""
+
+    theta: np.ndarray
+    history: list[dict]
+
+    @property
+    def iteration(self) -> int:
+        return len(self.history)
+
+
 def coupled_stage_runner(
     solver: Coupled, x0: np.ndarray, *, callback: Callable[[dict], None] | None = None
 ) -> Callable[..., StageRun]:
     """The ``solve_stage`` of :func:`solve_to_tolerance` for the coupled baseline: one L-BFGS over all agents'
     controls from ``theta0`` (None: the start controls) with the iterations left of the shared budget, on the
-    stage's problem (``J_r`` with its expansion). An L-BFGS run has no snapshot to go on from, so the coupled solve
-    is checked when it converges, not during it (``stop_at`` and ``resume`` are not used; ``a0`` neither: the
-    coupled objective has no prices). Records are numbered and timed on from ``offset``, as in
-    :func:`stage_runner`."""
+    stage's problem (``J_r`` with its expansion), stopping after iteration ``stop_at`` of the stage for a check of
+    the expansion. ``resume``: the :class:`CoupledSegment` of such a stop, which the stage goes on from (its
+    controls, its records; L-BFGS's memory starts afresh, so a checked run takes other iterates than an unchecked
+    one). ``a0`` is not used: the coupled objective has no prices. Records are numbered and timed on from
+    ``offset``, as in :func:`stage_runner`."""
     if solver.form != "expanded":
         raise ValueError(f"coupled.form: an error target needs the expanded form (J_r), got {solver.form!r}")
 
     def run(problem: Problem, theta0, a0, budget: int, resume=None, stop_at=None, offset=(0, 0.0), loop_stage=1):
         on_record = None if callback is None else lambda rec: callback(_counted_on(rec, offset))
-        sol = replace(solver, max_iterations=max(budget, 1)).solve(problem, x0, theta0=theta0, callback=on_record)
-        return sol, None, False
+        start, history = (theta0, None) if resume is None else (resume.theta, resume.history)
+        cap = budget if stop_at is None else min(budget, stop_at)
+        sol = replace(solver, max_iterations=max(cap, 1)).solve(
+            problem, x0, theta0=start, history=history, callback=on_record
+        )
+        checked = sol.stop_reason == RESULTS.max_iterations and sol.fault is None and cap < budget
+        return sol, (CoupledSegment(sol.theta, sol.history) if checked else None), checked
 
     return run
 
@@ -474,7 +493,8 @@ def solve_with_target(
     """``solver.solve(problem, x0)`` with the expansion's error target ``target`` (default
     :class:`ExpansionConfig`'s): checks, refits and continues as :func:`solve_to_tolerance` says. A
     :class:`mfcx.PrimalDual`'s stages share ``solver.max_outer``; a :class:`mfcx.Coupled` of the expanded form
-    (``J_r``) is checked when it converges, its stages sharing ``solver.max_iterations`` (the exact form has no
+    (``J_r``) is checked when it converges and every ``target.coupled_check_every`` L-BFGS iterations (0: only then), its stages
+    sharing ``solver.max_iterations`` (the exact form has no
     expansion to check: it is solved once, and the target's entries are empty). Returns (the last problem, its
     merged solution, the summary's entries of the target (:func:`report`))."""
     target = target or ExpansionConfig()
@@ -482,7 +502,7 @@ def solve_with_target(
         if solver.form == "exact":
             return problem, solver.solve(problem, x0, callback=callback), {}
         run = coupled_stage_runner(solver, x0, callback=callback)
-        every_convergence = replace(target, check_every=0)  # no snapshot of L-BFGS to go on from after a check
-        return solve_to_tolerance(problem, every_convergence, solver.max_iterations, run, carry_prices=False)
+        in_iterations = replace(target, check_every=target.coupled_check_every)  # L-BFGS iterations apart
+        return solve_to_tolerance(problem, in_iterations, solver.max_iterations, run, carry_prices=False)
     run = stage_runner(solver, x0, callback=callback)
     return solve_to_tolerance(problem, target, solver.max_outer, run)
