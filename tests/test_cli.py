@@ -53,6 +53,16 @@ def test_presets_lists_both():
     rc, err, out = cli_in_process(["presets", "--keys"])
     assert rc == 0 and err == "", err
     assert "quadrotor" in out and "double-integrator" in out and "solver.proximal.gamma" in out
+    # every key is described: by the comment on its field's line in mfcx/_config.py, or the comment block above it
+    from mfcx._config import config_keys
+
+    keys = config_keys()
+    assert [k for k, text in keys if not text] == []
+    for key, text in keys:
+        assert f"  {key}" in out and text in out, key
+    described = dict(keys)
+    assert described["expansion.tol"].startswith("target for the worst time step's relative interaction error")
+    assert described["expansion.refinements"] == "refits at most per solve"  # on its line
 
 
 @pytest.mark.parametrize("preset", ["quadrotor", "double-integrator"])

@@ -805,15 +805,21 @@ def config_keys() -> list[tuple[str, str]]:
 
 
 def field_help(cls: type) -> dict[str, str]:
-    """The comment after each field in this file, used for ``mfcx presets --keys``."""
+    """Each field's comment in this file, used for ``mfcx presets --keys``: the one after the field on its line,
+    else the block of comment lines just above it."""
     import inspect
 
     names = {f.name for f in fields(cls)}
-    out = {}
+    out: dict[str, str] = {}
+    above: list[str] = []
     for line in inspect.getsource(cls).splitlines():
         s = line.strip()
-        if ":" in s and "#" in s:
-            name = s.split(":", 1)[0].strip()
-            if name in names:
-                out[name] = s.split("#", 1)[1].strip()
+        if s.startswith("#"):
+            above.append(s.lstrip("#").strip())
+            continue
+        name = s.split(":", 1)[0].strip() if ":" in s else ""
+        if name in names:
+            inline = s.split("#", 1)[1].strip() if "#" in s else ""
+            out[name] = inline or " ".join(above)
+        above = []
     return out
