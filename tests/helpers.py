@@ -19,6 +19,14 @@ ENV = {
     "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     "JAX_PLATFORMS": "cpu",
 }
+# The command-line tests' processes also compile without XLA's CPU fusion emitters: a cold toy solve took 11.8 s
+# against 17.1 s with them (measured, one run each). Their fusions give a batched and a single-agent program, or two
+# backends, other last bits, so the tests that compare those bit for bit run in the test process (conftest: XLA's
+# fusions) or take ENV_FUSED; a command-line test compares processes of the same flags. Left alone when XLA_FLAGS
+# was set by hand (`XLA_FLAGS= pytest` compiles as users do).
+ENV_FUSED = dict(ENV)
+if os.environ.get("XLA_FLAGS") == "--xla_backend_optimization_level=0":  # conftest's default
+    ENV["XLA_FLAGS"] = os.environ["XLA_FLAGS"] + " --xla_cpu_use_fusion_emitters=false"
 TOY = [
     "--set",
     "solver.max_outer=2",

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from helpers import ENV, TOY
+from helpers import ENV, ENV_FUSED, TOY
 from helpers import mfcx as run_mfcx
 from mfcx._pipeline import build_problem
 from mfcx._presets import PRESETS, with_agents
@@ -218,8 +218,8 @@ def test_an_address_where_no_cluster_answers_gives_one_line_and_status_2(tmp_pat
 # equality above and benchmarks/backends.py --ray cover the same blocks
 def test_the_command_line_solves_on_ray_workers_with_the_local_result(tmp_path):
     args = ["solve", "quadrotor", "--agents", "6", *TOY, "--no-plots", "--quiet"]
-    local = run_mfcx(*args, "--out", str(tmp_path / "local"))
-    on_ray = run_mfcx(*args, "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray"))
+    local = run_mfcx(*args, "--out", str(tmp_path / "local"), env=ENV_FUSED)  # bit for bit: XLA's fusions
+    on_ray = run_mfcx(*args, "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray"), env=ENV_FUSED)
     assert local.returncode == 0 and on_ray.returncode == 0, (local.stderr, on_ray.stderr)
     with np.load(tmp_path / "local" / "solution.npz") as a, np.load(tmp_path / "ray" / "solution.npz") as b:
         for key in ("theta", "states", "a"):
@@ -249,11 +249,12 @@ def test_a_killed_driver_resumes_from_the_workers_shard_checkpoints(tmp_path):
     import sys
     import time
 
-    local = run_mfcx("solve", "quadrotor", *DRIVER_RUN, "--out", str(tmp_path / "local"))
+    # XLA's fusions in all three processes: the workers' one-device programs give the local backend's bits with them
+    local = run_mfcx("solve", "quadrotor", *DRIVER_RUN, "--out", str(tmp_path / "local"), env=ENV_FUSED)
     assert local.returncode == 0, local.stderr
     out = tmp_path / "ray"
     cmd = [sys.executable, "-m", "mfcx.cli", "solve", "quadrotor", *DRIVER_RUN, "--backend", "ray", "--workers", "2"]
-    proc = subprocess.Popen([*cmd, "--out", str(out)], env=ENV, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([*cmd, "--out", str(out)], env=ENV_FUSED, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
     while not ((out / "checkpoint.npz").exists() and _index(out / "checkpoint.npz")["iteration"] >= 3):
         assert proc.poll() is None, proc.stderr.read()
@@ -268,7 +269,9 @@ def test_a_killed_driver_resumes_from_the_workers_shard_checkpoints(tmp_path):
     assert "theta" not in mfcx._io.entry_names(out / "checkpoint.npz")
     # resumed on the local backend (the backend never changes the iterates): the shards the workers wrote are read
     # by another kind of process, and no second Ray cluster is started
-    res = run_mfcx("solve", "--resume", str(out), "--backend", "local", "--quiet", "--no-plots", "--no-exact")
+    res = run_mfcx(
+        "solve", "--resume", str(out), "--backend", "local", "--quiet", "--no-plots", "--no-exact", env=ENV_FUSED
+    )
     assert res.returncode == 0, res.stderr
     with np.load(tmp_path / "local" / "solution.npz") as a, np.load(out / "solution.npz") as b:
         for key in ("theta", "states", "a"):
