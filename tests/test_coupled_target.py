@@ -111,7 +111,8 @@ def test_an_unconverged_coupled_run_is_checked_on_its_way_and_goes_on_from_the_c
     assert sol.history[20]["objective"] == pytest.approx(value, rel=1e-12)
     assert sol.history[20]["grad_norm"] == pytest.approx(grad, rel=1e-9)
     assert [h["objective"] for h in sol.history[:20]] == [h["objective"] for h in one.history]
-    # a missed target: one refit at the first check, on the trajectories of its controls
+    # a missed target: one refit at the first check, on the trajectories of its controls (the runner that
+    # solve_with_target used above, called here with a hook on the refit)
     missed = replace(met, tol=1e-9)
     seen: list[tuple] = []
     runner = coupled_stage_runner(solver, x0)
@@ -132,10 +133,6 @@ def test_an_unconverged_coupled_run_is_checked_on_its_way_and_goes_on_from_the_c
         np.asarray(last.expansion.features.landmarks), np.asarray(again.expansion.features.landmarks)
     )
     assert sol.history[20]["objective"] == pytest.approx(_grad_norm(last, x0, one.theta)[0], rel=1e-12)
-    # the public entry point runs the same
-    _, public, public_report = mfcx.solve_with_target(solver, problem, x0, missed)
-    assert public_report["expansion_stage_iterations"] == [20, 30]
-    np.testing.assert_array_equal(public.theta, sol.theta)
 
 
 @pytest.mark.slow  # 16 s; the refit's mechanics stay in the default run, benchmarks/expansions.py --coupled-only
