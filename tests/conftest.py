@@ -4,22 +4,13 @@ import os
 import shutil
 
 os.environ.setdefault("MFCX_COMPILATION_CACHE", "off")
-# XLA compiles the tests' programs without its backend (LLVM) optimisation: most of the suite's time is compiling
-# small programs that then run for milliseconds. Measured on 2 cores, the whole run: 790 s against 901 s. The
-# results are the same programs' (the tests' tolerances hold either way); `XLA_FLAGS= pytest` compiles as users do.
-# Set before JAX starts, and inherited by the command-line tests' subprocesses.
-# Not also --xla_cpu_use_fusion_emitters=false: measured, it cuts a toy solve's time by about 40 % and (with
-# block_program's single trace) the whole run from 1,122 to 907 s, an hour apart; but its fusions differ between
-# a batched and a single-agent program and between backends in the last bits, which seven tests catch: four
-# Ray-equals-local tests (bit for bit), two batched-equals-alone tests (to 1e-11: 4e-11 apart) and the LQ reuse
-# (one more pass). Users compile with XLA's defaults, which give the same bits, and those tests must check that.
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 _OWN_CACHE = "MFCX_TEST_JAX_CACHE" not in os.environ  # helpers makes the session's cache folder, shared by workers
 
+# Before JAX starts: helpers sets the tests' XLA flags (helpers.XLA_TEST_FLAGS, where it says why) and makes the
+# session's compilation cache folder (MFCX_TEST_JAX_CACHE, set before xdist starts its workers, which inherit it).
+import helpers  # noqa: E402, I001
 import jax  # noqa: E402
 import pytest  # noqa: E402
-
-import helpers  # noqa: E402  (sets MFCX_TEST_JAX_CACHE before xdist starts its workers, which inherit it)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_num_cpu_devices", 2)

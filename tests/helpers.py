@@ -7,6 +7,13 @@ import subprocess
 import sys
 import tempfile
 
+# XLA compiles the tests' programs without its backend (LLVM) optimisation: most of the suite's time is compiling
+# small programs that then run for milliseconds. Measured on 2 cores, the whole run: 790 s against 901 s. The
+# results are the same programs' (the tests' tolerances hold either way); `XLA_FLAGS= pytest` compiles as users do.
+# Set here, before JAX starts (tests/conftest.py imports this module first), and inherited by subprocesses.
+XLA_TEST_FLAGS = "--xla_backend_optimization_level=0"
+os.environ.setdefault("XLA_FLAGS", XLA_TEST_FLAGS)
+
 CACHE = os.environ.get("MFCX_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
 os.environ["MFCX_TEST_JAX_CACHE"] = CACHE  # the same folder for every module of the session
 # The cache is given to JAX itself, with no minimum compile time: a toy solve compiles ~80 programs of 0.1-0.3 s,
@@ -20,13 +27,14 @@ ENV = {
     "JAX_PLATFORMS": "cpu",
 }
 # The command-line tests' processes also compile without XLA's CPU fusion emitters: a cold toy solve took 11.8 s
-# against 17.1 s with them (measured, one run each). Their fusions give a batched and a single-agent program, or two
-# backends, other last bits, so the tests that compare those bit for bit run in the test process (conftest: XLA's
-# fusions) or take ENV_FUSED; a command-line test compares processes of the same flags. Left alone when XLA_FLAGS
-# was set by hand (`XLA_FLAGS= pytest` compiles as users do).
+# against 17.1 s with them (measured, one run each). The test processes keep them: without them a batched and a
+# single-agent program, or two backends, get other last bits, which seven in-process tests catch (four
+# Ray-equals-local, two batched-equals-alone, the LQ reuse); users compile with XLA's fusions, and those tests must
+# check them. A command-line test compares processes of the same flags; the two that compare a local process with
+# a Ray one bit for bit take ENV_FUSED. Left alone when XLA_FLAGS was set by hand (`XLA_FLAGS= pytest`).
 ENV_FUSED = dict(ENV)
-if os.environ.get("XLA_FLAGS") == "--xla_backend_optimization_level=0":  # conftest's default
-    ENV["XLA_FLAGS"] = os.environ["XLA_FLAGS"] + " --xla_cpu_use_fusion_emitters=false"
+if os.environ["XLA_FLAGS"] == XLA_TEST_FLAGS:
+    ENV["XLA_FLAGS"] = XLA_TEST_FLAGS + " --xla_cpu_use_fusion_emitters=false"
 TOY = [
     "--set",
     "solver.max_outer=2",

@@ -265,10 +265,6 @@ class CoupledSegment:
     theta: np.ndarray
     history: list[dict]
 
-    @property
-    def iteration(self) -> int:
-        return len(self.history)
-
 
 def coupled_stage_runner(
     solver: Coupled, x0: np.ndarray, *, callback: Callable[[dict], None] | None = None
@@ -493,10 +489,10 @@ def solve_with_target(
     """``solver.solve(problem, x0)`` with the expansion's error target ``target`` (default
     :class:`ExpansionConfig`'s): checks, refits and continues as :func:`solve_to_tolerance` says. A
     :class:`mfcx.PrimalDual`'s stages share ``solver.max_outer``; a :class:`mfcx.Coupled` of the expanded form
-    (``J_r``) is checked when it converges and every ``target.coupled_check_every`` L-BFGS iterations (0: only then), its stages
-    sharing ``solver.max_iterations`` (the exact form has no
-    expansion to check: it is solved once, and the target's entries are empty). Returns (the last problem, its
-    merged solution, the summary's entries of the target (:func:`report`))."""
+    (``J_r``) is checked when it converges and every ``target.coupled_check_every`` L-BFGS iterations (0: only
+    then), its stages sharing ``solver.max_iterations`` (the exact form has no expansion to check: it is solved
+    once, and the target's entries are empty). Returns (the last problem, its merged solution, the summary's entries
+    of the target (:func:`report`))."""
     target = target or ExpansionConfig()
     if isinstance(solver, Coupled):
         if solver.form == "exact":
