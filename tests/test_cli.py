@@ -74,6 +74,12 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset, quad_run):
         res = mfcx("solve", preset, "--agents", "6", "--out", str(out), "--quiet", "--no-plots", *TOY)
         assert res.returncode == 0, res.stderr
         assert not (out / "figures").exists()  # --no-plots
+        # out of outer iterations: one line saying what is above tol, how to go on, and, with the paper's box-gated
+        # obstacles, why the gradient criteria may never be met
+        said = [line for line in res.stderr.splitlines() if line.startswith("mfcx: not converged in 2 outer")]
+        assert len(said) == 1, res.stderr
+        assert f"continue with: mfcx solve --resume {out} --set solver.max_outer=4" in said[0]
+        assert "primal_grad_norm" in said[0] and "box-gated obstacles" in said[0]
     for name in ("config.toml", "meta.json", "summary.json", "history.csv", "solution.npz", "dual.npz"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())

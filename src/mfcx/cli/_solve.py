@@ -150,6 +150,8 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
             _write_figures(out, args, progress)
     log.close()
     _print_summary(summary, out)
+    if sol.stop_reason == "max_outer":
+        _say_unconverged(cfg, summary, out, args.command, sol.outer_iterations, criteria)
     if sol.stop_reason == "nonfinite":
         kept = f"iteration {sol.checkpoint_iteration}" if sol.checkpoint_iteration else "none written yet"
         print(f"mfcx: error: {sol.fault} (last good checkpoint: {kept})", file=sys.stderr)
@@ -157,6 +159,31 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     if sol.stop_reason == "interrupted":
         return EXIT_SIGNAL.get(stop.name or "", 130)
     return 0
+
+
+def _say_unconverged(cfg, summary: dict, out: Path, command: str, iterations: int, criteria) -> None:
+    """One line on stderr for a run that spent its outer iterations: what is still above tol, how to continue it,
+    and, with the paper's box-gated obstacles, why the gradient criteria may never be met."""
+    tol = cfg.solver.tol
+    above = [k for k in criteria if isinstance(summary.get(k), (int, float)) and summary[k] > tol]
+    if summary.get("unconverged_agents"):
+        above.append(f"{summary['unconverged_agents']} agents' own gradient norms")
+    line = (
+        f"mfcx: not converged in {iterations} outer iterations"
+        + (f" ({', '.join(above)} above tol {tol:g})" if above else "")
+    )
+    more = 2 * cfg.solver.max_outer
+    if command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
+        line += f"; continue with: mfcx solve --resume {out} --set solver.max_outer={more}"
+    else:
+        line += f"; a {command} with --set solver.max_outer={more} has more passes"
+    if cfg.problem.obstacles in ("paper", "offset") and "primal_grad_norm" in above:
+        line += (
+            "; the paper's box-gated obstacles: an agent on a box face has a cost jump and a nonzero gradient, so"
+            ' the gradient criteria may stay above tol (README "Known limits"; problem.obstacles = "smooth" gates'
+            " them smoothly)"
+        )
+    print(line, file=sys.stderr, flush=True)
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
