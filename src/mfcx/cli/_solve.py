@@ -180,8 +180,7 @@ def _say_unconverged(cfg, summary: dict, out: Path, command: str, iterations: in
     if cfg.problem.obstacles in ("paper", "offset") and "primal_grad_norm" in above:
         line += (
             "; the paper's box-gated obstacles: an agent on a box face has a cost jump and a nonzero gradient, so"
-            ' the gradient criteria may stay above tol (README "Known limits"; problem.obstacles = "smooth" gates'
-            " them smoothly)"
+            ' the gradient criteria may stay above tol whatever the budget (README "Known limits")'
         )
     print(line, file=sys.stderr, flush=True)
 
