@@ -167,7 +167,8 @@ def _say_unconverged(cfg, summary: dict, out: Path, command: str, iterations: in
     tol = cfg.solver.tol
     above = [k for k in criteria if isinstance(summary.get(k), (int, float)) and summary[k] > tol]
     if summary.get("unconverged_agents"):
-        above.append(f"{summary['unconverged_agents']} agents' own gradient norms")
+        n = summary["unconverged_agents"]
+        above.append(f"{n} agent's own gradient norm" if n == 1 else f"{n} agents' own gradient norms")
     line = (
         f"mfcx: not converged in {iterations} outer iterations"
         + (f" ({', '.join(above)} above tol {tol:g})" if above else "")
