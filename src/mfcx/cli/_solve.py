@@ -169,9 +169,8 @@ def _say_unconverged(cfg, summary: dict, out: Path, command: str, iterations: in
     if summary.get("unconverged_agents"):
         n = summary["unconverged_agents"]
         above.append(f"{n} agent's own gradient norm" if n == 1 else f"{n} agents' own gradient norms")
-    line = (
-        f"mfcx: not converged in {iterations} outer iterations"
-        + (f" ({', '.join(above)} above tol {tol:g})" if above else "")
+    line = f"mfcx: not converged in {iterations} outer iterations" + (
+        f" ({', '.join(above)} above tol {tol:g})" if above else ""
     )
     more = 2 * cfg.solver.max_outer
     if command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
