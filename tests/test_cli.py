@@ -118,6 +118,11 @@ def test_reuse_solves_fresh_agents(tmp_path, quad_run):
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"] == 6 and summary["primal_solver"] == "ILQR"
+    # one pass does not meet the per-agent rule: the one line says so, and how to give a reuse more passes (its
+    # resume takes no --set)
+    said = [line for line in res.stderr.splitlines() if line.startswith("mfcx: not converged in 1 outer")]
+    assert summary["stopped"] == "max_outer" and len(said) == 1, res.stderr
+    assert "agents' own gradient norms above tol 0.5" in said[0] and "reuse with --set solver.max_outer=2" in said[0]
     stored = (out / "config.toml").read_text()
     assert (
         'primal = "ilqr"' in stored
