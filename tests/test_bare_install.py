@@ -49,7 +49,10 @@ def test_solve_resume_and_reuse_without_matplotlib_write_results_and_say_so_in_o
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr
     lines = [ln for ln in res.stderr.splitlines() if not ln.startswith("rc ")]
-    assert [ln.split(" (then:")[0] for ln in lines] == [
+    # each toy run also spends its outer iterations, and says so in a line of its own (tests/test_cli.py)
+    budget = [ln for ln in lines if ln.startswith("mfcx: not converged in ")]
+    assert len(budget) == 3, res.stderr
+    assert [ln.split(" (then:")[0] for ln in lines if ln not in budget] == [
         "mfcx: figures skipped: matplotlib, pillow are not installed; add with: pip install matplotlib pillow"
     ] * 3, res.stderr
     assert res.stderr.count("rc 0") == 3
