@@ -23,6 +23,7 @@ from . import _validate as v
 from ._identity import callable_identity, check_identity_name
 
 OBSTACLE_VARIANTS: tuple[str, ...] = ("paper", "offset", "smooth")
+INDICATOR_GATED: tuple[str, ...] = ("paper", "offset")  # a jump of the cost at each box face: zero gate derivative
 
 
 class RunningCost(eqx.Module):

@@ -151,7 +151,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     log.close()
     _print_summary(summary, out)
     if sol.stop_reason == "max_outer":
-        _say_unconverged(cfg, summary, out, args.command, sol.outer_iterations, criteria)
+        _say_unconverged(cfg, summary, out, args.command, criteria)
     if sol.stop_reason == "nonfinite":
         kept = f"iteration {sol.checkpoint_iteration}" if sol.checkpoint_iteration else "none written yet"
         print(f"mfcx: error: {sol.fault} (last good checkpoint: {kept})", file=sys.stderr)
@@ -161,15 +161,17 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     return 0
 
 
-def _say_unconverged(cfg, summary: dict, out: Path, command: str, iterations: int, criteria) -> None:
+def _say_unconverged(cfg, summary: dict, out: Path, command: str, criteria) -> None:
     """One line on stderr for a run that spent its outer iterations: what is still above tol, how to continue it,
     and, with the paper's box-gated obstacles, why the gradient criteria may never be met."""
+    from .._costs import INDICATOR_GATED
+
     tol = cfg.solver.tol
     above = [k for k in criteria if isinstance(summary.get(k), (int, float)) and summary[k] > tol]
     if summary.get("unconverged_agents"):
         n = summary["unconverged_agents"]
         above.append(f"{n} agent's own gradient norm" if n == 1 else f"{n} agents' own gradient norms")
-    line = f"mfcx: not converged in {iterations} outer iterations" + (
+    line = f"mfcx: not converged in {summary['outer_iterations']} outer iterations" + (
         f" ({', '.join(above)} above tol {tol:g})" if above else ""
     )
     more = 2 * cfg.solver.max_outer
@@ -177,7 +179,7 @@ def _say_unconverged(cfg, summary: dict, out: Path, command: str, iterations: in
         line += f"; continue with: mfcx solve --resume {out} --set solver.max_outer={more}"
     else:
         line += f"; a {command} with --set solver.max_outer={more} has more passes"
-    if cfg.problem.obstacles in ("paper", "offset") and "primal_grad_norm" in above:
+    if cfg.problem.obstacles in INDICATOR_GATED and "primal_grad_norm" in above:
         line += (
             "; the paper's box-gated obstacles: an agent on a box face has a cost jump and a nonzero gradient, so"
             ' the gradient criteria may stay above tol whatever the budget (README "Known limits")'
