@@ -207,3 +207,64 @@ def test_the_kernel_metric_needs_features_that_contract_the_kernel():
     ]
     assert by_kernel.history[3]["objective_Jr"] != by_features.history[3]["objective_Jr"]
     assert np.all(np.isfinite(by_kernel.theta))
+
+
+def _measures(problem: mfcx.Problem, jr: float, dual: float) -> mfcx.outer.Measures:
+    """Measures with the given J_r and dual residual (the weight rule reads nothing else but ``c``)."""
+    n, r = problem.grid.n, problem.expansion.K_r.shape[0]
+    zero = jnp.zeros((), jnp.float64)
+    return mfcx.outer.Measures(
+        c=jnp.zeros((n, r)),
+        primal=zero,
+        dual=jnp.asarray(dual),
+        mfc=zero,
+        worst_agent=zero,
+        objective_Jr=jnp.asarray(jr),
+        lagrangian=zero,
+        unconverged_agents=jnp.zeros((), jnp.int32),
+        nonfinite=jnp.zeros((4,), jnp.int32),
+        nonfinite_agents=jnp.zeros((), jnp.int32),
+    )
+
+
+def test_a_dual_residual_that_grows_below_the_tolerance_is_not_a_failed_step():
+    """The weight rule, case by case from its definition: after an update at which J_r fell, the weight halves
+    unless the dual residual grew more than ``restart`` times AND is at least ``quiet`` (then it grows 4x, up to
+    1); a rise of J_r always grows it. ``quiet`` left unset is the solve's tolerance (``with_tolerance``, which
+    the default loop passes on to its descent stage); 0 counts every growth (the rule before the setting)."""
+    problem, _ = _quadrotors(4, seed=2, steps=10)
+    loop = mfcx.ProximalJacobi().with_tolerance(0.5)
+    assert loop.quiet == 0.5 and mfcx.ProximalJacobi(quiet=0.2).with_tolerance(0.5).quiet == 0.2
+    state = loop.init(problem, jnp.zeros((problem.grid.n, problem.expansion.K_r.shape[0])))
+    state = state._replace(weight=jnp.asarray(0.25), last=jnp.asarray(100.0), last_dual=jnp.asarray(0.2))
+    cases = [  # (quiet, J_r, dual residual) -> the next weight
+        (0.5, 99.0, 0.4, 0.125),  # grew 2x, below quiet: J_r fell, so the weight halves
+        (0.0, 99.0, 0.4, 1.0),  # quiet 0: the growth counts, 4 x 0.25
+        (0.5, 99.0, 0.6, 1.0),  # grew 3x and above quiet: a failed step
+        (0.5, 99.0, 0.22, 0.125),  # grew 1.1x only
+        (0.5, 101.0, 0.1, 1.0),  # J_r rose
+    ]
+    for quiet, jr, dual, expected in cases:
+        new = mfcx.ProximalJacobi(quiet=quiet).step(problem, state, _measures(problem, jr, dual))
+        assert float(new.weight) == expected, (quiet, jr, dual, float(new.weight))
+    fallback = mfcx.Fallback().with_tolerance(1e-3)
+    assert fallback.then.quiet == 1e-3 and fallback.first == mfcx.Fallback().first
+    assert "quiet" not in mfcx.ProximalJacobi().describe() and mfcx.ProximalJacobi(quiet=0.1).describe()["quiet"] == 0.1
+    with pytest.raises(ValueError, match=r"outer\.quiet"):
+        mfcx.ProximalJacobi(quiet=-1.0)
+
+
+def test_a_solve_gives_the_descent_loop_its_tolerance():
+    """A solve with ``tol`` runs ProximalJacobi() as ProximalJacobi(quiet=tol): the same iterates, bit for bit,
+    and not those of ``quiet = 0``. The tolerance 50 is above some of this toy's dual residuals (16-67) and below
+    its gradient criteria (500-4,500), so the rule matters and the solve runs its 8 updates."""
+    problem, x0 = _quadrotors(4, seed=2, steps=10)
+    base = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=50.0, max_outer=8)
+    unset, given, zero = (
+        dataclasses.replace(base, outer=mfcx.ProximalJacobi(quiet=q)).solve(problem, x0) for q in (None, 50.0, 0.0)
+    )
+    strip = lambda h: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in h]  # noqa: E731
+    assert len(unset.history) == 8 and strip(unset.history) == strip(given.history)
+    np.testing.assert_array_equal(unset.theta, given.theta)
+    weights = lambda sol: [r["anchor_weight"] for r in sol.history]  # noqa: E731
+    assert weights(unset) != weights(zero)

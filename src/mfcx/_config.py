@@ -350,7 +350,7 @@ class JacobiConfig:
     weight: float = 1.0  # first weight of the agents' proximal term (1: the majorisation bound, J_r never rises)
     shrink: float = 0.5  # weight factor after a step at which J_r fell and the dual residual did not jump
     grow: float = 4.0  # weight factor (up to 1) after any other step
-    restart: float = 1.2  # dual-residual growth that counts as a failed step
+    restart: float = 1.2  # dual-residual growth that counts as a failed step (one below solver.tol never does)
     min_weight: float = 1e-3  # the smallest weight
     # the proximal term: "features" (the K_r norm of each agent's feature change) or "kernel" (the kernel's distance
     # to its previous positions: Nystrom features only; 3-4x cheaper per evaluation, a looser bound; see README)

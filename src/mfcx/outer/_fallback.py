@@ -20,6 +20,7 @@ whole state (both loops', the stage and the watch) is checkpointed.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import ClassVar, NamedTuple
 
 import equinox as eqx
@@ -112,6 +113,10 @@ class Fallback(OuterLoop):
     def stage(self, state: FallbackState) -> int:
         """1 while ``first`` runs, 2 after the switch."""
         return 2 if bool(state.switched) else 1
+
+    def with_tolerance(self, tol: float) -> Fallback:
+        """Both loops with the solve's tolerance (:meth:`OuterLoop.with_tolerance`)."""
+        return dataclasses.replace(self, first=self.first.with_tolerance(tol), then=self.then.with_tolerance(tol))
 
     def continued(self, stage: int) -> OuterLoop:
         """After a refit of the expansion (:mod:`mfcx._refine`) in stage 2, ``then`` goes on alone: the dual loop

@@ -38,10 +38,21 @@ any other. Measured (three settings tried, on quad-20 and quad-50, float64): gro
 52 and 77 updates, (shrink, grow) = (0.7, 2) took 78 and 117, the defaults (0.5, 4) with the dual-residual test
 72 and 68, at the lowest exact J of the three. Its state (prices, weight, last J_r and dual
 residual) is checkpointed like any loop's.
+
+A dual residual that grows but stays below ``quiet`` (the solve's tolerance, ``solver.tol``, unless set) is not a
+failed step. The residual measures how far the mean features moved (``||a - K_r c||`` with ``a = K_r c`` of the
+previous iterate), so a lower weight makes it larger by design; while it is below the tolerance the stop needs,
+that growth costs nothing, and counting it kept the weight between 1 and 0.5 for the whole tail of a small swarm's
+solve (quad-50: the dual residual 0.04-0.6, the primal criterion falling by 0.02 per update). Measured with the
+default solve (float32, both devices, this project's 2-core CPU, one run per cell), dual updates before -> with
+the rule: quad-20 seeds 0/1/2: 123 -> 110, 122 -> 97, 200 (not converged) -> 150; quad-50 seeds 0/1/2:
+116 -> 88, 110 -> 77, 159 -> 100; quad-100 seed 3: 152 -> 94; J_r within 0.1 % in each pair. Ignoring the
+residual altogether (``restart`` = 1e6) was worse: quad-20 did not converge in 200 updates, quad-50 took 191.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
@@ -77,6 +88,8 @@ class ProximalJacobi(OuterLoop):
             grow by more than ``restart`` times (1: a fixed weight).
         grow: ``w`` is multiplied by this, up to 1, after any other iterate.
         restart: the dual residual's growth factor that counts as a failed step.
+        quiet: a dual residual below this is never a failed step, however it grew (None: the solve's absolute
+            tolerance, ``solver.tol``; 0: every growth counts, as before this setting).
         min_weight: the smallest ``w`` (with no proximal term the loop is the undamped ``a = K_r c``).
         metric: ``"features"`` (the K_r norm of the agent's feature change) or ``"kernel"`` (the kernel's distance
             to its previous positions: Nystrom features only, cheaper per evaluation, a looser bound).
@@ -88,6 +101,7 @@ class ProximalJacobi(OuterLoop):
     restart: float = eqx.field(default=1.2, static=True)
     min_weight: float = eqx.field(default=1e-3, static=True)
     metric: str = eqx.field(default="features", static=True)
+    quiet: float | None = eqx.field(default=None, static=True)
 
     def __check_init__(self) -> None:
         v.positive("outer.weight", self.weight)
@@ -98,6 +112,8 @@ class ProximalJacobi(OuterLoop):
             raise ValueError(f"outer.grow: expected a number of at least 1, got {self.grow!r}")
         if not self.restart >= 1:
             raise ValueError(f"outer.restart: expected a number of at least 1, got {self.restart!r}")
+        if self.quiet is not None:
+            v.nonnegative("outer.quiet", self.quiet)
         if self.metric not in METRICS:
             raise ValueError(f"outer.metric: expected one of {METRICS}, got {self.metric!r}")
 
@@ -106,11 +122,18 @@ class ProximalJacobi(OuterLoop):
         return self.metric == "kernel"
 
     def describe(self) -> dict:
-        """Every field, ``metric`` only when it is not the features' (checkpoints of the default are unchanged)."""
+        """Every field, ``metric`` only when it is not the features' and ``quiet`` only when set (checkpoints of the
+        default are unchanged)."""
         out = super().describe()
         if self.metric == "features":
             del out["metric"]
+        if self.quiet is None:
+            del out["quiet"]
         return out
+
+    def with_tolerance(self, tol: float) -> ProximalJacobi:
+        """This loop with ``quiet`` set to the solve's tolerance where it was left unset."""
+        return self if self.quiet is not None else dataclasses.replace(self, quiet=float(tol))
 
     def anchor_weight(self, state: JacobiState) -> Array:
         return state.weight
@@ -125,7 +148,8 @@ class ProximalJacobi(OuterLoop):
     def step(self, problem: Problem, state: JacobiState, measures: Measures) -> JacobiState:
         jr = measures.objective_Jr.astype(state.a.dtype)
         dual = measures.dual.astype(state.a.dtype)
-        rose = (jr > state.last) | (dual > self.restart * state.last_dual)
+        quiet = 0.0 if self.quiet is None else self.quiet
+        rose = (jr > state.last) | ((dual > self.restart * state.last_dual) & (dual >= quiet))
         ceiling = max(1.0, self.weight)  # 1: descent is guaranteed again
         weight = jnp.where(
             rose,

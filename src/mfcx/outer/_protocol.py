@@ -73,6 +73,11 @@ class OuterLoop(eqx.Module):
         """Which stage of the loop produced the prices of ``state`` (1 for a loop of one stage; recorded)."""
         return 1
 
+    def with_tolerance(self, tol: float) -> OuterLoop:
+        """The loop a solve whose absolute tolerance is ``tol`` runs: itself by default; a loop whose rule depends
+        on the tolerance (:class:`mfcx.ProximalJacobi`'s ``quiet``) takes it where it was left unset."""
+        return self
+
     def continued(self, stage: int) -> OuterLoop:
         """The loop that goes on with a solve whose expansion was refitted while this loop was in ``stage``
         (:mod:`mfcx._refine`): itself by default; a loop of several stages may go on with the one it had reached."""
