@@ -1138,13 +1138,18 @@ def test_presets_and_their_toml_round_trip(tmp_path):
 @pytest.mark.parametrize("name", [*PRIMALS, *OUTERS])
 def test_config_tables_have_the_fields_of_their_solvers(name):
     """A solver's table holds the solver's own fields, in its order and with its defaults, but the per-agent primal
-    ``tol`` (0 from a config: every agent spends its budget): the two cannot drift apart."""
+    ``tol`` (0 from a config: every agent spends its budget) and the descent loop's ``quiet`` (from a config, the
+    solve's ``solver.tol``): the two cannot drift apart."""
     choice = (PRIMALS | OUTERS)[name]
     cls = choice.build.target()
     nested = getattr(choice.build, "nested", ())  # fields naming another loop (solver): its class, from its table
     named = PRIMALS if getattr(choice.build, "primal", False) else OUTERS
     mine = [(f.name, named[f.default].build.target() if f.name in nested else f.default) for f in fields(choice.config)]
-    theirs = [(f.name, f.default_factory if f.name in nested else f.default) for f in fields(cls) if f.name != "tol"]
+    theirs = [
+        (f.name, f.default_factory if f.name in nested else f.default)
+        for f in fields(cls)
+        if f.name not in ("tol", "quiet")
+    ]
     assert mine == theirs, (name, cls)
     assert choice.build(choice.config()).describe() == cls().describe()  # the table's defaults: the class's
 
