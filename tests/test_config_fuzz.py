@@ -121,7 +121,7 @@ CHOICES = {
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
-    f"{JACOBI}.metric": ("features", "kernel"),
+    f"{JACOBI}.metric": ("auto", "features", "kernel"),
     "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,

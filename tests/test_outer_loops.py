@@ -199,7 +199,7 @@ def test_the_kernel_metric_needs_features_that_contract_the_kernel():
     problem, x0 = _quadrotors(4, seed=2, steps=10)
     by_kernel = solver.solve(problem, x0)
     by_features = dataclasses.replace(
-        solver, outer=mfcx.Fallback(patience=2, progress=1e-9, then=mfcx.ProximalJacobi())
+        solver, outer=mfcx.Fallback(patience=2, progress=1e-9, then=mfcx.ProximalJacobi(metric="features"))
     ).solve(problem, x0)
     assert [r["outer_stage"] for r in by_kernel.history] == [1, 1, 1, 2, 2]
     assert by_kernel.history[:3] == [
@@ -231,11 +231,11 @@ def _measures(problem: mfcx.Problem, jr: float, dual: float) -> mfcx.outer.Measu
 def test_a_dual_residual_that_grows_below_the_tolerance_is_not_a_failed_step():
     """The weight rule, case by case from its definition: after an update at which J_r fell, the weight halves
     unless the dual residual grew more than ``restart`` times AND is at least ``quiet`` (then it grows 4x, up to
-    1); a rise of J_r always grows it. ``quiet`` left unset is the solve's tolerance (``with_tolerance``, which
-    the default loop passes on to its descent stage); 0 counts every growth (the rule before the setting)."""
+    1); a rise of J_r always grows it. ``quiet`` left unset is the solve's tolerance (``settled``, which the
+    default loop passes on to its descent stage); 0 counts every growth (the rule before the setting)."""
     problem, _ = _quadrotors(4, seed=2, steps=10)
-    loop = mfcx.ProximalJacobi().with_tolerance(0.5)
-    assert loop.quiet == 0.5 and mfcx.ProximalJacobi(quiet=0.2).with_tolerance(0.5).quiet == 0.2
+    loop = mfcx.ProximalJacobi().settled(problem, 0.5)
+    assert loop.quiet == 0.5 and mfcx.ProximalJacobi(quiet=0.2).settled(problem, 0.5).quiet == 0.2
     state = loop.init(problem, jnp.zeros((problem.grid.n, problem.expansion.K_r.shape[0])))
     state = state._replace(weight=jnp.asarray(0.25), last=jnp.asarray(100.0), last_dual=jnp.asarray(0.2))
     cases = [  # (quiet, J_r, dual residual) -> the next weight
@@ -248,7 +248,7 @@ def test_a_dual_residual_that_grows_below_the_tolerance_is_not_a_failed_step():
     for quiet, jr, dual, expected in cases:
         new = mfcx.ProximalJacobi(quiet=quiet).step(problem, state, _measures(problem, jr, dual))
         assert float(new.weight) == expected, (quiet, jr, dual, float(new.weight))
-    fallback = mfcx.Fallback().with_tolerance(1e-3)
+    fallback = mfcx.Fallback().settled(problem, 1e-3)
     assert fallback.then.quiet == 1e-3 and fallback.first == mfcx.Fallback().first
     assert "quiet" not in mfcx.ProximalJacobi().describe() and mfcx.ProximalJacobi(quiet=0.1).describe()["quiet"] == 0.1
     with pytest.raises(ValueError, match=r"outer\.quiet"):
@@ -262,10 +262,29 @@ def test_a_solve_gives_the_descent_loop_its_tolerance():
     problem, x0 = _quadrotors(4, seed=2, steps=10)
     base = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=50.0, max_outer=8)
     unset, given, zero = (
-        dataclasses.replace(base, outer=mfcx.ProximalJacobi(quiet=q)).solve(problem, x0) for q in (None, 50.0, 0.0)
+        dataclasses.replace(base, outer=mfcx.ProximalJacobi(quiet=q, metric="features")).solve(problem, x0)
+        for q in (None, 50.0, 0.0)
     )
     strip = lambda h: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in h]  # noqa: E731
     assert len(unset.history) == 8 and strip(unset.history) == strip(given.history)
     np.testing.assert_array_equal(unset.theta, given.theta)
     weights = lambda sol: [r["anchor_weight"] for r in sol.history]  # noqa: E731
     assert weights(unset) != weights(zero)
+
+
+def test_the_auto_metric_is_the_kernel_distance_where_the_features_contract_the_kernel():
+    """``metric = "auto"`` (the default) settles on the kernel's distance with Nystrom features (K_r = I) and on the
+    features' K_r norm with the paper's network, and a solve with it runs exactly what the settled metric runs."""
+    nystrom, x0 = _quadrotors(4, seed=2, steps=10)
+    neural, _ = _quadrotors(4, seed=2, steps=10, features="neural")
+    assert mfcx.ProximalJacobi().settled(nystrom, 0.5).metric == "kernel"
+    assert mfcx.ProximalJacobi().settled(neural, 0.5).metric == "features"
+    assert mfcx.ProximalJacobi(metric="features").settled(nystrom, 0.5).metric == "features"
+    assert mfcx.Fallback().settled(nystrom, 0.5).then.kernel_distance
+    base = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), tol=1e-300, max_outer=5)
+    strip = lambda h: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in h]  # noqa: E731
+    for problem, metric in ((nystrom, "kernel"), (neural, "features")):
+        auto = dataclasses.replace(base, outer=mfcx.ProximalJacobi()).solve(problem, x0)
+        named = dataclasses.replace(base, outer=mfcx.ProximalJacobi(metric=metric)).solve(problem, x0)
+        assert strip(auto.history) == strip(named.history), metric
+        np.testing.assert_array_equal(auto.theta, named.theta)

@@ -352,9 +352,10 @@ class JacobiConfig:
     grow: float = 4.0  # weight factor (up to 1) after any other step
     restart: float = 1.2  # dual-residual growth that counts as a failed step (one below solver.tol never does)
     min_weight: float = 1e-3  # the smallest weight
-    # the proximal term: "features" (the K_r norm of each agent's feature change) or "kernel" (the kernel's distance
-    # to its previous positions: Nystrom features only; 3-4x cheaper per evaluation, a looser bound; see README)
-    metric: str = "features"
+    # the proximal term: "features" (the K_r norm of each agent's feature change), "kernel" (the kernel's distance
+    # to its previous positions: Nystrom features only; 2-5x cheaper per update, a looser bound; see README) or
+    # "auto" ("kernel" where the features allow it, "features" otherwise)
+    metric: str = "auto"
 
     def __post_init__(self) -> None:
         key = self.KEY
@@ -363,7 +364,7 @@ class JacobiConfig:
         _number(f"{key}.grow", self.grow, minimum=1.0, strict=False)
         _number(f"{key}.restart", self.restart, minimum=1.0, strict=False)
         _number(f"{key}.min_weight", self.min_weight)
-        _choice(f"{key}.metric", self.metric, ("features", "kernel"))
+        _choice(f"{key}.metric", self.metric, ("auto", "features", "kernel"))
 
 
 @dataclass(frozen=True)

@@ -422,6 +422,11 @@ class KernelExpansion(eqx.Module):
         y = x if self.centers is None else x - self.centers[k - 1]
         return kernel(y, y) - 2.0 * kernel(y, anchor) + kernel(anchor, anchor)
 
+    @property
+    def has_distance_kernel(self) -> bool:
+        """Whether :meth:`distance_kernel` has a kernel to give (``solver.jacobi.metric = "auto"`` reads it)."""
+        return self.unit_metric and self.features.contracted_kernel is not None
+
     def distance_kernel(self) -> Kernel:
         """The kernel whose distance bounds the features' (:attr:`FeatureMap.contracted_kernel`, K_r = I); a
         ValueError naming ``solver.jacobi.metric`` when there is none."""

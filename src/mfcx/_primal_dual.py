@@ -322,7 +322,7 @@ class PrimalDual:
         if x0.ndim != 2 or x0.shape[1] != problem.dynamics.state_dim:
             raise ValueError(f"initial.states: expected shape (N, {problem.dynamics.state_dim}), got {x0.shape}")
         n_agents = x0.shape[0]
-        outer, primal, be, tol = self.outer.with_tolerance(self.tol), self.agents_primal(), self.backend, self.tol
+        outer, primal, be, tol = self.outer.settled(problem, self.tol), self.agents_primal(), self.backend, self.tol
         if outer.needs_prices and a0 is None:
             raise ValueError(f"a: the outer loop {type(outer).__name__} (a reuse) needs the prices a")
         if resume is not None:

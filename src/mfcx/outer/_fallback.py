@@ -114,9 +114,9 @@ class Fallback(OuterLoop):
         """1 while ``first`` runs, 2 after the switch."""
         return 2 if bool(state.switched) else 1
 
-    def with_tolerance(self, tol: float) -> Fallback:
-        """Both loops with the solve's tolerance (:meth:`OuterLoop.with_tolerance`)."""
-        return dataclasses.replace(self, first=self.first.with_tolerance(tol), then=self.then.with_tolerance(tol))
+    def settled(self, problem: Problem, tol: float) -> Fallback:
+        """Both loops settled for the solve (:meth:`OuterLoop.settled`)."""
+        return dataclasses.replace(self, first=self.first.settled(problem, tol), then=self.then.settled(problem, tol))
 
     def continued(self, stage: int) -> OuterLoop:
         """After a refit of the expansion (:mod:`mfcx._refine`) in stage 2, ``then`` goes on alone: the dual loop

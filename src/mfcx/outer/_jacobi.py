@@ -21,10 +21,12 @@ criterion), with ``a = K_r c`` (the dual criterion).
 and the agent's term may be the kernel's own squared distance ``K(x, x) - 2 K(x, x^0) + K(x^0, x^0)`` to its
 previous positions instead: a larger bound, still exact with zero gradient at ``theta^0`` (the same fixed points),
 at one kernel value per step instead of all r features (:meth:`mfcx.KernelExpansion.proximity`; an evaluation for
-50 quadrotors with 100 landmarks: 1.3 ms against 4.8 ms, ``benchmarks/proximal.py``). Not the default: the looser
-bound needs lower weights, which ``restart`` = 1.2 does not allow (the float64 20-quadrotor solve with the error
-target ran out of 400 updates), and with ``restart`` = 2, which lets them, 100 quadrotors (seed 3) oscillated
-(dual residual near 1.6 after 200 updates; 64 updates with the defaults).
+50 quadrotors with 100 landmarks: 1.3 ms against 4.8 ms, ``benchmarks/proximal.py``). The looser bound needs lower
+weights, which the weight rule allowed only once a dual residual's growth below the tolerance stopped counting
+(``quiet``, below): before, with ``restart`` = 1.2 the float64 20-quadrotor solve with the error target ran out
+of 400 updates, and with ``restart`` = 2 100 quadrotors (seed 3) oscillated. With ``quiet`` it converges in about
+as many updates as the features' term at half to a fifth of the cost per update, so ``metric = "auto"`` (the
+default) takes it wherever the features allow (README, "The default outer loop").
 
 With many agents the bound is loose (one agent's change moves ``c`` by 1/N of it, the bound charges it fully), so
 the plain or accelerated dual loop is faster there; with few agents, where the dual loop can stall on a duality
@@ -63,8 +65,9 @@ from .. import _validate as v
 from .._problem import Problem
 from ._protocol import Measures, OuterLoop
 
-#: the proximal term's distance: the K_r norm of the feature change, or the kernel's own (see the module docstring)
-METRICS = ("features", "kernel")
+#: the proximal term's distance: the K_r norm of the feature change, or the kernel's own (see the module docstring);
+#: "auto" is the kernel's where the features contract it (Nystrom features), the features' otherwise
+METRICS = ("auto", "features", "kernel")
 
 
 class JacobiState(NamedTuple):
@@ -91,8 +94,10 @@ class ProximalJacobi(OuterLoop):
         quiet: a dual residual below this is never a failed step, however it grew (None: the solve's absolute
             tolerance, ``solver.tol``; 0: every growth counts, as before this setting).
         min_weight: the smallest ``w`` (with no proximal term the loop is the undamped ``a = K_r c``).
-        metric: ``"features"`` (the K_r norm of the agent's feature change) or ``"kernel"`` (the kernel's distance
-            to its previous positions: Nystrom features only, cheaper per evaluation, a looser bound).
+        metric: ``"features"`` (the K_r norm of the agent's feature change), ``"kernel"`` (the kernel's distance
+            to its previous positions: Nystrom features only, cheaper per evaluation, a looser bound) or
+            ``"auto"`` (the default: ``"kernel"`` where the problem's features allow it, else ``"features"``;
+            settled when a solve starts, :meth:`settled`).
     """
 
     weight: float = eqx.field(default=1.0, static=True)
@@ -100,7 +105,7 @@ class ProximalJacobi(OuterLoop):
     grow: float = eqx.field(default=4.0, static=True)
     restart: float = eqx.field(default=1.2, static=True)
     min_weight: float = eqx.field(default=1e-3, static=True)
-    metric: str = eqx.field(default="features", static=True)
+    metric: str = eqx.field(default="auto", static=True)
     quiet: float | None = eqx.field(default=None, static=True)
 
     def __check_init__(self) -> None:
@@ -122,18 +127,24 @@ class ProximalJacobi(OuterLoop):
         return self.metric == "kernel"
 
     def describe(self) -> dict:
-        """Every field, ``metric`` only when it is not the features' and ``quiet`` only when set (checkpoints of the
-        default are unchanged)."""
+        """Every field, ``metric`` only when it is not the default ``"auto"`` and ``quiet`` only when set
+        (checkpoints of the default keep their form)."""
         out = super().describe()
-        if self.metric == "features":
+        if self.metric == "auto":
             del out["metric"]
         if self.quiet is None:
             del out["quiet"]
         return out
 
-    def with_tolerance(self, tol: float) -> ProximalJacobi:
-        """This loop with ``quiet`` set to the solve's tolerance where it was left unset."""
-        return self if self.quiet is not None else dataclasses.replace(self, quiet=float(tol))
+    def settled(self, problem: Problem, tol: float) -> ProximalJacobi:
+        """This loop with ``quiet`` set to the solve's tolerance where it was left unset, and ``metric = "auto"``
+        settled: the kernel's distance where the problem's features contract the kernel with ``K_r = I``
+        (:meth:`mfcx.KernelExpansion.distance_kernel`), the features' otherwise."""
+        metric = self.metric
+        if metric == "auto":
+            metric = "kernel" if problem.expansion.has_distance_kernel else "features"
+        quiet = float(tol) if self.quiet is None else self.quiet
+        return dataclasses.replace(self, quiet=quiet, metric=metric)
 
     def anchor_weight(self, state: JacobiState) -> Array:
         return state.weight

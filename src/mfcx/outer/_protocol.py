@@ -73,9 +73,10 @@ class OuterLoop(eqx.Module):
         """Which stage of the loop produced the prices of ``state`` (1 for a loop of one stage; recorded)."""
         return 1
 
-    def with_tolerance(self, tol: float) -> OuterLoop:
-        """The loop a solve whose absolute tolerance is ``tol`` runs: itself by default; a loop whose rule depends
-        on the tolerance (:class:`mfcx.ProximalJacobi`'s ``quiet``) takes it where it was left unset."""
+    def settled(self, problem: Problem, tol: float) -> OuterLoop:
+        """The loop a solve of ``problem`` with absolute tolerance ``tol`` runs: itself by default; a loop whose
+        settings depend on them (:class:`mfcx.ProximalJacobi`'s ``quiet`` and ``metric = "auto"``) takes them where
+        they were left unset."""
         return self
 
     def continued(self, stage: int) -> OuterLoop:
