@@ -353,7 +353,7 @@ class JacobiConfig:
     restart: float = 1.2  # dual-residual growth that counts as a failed step (one below solver.tol never does)
     min_weight: float = 1e-3  # the smallest weight
     # the proximal term: "features" (the K_r norm of each agent's feature change), "kernel" (the kernel's distance
-    # to its previous positions: Nystrom features only; 2-5x cheaper per update, a looser bound; see README) or
+    # to its previous positions: Nystrom or Hermite features; 2-5x cheaper per update, a looser bound; README) or
     # "auto" ("kernel" where the features allow it, "features" otherwise)
     metric: str = "auto"
 

@@ -66,7 +66,7 @@ from .._problem import Problem
 from ._protocol import Measures, OuterLoop
 
 #: the proximal term's distance: the K_r norm of the feature change, or the kernel's own (see the module docstring);
-#: "auto" is the kernel's where the features contract it (Nystrom features), the features' otherwise
+#: "auto" is the kernel's where the features contract it (Nystrom, Hermite), the features' otherwise
 METRICS = ("auto", "features", "kernel")
 
 
@@ -95,7 +95,7 @@ class ProximalJacobi(OuterLoop):
             tolerance, ``solver.tol``; 0: every growth counts, as before this setting).
         min_weight: the smallest ``w`` (with no proximal term the loop is the undamped ``a = K_r c``).
         metric: ``"features"`` (the K_r norm of the agent's feature change), ``"kernel"`` (the kernel's distance
-            to its previous positions: Nystrom features only, cheaper per evaluation, a looser bound) or
+            to its previous positions: Nystrom or Hermite features, cheaper per evaluation, a looser bound) or
             ``"auto"`` (the default: ``"kernel"`` where the problem's features allow it, else ``"features"``;
             settled when a solve starts, :meth:`settled`).
     """
