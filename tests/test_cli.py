@@ -270,3 +270,31 @@ def test_config_file_with_preset_base(tmp_path):
     broken.write_text("[problem\n")
     assert_refused_in_process(["solve", str(broken), "--out", str(tmp_path / "c")], "not valid TOML")
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+
+
+def test_the_out_of_budget_line_names_the_criteria_its_solver_misses(capsys, tmp_path):
+    """The line reads the solver's own stop rule (``PrimalDual.criteria`` and ``thresholds``): with a relative
+    tolerance a criterion above ``tol`` but below ``tol + rtol * scale`` is met and not named; under a reuse's
+    agents' rule the averaged primal criterion is not one of its criteria and is not named either."""
+    from types import SimpleNamespace
+
+    from mfcx._config import apply_overrides
+    from mfcx._pipeline import solver_for
+    from mfcx._presets import PRESETS
+    from mfcx.cli._solve import _say_unconverged
+
+    cfg = apply_overrides(PRESETS["quadrotor"], ["solver.rtol=0.1"])
+    first = {"primal_grad_norm": 100.0, "mfc_grad_norm": 100.0, "dual_residual": 50.0}
+    sol = SimpleNamespace(history=[first], a=np.full((cfg.problem.n, 2), 3.0))  # max_k ||a_k|| = 3 sqrt(2)
+    # thresholds: 0.5 + 0.1 * 100 = 10.5 for both gradients, 0.5 + 0.1 * 4.24 = 0.92 for the dual residual
+    summary = {"primal_grad_norm": 9.0, "mfc_grad_norm": 11.0, "dual_residual": 0.9, "unconverged_agents": 0}
+    summary |= {"agents": 6, "outer_iterations": 7}
+    _say_unconverged(cfg, solver_for(cfg), sol, summary, tmp_path, "solve")
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("mfcx: not converged in 7 outer iterations (mfc_grad_norm above tol 0.5 + rtol 0.1"), line
+    assert "primal_grad_norm" not in line and "dual_residual" not in line
+    reuse = SimpleNamespace(history=[first], a=sol.a)
+    _say_unconverged(cfg, solver_for(cfg, reuse=True), reuse, summary | {"unconverged_agents": 3}, tmp_path, "reuse")
+    line = capsys.readouterr().err.strip()
+    assert "(3 agents' own gradient norms above tol" in line, line
+    assert "primal_grad_norm" not in line and "mfc_grad_norm" not in line, line

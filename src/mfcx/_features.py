@@ -430,15 +430,14 @@ class KernelExpansion(eqx.Module):
     def distance_kernel(self) -> Kernel:
         """The kernel whose distance bounds the features' (:attr:`FeatureMap.contracted_kernel`, K_r = I); a
         ValueError naming ``solver.jacobi.metric`` when there is none."""
-        kernel = self.features.contracted_kernel if self.unit_metric else None
-        if kernel is None:
+        if not self.has_distance_kernel:
             raise ValueError(
                 "solver.jacobi.metric: 'kernel' needs features that contract the kernel's feature map with K_r = I "
                 f"(Nystrom features), got {type(self.features).__name__}"
                 + ("" if self.unit_metric else " with a K_r other than the identity")
                 + "; use 'features'"
             )
-        return kernel
+        return self.features.contracted_kernel
 
     def sq_norm(self, d: Array) -> Array:
         """``d^T K_r d`` over the last axis of feature differences ``d`` (..., r)."""

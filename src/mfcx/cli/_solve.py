@@ -103,7 +103,8 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     if cfg.backend.type == "ray":  # no Ray, or a bad address: one line and status 2 before anything is written
         build_backend(cfg.backend).connect()
     log = RunLog(out / LOG_FILE)
-    criteria = solver_for(cfg, reuse=kw.get("reuse_a") is not None).outer.criteria  # a reuse: the primal alone
+    solver = solver_for(cfg, reuse=kw.get("reuse_a") is not None)
+    criteria = solver.outer.criteria  # a reuse: the primal alone
     with Progress(
         cfg.solver.max_outer, cfg.solver.tol, mode=_mode(args), log=log, label=cfg.name, criteria=criteria
     ) as progress:
@@ -151,7 +152,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     log.close()
     _print_summary(summary, out)
     if sol.stop_reason == "max_outer":
-        _say_unconverged(cfg, summary, out, args.command, criteria)
+        _say_unconverged(cfg, solver, sol, summary, out, args.command)
     if sol.stop_reason == "nonfinite":
         kept = f"iteration {sol.checkpoint_iteration}" if sol.checkpoint_iteration else "none written yet"
         print(f"mfcx: error: {sol.fault} (last good checkpoint: {kept})", file=sys.stderr)
@@ -161,18 +162,26 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
     return 0
 
 
-def _say_unconverged(cfg, summary: dict, out: Path, command: str, criteria) -> None:
-    """One line on stderr for a run that spent its outer iterations: what is still above tol, how to continue it,
-    and, with the paper's box-gated obstacles, why the gradient criteria may never be met."""
+def _say_unconverged(cfg, solver, sol, summary: dict, out: Path, command: str) -> None:
+    """One line on stderr for a run that spent its outer iterations: which of the solver's stop criteria the
+    returned iterate still misses (:meth:`mfcx.PrimalDual.thresholds`, relative tolerances included), how to
+    continue it, and, with the paper's box-gated obstacles, why the gradient criteria may never be met."""
+    import numpy as np
+
     from .._costs import INDICATOR_GATED
 
     tol = cfg.solver.tol
-    above = [k for k in criteria if isinstance(summary.get(k), (int, float)) and summary[k] > tol]
+    prices_norm = float(np.max(np.linalg.norm(np.asarray(sol.a), axis=-1)))
+    limits = solver.thresholds(sol.history[0], prices_norm, summary["agents"])
+    missed = [k for k in solver.criteria() if isinstance(summary.get(k), (int, float)) and summary[k] >= limits[k]]
+    above = [k for k in missed if k != "unconverged_agents"]
     if summary.get("unconverged_agents"):
         n = summary["unconverged_agents"]
         above.append(f"{n} agent's own gradient norm" if n == 1 else f"{n} agents' own gradient norms")
     line = f"mfcx: not converged in {summary['outer_iterations']} outer iterations" + (
-        f" ({', '.join(above)} above tol {tol:g})" if above else ""
+        f" ({', '.join(above)} above tol {tol:g}{f' + rtol {solver.rtol:g} x scale' if solver.rtol else ''})"
+        if above
+        else ""
     )
     more = 2 * cfg.solver.max_outer
     if command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
