@@ -305,6 +305,40 @@ def test_kernel_relative_error_rff_sensible():
         assert centred[key] == pytest.approx(errs[2048][key], rel=1e-8, abs=1e-13)
 
 
+def test_kernel_relative_error_pairs_against_numpy_with_per_step_features():
+    """The pair errors over the sampled (i, j, k) triples against numpy on the same triples, with features of
+    their own at every step (a pair measured with another step's map would change them) and more agents than
+    the per-step interaction's subsample; the per-step errors against the numpy double sum of that subsample."""
+    from mfcx import fit_nystrom_steps
+    from mfcx._interaction import same_step_pairs
+
+    alpha, n_agents, n_steps, n_pairs = 3.0, 40, 5, 700
+    kernel = GaussianKernel(alpha=alpha)
+    rng = np.random.default_rng(21)
+    pos = rng.normal(size=(n_agents, n_steps, 3)) + np.arange(n_steps)[None, :, None]  # steps apart in space
+    exp = KernelExpansion(fit_nystrom_steps(kernel, pos, 6, seed=0))
+    out = kernel_relative_error(kernel, exp, jnp.asarray(pos), pairs=n_pairs, seed=4, max_agents_exact=25)
+
+    gen = np.random.default_rng(4)  # the function's own draws, in its order: the pairs, then the subsample
+    i, j, k = same_step_pairs(gen, n_agents, n_steps, n_pairs)
+    sub = np.sort(gen.choice(n_agents, 25, replace=False))
+    feat = [np.asarray(jax.vmap(lambda x, s=s: exp.zeta(x, s + 1))(jnp.asarray(pos[:, s]))) for s in range(n_steps)]
+    approx = np.array([feat[s][a] @ feat[s][b] for a, b, s in zip(i, j, k, strict=True)])
+    exact = np.array([_gauss_np(pos[a, s], pos[b, s], alpha) for a, b, s in zip(i, j, k, strict=True)])
+    assert out["pair_rel_error"] == pytest.approx(np.linalg.norm(approx - exact) / np.linalg.norm(exact), rel=1e-8)
+    assert out["pair_max_abs_error"] == pytest.approx(np.max(np.abs(approx - exact)) / alpha, rel=1e-8)
+    assert out["pair_rel_error"] > 1e-3  # six landmarks per step: a measurable error, not a vacuous 0 = 0
+
+    rels = []
+    for s in range(n_steps):
+        p = pos[sub, s]
+        fe = 0.5 * np.mean(alpha * np.exp(-np.sum((p[:, None] - p[None]) ** 2, axis=-1) / 2))
+        c = feat[s][sub].mean(axis=0)
+        rels.append(abs(0.5 * c @ c - fe) / fe)
+    assert out["interaction_rel_error_mean"] == pytest.approx(np.mean(rels), rel=1e-8)
+    assert out["interaction_rel_error_max"] == pytest.approx(np.max(rels), rel=1e-8)
+
+
 def test_kernel_relative_error_needs_two_agents():
     feats, K_r, kernel = _poly_setup()
     with pytest.raises(ValueError, match="positions"):

@@ -26,6 +26,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Literal
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -192,27 +193,48 @@ def kernel_relative_error(
     i, j, k = same_step_pairs(rng, n_agents, n_steps, pairs)
     sub = None if n_agents <= max_agents_exact else np.sort(rng.choice(n_agents, max_agents_exact, replace=False))
 
-    # one program (op by op, the same work took 2-4x longer: every primitive compiled and dispatched on its own)
-    @jax.jit
-    def measure(positions: Array, i: Array, j: Array, k: Array) -> Array:
-        x, y = positions[i, k], positions[j, k]
-        exact = jax.vmap(kernel)(x, y)
-        diff = jax.vmap(expansion.kernel)(x, y, k + 1) - exact
-        agents = positions if sub is None else positions[sub]
-
-        def per_step(step):
-            p = agents[:, step]
-            return exact_interaction(kernel, p, block=block), expanded_interaction(expansion, p, step + 1)
-
-        f_exact, f_r = jax.lax.map(per_step, jnp.arange(n_steps))
-        rel = jnp.abs(f_r - f_exact) / jnp.maximum(jnp.abs(f_exact), 1e-300)
-        pair_rel = jnp.linalg.norm(diff) / jnp.maximum(jnp.linalg.norm(exact), 1e-300)
-        return jnp.stack([pair_rel, jnp.max(jnp.abs(diff)), jnp.mean(rel), jnp.max(rel)])
-
-    pair_rel, max_abs, rel_mean, rel_max = np.asarray(measure(positions, *map(jnp.asarray, (i, j, k)))).tolist()
+    agents = positions if sub is None else positions[jnp.asarray(sub)]
+    # the pairs by step, in slots padded to the busiest step's count: each step's features are then evaluated
+    # with that step's maps gathered once (a per-step refit's W_k gathered per pair took 1.1 s for 20,000 pairs)
+    counts = np.bincount(k, minlength=n_steps)
+    width = max(int(counts.max()), 1)
+    order = np.argsort(k, kind="stable")
+    slot = np.arange(pairs) - np.repeat(np.cumsum(counts) - counts, counts)
+    bucket = np.zeros((2, n_steps, width), np.int32)  # agent indices (fewer than 2**31 agents)
+    bucket[0, k[order], slot], bucket[1, k[order], slot] = i[order], j[order]
+    used = np.zeros((n_steps, width), bool)
+    used[k[order], slot] = True
+    got = _error_measures(kernel, expansion, positions, agents, jnp.asarray(bucket), jnp.asarray(used), block=block)
+    pair_rel, max_abs, rel_mean, rel_max = np.asarray(got).tolist()
     return {
         "pair_rel_error": pair_rel,
         "pair_max_abs_error": max_abs / max(kernel.weight, 1e-300),
         "interaction_rel_error_mean": rel_mean,
         "interaction_rel_error_max": rel_max,
     }
+
+
+# One program for every call (op by op, the same work took 2-4x longer: every primitive compiled and dispatched on
+# its own). The expansion is an argument, not a constant of the program: a solve checks each expansion of the same
+# shapes (its checks on target, a refit's landmarks of a second seed) with the program it compiled once, and a
+# refit's per-step landmarks are not baked into the program as constants (a first check took 2.5 s, mostly that).
+@eqx.filter_jit
+def _error_measures(
+    kernel: Kernel, expansion: KernelExpansion, positions: Array, agents: Array, bucket: Array, used: Array, *, block
+) -> Array:
+    """(pair relative error, largest pair error, mean and max per-step relative interaction error) of
+    :func:`kernel_relative_error`: the pairs ``bucket[:, k]`` (agent indices, ``used`` where a slot holds one) of
+    ``positions`` at each step k, and the per-step interaction of ``agents``."""
+
+    def per_step(step):
+        x, y = positions[bucket[0, step], step], positions[bucket[1, step], step]
+        exact = jax.vmap(kernel)(x, y)
+        diff = jnp.where(used[step], jax.vmap(lambda p, q: expansion.kernel(p, q, step + 1))(x, y) - exact, 0.0)
+        p = agents[:, step]
+        f_exact, f_r = exact_interaction(kernel, p, block=block), expanded_interaction(expansion, p, step + 1)
+        return jnp.sum(jnp.where(used[step], exact, 0.0) ** 2), jnp.sum(diff**2), jnp.max(jnp.abs(diff)), f_exact, f_r
+
+    exact2, diff2, max_abs, f_exact, f_r = jax.lax.map(per_step, jnp.arange(agents.shape[1]))
+    rel = jnp.abs(f_r - f_exact) / jnp.maximum(jnp.abs(f_exact), 1e-300)
+    pair_rel = jnp.sqrt(jnp.sum(diff2)) / jnp.maximum(jnp.sqrt(jnp.sum(exact2)), 1e-300)
+    return jnp.stack([pair_rel, jnp.max(max_abs), jnp.mean(rel), jnp.max(rel)])
