@@ -93,6 +93,7 @@ INTS = {
     "features.seed": (0, 2**31 - 1),
     "expansion.refinements": (0, 100),
     "expansion.check_every": (0, 1_000_000),
+    "expansion.first_check": (0, 1_000_000),
     "expansion.coupled_check_every": (0, 100_000_000),
     "expansion.max_r": (2, 100_000),
     "solver.max_outer": (1, 10_000_000),

@@ -118,7 +118,7 @@ def test_an_unconverged_coupled_run_is_checked_on_its_way_and_goes_on_from_the_c
     runner = coupled_stage_runner(solver, x0)
     last, sol, report = solve_to_tolerance(
         problem,
-        replace(missed, check_every=missed.coupled_check_every),
+        replace(missed, check_every=missed.coupled_check_every, first_check=0),  # as solve_with_target does
         solver.max_iterations,
         runner,
         on_refine=lambda new, theta0, a0, steps, done: seen.append((np.asarray(theta0), a0)),

@@ -189,3 +189,36 @@ def test_a_stage_that_goes_on_after_a_met_check_has_the_uninterrupted_iterates_a
     np.testing.assert_array_equal(sol.theta, ref.theta)
     np.testing.assert_array_equal(sol.a, ref.a)
     assert with_checks == len(prepared)  # three segments of the stage, the programs of one
+
+
+def test_the_first_check_comes_at_first_check_and_the_next_every_check_every(monkeypatch):
+    """``expansion.first_check``: the solve's first stage stops for its first check after that many outer
+    iterations, then every ``check_every`` (counted from the stage's start), as the stage runner is told."""
+    import mfcx._refine as rf
+    from mfcx._pipeline import solve_config
+
+    asked = []
+    original = rf.stage_runner
+
+    def recording(*args, **kwargs):
+        run = original(*args, **kwargs)
+
+        def wrapped(problem, theta0, a0, budget, resume=None, stop_at=None, *rest):
+            asked.append(stop_at)
+            return run(problem, theta0, a0, budget, resume, stop_at, *rest)
+
+        return wrapped
+
+    monkeypatch.setattr(rf, "stage_runner", recording)
+    settings = {"precision": "float64", "max_outer": 12, "tol": 1e-9, "lbfgs": {"iterations": 3}}
+    expansion = {"tol": 10.0, "check_every": 5, "first_check": 3}  # always on target: no refit, one stage
+    cfg = from_dict(
+        {"problem": {"agents": 8, "n": 8}, "solver": settings, "expansion": expansion}, PRESETS["quadrotor"]
+    )
+    _, sol, summary = solve_config(cfg, exact=False)
+    assert summary["expansion_stage_iterations"] == [12] and len(sol.history) == 12
+    assert asked == [3, 5, 10, 15]  # the last segment ends at the budget (12), before its check at 15
+    asked.clear()
+    plain = {"problem": {"agents": 8, "n": 8}, "solver": settings, "expansion": expansion | {"first_check": 0}}
+    solve_config(from_dict(plain, PRESETS["quadrotor"]), exact=False)
+    assert asked == [5, 10, 15]

@@ -193,6 +193,10 @@ class ExpansionConfig:
     # check the expansion every this many outer iterations during a stage too (the stage then goes on where it
     # stopped, the same iterates, when the target is met), not only when it converges (0: only then)
     check_every: int = 25
+    # the first check of a solve after this many outer iterations, when that is before check_every (0: at
+    # check_every): early, so that a refit of the prior comes before the dual loop has spent much of its patience
+    # (measured on 20-5,000 quadrotors, README)
+    first_check: int = 10
     # the coupled solver (`mfcx coupled`, form expanded): check every this many L-BFGS iterations too, not only when
     # it converges (0, the default: only then); the run goes on from its controls after a check, with L-BFGS's
     # memory afresh (measured on 10 double integrators that never converge: 1000 gave a worse exact J, README)
@@ -204,6 +208,7 @@ class ExpansionConfig:
         _number("expansion.tol", self.tol, strict=False)
         _int("expansion.refinements", self.refinements, 0, 100)
         _int("expansion.check_every", self.check_every, 0, 1_000_000)
+        _int("expansion.first_check", self.first_check, 0, 1_000_000)
         _int("expansion.coupled_check_every", self.coupled_check_every, 0, 100_000_000)
         _number("expansion.growth", self.growth, minimum=1.0, strict=False)
         _int("expansion.max_r", self.max_r, 2, 100_000)

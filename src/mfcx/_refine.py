@@ -1,6 +1,7 @@
 """The expansion's error target (``expansion.tol``): measure along the solution, refit where the agents are, go on.
 
-When a solve converges, and every ``expansion.check_every`` outer iterations during it, :func:`expansion_error`
+When a solve converges, and every ``expansion.check_every`` outer iterations during it (the solve's first check
+already after ``expansion.first_check``), :func:`expansion_error`
 compares the expansion with the exact kernel on the current trajectories (:func:`mfcx.kernel_relative_error`: the
 per-step interaction ``F_r`` against the exact ``F`` of the same agents, and sampled same-step pairs). When the
 worst step's relative error exceeds the target, :func:`refit_expansion` places Nystrom landmarks
@@ -428,7 +429,12 @@ def solve_to_tolerance(
         return max_outer - sum(s.outer_iterations for s in done)
 
     def next_check(iteration: int) -> int | None:
-        return None if every == 0 else (iteration // every + 1) * every
+        if every == 0:
+            return None
+        regular = (iteration // every + 1) * every
+        if not steps and iteration < config.first_check:  # the solve's first stage: its first check may come early
+            return min(config.first_check, regular)
+        return regular
 
     carried = [0.0, 0.0]  # wall and compile time of the earlier segments of a stage continued after a check
 
@@ -498,7 +504,7 @@ def solve_with_target(
         if solver.form == "exact":
             return problem, solver.solve(problem, x0, callback=callback), {}
         run = coupled_stage_runner(solver, x0, callback=callback)
-        in_iterations = replace(target, check_every=target.coupled_check_every)  # L-BFGS iterations apart
+        in_iterations = replace(target, check_every=target.coupled_check_every, first_check=0)  # L-BFGS iterations
         return solve_to_tolerance(problem, in_iterations, solver.max_iterations, run, carry_prices=False)
     run = stage_runner(solver, x0, callback=callback)
     return solve_to_tolerance(problem, target, solver.max_outer, run)
