@@ -147,7 +147,8 @@ def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
 def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
     """The issue's small-swarm target, float64, default solver and expansion target but a larger budget: the
     primal-dual solve converges and its exact J (the exact kernel, no expansion) is within 1 % of the coupled
-    exact-kernel L-BFGS solve from the same start. Measured this release (the descent loop's weight rule that
+    exact-kernel L-BFGS solve from the same start (passed with the first expansion check at update 10, the
+    default since; not measured how far below). Measured a release ago (the descent loop's weight rule that
     ignores a dual residual's growth below tol): stages of 25, 75 and 17, exact J 0.37 % BELOW the coupled
     solve's (its L-BFGS stops in a worse local minimum); a release ago stages of 25, 25 and 104, 0.55 % below;
     with the network features of two releases ago 0.79 % above after 104 updates."""
