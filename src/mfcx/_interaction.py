@@ -195,7 +195,8 @@ def kernel_relative_error(
 
     agents = positions if sub is None else positions[jnp.asarray(sub)]
     # the pairs by step, in slots padded to the busiest step's count: each step's features are then evaluated
-    # with that step's maps gathered once (a per-step refit's W_k gathered per pair took 1.1 s for 20,000 pairs)
+    # with that step's maps gathered once (a per-step refit's W_k gathered per pair: 0.6-1.0 s for 20,000 pairs
+    # at 20 agents, against 0.07-0.19 s now, measured on the 2-core CPU)
     counts = np.bincount(k, minlength=n_steps)
     width = max(int(counts.max()), 1)
     order = np.argsort(k, kind="stable")
@@ -217,7 +218,7 @@ def kernel_relative_error(
 # One program for every call (op by op, the same work took 2-4x longer: every primitive compiled and dispatched on
 # its own). The expansion is an argument, not a constant of the program: a solve checks each expansion of the same
 # shapes (its checks on target, a refit's landmarks of a second seed) with the program it compiled once, and a
-# refit's per-step landmarks are not baked into the program as constants (a first check took 2.5 s, mostly that).
+# refit's per-step landmarks are not baked into the program as constants.
 @eqx.filter_jit
 def _error_measures(
     kernel: Kernel, expansion: KernelExpansion, positions: Array, agents: Array, bucket: Array, used: Array, *, block
