@@ -248,11 +248,12 @@ class PrimalDual:
         swap = {"primal_grad_norm": "unconverged_agents"} if self.stop == "agents" else {}
         return tuple(swap.get(key, key) for key in self.outer.criteria)
 
-    def thresholds(self, first: dict, prices_norm: float, n_agents: int = 1) -> dict[str, float]:
+    def thresholds(self, first: dict, prices, n_agents: int = 1) -> dict[str, float]:
         """What each criterion must fall below: ``tol + rtol * scale``, the scale of the dual residual being
-        ``prices_norm = max_k ||a_k||`` at the measured iterate and that of each gradient criterion its value in the
-        first iteration's record ``first``; for the ``"agents"`` rule, the count of agents above ``tol`` on their
-        own gradient must be at most ``(1 - quantile) * n_agents`` (rounded down)."""
+        ``max_k ||a_k||`` of the measured iterate's ``prices`` (n, r) and that of each gradient criterion its value
+        in the first iteration's record ``first``; for the ``"agents"`` rule, the count of agents above ``tol`` on
+        their own gradient must be at most ``(1 - quantile) * n_agents`` (rounded down)."""
+        prices_norm = float(jnp.max(jnp.linalg.norm(jnp.asarray(prices), axis=-1))) if self.rtol else 0.0
         allowed = np.floor((1.0 - self.quantile) * n_agents + 1e-9)
         return {
             "primal_grad_norm": self.tol + self.rtol * first["primal_grad_norm"],
@@ -463,8 +464,7 @@ class PrimalDual:
             counts = dict(zip(FAULT_QUANTITIES, np.asarray(m.nonfinite).tolist(), strict=True))
             fault = fault_message({"iteration": it, **rec}, counts, n_agents)
             first = rec if it == 1 else history0[0]
-            prices_norm = float(jnp.max(jnp.linalg.norm(a, axis=-1))) if self.rtol else 0.0
-            converged = fault is None and self.converged(rec, self.thresholds(first, prices_norm, n_agents))
+            converged = fault is None and self.converged(rec, self.thresholds(first, a, n_agents))
             if it == 1:
                 history0.append(rec)
             if mean_field and fault is None and not converged:
@@ -477,8 +477,7 @@ class PrimalDual:
                     "unconverged_agents": int(at_kc["unconverged"]),
                     "mean_field_prices": 1,
                 }
-                kc_norm = float(jnp.max(jnp.linalg.norm(kc, axis=-1))) if self.rtol else 0.0
-                if self.converged(pair, self.thresholds(first, kc_norm, n_agents)):
+                if self.converged(pair, self.thresholds(first, kc, n_agents)):
                     rec, converged, finished["a"] = pair | {"iterate_dual_residual": rec["dual_residual"]}, True, kc
             if fault is None and rec["objective_Jr"] < best["value"]:  # theta is never donated: no copy needed
                 best.update(theta=theta, a=a, iteration=it, value=rec["objective_Jr"])

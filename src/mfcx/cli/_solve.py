@@ -166,13 +166,10 @@ def _say_unconverged(cfg, solver, sol, summary: dict, out: Path, command: str) -
     """One line on stderr for a run that spent its outer iterations: which of the solver's stop criteria the
     returned iterate still misses (:meth:`mfcx.PrimalDual.thresholds`, relative tolerances included), how to
     continue it, and, with the paper's box-gated obstacles, why the gradient criteria may never be met."""
-    import numpy as np
-
     from .._costs import INDICATOR_GATED
 
     tol = cfg.solver.tol
-    prices_norm = float(np.max(np.linalg.norm(np.asarray(sol.a), axis=-1)))
-    limits = solver.thresholds(sol.history[0], prices_norm, summary["agents"])
+    limits = solver.thresholds(sol.history[0], sol.a, summary["agents"])
     missed = [k for k in solver.criteria() if isinstance(summary.get(k), (int, float)) and summary[k] >= limits[k]]
     above = [k for k in missed if k != "unconverged_agents"]
     if summary.get("unconverged_agents"):
