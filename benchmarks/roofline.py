@@ -8,7 +8,9 @@ Pieces, for all N agents at once (vmap, jitted, float32 by default, one CPU devi
   ... per-step        the same two after a refit (100 landmarks of their own per step, placed on the rollout)
   rollout             the scan over the n steps of the dynamics
   value+grad          one agent_cost value and gradient (what an L-BFGS iteration needs once, plus 5 values)
-  lbfgs iteration     one L-BFGS iteration of the primal step (the parallel line search included)
+  lbfgs iteration     one L-BFGS iteration of the primal step (the default backtracking search: one value and
+                      gradient at one trial point)
+  ... parallel        the same with the parallel search (5 trial values at once, then a value and gradient)
   ilqr linearise      Jacobians of the dynamics and Hessians of every stage cost
   ilqr backward       the Riccati pass (one regularisation term)
   ilqr iteration      one whole iLQR iteration (ladder of 4 backward passes, 6 forward passes)
@@ -99,6 +101,12 @@ def main() -> int:
         measure("rollout", jax.vmap(lambda x, th: rollout(problem, x, th)), x0, theta),
         measure("value+grad", jax.vmap(lambda x, th: jax.value_and_grad(agent(x))(th)), x0, theta),
         measure("lbfgs iteration", jax.vmap(lambda x, th: mfcx.LBFGS(iterations=1).minimise(agent(x), th)), x0, theta),
+        measure(
+            "  the same, parallel search",
+            jax.vmap(lambda x, th: mfcx.LBFGS(iterations=1, search="parallel").minimise(agent(x), th)),
+            x0,
+            theta,
+        ),
         measure("ilqr linearise", jax.vmap(lambda x, z, th: il.linearise(agent(x), z, th)), x0, states, theta),
     ]
     model = jax.jit(jax.vmap(lambda x, z, th: il.linearise(agent(x), z, th)))(x0, states, theta)

@@ -7,6 +7,8 @@ Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance), and coupled-vs-pd (qu
     python benchmarks/solve.py [--cases quad-1k,di-1k,quad-5k,coupled-vs-pd] [--repeats 3] [--out FILE]
         [--primal lbfgs,ilqr]   (the primal-dual cases once per primal solver, in the same run: a ratio on
                                  the same machine; iLQR with its [solver.ilqr] defaults)
+        [--search backtracking,parallel]   (L-BFGS's line search: each primal-dual case with L-BFGS once per
+                                 search, in the same run; the first is the default's)
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ def main() -> int:
     ap.add_argument("--exact-max", type=int, default=1000, help="largest N for the exact coupled form")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "solve.json"))
     ap.add_argument("--primal", default="lbfgs", help="comma-separated primal solvers (config names) to run")
+    ap.add_argument("--search", default="backtracking", help="comma-separated L-BFGS line searches to run")
     args = ap.parse_args()
     from mfcx.cli import configure_jax
 
@@ -42,11 +45,19 @@ def main() -> int:
     def save():
         out.write_text(json.dumps(results, indent=2, default=float))
 
+    searches = args.search.split(",")
+
     def pd_case(name, preset, n, repeats):
         for primal in args.primal.split(","):
-            cfg = with_agents(PRESETS[preset], n)
-            cfg = replace(cfg, solver=replace(cfg.solver, primal=primal))
-            pd_runs(name if primal == "lbfgs" else f"{name} ({primal})", cfg, repeats)
+            for search in searches if primal == "lbfgs" else searches[:1]:
+                cfg = with_agents(PRESETS[preset], n)
+                lbfgs = replace(cfg.solver.lbfgs, search=search)
+                cfg = replace(cfg, solver=replace(cfg.solver, primal=primal, lbfgs=lbfgs))
+                label = "" if primal == "lbfgs" else primal
+                label = ", ".join(
+                    x for x in (label, search if primal == "lbfgs" and search != searches[0] else "") if x
+                )
+                pd_runs(f"{name} ({label})" if label else name, cfg, repeats)
 
     def pd_runs(name, cfg, repeats):
         runs = []

@@ -16,8 +16,14 @@ def switch(iterations: int) -> mfcx.Switch:
     return mfcx.Switch(first=mfcx.LBFGS(iterations=iterations), then=mfcx.ILQR(iterations=iterations), after=7)
 
 
+def parallel(iterations: int) -> mfcx.LBFGS:
+    """L-BFGS with the parallel line search (every step length at once: the earlier releases' default)."""
+    return mfcx.LBFGS(iterations=iterations, search="parallel")
+
+
 PRIMAL_SOLVERS = [
     pytest.param(mfcx.LBFGS, id="lbfgs"),
+    pytest.param(parallel, id="lbfgs-parallel"),
     pytest.param(mfcx.ZoomLBFGS, id="zoom-lbfgs"),
     pytest.param(mfcx.ILQR, id="ilqr"),
     pytest.param(switch, id="switch"),
@@ -26,7 +32,7 @@ PRIMAL_SOLVERS = [
 # and on in-process shards (the same single-device program); across device counts (the SPMD program over two
 # devices) optax's zoom L-BFGS and iLQR agree only to round-off (7.7e-13 and 4e-17 in controls of magnitude 10
 # and 0.05, measured): XLA's CPU kernels for their vector products and Cholesky solves differ between the two
-BIT_REPRODUCIBLE = (mfcx.LBFGS,)
+BIT_REPRODUCIBLE = (mfcx.LBFGS, parallel)
 
 # outer loops that estimate a; mfcx.Reuse (fixed a) is in REUSE_TOO
 OUTER_LOOPS = [

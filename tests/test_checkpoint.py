@@ -402,9 +402,14 @@ def _speed_limited(t, z, u):
 
 
 def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpoint(tmp_path):
+    """With the parallel line search, which checks the trial values alone, an agent steps to where the defective
+    model's gradient is NaN: the solve stops with a report. The default backtracking search evaluates the
+    gradient at its trial point and refuses a non-finite one, so the same solve never leaves finite ground."""
     problem = _point_mass_problem(mfcx.CustomDynamics(fn=_speed_limited, d=6, q=3))
     x0 = problem.initial.sample(8, 0)
-    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1), tol=1e-9, max_outer=40)
+    careful = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1), tol=1e-9, max_outer=40).solve(problem, x0)
+    assert careful.stop_reason == "max_outer" and np.all(np.isfinite(careful.theta)), careful.fault
+    solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1, search="parallel"), tol=1e-9, max_outer=40)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz")
     sol = solver.solve(problem, x0, checkpoint=ck)
     assert sol.stop_reason == "nonfinite" and not sol.converged
@@ -510,7 +515,8 @@ def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path,
 
 
 def test_cli_numerical_fault_exits_3_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
-    """The command line with a model that blows up (swapped in for the preset's: configs cannot hold code)."""
+    """The command line with a model that blows up (swapped in for the preset's: configs cannot hold code), with
+    the parallel line search, which steps there (the previous test)."""
     import mfcx._pipeline
     from mfcx import cli
 
@@ -519,7 +525,7 @@ def test_cli_numerical_fault_exits_3_keeps_the_last_good_checkpoint(tmp_path, mo
     out = tmp_path / "run"
     argv = ["solve", "quadrotor", "--agents", "8", "--out", str(out), "--quiet", "--no-plots", "--no-exact"]
     argv += ["--set", "solver.precision=float64", "--set", "solver.lbfgs.iterations=1", "--set", "solver.tol=1e-9"]
-    argv += ["--set", "solver.proximal.gamma=10", "--checkpoint-every", "1"]
+    argv += ["--set", "solver.proximal.gamma=10", "--checkpoint-every", "1", "--set", 'solver.lbfgs.search="parallel"']
     assert cli.main(argv) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mfcx: error: numerical fault at outer iteration"), err
@@ -568,3 +574,28 @@ def test_graceful_stop_turns_the_first_signal_into_a_request_and_restores_handle
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_run_config_written_before_the_backtracking_default_resumes_with_the_parallel_search(tmp_path):
+    """A run's config.toml from a release whose L-BFGS had only the parallel search has a [solver.lbfgs] table
+    without ``search``: read as a run's config (resume, reuse) it is that search, so the solver's settings
+    fingerprint is the one its checkpoint was written with; read as a user's config it is the new default."""
+    from mfcx._checkpoint import settings_fingerprint
+    from mfcx._config import load_run_config, load_toml
+    from mfcx._presets import build_solver
+
+    cfg = PRESETS["quadrotor"]
+    text = cfg.to_toml()
+    assert 'search = "backtracking"' in text
+    (tmp_path / "config.toml").write_text(text.replace('search = "backtracking"\n', ""))
+    earlier = replace(cfg, solver=replace(cfg.solver, lbfgs=replace(cfg.solver.lbfgs, search="parallel")))
+    stored = load_run_config(tmp_path / "config.toml", PRESETS)
+    assert stored == earlier and load_toml(tmp_path / "config.toml", PRESETS) == cfg
+    assert (
+        settings_fingerprint(build_solver(stored.solver).settings())
+        == settings_fingerprint(build_solver(earlier.solver).settings())
+        != settings_fingerprint(build_solver(cfg.solver).settings())
+    )
+    # a run written with the key keeps it
+    (tmp_path / "config.toml").write_text(text)
+    assert load_run_config(tmp_path / "config.toml", PRESETS) == cfg

@@ -123,6 +123,7 @@ CHOICES = {
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
     f"{JACOBI}.metric": ("auto", "features", "kernel"),
+    "solver.lbfgs.search": ("parallel", "backtracking"),
     "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,
@@ -829,6 +830,7 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
     field("solver.stop", st.sampled_from(CHOICES["solver.stop"]))
     field("solver.finish", st.sampled_from(CHOICES["solver.finish"]))
     field(f"{JACOBI}.metric", st.sampled_from(CHOICES[f"{JACOBI}.metric"]))
+    field("solver.lbfgs.search", st.sampled_from(CHOICES["solver.lbfgs.search"]))
     field("backend.type", st.sampled_from(CHOICES["backend.type"]))
     field(ADDRESS, st.sampled_from(["", "auto", "10.0.0.1:6379", "ray://head:10001"]))
     for key in (f"{FALLBACK}.first", f"{FALLBACK}.then", f"{SWITCH}.first", f"{SWITCH}.then"):  # twice allowed

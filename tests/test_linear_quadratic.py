@@ -153,14 +153,15 @@ def test_primal_dual_matches_linear_solve(reference):
 SWEPT_OUTER = {mfcx.ProximalDual: {"gamma": 50.0}}
 
 
-# every primal solver with every outer loop; L-BFGS then iLQR (two solvers each run here with every loop) and
-# optax's zoom L-BFGS (not a default anywhere) with the default loop alone by default, the others by `pytest -m slow`;
+# every primal solver with every outer loop; L-BFGS then iLQR (two solvers each run here with every loop), optax's
+# zoom L-BFGS (not a default anywhere) and L-BFGS's parallel line search with the default loop alone by default,
+# the others by `pytest -m slow`;
 # so is iLQR with the paper's plain step (17 s on 2 cores; L-BFGS runs that loop, iLQR the three others, by default)
 LQ_CASES = pairs(
     PRIMAL_SOLVERS,
     OUTER_LOOPS,
     slow=lambda p, o: (
-        (p.id in ("switch", "zoom-lbfgs") and o.values[0] is not mfcx.Fallback)
+        (p.id in ("switch", "zoom-lbfgs", "lbfgs-parallel") and o.values[0] is not mfcx.Fallback)
         or (p.id == "ilqr" and o.id == "proximal")
     ),
 )

@@ -56,10 +56,12 @@ def test_a_run_above_its_target_refits_and_says_what_it_did(refined_run):
     final = expansion_error(problem, sol.states)
     assert summary["kernel_rel_error"] == pytest.approx(final, rel=1e-12)
     assert report["interaction_rel_error_max"] == pytest.approx(final["interaction_rel_error_max"], rel=1e-12)
-    # a refit on the final positions themselves is far more accurate than the prior was
+    # a refit on the final positions themselves is far more accurate than the prior was (its worst step 0.96
+    # measured; the refit's 0.006 with the backtracking line search's trajectories, 0.0007 with the parallel one's)
     fit = expansion_error(refit_expansion(problem, sol.states, 100), sol.states)
-    assert fit["interaction_rel_error_max"] < 1e-3 and fit["pair_rel_error"] < 1e-2, fit
     steps = summary["expansion_refinements"]
+    assert fit["interaction_rel_error_max"] < 1e-2 * steps[0]["error_before_max"], (fit, steps)
+    assert fit["interaction_rel_error_max"] < 1e-2 and fit["pair_rel_error"] < 1e-2, fit
     assert [s["at_stage_iteration"] for s in steps] == [1, 1] and [s["landmarks"] for s in steps] == [96, 96]
     assert final["interaction_rel_error_max"] < steps[0]["error_before_max"]
     assert json.loads((out / "summary.json").read_text())["expansion_refinements"] == steps

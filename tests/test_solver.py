@@ -1,5 +1,6 @@
 """The primal solver, the dual step and the primal-dual loop against independent computations."""
 
+import itertools
 from dataclasses import replace
 
 import jax
@@ -20,7 +21,9 @@ def _rosenbrock(x):
 
 
 @pytest.mark.parametrize(
-    "solver", [mfcx.LBFGS(iterations=200), mfcx.ZoomLBFGS(iterations=200)], ids=["candidate", "zoom"]
+    "solver",
+    [mfcx.LBFGS(iterations=200), mfcx.LBFGS(iterations=300, search="backtracking"), mfcx.ZoomLBFGS(iterations=200)],
+    ids=["candidate", "backtracking", "zoom"],
 )
 def test_lbfgs_finds_scipy_minimum(solver):
     x0 = jnp.array([-1.2, 1.0, -0.5, 0.3])
@@ -35,19 +38,42 @@ def test_lbfgs_finds_scipy_minimum(solver):
     np.testing.assert_allclose(ours, ref.x, atol=1e-5)
 
 
-def test_lbfgs_solves_a_quadratic_exactly():
+@pytest.mark.parametrize("search", ["parallel", "backtracking"])
+def test_lbfgs_solves_a_quadratic_exactly(search):
     rng = np.random.default_rng(0)
     M = rng.normal(size=(12, 12))
     A = jnp.asarray(M @ M.T + 12 * np.eye(12))
     b = jnp.asarray(rng.normal(size=12))
-    x = mfcx.LBFGS(iterations=60).minimise(lambda x: 0.5 * x @ A @ x - b @ x, jnp.zeros(12))
+    x = mfcx.LBFGS(iterations=60, search=search).minimise(lambda x: 0.5 * x @ A @ x - b @ x, jnp.zeros(12))
     np.testing.assert_allclose(np.asarray(x), np.linalg.solve(np.asarray(A), np.asarray(b)), rtol=1e-8)
 
 
-def test_gradient_descent_phase_decreases_cost():
+@pytest.mark.parametrize("search", ["parallel", "backtracking"])
+def test_gradient_descent_phase_decreases_cost(search):
     x0 = jnp.array([-1.2, 1.0])
-    x = mfcx.LBFGS(iterations=0, gd_iterations=500, gd_learning_rate=5e-3).minimise(_rosenbrock, x0)
+    x = mfcx.LBFGS(iterations=0, gd_iterations=500, gd_learning_rate=5e-3, search=search).minimise(_rosenbrock, x0)
     assert float(_rosenbrock(x)) < 0.05 * float(_rosenbrock(x0))
+
+
+def test_backtracking_shortens_a_failed_step_by_the_quadratic_model_and_never_raises_the_cost():
+    """Against a hand computation on f(x) = x^4 from x0 = 3 with steps (100, 0.01): the memory is empty, so the
+    direction is -g / |g| = -1 and the slope -108. Trial t = 100 fails (97^4 > 81); the quadratic model's step,
+    108 t^2 / (2 (f(x0 - t) - 81 + 108 t)), clipped to [0.1 t, 0.5 t], gives t = 10 (fails: 7^4 > 81), then
+    t = 108 * 100 / (2 * 3400) = 1.588..., inside [1, 5], which passes Armijo: the third iterate is 3 - 1.588...
+    The parallel search whose only candidate is 100 never moves."""
+    from mfcx.primal._lbfgs import _candidate_descent
+
+    f = lambda x: jnp.sum(x**4)  # noqa: E731
+    x0 = jnp.array([3.0], jnp.float64)
+
+    def run(iterations):
+        return float(_candidate_descent(f, x0, iterations, 10, (100.0, 0.01), 0.0, 1.0, None, "backtracking")[0][0])
+
+    assert run(1) == 3.0 and run(2) == 3.0
+    np.testing.assert_allclose(run(3), 3.0 - 108 * 100 / (2 * 3400), rtol=1e-12)
+    values = [run(i) ** 4 for i in range(1, 40)]
+    assert all(b <= a for a, b in itertools.pairwise(values)) and values[-1] < 1e-4 * 81
+    assert float(mfcx.LBFGS(iterations=40, steps=(100.0,)).minimise(f, x0)[0]) == 3.0
 
 
 @pytest.mark.parametrize("h_a", [0.05, 0.7, 3.0])
@@ -97,10 +123,13 @@ def _small_quadrotor(n_steps=10, r=16):
     return mfcx.build_problem(cfg)
 
 
-# every primal solver on every backend, but L-BFGS then iLQR (its two solvers: each tested here) and optax's zoom
-# L-BFGS (not a default anywhere) on the first backend alone by default, on the others by `pytest -m slow`
+# every primal solver on every backend, but L-BFGS then iLQR (its two solvers: each tested here), optax's zoom
+# L-BFGS (not a default anywhere) and the parallel line search on the first backend alone by default, on the
+# others by `pytest -m slow`
 BATCHED_CASES = pairs(
-    slow_for(PRIMAL_SOLVERS, "switch"), BACKENDS, slow=lambda p, b: p.id == "zoom-lbfgs" and b.id != BACKENDS[0].id
+    slow_for(PRIMAL_SOLVERS, "switch"),
+    BACKENDS,
+    slow=lambda p, b: p.id in ("zoom-lbfgs", "lbfgs-parallel") and b.id != BACKENDS[0].id,
 )
 
 

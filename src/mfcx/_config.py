@@ -241,10 +241,12 @@ class LBFGSConfig:
     steps: tuple[float, ...] = LINE_SEARCH_STEPS  # candidate step lengths tried at once by the line search
     gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
     gd_learning_rate: float = 1e-2  # base step of gradient descent (scaled by the candidate steps)
+    search: str = "backtracking"  # one value+gradient per iteration, shorter after a failed trial; "parallel": every step at once (values only), the earlier releases' search
 
     def __post_init__(self) -> None:
         key = self.KEY
         _budget(key, self)
+        _choice(f"{key}.search", self.search, ("parallel", "backtracking"))
         steps = _vector(f"{key}.steps", self.steps, None)
         if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
             raise ValueError(f"{key}.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")
@@ -718,7 +720,27 @@ def load_toml(path: str | Path, presets: dict[str, RunConfig]) -> RunConfig:
 
     Nothing in the file is evaluated: it is parsed as TOML data and checked key by key.
     """
-    path = Path(path)
+    return _from_data(_read_toml(Path(path)), presets)
+
+
+# Settings whose default changed after runs were written with the previous one: a run's stored config.toml that
+# has the table but not the key was written before the change, and its run goes on with the value it ran with.
+EARLIER_DEFAULTS: dict[tuple[str, str], dict[str, object]] = {("solver", "lbfgs"): {"search": "parallel"}}
+
+
+def load_run_config(path: str | Path, presets: dict[str, RunConfig]) -> RunConfig:
+    """A run directory's own ``config.toml`` (``mfcx solve --resume``, ``mfcx reuse``): as :func:`load_toml`, but a
+    key of :data:`EARLIER_DEFAULTS` missing from its table takes the value of the release that wrote the file, so
+    that a checkpoint resumes with the settings it was written with."""
+    data = _read_toml(Path(path))
+    for (section, table), earlier in EARLIER_DEFAULTS.items():
+        stored = data.get(section, {}).get(table) if isinstance(data.get(section), dict) else None
+        if isinstance(stored, dict):
+            data[section][table] = {**earlier, **stored}
+    return _from_data(data, presets)
+
+
+def _read_toml(path: Path) -> dict:
     try:
         if not path.exists():
             raise ValueError(f"{path}: no such config file")
@@ -739,6 +761,10 @@ def load_toml(path: str | Path, presets: dict[str, RunConfig]) -> RunConfig:
         raise ValueError(f"{path}: not valid TOML ({_one_line(exc)})") from None
     except RecursionError:
         raise ValueError(f"{path}: not valid TOML (nested too deeply)") from None
+    return data
+
+
+def _from_data(data: dict, presets: dict[str, RunConfig]) -> RunConfig:
     base_name = data.get("preset", None)
     if base_name is None:
         base = RunConfig()

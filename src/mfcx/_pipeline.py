@@ -17,7 +17,7 @@ import numpy as np
 from . import _checkpoint
 from . import _run_files as rd
 from ._checkpoint import Checkpointer
-from ._config import RunConfig, load_toml
+from ._config import RunConfig, load_run_config, load_toml
 from ._coupled import Coupled
 from ._metrics import swarm_metrics
 from ._presets import FROM_CONFIG, PRESETS, build_backend, build_initial, build_kernel, build_problem, build_solver
@@ -316,7 +316,7 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]
     for name in ("config.toml", "dual.npz"):
         if not (run_dir / name).is_file():
             raise ValueError(f"{run_dir}: not a run directory (no {name})")
-    cfg = load_toml(run_dir / "config.toml", PRESETS)
+    cfg = load_run_config(run_dir / "config.toml", PRESETS)
     a, features, K_r, meta = rd.load_dual(run_dir / "dual.npz", kernel=build_kernel(cfg.kernel))
     if meta.get("n") != cfg.problem.n:  # before the stored expansion is fitted to the config's grid
         raise ValueError(

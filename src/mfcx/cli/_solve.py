@@ -46,12 +46,12 @@ def _resume_config(args: argparse.Namespace):
     ``solver.max_outer`` (to continue a run that ran out of outer iterations); anything else is refused."""
     from dataclasses import replace
 
-    from .._config import apply_overrides, load_toml
+    from .._config import apply_overrides, load_run_config
     from .._pipeline import resolve_config
     from .._presets import PRESETS, with_agents
 
     run = _resume_dir(args.resume)
-    stored = load_toml(run / "config.toml", PRESETS)
+    stored = load_run_config(run / "config.toml", PRESETS)
     if args.config is not None:
         cfg = with_agents(apply_overrides(resolve_config(args.config), args.set or []), args.agents, args.seed)
         what = "the config given differs from the run's config.toml"

@@ -14,6 +14,7 @@ from .._config import LINE_SEARCH_STEPS
 from ._protocol import PrimalSolver, check_budget
 
 DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
+SEARCHES: tuple[str, ...] = ("parallel", "backtracking")  # the line searches of _candidate_descent
 
 
 def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array) -> Array:
@@ -57,6 +58,43 @@ class CurvatureMemory(NamedTuple):
         )
 
 
+def _direction(g: Array, S, Y, rho, valid, k, gamma, memory: int, lr: float) -> tuple[Array, Array, Array]:
+    """The search direction (quasi-Newton from the memory, or scaled steepest descent), its slope ``g @ d`` and
+    ``|g|``; a direction that does not descend is replaced by steepest descent of length at most 1."""
+    m = S.shape[0]
+    gnorm = jnp.linalg.norm(g)
+    if memory > 0:
+        first = ~jnp.any(valid)
+        d = -_two_loop(g, S, Y, rho, valid, (k - 1) % m, gamma)
+        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0), d)
+    else:
+        d = -lr * g
+    d = jnp.where(g @ d < 0, d, -g / jnp.maximum(gnorm, 1.0))
+    return d, g @ d, gnorm
+
+
+def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int):
+    """The memory after a step ``s_vec`` whose gradient changed by ``y_vec``: the pair is stored when the step was
+    taken (``ok``) and its curvature ``s @ y`` is positive."""
+    m = S.shape[0]
+    sy = s_vec @ y_vec
+    store = ok & (sy > 1e-10 * jnp.linalg.norm(s_vec) * jnp.linalg.norm(y_vec)) & (memory > 0)
+    slot = k % m
+    S = jnp.where(store, S.at[slot].set(s_vec), S)
+    Y = jnp.where(store, Y.at[slot].set(y_vec), Y)
+    rho = jnp.where(store, rho.at[slot].set(1.0 / jnp.where(sy > 0, sy, 1.0)), rho)
+    gamma = jnp.where(store, sy / jnp.maximum(y_vec @ y_vec, 1e-300), gamma)
+    return S, Y, rho, valid.at[slot].set(valid[slot] | store), k + store.astype(k.dtype), gamma, store
+
+
+def _armijo(trial: Array, val: Array, step: Array, slope: Array, gnorm: Array, tol: float) -> Array:
+    """Sufficient decrease (c1 = 1e-4) with a round-off allowance (as in Hager & Zhang's approximate Wolfe test),
+    so that the search keeps making progress when the decrease is below the resolution of the objective's value;
+    never for an agent already within ``tol``."""
+    slack = 16 * jnp.finfo(val.dtype).eps * jnp.abs(val)
+    return (trial <= val + 1e-4 * step * slope + slack) & (trial < val + slack) & (gnorm > tol)
+
+
 def _candidate_descent(
     fun: Callable[[Array], Array],
     x0: Array,
@@ -66,13 +104,22 @@ def _candidate_descent(
     tol: float,
     lr: float,
     mem: CurvatureMemory | None = None,
+    search: str = "parallel",
 ) -> tuple[Array, CurvatureMemory]:
-    """Quasi-Newton (``memory > 0``) or gradient (``memory == 0``) descent with a parallel candidate line search.
+    """Quasi-Newton (``memory > 0``) or gradient (``memory == 0``) descent with a line search of fixed cost.
 
-    Each iteration evaluates the objective (values only) at ``x + s d`` for every step ``s`` in ``steps`` at
-    once and moves to the best candidate if it decreases the objective (Armijo, c1 = 1e-4); otherwise the agent
-    stays. The cost per iteration is fixed (len(steps) forward passes and one gradient), which is what makes a
-    vmapped batch of agents efficient: no agent waits for another's line search.
+    ``search = "parallel"``: each iteration evaluates the objective (values only) at ``x + s d`` for every step
+    ``s`` in ``steps`` at once and moves to the best candidate if it decreases the objective (Armijo, c1 = 1e-4);
+    otherwise the agent stays and its memory is cleared. The cost per iteration is fixed (len(steps) forward passes
+    and one gradient), which is what makes a vmapped batch of agents efficient: no agent waits for another's line
+    search.
+
+    ``search = "backtracking"``: each iteration evaluates the value and gradient at ONE trial point ``x + t d``
+    (``t = steps[0]`` after a step taken); if Armijo holds the agent moves there, otherwise it stays and its next
+    iteration tries a shorter step along the same direction (the minimiser of the quadratic through the value,
+    the slope and the trial value, kept within [0.1 t, 0.5 t]), its memory kept; after a trial below
+    ``steps[-1]`` times the first the memory is cleared. One value and gradient per iteration, the same for
+    every agent: about a third of the parallel search's cost, an iteration lost where the first trial fails.
     """
     shape = x0.shape
     f = lambda x: fun(x.reshape(shape))  # noqa: E731
@@ -84,41 +131,41 @@ def _candidate_descent(
     alphas = jnp.asarray(steps, dtype)
     val, g = vg(x)
     mem = CurvatureMemory.empty(m, dim, dtype) if mem is None else mem
-    carry = (x, val, g, *mem)
+    first_step = alphas[0]
 
-    def body(_, carry):
-        x, val, g, S, Y, rho, valid, k, gamma = carry
-        gnorm = jnp.linalg.norm(g)
-        if memory > 0:
-            first = ~jnp.any(valid)
-            d = -_two_loop(g, S, Y, rho, valid, (k - 1) % m, gamma)
-            d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0), d)
-        else:
-            d = -lr * g
-        slope = g @ d
-        d = jnp.where(slope < 0, d, -g / jnp.maximum(gnorm, 1.0))
-        slope = g @ d
+    def parallel(_, carry):
+        x, val, g, S, Y, rho, valid, k, gamma, t = carry
+        d, slope, gnorm = _direction(g, S, Y, rho, valid, k, gamma, memory, lr)
         trial = jax.vmap(lambda s: f(x + s * d))(alphas)
         trial = jnp.where(jnp.isfinite(trial), trial, jnp.inf)
         best = jnp.argmin(trial)
-        # Armijo with a round-off allowance (as in Hager & Zhang's approximate Wolfe test), so that the search
-        # keeps making progress when the decrease is below the resolution of the objective's value
-        slack = 16 * jnp.finfo(dtype).eps * jnp.abs(val)
-        ok = (trial[best] <= val + 1e-4 * alphas[best] * slope + slack) & (trial[best] < val + slack) & (gnorm > tol)
+        ok = _armijo(trial[best], val, alphas[best], slope, gnorm, tol)
         x_new = jnp.where(ok, x + alphas[best] * d, x)
         val_new, g_new = vg(x_new)
-        s_vec, y_vec = x_new - x, g_new - g
-        sy = s_vec @ y_vec
-        store = ok & (sy > 1e-10 * jnp.linalg.norm(s_vec) * jnp.linalg.norm(y_vec)) & (memory > 0)
-        slot = k % m
-        S = jnp.where(store, S.at[slot].set(s_vec), S)
-        Y = jnp.where(store, Y.at[slot].set(y_vec), Y)
-        rho = jnp.where(store, rho.at[slot].set(1.0 / jnp.where(sy > 0, sy, 1.0)), rho)
-        valid = jnp.where(store, valid.at[slot].set(True), valid & ok)  # a failed search restarts from steepest descent
-        gamma = jnp.where(store, sy / jnp.maximum(y_vec @ y_vec, 1e-300), gamma)
-        k = k + store.astype(k.dtype)
-        return x_new, jnp.where(ok, val_new, val), jnp.where(ok, g_new, g), S, Y, rho, valid, k, gamma
+        S, Y, rho, valid, k, gamma, _ = _remember(ok, x_new - x, g_new - g, S, Y, rho, valid, k, gamma, memory)
+        valid = valid & ok  # a failed search restarts from steepest descent
+        return x_new, jnp.where(ok, val_new, val), jnp.where(ok, g_new, g), S, Y, rho, valid, k, gamma, t
 
+    def backtracking(_, carry):
+        x, val, g, S, Y, rho, valid, k, gamma, t = carry
+        d, slope, gnorm = _direction(g, S, Y, rho, valid, k, gamma, memory, lr)
+        x_try = x + t * d
+        v_try, g_try = vg(x_try)
+        finite = jnp.isfinite(v_try) & jnp.all(jnp.isfinite(g_try))
+        ok = finite & _armijo(v_try, val, t, slope, gnorm, tol)
+        S, Y, rho, valid, k, gamma, _ = _remember(ok, x_try - x, g_try - g, S, Y, rho, valid, k, gamma, memory)
+        # the quadratic model's minimiser along d, safeguarded; a non-finite trial shrinks by 10
+        curv = v_try - val - slope * t
+        t_quad = -slope * t * t / (2 * jnp.where(curv > 0, curv, 1.0))
+        t_short = jnp.where(finite & (curv > 0), jnp.clip(t_quad, 0.1 * t, 0.5 * t), 0.1 * t)
+        exhausted = ~ok & (t_short < alphas[-1] * first_step)
+        valid = jnp.where(exhausted, jnp.zeros_like(valid), valid)  # restart from steepest descent
+        t_next = jnp.where(ok | exhausted, first_step, t_short)
+        x_new = jnp.where(ok, x_try, x)
+        return x_new, jnp.where(ok, v_try, val), jnp.where(ok, g_try, g), S, Y, rho, valid, k, gamma, t_next
+
+    body = parallel if search == "parallel" else backtracking
+    carry = (x, val, g, *mem, first_step)
     if tol <= 0:  # every agent spends the budget: a fixed count
         out = jax.lax.fori_loop(0, iterations, body, carry)
     else:
@@ -131,7 +178,7 @@ def _candidate_descent(
             lambda ic: (ic[0] + 1, body(ic[0], ic[1])),
             (0, carry),
         )
-    return out[0].reshape(shape), CurvatureMemory(*out[3:])
+    return out[0].reshape(shape), CurvatureMemory(*out[3:9])
 
 
 class LBFGS(PrimalSolver):
@@ -149,6 +196,9 @@ class LBFGS(PrimalSolver):
         gd_iterations: gradient-descent iterations after the L-BFGS ones.
         gd_learning_rate: base step of gradient descent (scaled by the candidate steps).
         tol: per-agent gradient norm at which the agent stops moving.
+        search: ``"parallel"`` (every step of ``steps`` tried at once, values only) or ``"backtracking"`` (one
+            value and gradient per iteration at ``steps[0]``, shorter after a failed trial): see
+            :func:`_candidate_descent`.
     """
 
     iterations: int = eqx.field(default=20, static=True)
@@ -157,9 +207,12 @@ class LBFGS(PrimalSolver):
     gd_iterations: int = eqx.field(default=0, static=True)
     gd_learning_rate: float = eqx.field(default=1e-2, static=True)
     tol: float = eqx.field(default=0.0, static=True)
+    search: str = eqx.field(default="backtracking", static=True)
 
     def __check_init__(self) -> None:
         check_budget(self)
+        if self.search not in SEARCHES:
+            raise ValueError(f"primal.search: expected one of {', '.join(SEARCHES)}, got {self.search!r}")
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
@@ -179,9 +232,11 @@ class LBFGS(PrimalSolver):
         """
         theta, mem = theta0, state
         if self.iterations:
-            theta, mem = _candidate_descent(fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem)
+            theta, mem = _candidate_descent(
+                fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem, self.search
+            )
         if self.gd_iterations:
             theta, _ = _candidate_descent(
-                fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate
+                fun, theta, self.gd_iterations, 0, self.steps, self.tol, self.gd_learning_rate, None, self.search
             )
         return theta, mem
