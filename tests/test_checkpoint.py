@@ -407,8 +407,6 @@ def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpo
     gradient at its trial point and refuses a non-finite one, so the same solve never leaves finite ground."""
     problem = _point_mass_problem(mfcx.CustomDynamics(fn=_speed_limited, d=6, q=3))
     x0 = problem.initial.sample(8, 0)
-    careful = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1), tol=1e-9, max_outer=40).solve(problem, x0)
-    assert careful.stop_reason == "max_outer" and np.all(np.isfinite(careful.theta)), careful.fault
     solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=1, search="parallel"), tol=1e-9, max_outer=40)
     ck = _checkpointer(problem, solver, tmp_path / "ck.npz")
     sol = solver.solve(problem, x0, checkpoint=ck)
@@ -428,6 +426,9 @@ def test_dynamics_that_blow_up_stop_with_a_report_and_keep_the_last_good_checkpo
         jnp.asarray(sol.theta), jnp.asarray(x0)
     )
     assert np.all(np.isfinite(np.asarray(grads)))
+    # the backtracking search goes past that iteration on finite ground
+    careful = replace(solver, primal=mfcx.LBFGS(iterations=1), max_outer=k + 2).solve(problem, x0)
+    assert careful.stop_reason == "max_outer" and np.all(np.isfinite(careful.theta)), careful.fault
 
 
 def test_unconverged_agents_are_counted_against_an_independent_gradient():

@@ -66,8 +66,11 @@ def test_backtracking_shortens_a_failed_step_by_the_quadratic_model_and_never_ra
     f = lambda x: jnp.sum(x**4)  # noqa: E731
     x0 = jnp.array([3.0], jnp.float64)
 
+    # one program for every iteration count (a traced count: the fixed-count loop becomes a while loop)
+    program = jax.jit(lambda k: _candidate_descent(f, x0, k, 10, (100.0, 0.01), 0.0, 1.0, None, "backtracking")[0])
+
     def run(iterations):
-        return float(_candidate_descent(f, x0, iterations, 10, (100.0, 0.01), 0.0, 1.0, None, "backtracking")[0][0])
+        return float(program(iterations)[0])
 
     assert run(1) == 3.0 and run(2) == 3.0
     np.testing.assert_allclose(run(3), 3.0 - 108 * 100 / (2 * 3400), rtol=1e-12)
