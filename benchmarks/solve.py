@@ -53,10 +53,7 @@ def main() -> int:
                 cfg = with_agents(PRESETS[preset], n)
                 lbfgs = replace(cfg.solver.lbfgs, search=search)
                 cfg = replace(cfg, solver=replace(cfg.solver, primal=primal, lbfgs=lbfgs))
-                label = "" if primal == "lbfgs" else primal
-                label = ", ".join(
-                    x for x in (label, search if primal == "lbfgs" and search != searches[0] else "") if x
-                )
+                label = primal if primal != "lbfgs" else (search if search != searches[0] else "")
                 pd_runs(f"{name} ({label})" if label else name, cfg, repeats)
 
     def pd_runs(name, cfg, repeats):

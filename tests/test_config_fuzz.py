@@ -123,7 +123,7 @@ CHOICES = {
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
     f"{JACOBI}.metric": ("auto", "features", "kernel"),
-    "solver.lbfgs.search": ("parallel", "backtracking"),
+    "solver.lbfgs.search": ("backtracking", "parallel"),
     "backend.type": ("local", "ray"),
     f"{FALLBACK}.first": LOOPS,
     f"{FALLBACK}.then": LOOPS,

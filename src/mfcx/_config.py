@@ -32,6 +32,7 @@ PRECISIONS = ("float32", "float64")
 PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an interaction sums (mfcx._interaction)
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forward-pass step lengths, tried at once
+LINE_SEARCHES: tuple[str, ...] = ("backtracking", "parallel")  # L-BFGS's line searches, the default first
 
 
 MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
@@ -246,7 +247,7 @@ class LBFGSConfig:
     def __post_init__(self) -> None:
         key = self.KEY
         _budget(key, self)
-        _choice(f"{key}.search", self.search, ("parallel", "backtracking"))
+        _choice(f"{key}.search", self.search, LINE_SEARCHES)
         steps = _vector(f"{key}.steps", self.steps, None)
         if not 1 <= len(steps) <= 64 or any(x <= 0 for x in steps):
             raise ValueError(f"{key}.steps: expected a list of 1 to 64 positive step lengths, got {_show(self.steps)}")

@@ -10,11 +10,10 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .._config import LINE_SEARCH_STEPS
+from .._config import LINE_SEARCH_STEPS, LINE_SEARCHES
 from ._protocol import PrimalSolver, check_budget
 
 DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
-SEARCHES: tuple[str, ...] = ("parallel", "backtracking")  # the line searches of _candidate_descent
 
 
 def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array) -> Array:
@@ -84,7 +83,7 @@ def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int):
     Y = jnp.where(store, Y.at[slot].set(y_vec), Y)
     rho = jnp.where(store, rho.at[slot].set(1.0 / jnp.where(sy > 0, sy, 1.0)), rho)
     gamma = jnp.where(store, sy / jnp.maximum(y_vec @ y_vec, 1e-300), gamma)
-    return S, Y, rho, valid.at[slot].set(valid[slot] | store), k + store.astype(k.dtype), gamma, store
+    return S, Y, rho, valid.at[slot].set(valid[slot] | store), k + store.astype(k.dtype), gamma
 
 
 def _armijo(trial: Array, val: Array, step: Array, slope: Array, gnorm: Array, tol: float) -> Array:
@@ -104,7 +103,7 @@ def _candidate_descent(
     tol: float,
     lr: float,
     mem: CurvatureMemory | None = None,
-    search: str = "parallel",
+    search: str = LINE_SEARCHES[0],
 ) -> tuple[Array, CurvatureMemory]:
     """Quasi-Newton (``memory > 0``) or gradient (``memory == 0``) descent with a line search of fixed cost.
 
@@ -142,7 +141,7 @@ def _candidate_descent(
         ok = _armijo(trial[best], val, alphas[best], slope, gnorm, tol)
         x_new = jnp.where(ok, x + alphas[best] * d, x)
         val_new, g_new = vg(x_new)
-        S, Y, rho, valid, k, gamma, _ = _remember(ok, x_new - x, g_new - g, S, Y, rho, valid, k, gamma, memory)
+        S, Y, rho, valid, k, gamma = _remember(ok, x_new - x, g_new - g, S, Y, rho, valid, k, gamma, memory)
         valid = valid & ok  # a failed search restarts from steepest descent
         return x_new, jnp.where(ok, val_new, val), jnp.where(ok, g_new, g), S, Y, rho, valid, k, gamma, t
 
@@ -153,7 +152,7 @@ def _candidate_descent(
         v_try, g_try = vg(x_try)
         finite = jnp.isfinite(v_try) & jnp.all(jnp.isfinite(g_try))
         ok = finite & _armijo(v_try, val, t, slope, gnorm, tol)
-        S, Y, rho, valid, k, gamma, _ = _remember(ok, x_try - x, g_try - g, S, Y, rho, valid, k, gamma, memory)
+        S, Y, rho, valid, k, gamma = _remember(ok, x_try - x, g_try - g, S, Y, rho, valid, k, gamma, memory)
         # the quadratic model's minimiser along d, safeguarded; a non-finite trial shrinks by 10
         curv = v_try - val - slope * t
         t_quad = -slope * t * t / (2 * jnp.where(curv > 0, curv, 1.0))
@@ -211,8 +210,8 @@ class LBFGS(PrimalSolver):
 
     def __check_init__(self) -> None:
         check_budget(self)
-        if self.search not in SEARCHES:
-            raise ValueError(f"primal.search: expected one of {', '.join(SEARCHES)}, got {self.search!r}")
+        if self.search not in LINE_SEARCHES:
+            raise ValueError(f"primal.search: expected one of {', '.join(LINE_SEARCHES)}, got {self.search!r}")
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
 
