@@ -79,9 +79,11 @@ def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int):
     sy = s_vec @ y_vec
     store = ok & (sy > 1e-10 * jnp.linalg.norm(s_vec) * jnp.linalg.norm(y_vec)) & (memory > 0)
     slot = k % m
-    S = jnp.where(store, S.at[slot].set(s_vec), S)
-    Y = jnp.where(store, Y.at[slot].set(y_vec), Y)
-    rho = jnp.where(store, rho.at[slot].set(1.0 / jnp.where(sy > 0, sy, 1.0)), rho)
+    # the slot's row is rewritten (with itself when nothing is stored): an update in place, where a choice between
+    # the whole new and old buffers copied both every iteration
+    S = S.at[slot].set(jnp.where(store, s_vec, S[slot]))
+    Y = Y.at[slot].set(jnp.where(store, y_vec, Y[slot]))
+    rho = rho.at[slot].set(jnp.where(store, 1.0 / jnp.where(sy > 0, sy, 1.0), rho[slot]))
     gamma = jnp.where(store, sy / jnp.maximum(y_vec @ y_vec, 1e-300), gamma)
     return S, Y, rho, valid.at[slot].set(valid[slot] | store), k + store.astype(k.dtype), gamma
 
