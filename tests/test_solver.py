@@ -48,6 +48,40 @@ def test_lbfgs_solves_a_quadratic_exactly(search):
     np.testing.assert_allclose(np.asarray(x), np.linalg.solve(np.asarray(A), np.asarray(b)), rtol=1e-8)
 
 
+def test_lbfgs_memory_equals_the_dense_inverse_hessian_update_over_its_last_pairs():
+    """The circular memory (``_remember``) and the two-loop recursion against the dense BFGS update
+    ``H <- (I - rho s y^T) H (I - rho y s^T) + rho s s^T`` from ``gamma I``, applied to the pairs the memory should
+    hold: the last ``m`` accepted pairs with positive curvature, oldest first. Seven pairs through a memory of
+    three (it wraps twice), one refused for negative curvature and one not taken (a failed step)."""
+    from mfcx.primal._lbfgs import CurvatureMemory, _remember, _two_loop
+
+    rng = np.random.default_rng(3)
+    dim, m = 6, 3
+    mem = CurvatureMemory.empty(m, dim, jnp.float64)
+    kept = []
+    for i in range(7):
+        s_vec = rng.normal(size=dim)
+        y_vec = s_vec + 0.3 * rng.normal(size=dim)
+        if i == 2:
+            y_vec = -s_vec  # negative curvature: refused
+        taken = i != 4  # a failed step: nothing stored
+        S, Y, rho, valid, k, gamma = _remember(jnp.asarray(taken), jnp.asarray(s_vec), jnp.asarray(y_vec), *mem, m)
+        mem = CurvatureMemory(S, Y, rho, valid, k, gamma)
+        if taken and s_vec @ y_vec > 0:
+            kept.append((s_vec, y_vec))
+    assert int(mem.k) == len(kept) == 5
+    last = kept[-m:]
+    gamma = last[-1][0] @ last[-1][1] / (last[-1][1] @ last[-1][1])
+    H = gamma * np.eye(dim)
+    for s_vec, y_vec in last:
+        r = 1.0 / (s_vec @ y_vec)
+        V = np.eye(dim) - r * np.outer(y_vec, s_vec)
+        H = V.T @ H @ V + r * np.outer(s_vec, s_vec)
+    g = rng.normal(size=dim)
+    ours = _two_loop(jnp.asarray(g), mem.S, mem.Y, mem.rho, mem.valid, (mem.k - 1) % m, mem.gamma)
+    np.testing.assert_allclose(np.asarray(ours), H @ g, rtol=1e-12)
+
+
 @pytest.mark.parametrize("search", ["parallel", "backtracking"])
 def test_gradient_descent_phase_decreases_cost(search):
     x0 = jnp.array([-1.2, 1.0])

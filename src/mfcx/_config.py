@@ -33,6 +33,7 @@ PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an inter
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forward-pass step lengths, tried at once
 LINE_SEARCHES: tuple[str, ...] = ("backtracking", "parallel")  # L-BFGS's line searches, the default first
+LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 before this release: README, "L-BFGS memory")
 
 
 MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
@@ -238,7 +239,7 @@ class LBFGSConfig:
 
     KEY: ClassVar[str] = "solver.lbfgs"
     iterations: int = 20  # L-BFGS iterations per dual update
-    memory: int = 10  # L-BFGS memory (stored curvature pairs)
+    memory: int = LBFGS_MEMORY  # L-BFGS memory (stored curvature pairs)
     steps: tuple[float, ...] = LINE_SEARCH_STEPS  # candidate step lengths tried at once by the line search
     gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
     gd_learning_rate: float = 1e-2  # base step of gradient descent (scaled by the candidate steps)

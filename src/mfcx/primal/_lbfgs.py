@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .._config import LINE_SEARCH_STEPS, LINE_SEARCHES
+from .._config import LBFGS_MEMORY, LINE_SEARCH_STEPS, LINE_SEARCHES
 from ._protocol import PrimalSolver, check_budget
 
 DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
@@ -192,7 +192,9 @@ class LBFGS(PrimalSolver):
 
     Attributes:
         iterations: L-BFGS iterations per call.
-        memory: number of stored curvature pairs.
+        memory: number of stored curvature pairs (20 by default: at the quadrotor, whose 12 state coordinates
+            carry a terminal cost of weight 5e4, 10 pairs left 1,000 agents 37 dual updates from the criteria and
+            20 pairs 22; README, "L-BFGS memory").
         steps: the candidate step lengths of the line search (multiples of the quasi-Newton step).
         gd_iterations: gradient-descent iterations after the L-BFGS ones.
         gd_learning_rate: base step of gradient descent (scaled by the candidate steps).
@@ -203,7 +205,7 @@ class LBFGS(PrimalSolver):
     """
 
     iterations: int = eqx.field(default=20, static=True)
-    memory: int = eqx.field(default=10, static=True)
+    memory: int = eqx.field(default=LBFGS_MEMORY, static=True)
     steps: tuple[float, ...] = eqx.field(default=DEFAULT_STEPS, static=True)
     gd_iterations: int = eqx.field(default=0, static=True)
     gd_learning_rate: float = eqx.field(default=1e-2, static=True)
