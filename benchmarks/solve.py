@@ -9,6 +9,10 @@ Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance), and coupled-vs-pd (qu
                                  the same machine; iLQR with its [solver.ilqr] defaults)
         [--search backtracking,parallel]   (L-BFGS's line search: each primal-dual case with L-BFGS once per
                                  search, in the same run; the first is the default's)
+        [--memory 20,10]         (L-BFGS's curvature pairs: likewise, once per value; the first is the default's)
+With several variants of a case, its repeats are interleaved (variant 1, 2, ..., then again), so that a drift of
+the machine's speed falls on all of them alike, and each variant's time is also given as the median of its
+per-repeat ratios to the first variant's.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ def main() -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "solve.json"))
     ap.add_argument("--primal", default="lbfgs", help="comma-separated primal solvers (config names) to run")
     ap.add_argument("--search", default="backtracking", help="comma-separated L-BFGS line searches to run")
+    ap.add_argument("--memory", default="", help="comma-separated L-BFGS memories to run (default: the preset's)")
     args = ap.parse_args()
     from mfcx.cli import configure_jax
 
@@ -46,40 +51,54 @@ def main() -> int:
         out.write_text(json.dumps(results, indent=2, default=float))
 
     searches = args.search.split(",")
+    memories = [int(m) for m in args.memory.split(",")] if args.memory else [None]
 
     def pd_case(name, preset, n, repeats):
+        variants = []
         for primal in args.primal.split(","):
             for search in searches if primal == "lbfgs" else searches[:1]:
-                cfg = with_agents(PRESETS[preset], n)
-                lbfgs = replace(cfg.solver.lbfgs, search=search)
-                cfg = replace(cfg, solver=replace(cfg.solver, primal=primal, lbfgs=lbfgs))
-                label = primal if primal != "lbfgs" else (search if search != searches[0] else "")
-                pd_runs(f"{name} ({label})" if label else name, cfg, repeats)
-
-    def pd_runs(name, cfg, repeats):
-        runs = []
-        for _ in range(repeats):
-            _, sol, summary = solve_config(cfg, exact=False)
-            runs.append(
-                {
-                    "converged": sol.converged,
-                    "wall_time_s": sol.wall_time_s,
-                    "compile_time_s": sol.compile_time_s,
-                    "outer_iterations": len(sol.history),
-                    "primal": summary["primal_grad_norm"],
-                    "dual": summary["dual_residual"],
-                    "mfc": summary["mfc_grad_norm"],
-                    "objective_Jr": summary["objective_Jr"],
-                    "unconverged_agents": summary["unconverged_agents"],
-                }
-            )
-            print(f"  {name}: {runs[-1]}", file=sys.stderr, flush=True)
-        results["cases"][name] = {
-            "runs": runs,
-            "median_wall_time_s": statistics.median(r["wall_time_s"] for r in runs),
-            "best_wall_time_s": min(r["wall_time_s"] for r in runs),
-        }
+                for memory in memories if primal == "lbfgs" else memories[:1]:
+                    cfg = with_agents(PRESETS[preset], n)
+                    lbfgs = replace(cfg.solver.lbfgs, search=search)
+                    if memory is not None:
+                        lbfgs = replace(lbfgs, memory=memory)
+                    cfg = replace(cfg, solver=replace(cfg.solver, primal=primal, lbfgs=lbfgs))
+                    parts = [primal] if primal != "lbfgs" else []
+                    parts += [search] if search != searches[0] else []
+                    parts += [f"memory {memory}"] if memory is not None and memory != memories[0] else []
+                    variants.append((f"{name} ({', '.join(parts)})" if parts else name, cfg))
+        runs: dict[str, list] = {label: [] for label, _ in variants}
+        for _ in range(repeats):  # interleaved: a drift of the machine's speed falls on every variant alike
+            for label, cfg in variants:
+                runs[label].append(pd_run(label, cfg))
+        first = runs[variants[0][0]]
+        for label, _ in variants:
+            rs = runs[label]
+            results["cases"][label] = {
+                "runs": rs,
+                "median_wall_time_s": statistics.median(r["wall_time_s"] for r in rs),
+                "best_wall_time_s": min(r["wall_time_s"] for r in rs),
+                "median_ratio_to_first": statistics.median(
+                    r["wall_time_s"] / f["wall_time_s"] for r, f in zip(rs, first, strict=True)
+                ),
+            }
         save()
+
+    def pd_run(name, cfg):
+        _, sol, summary = solve_config(cfg, exact=False)
+        run = {
+            "converged": sol.converged,
+            "wall_time_s": sol.wall_time_s,
+            "compile_time_s": sol.compile_time_s,
+            "outer_iterations": len(sol.history),
+            "primal": summary["primal_grad_norm"],
+            "dual": summary["dual_residual"],
+            "mfc": summary["mfc_grad_norm"],
+            "objective_Jr": summary["objective_Jr"],
+            "unconverged_agents": summary["unconverged_agents"],
+        }
+        print(f"  {name}: {run}", file=sys.stderr, flush=True)
+        return run
 
     cases = args.cases.split(",")
     if "quad-1k" in cases:
@@ -133,7 +152,8 @@ def main() -> int:
             r0 = case["runs"]
             print(
                 f"{name}: median {case['median_wall_time_s']:.1f} s, best {case['best_wall_time_s']:.1f} s over {len(r0)} run(s); converged {[r['converged'] for r in r0]}; "
-                f"outer iterations {[r['outer_iterations'] for r in r0]}; compile {r0[0]['compile_time_s']:.1f} s"
+                f"outer iterations {[r['outer_iterations'] for r in r0]}; compile {r0[0]['compile_time_s']:.1f} s; "
+                f"time / first variant's, median of the repeats: {case['median_ratio_to_first']:.2f}"
             )
     return 0
 
