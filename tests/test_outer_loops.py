@@ -169,8 +169,11 @@ def test_an_unconverged_solve_returns_its_best_iterate():
     iterate's: the same bits as a solve stopped there, and their J_r recomputed by the coupled objective is the
     lowest recorded."""
     problem, x0 = _quadrotors(6, seed=4, steps=10, features="neural")  # the situation measured with the network
-    solver = mfcx.PrimalDual(
-        primal=mfcx.LBFGS(iterations=20), outer=mfcx.ProximalDual(gamma=1000.0), tol=1e-300, max_outer=10
+    solver = mfcx.PrimalDual(  # 10 curvature pairs, as measured (with the default 20 the last update is the lowest)
+        primal=mfcx.LBFGS(iterations=20, memory=10),
+        outer=mfcx.ProximalDual(gamma=1000.0),
+        tol=1e-300,
+        max_outer=10,
     )
     sol = solver.solve(problem, x0)
     jr = [r["objective_Jr"] for r in sol.history]
