@@ -192,9 +192,9 @@ class LBFGS(PrimalSolver):
 
     Attributes:
         iterations: L-BFGS iterations per call.
-        memory: number of stored curvature pairs (20 by default: at the quadrotor, whose 12 state coordinates
-            carry a terminal cost of weight 5e4, 10 pairs left 1,000 agents 37 dual updates from the criteria and
-            20 pairs 22; README, "L-BFGS memory").
+        memory: number of stored curvature pairs (20 by default: at the quadrotor, whose terminal cost weighs all 12
+            state coordinates, 1,000 agents met the criteria in 37 dual updates with 10 pairs and in 22 with 20;
+            README, "L-BFGS memory").
         steps: the candidate step lengths of the line search (multiples of the quasi-Newton step).
         gd_iterations: gradient-descent iterations after the L-BFGS ones.
         gd_learning_rate: base step of gradient descent (scaled by the candidate steps).
