@@ -210,7 +210,7 @@ class LBFGS(PrimalSolver):
     gd_iterations: int = eqx.field(default=0, static=True)
     gd_learning_rate: float = eqx.field(default=1e-2, static=True)
     tol: float = eqx.field(default=0.0, static=True)
-    search: str = eqx.field(default="backtracking", static=True)
+    search: str = eqx.field(default=LINE_SEARCHES[0], static=True)
 
     def __check_init__(self) -> None:
         check_budget(self)
