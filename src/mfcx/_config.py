@@ -243,9 +243,9 @@ class LBFGSConfig:
     steps: tuple[float, ...] = LINE_SEARCH_STEPS  # candidate step lengths tried at once by the line search
     gd_iterations: int = 0  # gradient-descent iterations after L-BFGS, per dual update
     gd_learning_rate: float = 1e-2  # base step of gradient descent (scaled by the candidate steps)
-    search: str = LINE_SEARCHES[
-        0
-    ]  # "backtracking": one value+gradient per iteration, shorter after a failed trial; "parallel": every step at once (values only), the earlier releases' search
+    # the line search: "backtracking" (the default) one value+gradient per iteration, shorter after a failed trial;
+    # "parallel" every step at once (values only), the earlier releases' search
+    search: str = LINE_SEARCHES[0]
 
     def __post_init__(self) -> None:
         key = self.KEY
