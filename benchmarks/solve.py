@@ -1,15 +1,18 @@
 """Time to tolerance of the paper's solves (compile time apart), median/best of repeats, as a table + JSON.
 
-Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance), and coupled-vs-pd (quadrotor, time to
-||grad J_r|| < 0.5 for primal-dual, coupled with the expansion and coupled with the exact kernel, at N in
---coupled-sizes). Targets on the 2-core CPU: quad-1k < 60 s, quad-5k < 5 min.
+Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance; any quad-<N>, di-<N>, with k for thousands and an
+optional seed as in quad-500s1), and coupled-vs-pd (quadrotor, time to ||grad J_r|| < 0.5 for primal-dual, coupled
+with the expansion and coupled with the exact kernel, at N in --coupled-sizes). Targets on the 2-core CPU (issue
+"second-order primal"): quad-1k <= 10 s, quad-5k <= 45 s.
 
-    python benchmarks/solve.py [--cases quad-1k,di-1k,quad-5k,coupled-vs-pd] [--repeats 3] [--out FILE]
+    python benchmarks/solve.py [--cases quad-1k,di-1k,quad-5k,coupled-vs-pd] [--repeats 3] [--repeats-large 1]
+        [--out FILE] [--max-outer K]   (a cap on the dual updates, e.g. to time di-1k's first K per update)
         [--primal lbfgs,ilqr]   (the primal-dual cases once per primal solver, in the same run: a ratio on
                                  the same machine; iLQR with its [solver.ilqr] defaults)
         [--search backtracking,parallel]   (L-BFGS's line search: each primal-dual case with L-BFGS once per
                                  search, in the same run; the first is the default's)
         [--memory 20,10]         (L-BFGS's curvature pairs: likewise, once per value; the first is the default's)
+        [--chunk 256,128]        (agents per block, solver.chunk: likewise, once per value, every primal solver)
 With several variants of a case, its repeats are interleaved (variant 1, 2, ..., then again), so that a drift of
 the machine's speed falls on all of them alike, and each variant's time is also given as the median of its
 per-repeat ratios to the first variant's.
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 from dataclasses import replace
@@ -29,12 +33,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="quad-1k,di-1k,quad-5k,coupled-vs-pd")
     ap.add_argument("--repeats", type=int, default=3, help="repeats of cheap cases (quad-1k, coupled-vs-pd)")
+    ap.add_argument("--repeats-large", type=int, default=1, help="repeats of di-1k and quad-5k")
     ap.add_argument("--coupled-sizes", default="20,50,100,200,500,1000")
     ap.add_argument("--exact-max", type=int, default=1000, help="largest N for the exact coupled form")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "solve.json"))
     ap.add_argument("--primal", default="lbfgs", help="comma-separated primal solvers (config names) to run")
     ap.add_argument("--search", default="backtracking", help="comma-separated L-BFGS line searches to run")
     ap.add_argument("--memory", default="", help="comma-separated L-BFGS memories to run (default: the preset's)")
+    ap.add_argument("--chunk", default="", help="comma-separated solver.chunk values to run (default: the preset's)")
+    ap.add_argument("--max-outer", type=int, default=0, help="cap on the dual updates (0: the preset's)")
     args = ap.parse_args()
     from mfcx.cli import configure_jax
 
@@ -52,20 +59,29 @@ def main() -> int:
 
     searches = args.search.split(",")
     memories = [int(m) for m in args.memory.split(",")] if args.memory else [None]
+    chunks = [int(c) for c in args.chunk.split(",")] if args.chunk else [None]
 
-    def pd_case(name, preset, n, repeats):
+    def pd_case(name, preset, n, seed, repeats):
         variants = []
         for primal in args.primal.split(","):
             for search in searches if primal == "lbfgs" else searches[:1]:
-                for memory in memories if primal == "lbfgs" else memories[:1]:
-                    cfg = with_agents(PRESETS[preset], n)
+                for memory, chunk in [
+                    (m, c) for m in (memories if primal == "lbfgs" else memories[:1]) for c in chunks
+                ]:
+                    cfg = with_agents(PRESETS[preset], n, seed)
                     lbfgs = replace(cfg.solver.lbfgs, search=search)
                     if memory is not None:
                         lbfgs = replace(lbfgs, memory=memory)
-                    cfg = replace(cfg, solver=replace(cfg.solver, primal=primal, lbfgs=lbfgs))
+                    solver = replace(cfg.solver, primal=primal, lbfgs=lbfgs)
+                    if chunk is not None:
+                        solver = replace(solver, chunk=chunk)
+                    if args.max_outer:
+                        solver = replace(solver, max_outer=args.max_outer)
+                    cfg = replace(cfg, solver=solver)
                     parts = [primal] if primal != "lbfgs" else []
                     parts += [search] if search != searches[0] else []
                     parts += [f"memory {memory}"] if memory is not None and memory != memories[0] else []
+                    parts += [f"chunk {chunk}"] if chunk is not None and chunk != chunks[0] else []
                     variants.append((f"{name} ({', '.join(parts)})" if parts else name, cfg))
         runs: dict[str, list] = {label: [] for label, _ in variants}
         for _ in range(repeats):  # interleaved: a drift of the machine's speed falls on every variant alike
@@ -101,12 +117,16 @@ def main() -> int:
         return run
 
     cases = args.cases.split(",")
-    if "quad-1k" in cases:
-        pd_case("quad-1k", "quadrotor", 1000, args.repeats)
-    if "di-1k" in cases:
-        pd_case("di-1k", "double-integrator", 1000, 1)
-    if "quad-5k" in cases:
-        pd_case("quad-5k", "quadrotor", 5000, 1)
+    for case in cases:
+        if case == "coupled-vs-pd":
+            continue
+        m = re.fullmatch(r"(quad|di)-(\d+)(k?)(?:s(\d+))?", case)
+        if m is None:
+            ap.error(f"--cases: {case!r} is not coupled-vs-pd, quad-<N> or di-<N> (N may end in k, then s<seed>)")
+        n = int(m[2]) * (1000 if m[3] else 1)
+        preset = "quadrotor" if m[1] == "quad" else "double-integrator"
+        cheap = m[1] == "quad" and n <= 1000  # di-1k and quad-5k take minutes: --repeats-large
+        pd_case(case, preset, n, None if m[4] is None else int(m[4]), args.repeats if cheap else args.repeats_large)
     if "coupled-vs-pd" in cases:
         rows = []
         for n in (int(s) for s in args.coupled_sizes.split(",")):

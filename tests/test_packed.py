@@ -53,3 +53,19 @@ def test_a_packed_function_runs_only_the_blocks_of_moving_agents_and_puts_each_a
         groups = [(a, min(a + per, plan.blocks)) for a in range(0, plan.blocks, per)]
     expected = sum(-(-int(moving[slice(*plan.agents(a, b))].sum()) // plan.block) for a, b in groups)
     assert len(ran) == expected * plan.block, (len(ran), expected, plan.block)
+
+
+def test_the_block_plan_is_as_few_blocks_as_the_chunk_allows_each_nearly_full():
+    """Blocks of at most ``chunk`` agents, at least two, padded by less than one lane per block (blocks of exactly
+    ``chunk`` agents padded 1,000 agents to 1,024 with chunk 128; these make 8 blocks of 125)."""
+    for chunk in (1, 2, 3, 7, 32, 128, 256):
+        for n in range(1, 1200):
+            plan = BlockPlan.plan(n, chunk)
+            fewest = max(min(2, n), -(-n // chunk))
+            assert plan.block <= chunk, (n, chunk, plan)
+            assert -(-n // chunk) <= plan.blocks <= fewest, (n, chunk, plan)
+            assert plan.blocks * plan.block >= n > (plan.blocks - 1) * plan.block, (n, chunk, plan)
+            assert plan.padded - n < plan.blocks, (n, chunk, plan)
+            assert plan.mask().sum() == n and plan.join(plan.split(np.arange(n))).tolist() == list(range(n))
+    assert (BlockPlan.plan(1000, 128).blocks, BlockPlan.plan(1000, 128).block) == (8, 125)
+    assert (BlockPlan.plan(7, 2).blocks, BlockPlan.plan(7, 2).block) == (4, 2)  # one padding lane

@@ -34,6 +34,7 @@ LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples 
 ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forward-pass step lengths, tried at once
 LINE_SEARCHES: tuple[str, ...] = ("backtracking", "parallel")  # L-BFGS's line searches, the default first
 LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 before this release: README, "L-BFGS memory")
+AGENT_CHUNK = 128  # agents per block at most, in a solve (256 before this release: README, "Blocks of agents")
 
 
 MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
@@ -491,7 +492,8 @@ class SolverConfig:
     stop: str = "auto"  # primal criterion: "averaged" (the paper's norm of the agent-averaged gradient), "agents" (a share `quantile` of the agents each with its own gradient norm <= tol) or "auto" (averaged for a solve, agents for a reuse)
     quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; 0.99 lets go the 1 % that a reuse's budget leaves far above tol: README, "Stopping rule")
     finish: str = "iterate"  # pairs (theta, a) the stop rule tests: "iterate" (the paper's: the controls with the prices they answered) or "mean_field" (also the controls with the prices K_r c of their own mean features, where the dual residual is 0 and the primal criterion is the MFC one; returned when it meets them: fewer updates, but with the averaged criteria it stops further from the minimum the larger N is)
-    chunk: int = 256  # agents per block (at most; at least two blocks when N >= 2): the unit of batching and of the reduction order
+    # agents per block at most (blocks as equal as possible, at least two when N >= 2): the unit of batching and of the reduction order
+    chunk: int = AGENT_CHUNK
     reuse_chunk: int = 32  # the same in a reuse: smaller, because there the moving agents are packed into full blocks and a block stops once its agents have all met the tolerance (timed on quadrotor and double-integrator reuses: README, "Each agent stops on its own")
     precision: str = "float32"  # "float32" or "float64"
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"

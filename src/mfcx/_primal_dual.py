@@ -31,6 +31,7 @@ from jax import Array
 from . import _validate as v
 from ._agent import AgentProblem, agent_cost_and_features, rollout, step_anchors
 from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
+from ._config import AGENT_CHUNK
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
@@ -191,7 +192,7 @@ class PrimalDual:
     tol: float = 0.5
     rtol: float = 0.0
     max_outer: int = 200
-    chunk: int = 256
+    chunk: int = AGENT_CHUNK
     backend: Backend = field(default_factory=LocalBackend)
     stop: str = "averaged"
     quantile: float = 0.99

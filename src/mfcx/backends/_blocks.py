@@ -22,6 +22,7 @@ import numpy as np
 from jax import Array
 
 from .. import _validate as v
+from .._config import AGENT_CHUNK
 
 MIN_BLOCKS = 2  # a small swarm still makes two blocks, so that two devices (the 2-core default) share it
 
@@ -32,7 +33,9 @@ class BlockPlan:
 
     Attributes:
         n_agents: N.
-        block: agents per block B = ``min(chunk, ceil(N / MIN_BLOCKS))``.
+        block: agents per block B = ``ceil(N / max(MIN_BLOCKS, ceil(N / chunk)))``: as few blocks as ``chunk``
+            allows, and at least :data:`MIN_BLOCKS`, as equal as they can be (1,000 agents with chunk 128: 8
+            blocks of 125, where blocks of 128 padded the last with 24 copies).
         blocks: C = ceil(N / B).
     """
 
@@ -41,11 +44,13 @@ class BlockPlan:
     blocks: int
 
     @staticmethod
-    def plan(n_agents: int, chunk: int = 256) -> BlockPlan:
-        """Blocks of at most ``chunk`` agents, and at least :data:`MIN_BLOCKS` of them when N allows."""
+    def plan(n_agents: int, chunk: int = AGENT_CHUNK) -> BlockPlan:
+        """Blocks of at most ``chunk`` agents, at least :data:`MIN_BLOCKS` of them when N allows, equal but for
+        the last (which may hold fewer real agents than the others)."""
         n_agents = v.positive_int("agents", n_agents)
         chunk = v.positive_int("chunk", chunk)
-        block = max(1, min(chunk, -(-n_agents // MIN_BLOCKS)))
+        count = max(min(MIN_BLOCKS, n_agents), -(-n_agents // chunk))
+        block = -(-n_agents // count)
         return BlockPlan(n_agents=n_agents, block=block, blocks=-(-n_agents // block))
 
     @property
