@@ -33,8 +33,8 @@ PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an inter
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forward-pass step lengths, tried at once
 LINE_SEARCHES: tuple[str, ...] = ("backtracking", "parallel")  # L-BFGS's line searches, the default first
-LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 before this release: README, "L-BFGS memory")
-AGENT_CHUNK = 128  # agents per block at most, in a solve (256 before this release: README, "Blocks of agents")
+LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 in earlier releases: README, "L-BFGS memory")
+AGENT_CHUNK = 128  # agents per block at most, in a solve (256 unbalanced before: README, "Blocks of agents")
 
 
 MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
