@@ -21,6 +21,7 @@ per-repeat ratios to the first variant's.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import re
 import statistics
@@ -65,9 +66,7 @@ def main() -> int:
         variants = []
         for primal in args.primal.split(","):
             for search in searches if primal == "lbfgs" else searches[:1]:
-                for memory, chunk in [
-                    (m, c) for m in (memories if primal == "lbfgs" else memories[:1]) for c in chunks
-                ]:
+                for memory, chunk in itertools.product(memories if primal == "lbfgs" else memories[:1], chunks):
                     cfg = with_agents(PRESETS[preset], n, seed)
                     lbfgs = replace(cfg.solver.lbfgs, search=search)
                     if memory is not None:
