@@ -12,7 +12,11 @@ between consecutive sizes and over all of them; and what the largest measured ti
 and 1e6 agents (issue 11's targets: 1e5 in <= 2 min and <= 4 GB, 1e6 in <= 20 min and <= 8 GB, slope <= 1.05).
 
     python benchmarks/scale.py [--sizes 1000,10000] [--estimate-agents 100] [--shard-agents 25000]
-        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--out FILE]
+        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--start fitted,initial] [--out FILE]
+
+``--start``: the fresh agents' first controls (``mfcx reuse --start``), one reuse per size and start, the starts
+interleaved size by size so that their ratio is measured in the same run; the slopes and predictions are of the
+first start given.
 """
 
 from __future__ import annotations
@@ -77,8 +81,12 @@ def main() -> int:
     ap.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a solver.* key for the reuses (repeatable)"
     )
+    ap.add_argument("--start", default="fitted", help="comma-separated: fitted (the default), initial")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "scale.json"))
     args = ap.parse_args()
+    starts = args.start.split(",")
+    if not starts or any(x not in ("fitted", "initial") for x in starts):
+        ap.error(f"--start: expected fitted and/or initial, got {args.start!r}")
     sizes = [int(float(x)) for x in args.sizes.split(",")]
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mfcx-scale-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -107,11 +115,11 @@ def main() -> int:
     rows = []
     runs = [(n, args.shard_agents) for n in sizes]
     runs += [tuple(int(float(x)) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
-    for n, shard in runs:
-        out = work / f"reuse-{n}-{shard}"
+    for (n, shard), start in itertools.product(runs, starts):
+        out = work / f"reuse-{n}-{shard}-{start}"
         wall, gib = _mfcx(
             "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(shard),
-            "--no-plots", "--quiet", "--force", "--out", str(out), *backend,
+            "--no-plots", "--quiet", "--force", "--out", str(out), "--start", start, *backend,
             *(x for item in args.set for x in ("--set", item)),
         )  # fmt: skip
         s = json.loads((out / "summary.json").read_text())
@@ -119,6 +127,7 @@ def main() -> int:
         rows.append(
             {
                 "agents": n,
+                "start": start,
                 "shard_agents": shard,
                 "shards": st["shards"],
                 "reuse_s": st["wall_time_s"],
@@ -136,8 +145,21 @@ def main() -> int:
             }
         )
         print(json.dumps(rows[-1]), flush=True)
-    slopes, overall = log_slopes(rows[: len(sizes)])  # one shard size: the time against N
-    per_agent = rows[len(sizes) - 1]["reuse_s"] / rows[len(sizes) - 1]["agents"]
+    first = [r for r in rows if r["start"] == starts[0]][: len(sizes)]  # one shard size and start: time against N
+    slopes, overall = log_slopes(first)
+    per_agent = first[-1]["reuse_s"] / first[-1]["agents"]
+    ratios = (
+        [
+            {
+                "agents": r["agents"],
+                "shard_agents": r["shard_agents"],
+                f"{starts[1]}_over_{starts[0]}": o["reuse_s"] / r["reuse_s"],
+            }
+            for r, o in zip(rows[:: len(starts)], rows[1 :: len(starts)], strict=True)
+        ]
+        if len(starts) == 2
+        else []
+    )
     predicted = {f"1e{k}": per_agent * 10**k for k in (5, 6)}
     result = {
         "machine": {"cpus": os.cpu_count(), "load_average_at_end": os.getloadavg()},
@@ -147,6 +169,8 @@ def main() -> int:
         "shard_agents": args.shard_agents,
         "max_passes": args.max_passes,
         "rows": rows,
+        "starts": starts,
+        "time_ratios": ratios,
         "slopes": slopes,
         "slope_overall": overall,
         "predicted_seconds_from_largest": predicted,
@@ -154,7 +178,9 @@ def main() -> int:
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps({k: result[k] for k in ("slopes", "slope_overall", "predicted_seconds_from_largest")}))
+    print(
+        json.dumps({k: result[k] for k in ("time_ratios", "slopes", "slope_overall", "predicted_seconds_from_largest")})
+    )
     if not args.keep:
         import shutil
 

@@ -90,7 +90,7 @@ def check_reuse(out, stdout: str) -> None:
         rel_z = seed[key]  # the trajectories themselves are not written: only their shape
         assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf, key
     assert 0 <= seed["reference_averaged_vs_agents"] < np.inf
-    assert metrics["reuse_rule"]["stop"] == "agents"
+    assert metrics["reuse_rule"]["stop"] == "agents" and metrics["reuse_start"] == "fitted"
     assert json.loads((out / "seed1.json").read_text()) == seed
     assert not (out.parent / f".{out.name}.cache").exists()  # the finished pieces' cache is gone once out is written
     for n in (6, 10):
@@ -179,8 +179,18 @@ def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkey
     check_reuse(out, "")
     # a cache of other settings is not used: a changed config solves again
     monkeypatch.setattr(ex, "solve_config", real_solve)
-    ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True})
-    assert ex._Cache(cache).load("estimate-seed1-N6", "the-tag", (10, 100)) is None
+    start = ex.FittedStart.fit(np.zeros((2, 12)), np.zeros((2, 10, 4)))
+    ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True}, start)
+    assert ex._Cache(cache).load("estimate-seed1-N6", "the-tag", (10, 100, 12, 4)) is None
+    assert ex._Cache(cache).load("estimate-seed1-N6", "another-tag", (10, 100, 12, 4)) is not None
+    # an earlier release's estimate (version 1: its a alone, no start) is solved again
+    mfcx_io = ex._io
+    mfcx_io.write_npz(
+        cache / "estimate-seed1-N6.npz",
+        {"a": np.zeros((10, 100))},
+        {"format": "mfcx.reuse-cache", "version": 1, "tag": "another-tag"},
+    )
+    assert ex._Cache(cache).load("estimate-seed1-N6", "another-tag", (10, 100, 12, 4)) is None
 
 
 def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkeypatch):
@@ -195,11 +205,15 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
     def fake_estimate(cfg, exact):  # the estimate's config is what is checked; its a is never compared here
         seen["estimates"].append((cfg.solver.primal_name(), cfg.problem.seed))
         problem = ex.build_problem(cfg)
-        sol = SimpleNamespace(a=np.zeros((problem.n, problem.r)))
+        agents, d, q = cfg.problem.agents, problem.dynamics.state_dim, problem.dynamics.control_dim
+        sol = SimpleNamespace(
+            a=np.zeros((problem.n, problem.r)), x0=np.eye(agents, d), theta=np.ones((agents, problem.n, q))
+        )
         return problem, sol, {"converged": True, "outer_iterations": 1}
 
-    def stop_at_reuse(problem, a, x0, cfg, progress=None):
-        seen["reuses"].append((cfg.solver.primal_name(reuse=True), cfg.problem.seed))
+    def stop_at_reuse(problem, a, x0, cfg, progress=None, start=None):
+        seen["reuses"].append((cfg.solver.primal_name(reuse=True), cfg.problem.seed, start.agents))
+        np.testing.assert_allclose(start(x0), 1.0)  # the map fitted to the estimate's agents (all controls 1)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ex, "solve_config", fake_estimate)
@@ -210,7 +224,7 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
             reuse_overrides=('solver.primal="ilqr"',),
         )  # fmt: skip
     assert seen["estimates"] == [("lbfgs", 7), ("lbfgs", 7)]  # N = 6 and 10, the preset's solver
-    assert seen["reuses"] == [("ilqr", 10_007)]  # the fresh agents' seed
+    assert seen["reuses"] == [("ilqr", 10_007, 6)]  # the fresh agents' seed, started from a*_6's 6 solved agents
     with pytest.raises(ValueError, match="only for the reuse experiment"):
         ex.run_experiment("quad-1k", tmp_path / "q", quick=True, seeds=(1,))
     seen["estimates"].clear()
@@ -224,7 +238,8 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
 @pytest.mark.parametrize(
     ("argv", "fragments"),
     [
-        (["experiment", "quad-1k", "--seeds", "1,2"], ("--seeds and --reuse-set", "quad-1k")),
+        (["experiment", "quad-1k", "--seeds", "1,2"], ("--seeds, --reuse-set and --reuse-start", "quad-1k")),
+        (["experiment", "di-1k", "--reuse-start", "initial"], ("only for the reuse experiment", "di-1k")),
         (["experiment", "reuse", "--seeds", "1,x"], ("--seeds", "integers")),
         (["experiment", "reuse", "--seeds", "1,1"], ("--seeds", "distinct")),
         (["experiment", "reuse", "--reuse-set", "problem.agents=5"], ("--reuse-set problem.agents", "solver.*")),

@@ -34,9 +34,9 @@ def case():
         cfg = dataclasses.replace(cfg, problem=dataclasses.replace(cfg.problem, n=10))
         problem = build_problem(cfg)
         est = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), max_outer=3)
-        a = est.solve(problem, problem.initial.sample(8, 0)).a  # a from 8 other agents
+        solved = est.solve(problem, problem.initial.sample(8, 0))  # a from 8 other agents
         solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), outer=mfcx.Reuse(), max_outer=4, stop="agents")
-        yield problem, a, solver
+        yield problem, solved.a, solver, mfcx.FittedStart.fit(solved.x0, solved.theta)
 
 
 def _stream_into(out, problem, a, solver, **kw):
@@ -45,10 +45,14 @@ def _stream_into(out, problem, a, solver, **kw):
     )
 
 
-def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(tmp_path, case):
-    problem, a, solver = case
+@pytest.mark.parametrize("warm", [False, True], ids=["initial", "fitted"])
+def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(tmp_path, case, warm):
+    """Each shard: its own reuse from the problem's start controls or from the warm start (the same map for every
+    shard, fitted to the estimate's 8 agents)."""
+    problem, a, solver, fitted = case
+    start = fitted if warm else None
     with jax.enable_x64(True):
-        sol, summary = _stream_into(tmp_path, problem, a, solver)
+        sol, summary = _stream_into(tmp_path, problem, a, solver, start=start)
         plan = _stream.StreamPlan(N_AGENTS, SHARD)
         index = json.loads((tmp_path / "agents" / "index.json").read_text())
         assert [e["agents"] for e in index["shards"]] == [[0, 5], [5, 10], [10, 12]]
@@ -56,7 +60,8 @@ def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_
         x0s, thetas, states = [], [], []
         for k, entry in enumerate(index["shards"]):
             x0 = _stream.shard_states(problem.initial, plan, SEED, k)
-            own = solver.solve(problem, x0, a0=a)  # the shard's own reuse, apart from the stream
+            theta0 = None if start is None else start(x0)
+            own = solver.solve(problem, x0, a0=a, theta0=theta0)  # the shard's own reuse, apart from the stream
             arrays = _stream.read_shard(tmp_path / "agents", entry, dims)
             np.testing.assert_array_equal(arrays["x0"], x0)
             np.testing.assert_array_equal(arrays["theta"], own.theta)
@@ -84,9 +89,9 @@ def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_
 
 
 def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a_changed_shard(tmp_path, case):
-    problem, a, solver = case
+    problem, a, solver, start = case
     with jax.enable_x64(True):
-        full, full_summary = _stream_into(tmp_path / "full", problem, a, solver)
+        full, full_summary = _stream_into(tmp_path / "full", problem, a, solver, start=start)
         cut = tmp_path / "cut"
         # stopped after the first pass of shard 1 (the poll before a shard lets it start; the one after its first
         # pass stops it): shard 1 keeps its checkpoint
@@ -96,10 +101,10 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
             polls.append((cut / "agents" / "index.json").exists())
             return sum(polls) >= 2
 
-        _, part_summary = _stream_into(cut, problem, a, solver, should_stop=stop_in_shard_1)
+        _, part_summary = _stream_into(cut, problem, a, solver, should_stop=stop_in_shard_1, start=start)
         assert part_summary["stopped"] == "interrupted" and part_summary["streamed"]["shards"] == 1
         assert (cut / "agents" / "current.npz").is_file()
-        again, summary = _stream_into(cut, problem, a, solver)
+        again, summary = _stream_into(cut, problem, a, solver, start=start)
         assert not (cut / "agents" / "current.npz").exists()
         assert summary == full_summary | {"streamed": summary["streamed"]}
         np.testing.assert_array_equal(again.theta, full.theta)
@@ -109,7 +114,9 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
         blob[len(blob) // 2] ^= 0xFF
         shard.write_bytes(bytes(blob))
         with pytest.raises(ValueError, match="SHA-256"):
-            _stream_into(tmp_path / "cut", problem, a, solver)
+            _stream_into(tmp_path / "cut", problem, a, solver, start=start)
+        with pytest.raises(ValueError, match="another reuse"):  # the shards started from the fitted map
+            _stream_into(tmp_path / "full", problem, a, solver)
         with pytest.raises(ValueError, match="another reuse"):
             _stream.stream_reuse(
                 problem, a, solver, problem.initial, N_AGENTS + 1, SEED, tmp_path / "full", shard_agents=SHARD
@@ -126,6 +133,8 @@ def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
     assert res.stderr.count("shard ") >= 3, res.stderr  # one line per shard
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"] == 9 and summary["streamed"]["shards"] == 3 and summary["stop"] == "agents"
+    assert summary["start"]["kind"] == "fitted" and summary["start"]["agents"] == 6  # the toy run's 6 agents
+    assert (out / "start.npz").is_file()
     assert json.loads((out / "meta.json").read_text())["streamed"] == {"shard_agents": 4, "sample": 5}
     with np.load(out / "solution.npz", allow_pickle=False) as f:
         assert f["theta"].shape[0] == 5  # the sample
@@ -137,6 +146,7 @@ def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
     ]
     res = run_mfcx("reuse", "--resume", str(out), "--no-plots", "--quiet")  # nothing left: the same summary
     assert res.returncode == 0, res.stderr
-    assert json.loads((out / "summary.json").read_text())["objective_Jr"] == summary["objective_Jr"]
+    again = json.loads((out / "summary.json").read_text())
+    assert again["objective_Jr"] == summary["objective_Jr"] and again["start"] == summary["start"]
     bad = run_mfcx("reuse", str(toy_quad_run), "--agents", "9", "--shard-agents", "0", "--out", str(tmp_path / "b"))
     assert bad.returncode == 2 and "--shard-agents" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

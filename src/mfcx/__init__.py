@@ -74,6 +74,7 @@ from ._refine import refit_expansion as refit_expansion
 from ._refine import solve_with_target as solve_with_target
 from ._run_files import load_dual as load_dual
 from ._run_files import save_dual as save_dual
+from ._warm import FittedStart as FittedStart
 from .backends import Backend as Backend
 from .backends import InProcessShards as InProcessShards
 from .backends import LocalBackend as LocalBackend

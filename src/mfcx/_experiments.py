@@ -24,6 +24,7 @@ from ._pipeline import coupled_solve, reuse, solve_config, solve_in_dir
 from ._presets import PRESETS, build_problem, build_solver, with_agents
 from ._progress import describe_record
 from ._timing import growth_exponents, interaction_timing
+from ._warm import FittedStart
 
 EXPERIMENTS = ("di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit")
 
@@ -224,6 +225,7 @@ def run_reuse(
     test_agents: int = 1000,
     seeds=(1, 2, 3, 4),
     reuse_overrides: tuple[str, ...] = (),
+    reuse_start: str = "fitted",
 ) -> dict:
     """Estimate a with N agents, re-solve the primal for the same fresh agents with each a (paper Fig. 6, 8).
 
@@ -235,12 +237,17 @@ def run_reuse(
     its two reuses (what stopping at the averaged criterion leaves in the trajectories). All estimates share the
     config's features (the Nystrom prior; ``expansion.tol = 0``): a's of different feature maps could not be
     compared entry by entry. ``reuse_overrides`` (``--reuse-set``: ``solver.*`` and ``backend.*`` items, as for
-    ``mfcx reuse --set``) change the reuses' settings alone, e.g. ``solver.primal="ilqr"``.
+    ``mfcx reuse --set``) change the reuses' settings alone, e.g. ``solver.primal="ilqr"``. ``reuse_start``: where
+    the fresh agents start, ``"fitted"`` (the default of ``mfcx reuse``: the affine map fitted to the estimate's own
+    solved agents, :class:`mfcx.FittedStart`, so each reuse starts from what its own estimate learnt) or
+    ``"initial"`` (the problem's start controls, the same for every estimate).
 
     Finished work is kept in ``.NAME.cache`` beside ``out`` (each estimate's a and summary, each seed's result,
     checked against the problem and solver settings): a run killed or interrupted goes on from there when run
     again; the cache is removed once ``out`` is written.
     """
+    if reuse_start not in ("fitted", "initial"):
+        raise ValueError(f"reuse_start: expected 'fitted' or 'initial', got {reuse_start!r}")
     base = PRESETS["quadrotor"]
     if quick:
         sizes, test_agents, seeds = (6, 10), 10, seeds[:1]
@@ -256,36 +263,40 @@ def run_reuse(
             test_cfg = apply_overrides(test_cfg, list(reuse_overrides))
             averaged_cfg = replace(test_cfg, solver=replace(test_cfg.solver, stop="averaged"))
             problem = build_problem(test_cfg)
-            a_star, estimates = {}, {}
+            a_star, estimates, starts = {}, {}, {}
+            dims = (problem.n, problem.r, problem.dynamics.state_dim, problem.dynamics.control_dim)
             for n in sizes:
                 cfg = with_agents(base, n, seed=seed)
                 if quick:
                     cfg = _quick(cfg, n)
                 key = f"estimate-seed{seed}-N{n}"
                 tag = _fingerprint(cfg)
-                hit = cache.load(key, tag, (problem.n, problem.r))
+                hit = cache.load(key, tag, dims)
                 if hit is None:
                     _log(quiet, f"reuse: seed {seed}: estimating a with N = {n}")
                     _, sol, summary = solve_config(cfg, exact=False)
-                    hit = (sol.a, _clean(summary))
+                    hit = (sol.a, _clean(summary), FittedStart.fit(sol.x0, sol.theta))
                     cache.save(key, tag, *hit)
                 else:
                     _log(quiet, f"reuse: seed {seed}: the estimate with N = {n} from the cache")
-                a_star[n], summary = hit
+                a_star[n], summary, starts[n] = hit
+                if reuse_start == "initial":
+                    starts[n] = None
                 a_store[f"a_seed{seed}_N{n}"] = a_star[n]
                 estimates[n] = {"converged": summary["converged"], "outer_iterations": summary["outer_iterations"]}
                 w.json(f"{key}.json", summary)
-            tag = _fingerprint(test_cfg, *(a_star[n] for n in sizes))
+            fitted = [arr for n in sizes if starts[n] is not None for arr in starts[n].arrays().values()]
+            tag = _fingerprint(test_cfg, *(a_star[n] for n in sizes), *fitted)
             result = cache.load_json(f"seed{seed}", tag)
             if result is None or (seed == seeds[0] and cache.load_arrays(f"trajectories-seed{seed}", tag) is None):
                 x0 = problem.initial.sample(test_agents, test_seed)
                 z, z_avg, passes, passes_avg, worst = {}, {}, {}, {}, {}
                 for n in sizes:
                     _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
-                    sol = reuse(problem, a_star[n], x0, test_cfg)
+                    sol = reuse(problem, a_star[n], x0, test_cfg, start=starts[n])
                     z[n], passes[n] = sol.states, sol.outer_iterations
                     worst[n] = sol.final["worst_agent_grad_norm"]
-                    sol_avg = reuse(problem, a_star[n], x0, averaged_cfg)
+                    sol_avg = reuse(problem, a_star[n], x0, averaged_cfg, start=starts[n])
                     z_avg[n], passes_avg[n] = sol_avg.states, sol_avg.outer_iterations
 
                 def rel(x, y):
@@ -328,6 +339,7 @@ def run_reuse(
             "reuse_rule": {"stop": "agents", "tol": test_cfg.solver.tol},
             "reuse_overrides": list(reuse_overrides),
             "reuse_primal": test_cfg.solver.primal_name(reuse=True),
+            "reuse_start": reuse_start,
             "per_seed": per_seed,
             **stats,
             "reference_averaged_vs_agents": float(np.mean([s["reference_averaged_vs_agents"] for s in per_seed])),
@@ -379,17 +391,27 @@ class _Cache:
         except (OSError, ValueError):
             return None
 
-    def save(self, name: str, tag: str, a: np.ndarray, summary: dict) -> None:
+    def save(self, name: str, tag: str, a: np.ndarray, summary: dict, start: FittedStart) -> None:
+        """An estimate: its a, its summary and the warm start fitted to its solved agents."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        _io.write_json(self.folder / f"{name}.json", {"tag": tag, "summary": summary})
-        _io.write_npz(self.folder / f"{name}.npz", {"a": a}, {"format": "mfcx.reuse-cache", "version": 1, "tag": tag})
+        _io.write_json(self.folder / f"{name}.json", {"tag": tag, "summary": summary, "start": start.describe()})
+        arrays = {"a": a} | {f"start_{k}": arr for k, arr in start.arrays().items()}
+        _io.write_npz(self.folder / f"{name}.npz", arrays, {"format": "mfcx.reuse-cache", "version": 2, "tag": tag})
 
-    def load(self, name: str, tag: str, shape: tuple[int, int]) -> tuple[np.ndarray, dict] | None:
+    def load(self, name: str, tag: str, dims: tuple[int, int, int, int]) -> tuple[np.ndarray, dict, FittedStart] | None:
+        """An estimate saved by :meth:`save` (None: none, another tag, or an earlier release's, without its start);
+        ``dims``: (n, r, d, q)."""
         info = self.load_json(name, tag, key="summary")
-        if info is None or (self._meta(name) or {}).get("tag") != tag:
+        meta = self._meta(name) or {}
+        if info is None or meta.get("tag") != tag or meta.get("version") != 2:
             return None
-        arrays, _ = _io.read_npz(self.folder / f"{name}.npz", "mfcx.reuse-cache", {"a": (shape, "f")})
-        return arrays["a"], info
+        n, r, d, q = dims
+        schema = {"a": ((n, r), "f"), "start_mean": ((d,), "f"), "start_scale": ((d,), "f")}
+        schema["start_coef"] = ((d + 1, n * q), "f")
+        arrays, _ = _io.read_npz(self.folder / f"{name}.npz", "mfcx.reuse-cache", schema, versions=(2,))
+        start_info = self.load_json(name, tag, key="start")
+        start = FittedStart.from_arrays({k[len("start_") :]: arrays[k] for k in schema if k != "a"}, start_info)
+        return arrays["a"], info, start
 
     def save_json(self, name: str, tag: str, data: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)

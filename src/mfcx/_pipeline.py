@@ -24,6 +24,7 @@ from ._presets import FROM_CONFIG, PRESETS, build_backend, build_initial, build_
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
 from ._refine import Stage, continued_solver, solve_to_tolerance, solve_with_target, stage_runner
+from ._warm import FittedStart
 from .outer import Reuse
 from .primal import Switch
 
@@ -48,6 +49,7 @@ SUMMARY_KEYS = (
     "unconverged_agents",
 )
 CHECKPOINT_FILE = "checkpoint.npz"
+START_FILE = "start.npz"  # a reuse's warm start (mfcx._warm)
 EXPANSION_FILE = "expansion.npz"  # a refined expansion (mfcx._refine), written when a solve refits its features
 LOG_FILE = "log.txt"
 STOPPED = {
@@ -201,13 +203,15 @@ def solve_in_dir(
     command: list[str] | None = None,
     problem: Problem | None = None,
     reuse_a: np.ndarray | None = None,
+    reuse_start: FittedStart | None = None,
     meta: dict | None = None,
 ) -> tuple[Problem, Solution, dict]:
     """A checkpointed solve into the run directory ``out``, or (``resume``) the continuation of one.
 
     With ``reuse_a`` it is a reuse run (primal only, ``a`` fixed, paper §V-E): ``problem`` must then be the
     problem rebuilt with the stored features (:func:`load_run`), and ``dual.npz`` with that ``a`` is written
-    into ``out`` at the start, so that the run directory alone suffices to resume it. ``meta`` is added to
+    into ``out`` at the start, so that the run directory alone suffices to resume it; so is its warm start
+    ``reuse_start`` (``start.npz``: the agents' first controls, :class:`mfcx.FittedStart`). ``meta`` is added to
     ``meta.json``. Resuming reads ``out/checkpoint.npz`` (checked against the problem and solver settings of ``cfg``) and
     continues with the same iterates as an uninterrupted run; the initial states are drawn again from the
     seed and must equal the checkpoint's. ``on_start`` is called once everything is checked, before solving.
@@ -247,6 +251,13 @@ def solve_in_dir(
         start_run_dir(out, cfg, problem, force=force, command=command, meta=meta)
         if reuse_a is not None:
             rd.save_dual(out / "dual.npz", problem, reuse_a)
+        if reuse_start is not None:
+            rd.save_start(out / START_FILE, reuse_start)
+    if reuse_a is not None and resume and (out / START_FILE).is_file():
+        reuse_start = rd.load_start(out / START_FILE)
+    if reuse_a is not None and start is None and state is None:  # a reuse's first controls (a resume has its own)
+        warm = warm_controls(problem, reuse_start, x0)
+        start = None if warm is None else (warm, None)
     if on_start is not None:
         on_start()
     run = stage_runner(
@@ -274,6 +285,8 @@ def solve_in_dir(
         resume=state,
     )
     summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | stop_rule(solver)
+    if reuse_a is not None:
+        summary["start"] = start_label(reuse_start)
     summary |= meta or {}
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
@@ -333,13 +346,32 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Problem, np.ndarray, dict]
 
 
 def reuse(
-    problem: Problem, a: np.ndarray, x0: np.ndarray, cfg: RunConfig, progress: Callable[[dict], None] | None = None
+    problem: Problem,
+    a: np.ndarray,
+    x0: np.ndarray,
+    cfg: RunConfig,
+    progress: Callable[[dict], None] | None = None,
+    start: FittedStart | None = None,
 ) -> Solution:
-    """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E)."""
+    """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E); ``start``: the agents' first
+    controls fitted to solved agents (:class:`mfcx.FittedStart`; None: the problem's start controls)."""
     solver = solver_for(cfg, reuse=True)
     if a.shape != (problem.n, problem.r):
         raise ValueError(f"a: expected shape ({problem.n}, {problem.r}) (time steps x features), got {a.shape}")
-    return solver.solve(problem, x0, a0=a, callback=progress)
+    return solver.solve(problem, x0, a0=a, theta0=warm_controls(problem, start, x0), callback=progress)
+
+
+def start_label(start: FittedStart | None) -> dict:
+    """The summary's record of where a reuse's agents started."""
+    return {"kind": "initial"} if start is None else start.describe()
+
+
+def warm_controls(problem: Problem, start: FittedStart | None, x0: np.ndarray) -> np.ndarray | None:
+    """The first controls of agents starting at ``x0`` given a warm start (None: the problem's start controls)."""
+    if start is None:
+        return None
+    start.check_for(problem.dynamics.state_dim, problem.n, problem.dynamics.control_dim)
+    return start(x0)
 
 
 def coupled_solve(

@@ -32,8 +32,10 @@ from ._hermite import HermiteFeatures
 from ._kernels import Kernel, kernel_from_description
 from ._nystrom import NystromFeatures
 from ._problem import Problem
+from ._warm import FittedStart
 
 DUAL_FORMAT = "mfcx.dual"
+START_FORMAT = "mfcx.start"
 SOLUTION_FORMAT = "mfcx.solution"
 RUN_MARKERS = ("summary.json", "config.toml", "dual.npz")
 
@@ -330,6 +332,29 @@ def load_solution(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         )
     _check_fingerprint(path, meta)
     return arrays, meta
+
+
+def save_start(path: Path, start: FittedStart) -> None:
+    """A reuse's warm start (:class:`mfcx.FittedStart`), so that the reuse directory alone suffices to resume it."""
+    _io.write_npz(path, start.arrays(), {"format": START_FORMAT, "version": 1} | start.describe())
+
+
+def load_start(path: Path) -> FittedStart:
+    schema = {"mean": (("d",), "f"), "scale": (("d",), "f"), "coef": (("d1", "nq"), "f")}
+    arrays, meta = _io.read_npz(path, START_FORMAT, schema)
+    try:
+        return FittedStart.from_arrays(arrays, meta)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a warm start of mfcx ({exc})") from None
+
+
+def start_from_run(run: Path) -> FittedStart | None:
+    """The warm start fitted to a run's solved agents (its ``solution.npz``); None when it has none."""
+    path = run / "solution.npz"
+    if not path.is_file():
+        return None
+    arrays, _ = load_solution(path)
+    return FittedStart.fit(arrays["x0"], arrays["theta"])
 
 
 def run_meta(problem: Problem | None, seed: int | None, command: list[str] | None) -> dict:

@@ -41,6 +41,7 @@ from ._initial import GivenStates, InitialDistribution
 from ._metrics import distance_to_target, swarm_metrics
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
+from ._warm import FittedStart
 
 AGENTS_DIR = "agents"
 INDEX_FILE = "index.json"
@@ -154,10 +155,18 @@ def combine_partials(problem: Problem, parts: list[dict]) -> dict:
     return out
 
 
-def stream_settings(problem: Problem, a: np.ndarray, solver: PrimalDual, plan: StreamPlan, seed: int) -> dict:
+def stream_settings(
+    problem: Problem, a: np.ndarray, solver: PrimalDual, plan: StreamPlan, seed: int, start: FittedStart | None = None
+) -> dict:
     """What determines a streamed reuse's shards (recorded in the index, checked on resume)."""
     a = np.ascontiguousarray(np.asarray(a, np.float64))
-    return {
+    warm = {}
+    if start is not None:
+        digest = hashlib.sha256()
+        for arr in start.arrays().values():
+            digest.update(np.ascontiguousarray(arr, np.float64).tobytes())
+        warm = {"start_sha256": digest.hexdigest()}
+    return warm | {
         "problem": problem.fingerprint(),
         "solver": settings_fingerprint(solver.settings()),
         "a_sha256": hashlib.sha256(a.tobytes()).hexdigest(),
@@ -227,6 +236,7 @@ def stream_reuse(
     should_stop: Callable[[], bool] | None = None,
     callback: Callable[[dict], None] | None = None,
     checkpoint_every: int = 5,
+    start: FittedStart | None = None,
 ) -> tuple[Solution | None, dict]:
     """Reuse ``a`` for ``n_agents`` agents shard by shard into ``out/agents/`` (resuming at the first unfinished
     shard); returns the sample's :class:`Solution` and the whole swarm's summary entries (None and a summary that
@@ -236,18 +246,22 @@ def stream_reuse(
     shards (True: stop there, the summary says ``"interrupted"``); the shard in progress is checkpointed every
     ``checkpoint_every`` passes (``agents/current.npz``, per shard like every checkpoint), so a stop or a kill in
     the middle of a shard loses at most that many passes. ``callback`` gets every pass's record of a shard.
+    ``start``: the agents' first controls fitted to solved agents (:class:`mfcx.FittedStart`, the same map for
+    every shard; None: the problem's start controls).
     """
     plan = StreamPlan(n_agents, shard_agents)
     v.positive_int("reuse.sample", sample)
     folder = out / AGENTS_DIR
     folder.mkdir(parents=True, exist_ok=True)
     _io.remove_stale_temporaries(folder)
-    settings = stream_settings(problem, a, solver, plan, seed)
+    settings = stream_settings(problem, a, solver, plan, seed, start)
     shards = read_index(folder, settings)
     for stale in folder.glob("shard-*.npz"):  # written by a killed run after its index's last entry
         if stale.name not in {e["file"] for e in shards}:
             stale.unlink(missing_ok=True)
     dims = (problem.dynamics.state_dim, problem.n, problem.dynamics.control_dim)
+    if start is not None:
+        start.check_for(*dims)
     stopped = False
     for k in range(len(shards), plan.shards):
         if should_stop is not None and should_stop():
@@ -258,7 +272,10 @@ def stream_reuse(
         t0 = time.perf_counter()
         ck = Checkpointer.for_solve(folder / CURRENT, problem, solver, every=checkpoint_every)
         resume = _shard_resume(ck, solver, problem, x0)
-        sol = solver.solve(problem, x0, a0=a, callback=callback, resume=resume, checkpoint=ck, should_stop=should_stop)
+        theta0 = None if resume is not None or start is None else start(x0)
+        sol = solver.solve(
+            problem, x0, theta0=theta0, a0=a, callback=callback, resume=resume, checkpoint=ck, should_stop=should_stop
+        )
         if sol.stop_reason == "interrupted":  # mid-shard: its checkpoint is where the resume goes on
             stopped = True
             break

@@ -135,6 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--sample", type=int, metavar="K", help="streamed: agents kept for pairwise metrics and figures (5,000)"
     )
     s.add_argument(
+        "--start",
+        choices=("fitted", "initial"),
+        default=None,
+        help="the fresh agents' first controls: fitted to the run's solved agents (an affine map of the initial "
+        "state, the default) or the problem's start controls",
+    )
+    s.add_argument(
         "--set",
         action="append",
         metavar="KEY=VALUE",
@@ -196,6 +203,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help='reuse: a solver.* or backend.* key of the primal-only reuses, e.g. solver.primal="ilqr" (the '
         "estimates keep the preset's solver)",
+    )
+    s.add_argument(
+        "--reuse-start",
+        choices=("fitted", "initial"),
+        default=None,
+        help="reuse: the fresh agents' first controls, fitted to each estimate's solved agents (the default) or the "
+        "problem's start controls",
     )
     common_out(s)
     s.set_defaults(func=cmd_experiment)

@@ -91,9 +91,13 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise ValueError(f"experiment: unknown experiment {args.name!r} (expected one of {', '.join(EXPERIMENTS)})")
     options: dict = {}
-    if args.seeds is not None or args.reuse_set:
+    if args.seeds is not None or args.reuse_set or args.reuse_start is not None:
         if args.name != "reuse":
-            raise UsageError(f"--seeds and --reuse-set: only for the reuse experiment, not {args.name!r}")
+            raise UsageError(
+                f"--seeds, --reuse-set and --reuse-start: only for the reuse experiment, not {args.name!r}"
+            )
+        if args.reuse_start is not None:
+            options["reuse_start"] = args.reuse_start
         if args.seeds is not None:
             options["seeds"] = _seeds(args.seeds)
         if args.reuse_set:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from .. import cli as _cli  # the package: see "Patching" in its docstring
@@ -63,6 +64,8 @@ def cmd_reuse(args: argparse.Namespace) -> int:
             raise UsageError("--resume: the run directory holds the shard size and the sample; give neither")
         if args.set:
             raise UsageError("--resume: the reuse directory holds its config; give no --set")
+        if args.start is not None:
+            raise UsageError("--resume: the reuse directory holds its agents' start; give no --start")
         streamed = _streamed_meta(Path(args.resume))
         run = Path(args.resume) if streamed is not None else _resume_dir(args.resume)
     else:
@@ -82,11 +85,19 @@ def cmd_reuse(args: argparse.Namespace) -> int:
     else:
         out = run
         _given_states(cfg)
-    from .._run_files import read_dual
+    from .. import _run_files as rd
 
     if not (run / "dual.npz").is_file():
         raise ValueError(f"{run}: not a run directory (no dual.npz)")
-    read_dual(run / "dual.npz")  # damaged or hostile files are refused before JAX starts
+    rd.read_dual(run / "dual.npz")  # damaged or hostile files are refused before JAX starts
+    start = None  # the fresh agents' first controls: fitted to the run's solved agents (a resume has its own)
+    if not args.resume and args.start != "initial":
+        start = rd.start_from_run(run)
+        if start is None:
+            print(
+                f"mfcx: note: {run} has no solution.npz: the agents start from the problem's start controls",
+                file=sys.stderr,
+            )
     _cli.configure_jax(cfg.solver.precision)
     from .._pipeline import load_run
 
@@ -104,7 +115,9 @@ def cmd_reuse(args: argparse.Namespace) -> int:
     if streamed is not None:
         from ._stream import run_streamed
 
-        return run_streamed(args, cfg, out, problem, a, streamed, meta)
+        return run_streamed(args, cfg, out, problem, a, streamed, meta, start)
     exact = not args.no_exact and cfg.problem.agents <= 20_000  # the exact O(N^2) objective: affordable only so far
     verb = "resuming reuse of a in" if args.resume else f"reusing a of {run} (primal only) for"
-    return _cli._run_checkpointed(args, cfg, out, verb, exact=exact, problem=problem, reuse_a=a, meta=meta)
+    return _cli._run_checkpointed(
+        args, cfg, out, verb, exact=exact, problem=problem, reuse_a=a, reuse_start=start, meta=meta
+    )

@@ -10,13 +10,24 @@ from ._common import EXIT_FAULT, EXIT_SIGNAL, _mode, _print_summary, _worker_los
 from ._solve import _with_backend
 
 
-def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed: dict, meta: dict | None) -> int:
+def run_streamed(
+    args: argparse.Namespace, cfg, out: Path, problem, a, streamed: dict, meta: dict | None, start=None
+) -> int:
     """The streamed reuse of ``a`` into ``out`` (or its continuation, ``--resume``): one log line per shard,
     a graceful stop between shards, figures of the sample, exit status as for a checkpointed solve."""
     from .. import _io
     from .. import _run_files as rd
     from .._interrupt import GracefulStop
-    from .._pipeline import LOG_FILE, _jsonable, finish_run_dir, solver_for, start_run_dir, stop_rule
+    from .._pipeline import (
+        LOG_FILE,
+        START_FILE,
+        _jsonable,
+        finish_run_dir,
+        solver_for,
+        start_label,
+        start_run_dir,
+        stop_rule,
+    )
     from .._presets import build_backend
     from .._progress import Progress, RunLog
     from .._stream import stream_reuse
@@ -36,8 +47,11 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
             meta=(meta or {}) | {"streamed": streamed},
         )
         rd.save_dual(out / "dual.npz", problem, a)
+        if start is not None:
+            rd.save_start(out / START_FILE, start)
     else:
         _io.write_text(out / "config.toml", cfg.to_toml())  # [backend] may have changed
+        start = rd.load_start(out / START_FILE) if (out / START_FILE).is_file() else None
     n_agents, shard = cfg.problem.agents, int(streamed["shard_agents"])
     shards = -(-n_agents // shard)
     log = RunLog(out / LOG_FILE)
@@ -75,6 +89,7 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
                     on_shard=on_shard,
                     should_stop=stop,
                     checkpoint_every=args.checkpoint_every,
+                    start=start,
                 )
             except WorkerLost as exc:
                 return _worker_lost(log, exc, "reuse", out)
@@ -87,7 +102,9 @@ def run_streamed(args: argparse.Namespace, cfg, out: Path, problem, a, streamed:
             progress.note(f"interrupted by {stop.name} in shard 1; continue with: mfcx reuse --resume {out}")
             log.close()
             return EXIT_SIGNAL.get(stop.name or "", 130)
-        summary = whole | stop_rule(solver) | {"reused_from": (meta or {}).get("reused_from")}
+        summary = (
+            whole | stop_rule(solver) | {"start": start_label(start), "reused_from": (meta or {}).get("reused_from")}
+        )
         summary = {k: x for k, x in summary.items() if x is not None}
         if args.resume:
             summary.pop("reused_from", None)
