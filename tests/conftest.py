@@ -56,6 +56,7 @@ LONG_FILES = (  # seconds of each file's tests
     "test_outer_loops.py",  # 82
     "test_refine_runs.py",  # 80
     "test_experiments.py",  # 76
+    "test_warm.py",  # 62 (one process; measured when it was added)
     "test_plots.py",  # 57
     "test_stop_rule.py",  # 48
     "test_commands.py",  # 47
