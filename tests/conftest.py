@@ -56,7 +56,6 @@ LONG_FILES = (  # seconds of each file's tests
     "test_outer_loops.py",  # 82
     "test_refine_runs.py",  # 80
     "test_experiments.py",  # 76
-    "test_warm.py",  # 62 (one process; measured when it was added)
     "test_plots.py",  # 57
     "test_stop_rule.py",  # 48
     "test_commands.py",  # 47
@@ -69,6 +68,7 @@ LONG_FILES = (  # seconds of each file's tests
     "test_report.py",  # 28
     "test_features.py",  # 26
     "test_config_fuzz.py",  # 26
+    "test_warm.py",  # 25 (one process, the toy run already solved; measured when it was added)
     "test_viewer.py",  # 24
     "test_readme.py",  # 24
     "test_hostile_files.py",  # 24

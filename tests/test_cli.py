@@ -111,13 +111,28 @@ def test_solve_every_preset_writes_a_run(tmp_path, preset, quad_run):
 
 def test_reuse_solves_fresh_agents(tmp_path, quad_run):
     """A reuse with the run's a, with solver settings of its own (``--set solver.*``: here iLQR for one pass,
-    where the run had L-BFGS for 2)."""
+    where the run had L-BFGS for 2), from the problem's start controls (``--start initial``; the default fitted
+    start: tests/test_warm.py)."""
     out = tmp_path / "reuse"
     sets = ["--set", 'solver.primal="ilqr"', "--set", "solver.ilqr.iterations=2", "--set", "solver.max_outer=1"]
-    res = mfcx("reuse", str(quad_run), "--agents", "6", "--seed", "3", *sets, "--out", str(out), "--quiet")
+    res = mfcx(
+        "reuse",
+        str(quad_run),
+        "--agents",
+        "6",
+        "--seed",
+        "3",
+        *sets,
+        "--start",
+        "initial",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"] == 6 and summary["primal_solver"] == "ILQR"
+    assert summary["start"] == {"kind": "initial"} and not (out / "start.npz").exists()
     # one pass does not meet the per-agent rule: the one line says so, and how to give a reuse more passes (its
     # resume takes no --set)
     said = [line for line in res.stderr.splitlines() if line.startswith("mfcx: not converged in 1 outer")]

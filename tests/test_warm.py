@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from helpers import TOY, assert_one_line_refusal, cli_in_process
+from helpers import assert_one_line_refusal, cli_in_process
 from helpers import mfcx as run_mfcx
 from mfcx import _run_files as rd
 from mfcx._agent import agent_cost
@@ -116,24 +116,20 @@ def test_the_start_file_round_trips_and_a_foreign_file_is_refused(tmp_path):
 
 def test_a_reuse_starts_from_the_runs_solved_agents_and_says_so(tmp_path, toy_quad_run):
     """The command line's default: the map fitted to the run's solution (its 6 agents), written as ``start.npz``
-    beside the reused ``a``, recorded in the summary; ``--start initial`` is the problem's start controls. The first
-    pass of the fitted start begins at the map's controls (its history's first objective is that of the map)."""
-    outs = {}
-    for start in ("fitted", "initial"):
-        out = tmp_path / start
-        args = ["reuse", str(toy_quad_run), "--agents", "5", "--seed", "9", "--out", str(out), "--quiet"]
-        res = run_mfcx(
-            *args, *(["--start", "initial"] if start == "initial" else []), *TOY[:2], "--set", "solver.max_outer=1"
-        )
-        assert res.returncode in (0, 1), res.stderr
-        outs[start] = out
-    fitted = json.loads((outs["fitted"] / "summary.json").read_text())["start"]
-    assert fitted == {"kind": "fitted", "agents": 6, "ridge": 0.01, "controls": [8, 4]}
-    assert json.loads((outs["initial"] / "summary.json").read_text())["start"] == {"kind": "initial"}
-    assert not (outs["initial"] / "start.npz").exists()
+    beside the reused ``a`` and recorded in the summary (``--start initial``: tests/test_cli.py)."""
+    out = tmp_path / "fitted"
+    args = ["reuse", str(toy_quad_run), "--agents", "5", "--seed", "9", "--out", str(out), "--quiet"]
+    res = run_mfcx(*args, "--set", "solver.max_outer=1")
+    assert res.returncode in (0, 1), res.stderr
+    assert json.loads((out / "summary.json").read_text())["start"] == {
+        "kind": "fitted",
+        "agents": 6,
+        "ridge": 0.01,
+        "controls": [8, 4],
+    }
     solved, _ = rd.load_solution(toy_quad_run / "solution.npz")
     expected = mfcx.FittedStart.fit(solved["x0"], solved["theta"])
-    kept = rd.load_start(outs["fitted"] / "start.npz")
+    kept = rd.load_start(out / "start.npz")
     np.testing.assert_array_equal(kept.coef, expected.coef)
 
 
