@@ -401,30 +401,32 @@ class _Cache:
     def load(self, name: str, tag: str, dims: tuple[int, int, int, int]) -> tuple[np.ndarray, dict, FittedStart] | None:
         """An estimate saved by :meth:`save` (None: none, another tag, or an earlier release's, without its start);
         ``dims``: (n, r, d, q)."""
-        info = self.load_json(name, tag, key="summary")
+        entry = self.load_json(name, tag, key=None)
         meta = self._meta(name) or {}
-        if info is None or meta.get("tag") != tag or meta.get("version") != 2:
+        if entry is None or meta.get("tag") != tag or meta.get("version") != 2:
             return None
         n, r, d, q = dims
         schema = {"a": ((n, r), "f"), "start_mean": ((d,), "f"), "start_scale": ((d,), "f")}
         schema["start_coef"] = ((d + 1, n * q), "f")
         arrays, _ = _io.read_npz(self.folder / f"{name}.npz", "mfcx.reuse-cache", schema, versions=(2,))
-        start_info = self.load_json(name, tag, key="start")
-        start = FittedStart.from_arrays({k[len("start_") :]: arrays[k] for k in schema if k != "a"}, start_info)
-        return arrays["a"], info, start
+        start = FittedStart.from_arrays({k[len("start_") :]: arrays[k] for k in schema if k != "a"}, entry["start"])
+        return arrays["a"], entry["summary"], start
 
     def save_json(self, name: str, tag: str, data: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
         _io.write_json(self.folder / f"{name}.json", {"tag": tag, "result": data})
 
-    def load_json(self, name: str, tag: str, key: str = "result") -> dict | None:
+    def load_json(self, name: str, tag: str, key: str | None = "result") -> dict | None:
+        """The entry ``key`` of a JSON piece with this tag (``key`` None: the whole piece)."""
         import json
 
         try:
             data = json.loads((self.folder / f"{name}.json").read_text())
         except (OSError, ValueError):
             return None
-        return data.get(key) if isinstance(data, dict) and data.get("tag") == tag else None
+        if not isinstance(data, dict) or data.get("tag") != tag:
+            return None
+        return data if key is None else data.get(key)
 
     def save_arrays(self, name: str, tag: str, arrays: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)

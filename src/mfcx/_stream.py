@@ -160,12 +160,7 @@ def stream_settings(
 ) -> dict:
     """What determines a streamed reuse's shards (recorded in the index, checked on resume)."""
     a = np.ascontiguousarray(np.asarray(a, np.float64))
-    warm = {}
-    if start is not None:
-        digest = hashlib.sha256()
-        for arr in start.arrays().values():
-            digest.update(np.ascontiguousarray(arr, np.float64).tobytes())
-        warm = {"start_sha256": digest.hexdigest()}
+    warm = {} if start is None else {"start_sha256": start.digest()}
     return warm | {
         "problem": problem.fingerprint(),
         "solver": settings_fingerprint(solver.settings()),

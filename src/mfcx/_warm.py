@@ -11,6 +11,7 @@ where the agents start, not what they solve.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,13 @@ class FittedStart:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"mean": self.mean, "scale": self.scale, "coef": self.coef}
+
+    def digest(self) -> str:
+        """SHA-256 of the map's numbers (what a streamed reuse's index records of its start)."""
+        h = hashlib.sha256()
+        for arr in self.arrays().values():
+            h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+        return h.hexdigest()
 
     def describe(self) -> dict:
         """A JSON-able description (the summary's ``start``)."""
