@@ -82,6 +82,31 @@ def pytest_collection_modifyitems(session, config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the order inside a file is kept
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A ``users_xla`` test runs in a process of its own that compiles with XLA's fusions, as users do (this one
+    compiles without them: helpers.FUSED), where it is a claim about the same bits of two differently built
+    programs. That process runs pytest on the test alone (its fixtures are built there again); its report is
+    this test's. Where this process already compiles as users do, the test runs here."""
+    if pyfuncitem.get_closest_marker("users_xla") is None or helpers.FUSED:
+        return None
+    import subprocess
+    import sys
+    import tempfile
+
+    env = {k: v for k, v in helpers.ENV_FUSED.items() if not k.startswith("PYTEST_XDIST")}
+    env.pop("PYTEST_ADDOPTS", None)
+    with tempfile.TemporaryDirectory(prefix="mfcx-users-xla-") as base:
+        cmd = [sys.executable, "-m", "pytest", pyfuncitem.nodeid, "-n", "0", "-q", "-m", "users_xla"]
+        cmd += ["-p", "no:cacheprovider", f"--basetemp={base}/t"]
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=pyfuncitem.config.rootpath, timeout=900)
+    if res.returncode != 0:  # (5 where it collected nothing)
+        pytest.fail(
+            f"in a process of users' XLA flags ({env.get('XLA_FLAGS')!r}):\n{res.stdout[-6000:]}\n{res.stderr[-3000:]}"
+        )
+    return True
+
+
 def pytest_sessionfinish(session, exitstatus):
     """The session's compilation cache is removed at its end (the controller's, after the workers are done)."""
     if _OWN_CACHE and not os.environ.get("PYTEST_XDIST_WORKER"):

@@ -7,12 +7,20 @@ import subprocess
 import sys
 import tempfile
 
-# XLA compiles the tests' programs without its backend (LLVM) optimisation: most of the suite's time is compiling
-# small programs that then run for milliseconds. Measured on 2 cores, the whole run: 790 s against 901 s. The
-# results are the same programs' (the tests' tolerances hold either way); `XLA_FLAGS= pytest` compiles as users do.
-# Set here, before JAX starts (tests/conftest.py imports this module first), and inherited by subprocesses.
-XLA_TEST_FLAGS = "--xla_backend_optimization_level=0"
+# XLA compiles the tests' programs without its backend (LLVM) optimisation and without its CPU fusion emitters: most
+# of the suite's time is compiling small programs that then run for milliseconds. Measured on 2 cores, the whole
+# run: 790 s against 901 s for the first flag; with the second too, 781 s against 1,005 s the same evening (a toy
+# solve compiles in 3.0 s against 5.4 s). The tests' tolerances hold either way. Set here, before JAX starts
+# (tests/conftest.py imports this module first), and inherited by subprocesses; `XLA_FLAGS= pytest` compiles as
+# users do (then every test below runs in its own process).
+USERS_FLAGS = "--xla_backend_optimization_level=0"  # XLA's fusions, as users compile (the LLVM passes aside)
+XLA_TEST_FLAGS = USERS_FLAGS + " --xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("XLA_FLAGS", XLA_TEST_FLAGS)
+# Without the fusion emitters two differently built programs (a batched and a single-agent one, two backends, a
+# packed and a full block) give other last bits; with them, the same bits. Tests of that bit-for-bit claim compare
+# with a tolerance in these processes and bit for bit where FUSED (users' flags), or run in a process of users'
+# flags (the ``users_xla`` marker, tests/conftest.py); the command-line ones take ENV_FUSED.
+FUSED = "--xla_cpu_use_fusion_emitters=false" not in os.environ["XLA_FLAGS"]
 
 CACHE = os.environ.get("MFCX_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="mfcx-test-jax-cache-")
 os.environ["MFCX_TEST_JAX_CACHE"] = CACHE  # the same folder for every module of the session
@@ -26,15 +34,24 @@ ENV = {
     "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     "JAX_PLATFORMS": "cpu",
 }
-# The command-line tests' processes also compile without XLA's CPU fusion emitters: a cold toy solve took 11.8 s
-# against 17.1 s with them (measured, one run each). The test processes keep them: without them a batched and a
-# single-agent program, or two backends, get other last bits, which seven in-process tests catch (four
-# Ray-equals-local, two batched-equals-alone, the LQ reuse); users compile with XLA's fusions, and those tests must
-# check them. A command-line test compares processes of the same flags; the two that compare a local process with
-# a Ray one bit for bit take ENV_FUSED. Left alone when XLA_FLAGS was set by hand (`XLA_FLAGS= pytest`).
+# The processes of users' flags: the command-line tests that compare a local process with a Ray one bit for bit,
+# and the users_xla tests' own processes. Left alone when XLA_FLAGS was set by hand (`XLA_FLAGS= pytest`).
 ENV_FUSED = dict(ENV)
 if os.environ["XLA_FLAGS"] == XLA_TEST_FLAGS:
-    ENV["XLA_FLAGS"] = XLA_TEST_FLAGS + " --xla_cpu_use_fusion_emitters=false"
+    ENV_FUSED["XLA_FLAGS"] = USERS_FLAGS
+
+
+def assert_same_bits(actual, desired, rtol: float = 1e-9, err_msg: str = "") -> None:
+    """Two differently built programs' results: the same bits where the process compiles with XLA's fusions (as
+    users do), else equal to ``rtol`` (the issue's 1e-9 relative for Ray against local, float64)."""
+    import numpy as np
+
+    if FUSED:
+        np.testing.assert_array_equal(actual, desired, err_msg=err_msg)
+    else:
+        np.testing.assert_allclose(actual, desired, rtol=rtol, atol=0, err_msg=err_msg)
+
+
 TOY = [
     "--set",
     "solver.max_outer=2",

@@ -251,3 +251,43 @@ def test_reuse_experiment_options_are_refused_where_they_do_not_apply(tmp_path, 
     rc, err, _ = cli_in_process([*argv, "--out", str(tmp_path / "x")])
     assert_one_line_refusal(rc, err, *fragments)
     assert not (tmp_path / "x").exists()
+
+
+def test_the_reuses_of_one_problem_share_their_compiled_programs_with_the_same_result(monkeypatch):
+    """The reuse experiment's reuses of one seed (one problem, one swarm; another a and start each) take the
+    per-agent programs the first one compiled (``reuse(programs=...)``): the backend prepares none for the second,
+    whose result is, bit for bit, that of a reuse compiled on its own; a reuse of other settings (the averaged
+    rule) prepares its own."""
+    from dataclasses import replace
+
+    from mfcx import FittedStart
+    from mfcx._config import apply_overrides
+    from mfcx._pipeline import build_problem, reuse
+    from mfcx._presets import PRESETS, with_agents
+    from mfcx.backends import LocalBackend
+
+    cfg = with_agents(PRESETS["quadrotor"], 6, seed=3)
+    cfg = apply_overrides(cfg, ["problem.n=8", "expansion.tol=0", "solver.max_outer=3", "solver.lbfgs.iterations=3"])
+    averaged = replace(cfg, solver=replace(cfg.solver, stop="averaged"))
+    problem = build_problem(cfg)
+    x0 = np.asarray(problem.initial.sample(6, 3))
+    rng = np.random.default_rng(0)
+    a1, a2 = (rng.normal(scale=5.0, size=(problem.n, problem.r)) for _ in range(2))
+    start = FittedStart.fit(x0, rng.normal(9.81 / 4, 0.1, size=(6, problem.n, 4)))
+    prepared = []
+    original = LocalBackend.prepare
+    monkeypatch.setattr(
+        LocalBackend, "prepare", lambda self, *args, **kw: prepared.append(1) or original(self, *args, **kw)
+    )
+    programs: dict = {}
+    reuse(problem, a1, x0, cfg, programs=programs)
+    first = len(prepared)
+    assert first > 0
+    shared = reuse(problem, a2, x0, cfg, start=start, programs=programs)
+    assert len(prepared) == first  # nothing prepared (traced, compiled) again
+    alone = reuse(problem, a2, x0, cfg, start=start)
+    assert len(prepared) == 2 * first
+    np.testing.assert_array_equal(shared.theta, alone.theta)
+    assert [r["objective_Jr"] for r in shared.history] == [r["objective_Jr"] for r in alone.history]
+    reuse(problem, a2, x0, averaged, start=start, programs=programs)
+    assert len(prepared) > 2 * first  # the averaged rule's programs (its primal step) are not the agents' rule's

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import mfcx
-from helpers import ENV, ENV_FUSED, TOY
+from helpers import ENV, ENV_FUSED, TOY, assert_same_bits
 from helpers import mfcx as run_mfcx
 from mfcx._pipeline import build_problem
 from mfcx._presets import PRESETS, with_agents
@@ -46,18 +46,21 @@ def case():
 
 
 def _same(sol, ref) -> None:
-    np.testing.assert_array_equal(sol.theta, ref.theta)
-    np.testing.assert_array_equal(sol.a, ref.a)
-    np.testing.assert_array_equal(sol.states, ref.states)
+    """The same bits where this process compiles as users do (XLA's fusions); the tests' own flags give the workers'
+    one-device programs and the local two-device one other last bits: then equal to 1e-9 relative, as the issue
+    asks (measured: 4e-11). The command-line tests below compare local and Ray processes bit for bit."""
+    for name in ("theta", "a", "states"):
+        assert_same_bits(getattr(sol, name), getattr(ref, name), err_msg=name)
     keys = ("primal_grad_norm", "dual_residual", "mfc_grad_norm", "objective_Jr", "worst_agent_grad_norm")
-    assert [[r[k] for k in keys] for r in sol.history] == [[r[k] for k in keys] for r in ref.history]
+    assert len(sol.history) == len(ref.history)
+    assert_same_bits([[r[k] for k in keys] for r in sol.history], [[r[k] for k in keys] for r in ref.history])
 
 
 def test_a_solve_on_two_ray_workers_equals_the_local_one(case):
     problem, x0, solver, local = case
     backend = mfcx.RayBackend(workers=2)
     sol = dataclasses.replace(solver, backend=backend).solve(problem, x0)
-    _same(sol, local)  # float64: the same bits (the issue asks 1e-9 relative)
+    _same(sol, local)  # float64: the same bits with users' flags (the issue asks 1e-9 relative)
     pids = backend.actor_pids()
     assert len(set(pids)) == 2 and os.getpid() not in pids  # two worker processes did the work
     # a local cluster's workers use the driver's precision and persistent compilation cache (conftest's): a later
@@ -113,7 +116,7 @@ def test_after_a_checkpoint_a_replacement_replays_from_it_and_the_solve_ends_as_
 
     sol = solver.solve(problem, x0, callback=kill_at_iteration_3, checkpoint=ck)
     assert backend.replacements == 1
-    _same(sol, local)  # float64: the same bits as the local solve
+    _same(sol, local)  # float64: as the local solve (_same)
     # the journal the replacement replayed: the programs, the initial states, the checkpoint's file, then the
     # runs of update 3 alone (its primal step and its MFC pass), not the solve's whole history
     assert seen["cuts"] >= 1

@@ -10,7 +10,7 @@ import pytest
 import scipy.optimize
 
 import mfcx
-from catalogue import BACKENDS, PRIMAL_SOLVERS, pairs, slow_for, switch
+from catalogue import BACKENDS, PRIMAL_SOLVERS, pairs, slow_for
 from helpers import Recorder
 from mfcx._dual import dual_matrix
 from mfcx.backends import BlockPlan
@@ -189,14 +189,13 @@ def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     xs, ths = be.place(plan, x0), be.place(plan, theta0)
     batched = be.gather(plan, be.prepare(plan, one, (xs, ths), (a,))((xs, ths), (a,))[0])
     # one agent alone, compiled once for all agents (its x0 and controls are arguments); measured: equal to
-    # 1e-13 in controls of magnitude 69 (L-BFGS; 1.1e-12 with XLA's backend optimisation off, as the test suite
-    # compiles), 5e-12 (iLQR: its Cholesky solves and Hessians batched)
+    # 1e-13 in controls of magnitude 69 (L-BFGS; 1.1e-12 with XLA's backend optimisation off, 3.3e-11 also without
+    # its fusion emitters, as the test suite compiles: tests/helpers.py), 5e-12 (iLQR: its Cholesky solves and
+    # Hessians batched)
     alone = jax.jit(lambda x, th, aa: solver.minimise(mfcx.AgentProblem(problem, x, aa), th))
     for i in range(n_agents):
         theta_i = np.asarray(alone(jnp.asarray(x0[i]), jnp.asarray(theta0[i]), a))
-        np.testing.assert_allclose(
-            batched[i], theta_i, rtol=0, atol=5e-11 if make_primal in (mfcx.ILQR, switch) else 1e-11
-        )
+        np.testing.assert_allclose(batched[i], theta_i, rtol=0, atol=1e-10)
 
 
 def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):

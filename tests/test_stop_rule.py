@@ -79,6 +79,10 @@ def test_a_quantile_lets_that_share_of_agents_stop_the_reuse(swarm):
 
 # iLQR's case (15-19 s on 2 cores) by `pytest -m slow`; by default iLQR's packed blocks run in the checkpointed
 # reuse of test_checkpoint (the default reuse solver past its switch to iLQR, resumed to the uninterrupted bits)
+# users_xla: the packed and the full blocks are two programs; with XLA's fusions (as users compile) they give each
+# moving agent the same bits; without them (the tests' flags) other last bits, which the reuse's passes amplify
+# (measured: controls 22 apart after 9 passes, an agent in another basin)
+@pytest.mark.users_xla
 @pytest.mark.parametrize(
     ("primal", "passes"),
     [(mfcx.LBFGS(), 9), pytest.param(mfcx.ILQR(), 6, marks=pytest.mark.slow)],

@@ -23,6 +23,7 @@ from mfcx import _stream
 from mfcx._metrics import distance_to_target
 from mfcx._pipeline import build_problem
 from mfcx._presets import PRESETS, with_agents
+from mfcx.backends import LocalBackend
 
 N_AGENTS, SHARD, SAMPLE, SEED = 12, 5, 7, 3
 
@@ -46,13 +47,25 @@ def _stream_into(out, problem, a, solver, **kw):
 
 
 @pytest.mark.parametrize("warm", [False, True], ids=["initial", "fitted"])
-def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(tmp_path, case, warm):
+def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(
+    tmp_path, case, warm, monkeypatch
+):
     """Each shard: its own reuse from the problem's start controls or from the warm start (the same map for every
-    shard, fitted to the estimate's 8 agents)."""
+    shard, fitted to the estimate's 8 agents). The shards of one size share their compiled programs: the stream
+    prepares one set for its two shards of 5 agents and one for its last of 2."""
     problem, a, solver, fitted = case
     start = fitted if warm else None
+    prepared = []
+    original = LocalBackend.prepare
+    monkeypatch.setattr(
+        LocalBackend,
+        "prepare",
+        lambda self, plan, *args, **kw: prepared.append(plan) or original(self, plan, *args, **kw),
+    )
     with jax.enable_x64(True):
         sol, summary = _stream_into(tmp_path, problem, a, solver, start=start)
+        streamed = list(prepared)
+        assert len(set(streamed)) == 2 and len(streamed) % 2 == 0, streamed  # two sizes, one set each
         plan = _stream.StreamPlan(N_AGENTS, SHARD)
         index = json.loads((tmp_path / "agents" / "index.json").read_text())
         assert [e["agents"] for e in index["shards"]] == [[0, 5], [5, 10], [10, 12]]
@@ -61,7 +74,9 @@ def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_
         for k, entry in enumerate(index["shards"]):
             x0 = _stream.shard_states(problem.initial, plan, SEED, k)
             theta0 = None if start is None else start(x0)
+            before = len(prepared)
             own = solver.solve(problem, x0, a0=a, theta0=theta0)  # the shard's own reuse, apart from the stream
+            assert len(prepared) - before == len(streamed) // 2  # what one shard compiles on its own
             arrays = _stream.read_shard(tmp_path / "agents", entry, dims)
             np.testing.assert_array_equal(arrays["x0"], x0)
             np.testing.assert_array_equal(arrays["theta"], own.theta)

@@ -291,12 +291,13 @@ def run_reuse(
             if result is None or (seed == seeds[0] and cache.load_arrays(f"trajectories-seed{seed}", tag) is None):
                 x0 = problem.initial.sample(test_agents, test_seed)
                 z, z_avg, passes, passes_avg, worst = {}, {}, {}, {}, {}
+                programs: dict = {}  # the seed's reuses share one problem and swarm: each program compiles once
                 for n in sizes:
                     _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
-                    sol = reuse(problem, a_star[n], x0, test_cfg, start=starts[n])
+                    sol = reuse(problem, a_star[n], x0, test_cfg, start=starts[n], programs=programs)
                     z[n], passes[n] = sol.states, sol.outer_iterations
                     worst[n] = sol.final["worst_agent_grad_norm"]
-                    sol_avg = reuse(problem, a_star[n], x0, averaged_cfg, start=starts[n])
+                    sol_avg = reuse(problem, a_star[n], x0, averaged_cfg, start=starts[n], programs=programs)
                     z_avg[n], passes_avg[n] = sol_avg.states, sol_avg.outer_iterations
 
                 def rel(x, y):

@@ -352,13 +352,17 @@ def reuse(
     cfg: RunConfig,
     progress: Callable[[dict], None] | None = None,
     start: FittedStart | None = None,
+    programs: dict | None = None,
 ) -> Solution:
     """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E); ``start``: the agents' first
-    controls fitted to solved agents (:class:`mfcx.FittedStart`; None: the problem's start controls)."""
+    controls fitted to solved agents (:class:`mfcx.FittedStart`; None: the problem's start controls).
+    ``programs``: the compiled per-agent programs of earlier reuses of the same problem object and swarm size
+    (``PrimalDual.solve``'s cache: ``a`` and the start are arguments of those programs, not constants)."""
     solver = solver_for(cfg, reuse=True)
     if a.shape != (problem.n, problem.r):
         raise ValueError(f"a: expected shape ({problem.n}, {problem.r}) (time steps x features), got {a.shape}")
-    return solver.solve(problem, x0, a0=a, theta0=warm_controls(problem, start, x0), callback=progress)
+    theta0 = warm_controls(problem, start, x0)
+    return solver.solve(problem, x0, a0=a, theta0=theta0, callback=progress, programs=programs)
 
 
 def start_label(start: FittedStart | None) -> dict:

@@ -258,6 +258,7 @@ def stream_reuse(
     if start is not None:
         start.check_for(*dims)
     stopped = False
+    programs: dict = {}  # the shards of one size share their compiled per-agent programs (PrimalDual.solve's cache)
     for k in range(len(shards), plan.shards):
         if should_stop is not None and should_stop():
             stopped = True
@@ -269,7 +270,15 @@ def stream_reuse(
         resume = _shard_resume(ck, solver, problem, x0)
         theta0 = None if resume is not None or start is None else start(x0)
         sol = solver.solve(
-            problem, x0, theta0=theta0, a0=a, callback=callback, resume=resume, checkpoint=ck, should_stop=should_stop
+            problem,
+            x0,
+            theta0=theta0,
+            a0=a,
+            callback=callback,
+            resume=resume,
+            checkpoint=ck,
+            should_stop=should_stop,
+            programs=programs,
         )
         if sol.stop_reason == "interrupted":  # mid-shard: its checkpoint is where the resume goes on
             stopped = True
