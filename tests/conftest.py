@@ -43,37 +43,38 @@ def toy_quad_run(tmp_path_factory):
     return out
 
 
-# The files by the time their tests took, longest first (measured: one default run on 2 cores, this release), handed
-# out in that order: with --dist loadfile a worker takes a whole file, so a long file handed out last runs alone at
-# the end while the other worker idles (longest first keeps the two workers' ends close). Files not listed go last.
+# The files by the time their tests took, longest first (measured: one default run on 2 cores, this release's
+# flags), handed out in that order: with --dist loadfile a worker takes a whole file, so a long file handed out last
+# runs alone at the end while the other worker idles (longest first keeps the two workers' ends close). Files not
+# listed go last.
 LONG_FILES = (  # seconds of each file's tests
-    "test_checkpoint.py",  # 259
-    "test_linear_quadratic.py",  # 142
-    "test_ray.py",  # 135
-    "test_ilqr.py",  # 110
-    "test_stream.py",  # 108
-    "test_solver.py",  # 83
-    "test_outer_loops.py",  # 82
-    "test_refine_runs.py",  # 80
-    "test_experiments.py",  # 76
-    "test_plots.py",  # 57
-    "test_stop_rule.py",  # 48
-    "test_commands.py",  # 47
-    "test_x0.py",  # 42
-    "test_cli.py",  # 38
-    "test_hermite.py",  # 38
-    "test_nystrom.py",  # 38
-    "test_interaction.py",  # 31
-    "test_bare_install.py",  # 29
+    "test_checkpoint.py",  # 209
+    "test_linear_quadratic.py",  # 185
+    "test_ray.py",  # 137
+    "test_refine_runs.py",  # 101
+    "test_stream.py",  # 95 (118 with the slow run's stream from the start controls)
+    "test_solver.py",  # 91
+    "test_experiments.py",  # 89
+    "test_stop_rule.py",  # 80 (its users_xla test in a process of its own: 40 s)
+    "test_ilqr.py",  # 80
+    "test_outer_loops.py",  # 63
+    "test_plots.py",  # 45
+    "test_cli.py",  # 42
+    "test_x0.py",  # 37
+    "test_nystrom.py",  # 30
+    "test_commands.py",  # 30
     "test_report.py",  # 28
-    "test_features.py",  # 26
-    "test_config_fuzz.py",  # 26
-    "test_warm.py",  # 25 (one process, the toy run already solved; measured when it was added)
-    "test_viewer.py",  # 24
-    "test_readme.py",  # 24
-    "test_hostile_files.py",  # 24
-    "test_agent_problem.py",  # 20
-    "test_coupled_target.py",  # 17
+    "test_config_fuzz.py",  # 28
+    "test_bare_install.py",  # 28
+    "test_warm.py",  # 26
+    "test_interaction.py",  # 25
+    "test_hermite.py",  # 24
+    "test_hostile_files.py",  # 22
+    "test_viewer.py",  # 21
+    "test_coupled_target.py",  # 20
+    "test_features.py",  # 19
+    "test_readme.py",  # 17
+    "test_agent_problem.py",  # 13
 )
 
 

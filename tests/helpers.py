@@ -9,10 +9,10 @@ import tempfile
 
 # XLA compiles the tests' programs without its backend (LLVM) optimisation and without its CPU fusion emitters: most
 # of the suite's time is compiling small programs that then run for milliseconds. Measured on 2 cores, the whole
-# run: 790 s against 901 s for the first flag; with the second too, 781 s against 1,005 s the same evening (a toy
-# solve compiles in 3.0 s against 5.4 s). The tests' tolerances hold either way. Set here, before JAX starts
+# run: 790 s against 901 s for the first flag; with the second too, 858 s against 1,005 s the same evening (a toy
+# solve's backend compile: 3.0 s against 5.4 s). The tests' tolerances hold either way. Set here, before JAX starts
 # (tests/conftest.py imports this module first), and inherited by subprocesses; `XLA_FLAGS= pytest` compiles as
-# users do (then every test below runs in its own process).
+# users do (then the bit-for-bit tests below compare bit for bit, each in place).
 USERS_FLAGS = "--xla_backend_optimization_level=0"  # XLA's fusions, as users compile (the LLVM passes aside)
 XLA_TEST_FLAGS = USERS_FLAGS + " --xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("XLA_FLAGS", XLA_TEST_FLAGS)
@@ -35,10 +35,8 @@ ENV = {
     "JAX_PLATFORMS": "cpu",
 }
 # The processes of users' flags: the command-line tests that compare a local process with a Ray one bit for bit,
-# and the users_xla tests' own processes. Left alone when XLA_FLAGS was set by hand (`XLA_FLAGS= pytest`).
-ENV_FUSED = dict(ENV)
-if os.environ["XLA_FLAGS"] == XLA_TEST_FLAGS:
-    ENV_FUSED["XLA_FLAGS"] = USERS_FLAGS
+# and the users_xla tests' own processes: these processes' flags less the fusion emitters' one.
+ENV_FUSED = {**ENV, "XLA_FLAGS": " ".join(f for f in ENV["XLA_FLAGS"].split() if "fusion_emitters" not in f)}
 
 
 def assert_same_bits(actual, desired, rtol: float = 1e-9, err_msg: str = "") -> None:

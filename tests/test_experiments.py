@@ -211,7 +211,7 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
         )
         return problem, sol, {"converged": True, "outer_iterations": 1}
 
-    def stop_at_reuse(problem, a, x0, cfg, progress=None, start=None):
+    def stop_at_reuse(problem, a, x0, cfg, progress=None, start=None, programs=None):
         seen["reuses"].append((cfg.solver.primal_name(reuse=True), cfg.problem.seed, start.agents))
         np.testing.assert_allclose(start(x0), 1.0)  # the map fitted to the estimate's agents (all controls 1)
         raise KeyboardInterrupt

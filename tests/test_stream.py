@@ -46,7 +46,9 @@ def _stream_into(out, problem, a, solver, **kw):
     )
 
 
-@pytest.mark.parametrize("warm", [False, True], ids=["initial", "fitted"])
+# from the start controls (a reuse's --start initial; about 30 s on 2 cores) by `pytest -m slow`: the default run
+# streams from the fitted map (here, the resumed stream below and the command line's)
+@pytest.mark.parametrize("warm", [pytest.param(False, marks=pytest.mark.slow), True], ids=["initial", "fitted"])
 def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(
     tmp_path, case, warm, monkeypatch
 ):
