@@ -143,3 +143,19 @@ class Recorder:
 
     def write(self, state) -> None:
         self.states.append(state.materialised())
+
+
+def record_prepares(monkeypatch) -> list:
+    """The plans of every program :class:`mfcx.LocalBackend` prepares (traces and compiles) from now on, in order:
+    what the tests of the compiled-programs cache (``PrimalDual.solve(programs=...)``) count."""
+    from mfcx.backends import LocalBackend
+
+    prepared: list = []
+    original = LocalBackend.prepare
+
+    def prepare(self, plan, *args, **kw):
+        prepared.append(plan)
+        return original(self, plan, *args, **kw)
+
+    monkeypatch.setattr(LocalBackend, "prepare", prepare)
+    return prepared

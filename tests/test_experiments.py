@@ -260,11 +260,11 @@ def test_the_reuses_of_one_problem_share_their_compiled_programs_with_the_same_r
     rule) prepares its own."""
     from dataclasses import replace
 
+    from helpers import record_prepares
     from mfcx import FittedStart
     from mfcx._config import apply_overrides
     from mfcx._pipeline import build_problem, reuse
     from mfcx._presets import PRESETS, with_agents
-    from mfcx.backends import LocalBackend
 
     cfg = with_agents(PRESETS["quadrotor"], 6, seed=3)
     cfg = apply_overrides(cfg, ["problem.n=8", "expansion.tol=0", "solver.max_outer=3", "solver.lbfgs.iterations=3"])
@@ -274,11 +274,7 @@ def test_the_reuses_of_one_problem_share_their_compiled_programs_with_the_same_r
     rng = np.random.default_rng(0)
     a1, a2 = (rng.normal(scale=5.0, size=(problem.n, problem.r)) for _ in range(2))
     start = FittedStart.fit(x0, rng.normal(9.81 / 4, 0.1, size=(6, problem.n, 4)))
-    prepared = []
-    original = LocalBackend.prepare
-    monkeypatch.setattr(
-        LocalBackend, "prepare", lambda self, *args, **kw: prepared.append(1) or original(self, *args, **kw)
-    )
+    prepared = record_prepares(monkeypatch)
     programs: dict = {}
     reuse(problem, a1, x0, cfg, programs=programs)
     first = len(prepared)

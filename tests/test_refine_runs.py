@@ -165,16 +165,10 @@ def test_a_stage_that_goes_on_after_a_met_check_has_the_uninterrupted_iterates_a
     for the check and goes on from its own snapshot. Truth: the same solve with no check in between, to the last
     bit (float64). The continued stages take the per-agent programs the first one compiled
     (``PrimalDual.solve(programs=...)``): the backend prepares each of them once."""
+    from helpers import record_prepares
     from mfcx._pipeline import solve_config
-    from mfcx.backends import LocalBackend
 
-    prepared = []
-    original = LocalBackend.prepare
-    monkeypatch.setattr(
-        LocalBackend,
-        "prepare",
-        lambda self, plan, fn, *a, **k: prepared.append(plan) or original(self, plan, fn, *a, **k),
-    )
+    prepared = record_prepares(monkeypatch)
     settings = {"precision": "float64", "max_outer": 6, "tol": 1e-9, "lbfgs": {"iterations": 3}}
     base = {"problem": {"agents": 8, "n": 8}, "solver": settings}
     checked = from_dict(base | {"expansion": {"tol": 10.0, "check_every": 2}}, PRESETS["quadrotor"])

@@ -10,8 +10,8 @@ import pytest
 import scipy.optimize
 
 import mfcx
-from catalogue import BACKENDS, PRIMAL_SOLVERS, pairs, slow_for
-from helpers import Recorder
+from catalogue import BACKENDS, PRIMAL_SOLVERS, pairs, slow_for, switch
+from helpers import FUSED, Recorder
 from mfcx._dual import dual_matrix
 from mfcx.backends import BlockPlan
 
@@ -195,7 +195,12 @@ def test_batched_primal_equals_each_agent_alone(make_primal, backend):
     alone = jax.jit(lambda x, th, aa: solver.minimise(mfcx.AgentProblem(problem, x, aa), th))
     for i in range(n_agents):
         theta_i = np.asarray(alone(jnp.asarray(x0[i]), jnp.asarray(theta0[i]), a))
-        np.testing.assert_allclose(batched[i], theta_i, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(
+            batched[i],
+            theta_i,
+            rtol=0,
+            atol=(5e-11 if make_primal in (mfcx.ILQR, switch) else 1e-11) if FUSED else 1e-10,
+        )
 
 
 def _small_double_integrator(n_steps=10, r=16, alpha1=1e3):

@@ -19,11 +19,11 @@ import pytest
 
 import mfcx
 from helpers import mfcx as run_mfcx
+from helpers import record_prepares
 from mfcx import _stream
 from mfcx._metrics import distance_to_target
 from mfcx._pipeline import build_problem
 from mfcx._presets import PRESETS, with_agents
-from mfcx.backends import LocalBackend
 
 N_AGENTS, SHARD, SAMPLE, SEED = 12, 5, 7, 3
 
@@ -57,13 +57,7 @@ def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_
     prepares one set for its two shards of 5 agents and one for its last of 2."""
     problem, a, solver, fitted = case
     start = fitted if warm else None
-    prepared = []
-    original = LocalBackend.prepare
-    monkeypatch.setattr(
-        LocalBackend,
-        "prepare",
-        lambda self, plan, *args, **kw: prepared.append(plan) or original(self, plan, *args, **kw),
-    )
+    prepared = record_prepares(monkeypatch)
     with jax.enable_x64(True):
         sol, summary = _stream_into(tmp_path, problem, a, solver, start=start)
         streamed = list(prepared)
