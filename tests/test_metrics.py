@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
+from scipy.spatial.distance import pdist
 
 import mfcx
 from mfcx import _metrics
@@ -21,9 +21,10 @@ TARGET = np.array([0.0, 0.0, 7.0])
 PAPER_BOXES = [((-2.0, -0.5, 0.0), (2.0, 0.5, 7.0)), ((2.0, -1.0, 0.0), (4.0, 1.0, 4.0))]
 
 
-def kd_min_pair_per_step(positions: np.ndarray) -> np.ndarray:
-    """(N, steps, 3) -> (steps,): the smallest distance between two distinct agents, by scipy's kd-tree."""
-    return np.array([cKDTree(p).query(p, k=2)[0][:, 1].min() for p in np.swapaxes(positions, 0, 1)])
+def brute_min_pair_per_step(positions: np.ndarray) -> np.ndarray:
+    """(N, steps, 3) -> (steps,): the smallest distance between two distinct agents, by every pair (the
+    implementation uses a k-d tree)."""
+    return np.array([pdist(p).min() for p in np.swapaxes(np.asarray(positions, np.float64), 0, 1)])
 
 
 def inside_paper_boxes(positions: np.ndarray) -> np.ndarray:
@@ -47,7 +48,7 @@ def check_summary_against_solution(summary: dict, states: np.ndarray, *, obstacl
     n_agents = states.shape[0]
     pos = states[:, 1:, :3]  # steps 1..n: the time-0 term is constant and left out
     assert summary["agents"] == n_agents
-    np.testing.assert_allclose(summary["min_pair_distance_per_step"], kd_min_pair_per_step(pos), rtol=1e-6)
+    np.testing.assert_allclose(summary["min_pair_distance_per_step"], brute_min_pair_per_step(pos), rtol=1e-6)
     assert summary["min_pair_distance"] == min(summary["min_pair_distance_per_step"])
     final = np.linalg.norm(states[:, -1, :3] - TARGET, axis=1)
     np.testing.assert_allclose(summary["mean_final_distance"], final.mean(), rtol=1e-12)
@@ -84,7 +85,7 @@ def test_toy_run_summary_matches_its_solution_and_history(toy_quad_run):
     np.testing.assert_allclose(summary["objective_J_exact"], J, rtol=1e-6)
 
 
-def test_min_pair_distances_equal_the_kd_tree():
+def test_min_pair_distances_equal_every_pair():
     seed = 20250101
     print(f"seed {seed}")
     rng = np.random.default_rng(seed)
@@ -92,12 +93,19 @@ def test_min_pair_distances_equal_the_kd_tree():
     X[3, 1] = X[17, 1]  # two agents at the same place: minimum 0
     X[:, 2] = np.round(X[:, 2], 1)  # a step full of ties
     X[:, 4] = X[:, 4] * 1e-3 + 40.0  # a tight cluster far from the origin
-    ref = kd_min_pair_per_step(X)
+    ref = brute_min_pair_per_step(X)
     assert ref[1] == 0.0
-    for block in (1, 8, 36, 37, 256):  # one row per block, blocks that do not divide N, one block
-        got = _metrics.min_pair_distances(X, block=block)
-        # float64: measured equal to the kd-tree bit for bit; rtol 1e-12 leaves room for another summation order
-        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15, err_msg=f"block {block}")
+    got = _metrics.min_pair_distances(X)
+    # float64: the k-d tree's distances against pdist's; rtol 1e-12 leaves room for another summation order
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+    two = _metrics.min_pair_distances(X[:2])  # two agents: their distance at every step
+    np.testing.assert_allclose(two, np.linalg.norm(X[0] - X[1], axis=-1), rtol=1e-12)
+    bad = X.copy()
+    bad[5, 3, 0] = np.nan  # a non-finite position: that step's minimum is NaN, the others are kept
+    got = _metrics.min_pair_distances(bad)
+    assert np.isnan(got[3]) and np.allclose(np.delete(got, 3), np.delete(ref, 3), rtol=1e-12)
+    with pytest.raises(ValueError, match="positions"):
+        _metrics.min_pair_distances(X[:1])
 
 
 def _swarm(problem, final_offsets: np.ndarray, n: int = 4, seed: int = 5) -> tuple[np.ndarray, ...]:
@@ -118,16 +126,23 @@ def test_swarm_metrics_distances_and_the_pairwise_subsample(toy_quad_run, monkey
     assert out["fraction_within_0_5"] == 3 / 7
     assert out["mean_final_distance"] == pytest.approx((0.25 + 0.5 + 0.5 + 1e-9 + 1 + 2 + 3) / 7, rel=1e-12)
     assert out["max_final_distance"] == pytest.approx(3.0, rel=1e-12)
-    np.testing.assert_allclose(out["min_pair_distance_per_step"], kd_min_pair_per_step(states[:, 1:, :3]), rtol=1e-12)
-    assert "pairwise_subsample" not in out
+    np.testing.assert_allclose(
+        out["min_pair_distance_per_step"], brute_min_pair_per_step(states[:, 1:, :3]), rtol=1e-12
+    )
+    assert "pairwise_subsample" not in out and out["min_pair_distance_agents"] == 7
 
     monkeypatch.setattr(_metrics, "MAX_AGENTS_PAIRWISE", 4)
     seed = 11
     sub = np.sort(np.random.default_rng(seed).choice(7, 4, replace=False))  # the documented fixed subsample
     out = _metrics.swarm_metrics(problem, x0, theta, states, exact=False, seed=seed)
     assert out["pairwise_subsample"] == 4 and out["agents"] == 7
-    ref = kd_min_pair_per_step(states[sub, 1:, :3])
+    # the minimum distance stays exact over all 7 agents (a k-d tree: no subsample needed)
+    ref = brute_min_pair_per_step(states[:, 1:, :3])
     np.testing.assert_allclose(out["min_pair_distance_per_step"], ref, rtol=1e-12)
+    assert out["min_pair_distance_agents"] == 7
+    # the kernel error is the subsample's: the same as measured on those 4 agents alone
+    alone = mfcx.kernel_relative_error(problem.kernel, problem.expansion, states[sub, 1:, :3], seed=seed)
+    assert out["kernel_rel_error"] == alone
     assert out["fraction_within_0_5"] == 3 / 7  # the target distances still use every agent
 
 

@@ -23,7 +23,7 @@ import mfcx.animation
 from mfcx import plots
 from mfcx._pipeline import coupled_solve, load_run, reuse, solve_config, summarise, write_run
 from mfcx._presets import PRESETS, with_agents
-from test_metrics import TARGET, kd_min_pair_per_step
+from test_metrics import TARGET, brute_min_pair_per_step
 
 N_STEPS = 8
 AGENTS = 6
@@ -206,12 +206,12 @@ def check_criteria(fig, rows: list[dict], tol: float) -> None:
 
 
 def check_distances(fig, states: np.ndarray, T: float) -> None:
-    """Left: the pair minimum of steps 1..n (scipy kd-tree); right: mean, median, max and the 5-95 % band."""
+    """Left: the pair minimum of steps 1..n (every pair, scipy pdist); right: mean, median, max and the 5-95 % band."""
     times = np.linspace(0.0, T, states.shape[1])
     (pair,) = fig.axes[0].lines
     np.testing.assert_allclose(pair.get_xdata(), times[1:], rtol=1e-15)
-    # the float64 toy runs' minima equal the kd-tree's to 1e-16 relative (measured); a float32 run's to 7e-8
-    np.testing.assert_allclose(pair.get_ydata(), kd_min_pair_per_step(states[:, 1:, :3]), rtol=1e-6)
+    # the minima equal every pair's to round-off (rtol 1e-6 leaves room for a float32 run's states)
+    np.testing.assert_allclose(pair.get_ydata(), brute_min_pair_per_step(states[:, 1:, :3]), rtol=1e-6)
     d = np.linalg.norm(states[:, :, :3] - TARGET, axis=-1)  # (N, n + 1)
     lines = {line.get_label(): line for line in fig.axes[1].lines}
     for label, want in (("mean", d.mean(axis=0)), ("median", np.median(d, axis=0)), ("max", d.max(axis=0))):

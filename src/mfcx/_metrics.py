@@ -21,27 +21,27 @@ def distance_to_target(positions: np.ndarray, target) -> np.ndarray:
     return np.linalg.norm(positions - np.asarray(target, np.float64)[:k], axis=-1)
 
 
-def min_pair_distances(pos: np.ndarray, block: int = 256) -> np.ndarray:
-    """Minimum distance between two distinct agents at each step: pos (N, n, dim) -> (n,), tiled by rows."""
-    p = jnp.asarray(pos)
-    n_agents = p.shape[0]
-    block = max(1, min(block, n_agents))
-    nb = -(-n_agents // block)
-    cols = jnp.arange(n_agents)
+def min_pair_distances(pos: np.ndarray) -> np.ndarray:
+    """Minimum distance between two distinct agents at each step: pos (N, n, dim) -> (n,), exact.
 
-    def per_step(pk):
-        padded = jnp.concatenate([pk, jnp.zeros((nb * block - n_agents, pk.shape[1]), pk.dtype)])
+    Per step, a k-d tree of the positions (SciPy's ``cKDTree``) gives every agent's nearest other agent: O(N log N)
+    per step, so the exact minimum costs seconds for any swarm that fits in memory (an O(N^2) sweep of 20,000
+    agents took minutes). Two agents at the same position give 0. A step with a non-finite position gives NaN.
+    """
+    from scipy.spatial import cKDTree
 
-        def row(b):
-            rows = jax.lax.dynamic_slice_in_dim(padded, b * block, block)
-            ri = b * block + jnp.arange(block)
-            d2 = jnp.sum((rows[:, None, :] - pk[None, :, :]) ** 2, axis=-1)
-            d2 = jnp.where((ri[:, None] == cols[None, :]) | (ri[:, None] >= n_agents), jnp.inf, d2)
-            return jnp.min(d2)
-
-        return jnp.sqrt(jnp.min(jax.lax.map(row, jnp.arange(nb))))
-
-    return np.asarray(jax.jit(lambda q: jax.lax.map(per_step, jnp.swapaxes(q, 0, 1)))(p))
+    p = np.asarray(pos, dtype=np.float64)
+    if p.ndim != 3 or p.shape[0] < 2:
+        raise ValueError(f"positions: expected shape (N >= 2, steps, dim), got {p.shape}")
+    out = np.empty(p.shape[1])
+    for k in range(p.shape[1]):
+        pk = p[:, k]
+        if not np.all(np.isfinite(pk)):
+            out[k] = np.nan
+            continue
+        # k = 2: the agent itself (distance 0) and its nearest other one; with a duplicate both are at 0
+        out[k] = cKDTree(pk).query(pk, k=2)[0][:, 1].min()
+    return out
 
 
 def swarm_metrics(
@@ -56,8 +56,9 @@ def swarm_metrics(
 ) -> dict:
     """Metrics of a swarm solution (PROBLEMS.md, "Useful metrics for every solve").
 
-    Pairwise quantities (minimum distance, exact objective, kernel error) use at most
-    ``MAX_AGENTS_PAIRWISE`` agents (a fixed random subsample beyond that; the summary says so).
+    The minimum distance between two agents is exact over every agent (:func:`min_pair_distances`,
+    ``min_pair_distance_agents`` says how many); the exact objective and the kernel error use at most
+    ``MAX_AGENTS_PAIRWISE`` agents (a fixed random subsample beyond that, ``pairwise_subsample``).
     ``kernel_error``: the expansion's error along ``states`` when the caller has measured it already
     (:func:`mfcx.expansion_error`, the error target's check); otherwise it is measured here.
     """
@@ -78,9 +79,10 @@ def swarm_metrics(
         sub = np.sort(np.random.default_rng(seed).choice(n_agents, MAX_AGENTS_PAIRWISE, replace=False))
         out["pairwise_subsample"] = MAX_AGENTS_PAIRWISE
     if n_agents >= 2:
-        mins = min_pair_distances(pos[sub])
+        mins = min_pair_distances(pos)
         out["min_pair_distance"] = float(mins.min())
         out["min_pair_distance_per_step"] = mins.tolist()
+        out["min_pair_distance_agents"] = int(n_agents)
         out["kernel_rel_error"] = (
             kernel_error
             if kernel_error is not None

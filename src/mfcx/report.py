@@ -12,9 +12,9 @@ Figures (``STEM.png`` + ``STEM.svg`` by default):
 * ``criteria`` — stopping criteria against outer iteration and cumulative wall time, ε drawn;
 * ``dual`` — the dual coefficients a as a time × feature heat map;
 * ``distances`` — minimum pairwise distance and distance to the target over time. The pairwise minimum is the
-  summary's ``min_pair_distance_per_step`` when present (exact for up to 20,000 agents, see
-  ``mfcx._metrics``), otherwise computed here on at most ``MAX_PAIR_AGENTS`` agents (a fixed random
-  subsample beyond that, said in the panel title): the exact minimum is O(N²) per step;
+  summary's ``min_pair_distance_per_step`` when present (exact over every agent of the run's ``solution.npz``,
+  see ``mfcx._metrics``; a streamed reuse's is its sample's, and older runs' beyond 20,000 agents a subsample's,
+  said in the panel title), otherwise computed here, exactly, from the states;
 * ``kernel`` — K and the run's own expansion K_r on an x-y slice through the middle of the reference path
   (the time step ``n // 2`` of a centred expansion) and their difference;
 * ``animation.gif`` — the swarm over time (``animation.mp4`` too when ffmpeg is available).
@@ -44,7 +44,6 @@ CAPTIONS = {
     "kernel": "The kernel K, the run's expansion K_r and their difference on a slice.",
     "animation": "The swarm over time (points, with short trails for a subsample).",
 }
-MAX_PAIR_AGENTS = 5000
 
 
 def _log(quiet: bool, msg: str) -> None:
@@ -160,16 +159,15 @@ def _kernel_figure(cfg, problem):
 def _pair_minimum(states: np.ndarray, summary: dict, n: int) -> tuple[np.ndarray | None, str]:
     per_step = summary.get("min_pair_distance_per_step")
     if isinstance(per_step, list) and len(per_step) == n and all(isinstance(x, (int, float)) for x in per_step):
-        note = f" ({summary['pairwise_subsample']} agents)" if summary.get("pairwise_subsample") else ""
+        # before this release the minimum beyond 20,000 agents was a subsample's
+        older = summary.get("pairwise_subsample") and "min_pair_distance_agents" not in summary
+        note = f" ({summary['pairwise_subsample']} agents)" if older else ""
         return np.asarray(per_step, dtype=float), note
     if states.shape[0] < 2:
         return None, ""
-    from . import plots
     from ._metrics import min_pair_distances
 
-    idx = plots._subsample(states.shape[0], MAX_PAIR_AGENTS)
-    note = f" ({len(idx)} of {states.shape[0]} agents)" if len(idx) < states.shape[0] else ""
-    return min_pair_distances(states[idx, 1:, :3]), note
+    return min_pair_distances(states[:, 1:, :3]), ""
 
 
 def write_figures(
