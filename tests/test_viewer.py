@@ -138,16 +138,20 @@ def test_embedded_positions_and_metrics_decode_to_the_solution(quad_run, quad_pa
 
 
 def test_nearest_neighbour_distance_is_exact():
-    from scipy.spatial import cKDTree
+    from scipy.spatial.distance import cdist
 
     rng = np.random.default_rng(1)
     X = rng.normal(size=(700, 3)) * 2
-    # a spread-out step, a tightly clustered one far from the origin, and one full of exact ties
-    P = np.stack([X, X * 1e-3 + 50.0, np.round(X, 1)], axis=1)
+    # a spread-out step, a tightly clustered one far from the origin, one full of exact ties, one with a duplicate
+    dup = X.copy()
+    dup[7] = dup[300]
+    P = np.stack([X, X * 1e-3 + 50.0, np.round(X, 1), dup], axis=1)
     got = viewer.nearest_neighbour_distance(P)
     for s in range(P.shape[1]):
-        ref = cKDTree(P[:, s]).query(P[:, s], k=2)[0][:, 1]
-        np.testing.assert_allclose(got[:, s], ref, rtol=1e-12, atol=1e-12)
+        d = cdist(P[:, s], P[:, s])  # every pair (the implementation uses a k-d tree)
+        np.fill_diagonal(d, np.inf)
+        np.testing.assert_allclose(got[:, s], d.min(axis=1), rtol=1e-12, atol=1e-12)
+    assert got[7, 3] == 0.0 and got[300, 3] == 0.0
     assert np.all(viewer.nearest_neighbour_distance(P[:1]) == 0)
 
 

@@ -16,8 +16,8 @@ Design, for responsiveness at 5,000 agents x 51 time steps:
 * The colour range of a metric is fixed over all steps (its minimum to its 99th percentile) so colours compare
   across time; the axis ranges are fixed too (the box of all positions, the target and the obstacles).
 * Metrics, per agent and step: ``distance`` (Euclidean distance of the position to the target's position) and
-  ``nn`` (distance to the nearest other agent shown; exact, in chunked numpy without scipy: O(N^2) per step in
-  chunks of about 4e6 pairs, a float32 screen refined in float64; about 4 s at 5,000 x 51 on 2 cores).
+  ``nn`` (distance to the nearest other agent shown; exact, a k-d tree per step: O(N log N), about 0.7 s at
+  10,000 x 51 on this project's 2-core CPU, where the chunked O(N^2) screen before it took 4.7 s).
 * Above ``max_agents`` agents an evenly spaced subset is shown (and metrics are computed on that subset).
 
 * The obstacles are those of the problem the run's config builds (its ``Obstacles`` state cost), built with a
@@ -45,46 +45,24 @@ METRICS: dict[str, str] = {
 }
 DEFAULT_MAX_AGENTS = 10_000
 DEFAULT_TRAILS = 50
-_CHUNK_ELEMENTS = 4_000_000
 
 
 def nearest_neighbour_distance(positions: np.ndarray) -> np.ndarray:
     """``positions`` (N, S, 3) -> (N, S): distance of each agent to its nearest other agent at the same step.
 
-    Exact to float64 rounding, in chunked numpy (no scipy): per step, the positions are centred and a float32
-    screen ``|y|^2 - 2 x.y`` (one matmul per chunk of rows) gives each agent's approximate nearest distance; every
-    neighbour within the screen's rounding bound of it is re-measured in float64 and the smallest kept. One agent:
-    zeros.
+    Exact, by a k-d tree per step (SciPy's ``cKDTree``, as the swarm metrics' minimum distance): the second
+    nearest point of each agent's query is its nearest other agent (the first is itself; two agents at one place
+    give 0). One agent: zeros.
     """
+    from scipy.spatial import cKDTree
+
     P = np.asarray(positions, np.float64)
     N, S, _ = P.shape
     out = np.zeros((N, S))
     if N < 2:
         return out
-    chunk = max(1, _CHUNK_ELEMENTS // N)
-    u = float(np.finfo(np.float32).eps)
     for s in range(S):
-        X = P[:, s, :] - P[:, s, :].mean(axis=0)
-        sq = np.einsum("ij,ij->i", X, X)
-        # float32 rounding of inputs, products and the 4-term sums is below ~21 u R^2; screen with 64 u R^2
-        tol = 64.0 * u * float(sq.max())
-        A = np.concatenate([X, np.ones((N, 1))], axis=1).astype(np.float32)
-        B = np.concatenate([-2.0 * X, sq[:, None]], axis=1).astype(np.float32)
-        best = np.full(N, np.inf)
-        for i0 in range(0, N, chunk):
-            i1 = min(N, i0 + chunk)
-            d = A[i0:i1] @ B.T  # |x_j|^2 - 2 x_i.x_j  ~  |x_i - x_j|^2 - |x_i|^2
-            rows = np.arange(i1 - i0)
-            d[rows, rows + i0] = np.inf
-            j0 = np.argmin(d, axis=1)
-            m0 = d[rows, j0]
-            best[i0:i1] = np.sum((X[i0:i1] - X[j0]) ** 2, axis=1)
-            d[rows, j0] = np.inf
-            # rare: rows with a second candidate within the bound; re-measure all of their candidates
-            for r in np.nonzero(d.min(axis=1) <= m0 + 2.0 * tol)[0]:
-                jj = np.nonzero(d[r] <= m0[r] + 2.0 * tol)[0]
-                best[i0 + r] = min(best[i0 + r], float(np.min(np.sum((X[jj] - X[i0 + r]) ** 2, axis=1))))
-        out[:, s] = np.sqrt(best)
+        out[:, s] = cKDTree(P[:, s]).query(P[:, s], k=2)[0][:, 1]
     return out
 
 
