@@ -22,7 +22,7 @@ import pytest
 
 import test_commands
 from helpers import mfcx
-from mfcx import viewer
+from mfcx import _metrics, viewer
 
 cli = test_commands.cli  # mfcx.cli.main in-process (fixture)
 
@@ -146,13 +146,13 @@ def test_nearest_neighbour_distance_is_exact():
     dup = X.copy()
     dup[7] = dup[300]
     P = np.stack([X, X * 1e-3 + 50.0, np.round(X, 1), dup], axis=1)
-    got = viewer.nearest_neighbour_distance(P)
+    got = _metrics.nearest_neighbour_distances(P)  # what the viewer colours by
     for s in range(P.shape[1]):
         d = cdist(P[:, s], P[:, s])  # every pair (the implementation uses a k-d tree)
         np.fill_diagonal(d, np.inf)
         np.testing.assert_allclose(got[:, s], d.min(axis=1), rtol=1e-12, atol=1e-12)
     assert got[7, 3] == 0.0 and got[300, 3] == 0.0
-    assert np.all(viewer.nearest_neighbour_distance(P[:1]) == 0)
+    assert np.all(_metrics.nearest_neighbour_distances(P[:1]) == 0)
 
 
 def test_obstacles_are_the_problems():

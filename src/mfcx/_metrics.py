@@ -21,27 +21,35 @@ def distance_to_target(positions: np.ndarray, target) -> np.ndarray:
     return np.linalg.norm(positions - np.asarray(target, np.float64)[:k], axis=-1)
 
 
-def min_pair_distances(pos: np.ndarray) -> np.ndarray:
-    """Minimum distance between two distinct agents at each step: pos (N, n, dim) -> (n,), exact.
+def nearest_neighbour_distances(pos: np.ndarray) -> np.ndarray:
+    """Distance of each agent to its nearest other agent at each step: pos (N, n, dim) -> (N, n), exact.
 
-    Per step, a k-d tree of the positions (SciPy's ``cKDTree``) gives every agent's nearest other agent: O(N log N)
-    per step, so the exact minimum costs seconds for any swarm that fits in memory (an O(N^2) sweep of 20,000
-    agents took minutes). Two agents at the same position give 0. A step with a non-finite position gives NaN.
+    Per step, a k-d tree of the positions (SciPy's ``cKDTree``): the second nearest point of each agent's query is
+    its nearest other agent (the first is itself; two agents at one place give 0). O(N log N) per step, so it costs
+    seconds for any swarm that fits in memory (an O(N^2) sweep of 20,000 agents took minutes). A step with a
+    non-finite position gives NaN for every agent; one agent gives zeros.
     """
     from scipy.spatial import cKDTree
 
     p = np.asarray(pos, dtype=np.float64)
-    if p.ndim != 3 or p.shape[0] < 2:
-        raise ValueError(f"positions: expected shape (N >= 2, steps, dim), got {p.shape}")
-    out = np.empty(p.shape[1])
+    if p.ndim != 3:
+        raise ValueError(f"positions: expected shape (N, steps, dim), got {p.shape}")
+    out = np.zeros(p.shape[:2])
+    if p.shape[0] < 2:
+        return out
     for k in range(p.shape[1]):
         pk = p[:, k]
-        if not np.all(np.isfinite(pk)):
-            out[k] = np.nan
-            continue
-        # k = 2: the agent itself (distance 0) and its nearest other one; with a duplicate both are at 0
-        out[k] = cKDTree(pk).query(pk, k=2)[0][:, 1].min()
+        out[:, k] = cKDTree(pk).query(pk, k=2)[0][:, 1] if np.all(np.isfinite(pk)) else np.nan
     return out
+
+
+def min_pair_distances(pos: np.ndarray) -> np.ndarray:
+    """Minimum distance between two distinct agents at each step: pos (N >= 2, n, dim) -> (n,), exact (the
+    smallest of :func:`nearest_neighbour_distances`; NaN at a step with a non-finite position)."""
+    p = np.asarray(pos)
+    if p.ndim != 3 or p.shape[0] < 2:
+        raise ValueError(f"positions: expected shape (N >= 2, steps, dim), got {p.shape}")
+    return nearest_neighbour_distances(p).min(axis=0)
 
 
 def swarm_metrics(

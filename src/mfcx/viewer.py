@@ -16,8 +16,9 @@ Design, for responsiveness at 5,000 agents x 51 time steps:
 * The colour range of a metric is fixed over all steps (its minimum to its 99th percentile) so colours compare
   across time; the axis ranges are fixed too (the box of all positions, the target and the obstacles).
 * Metrics, per agent and step: ``distance`` (Euclidean distance of the position to the target's position) and
-  ``nn`` (distance to the nearest other agent shown; exact, a k-d tree per step: O(N log N), about 0.7 s at
-  10,000 x 51 on this project's 2-core CPU, where the chunked O(N^2) screen before it took 4.7 s).
+  ``nn`` (distance to the nearest other agent shown; exact, ``mfcx._metrics.nearest_neighbour_distances``: a
+  k-d tree per step, about 0.7 s at 10,000 x 51 on this project's 2-core CPU, where the chunked O(N^2) screen
+  before it took 4.7 s).
 * Above ``max_agents`` agents an evenly spaced subset is shown (and metrics are computed on that subset).
 
 * The obstacles are those of the problem the run's config builds (its ``Obstacles`` state cost), built with a
@@ -45,25 +46,6 @@ METRICS: dict[str, str] = {
 }
 DEFAULT_MAX_AGENTS = 10_000
 DEFAULT_TRAILS = 50
-
-
-def nearest_neighbour_distance(positions: np.ndarray) -> np.ndarray:
-    """``positions`` (N, S, 3) -> (N, S): distance of each agent to its nearest other agent at the same step.
-
-    Exact, by a k-d tree per step (SciPy's ``cKDTree``, as the swarm metrics' minimum distance): the second
-    nearest point of each agent's query is its nearest other agent (the first is itself; two agents at one place
-    give 0). One agent: zeros.
-    """
-    from scipy.spatial import cKDTree
-
-    P = np.asarray(positions, np.float64)
-    N, S, _ = P.shape
-    out = np.zeros((N, S))
-    if N < 2:
-        return out
-    for s in range(S):
-        out[:, s] = cKDTree(P[:, s]).query(P[:, s], k=2)[0][:, 1]
-    return out
 
 
 def _quantised(a: np.ndarray, axis: int | None = None) -> dict:
@@ -139,9 +121,9 @@ def build_page(
     if not np.all(np.isfinite(P)):
         raise ValueError("states: positions contain NaN or infinity")
     N, S, _ = P.shape
-    from ._metrics import distance_to_target
+    from ._metrics import distance_to_target, nearest_neighbour_distances
 
-    metrics = {"distance": distance_to_target(P, target), "nn": nearest_neighbour_distance(P)}
+    metrics = {"distance": distance_to_target(P, target), "nn": nearest_neighbour_distances(P)}
     mdata = {}
     for key, vals in metrics.items():
         lo, hi = float(np.min(vals)), float(np.quantile(vals, 0.99))
