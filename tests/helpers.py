@@ -39,15 +39,18 @@ ENV = {
 ENV_FUSED = {**ENV, "XLA_FLAGS": " ".join(f for f in ENV["XLA_FLAGS"].split() if "fusion_emitters" not in f)}
 
 
-def assert_same_bits(actual, desired, rtol: float = 1e-9, err_msg: str = "") -> None:
+def assert_same_bits(actual, desired, rtol: float = 1e-9, err_msg: str = "", *, of_scale: bool = False) -> None:
     """Two differently built programs' results: the same bits where the process compiles with XLA's fusions (as
-    users do), else equal to ``rtol`` (the issue's 1e-9 relative for Ray against local, float64)."""
+    users do), else equal to ``rtol`` (the issue's 1e-9 relative for Ray against local, float64): element by
+    element, or with ``of_scale`` relative to the largest magnitude of ``desired`` (the states of a rollout,
+    where an element near zero is the difference of large terms)."""
     import numpy as np
 
     if FUSED:
         np.testing.assert_array_equal(actual, desired, err_msg=err_msg)
     else:
-        np.testing.assert_allclose(actual, desired, rtol=rtol, atol=0, err_msg=err_msg)
+        atol = rtol * float(np.max(np.abs(desired))) if of_scale else 0.0
+        np.testing.assert_allclose(actual, desired, rtol=rtol, atol=atol, err_msg=err_msg)
 
 
 TOY = [

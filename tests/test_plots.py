@@ -116,7 +116,8 @@ def read_rows(path: Path) -> list[dict]:
 
 
 def column(rows: list[dict], key: str) -> np.ndarray:
-    return np.array([float(r[key]) for r in rows])
+    """A column of history.csv; NaN where an iteration did not measure it (a reuse's MFC criterion: empty)."""
+    return np.array([float(r[key]) if r[key] != "" else np.nan for r in rows])
 
 
 def run_arrays(run: Path) -> tuple[np.ndarray, np.ndarray, dict | None]:

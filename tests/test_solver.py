@@ -265,6 +265,27 @@ def test_mfc_criterion_is_the_gradient_of_J_r():
         assert h["mfc_grad_norm"] == pytest.approx(float(jnp.linalg.norm(g)), rel=5e-15)
 
 
+def test_a_reuse_measures_the_mfc_criterion_for_the_iterate_it_returns_only_and_it_is_the_gradient_of_J_r():
+    """A reuse stops on the primal criterion alone (its prices never move), so the MFC criterion's pass over the
+    swarm (at K_r c) runs only for the iterate it returns: in the iteration that converges, or after the loop (the
+    budget's end: the lowest J_r seen); the other records hold None (not measured). Against ||grad J_r|| from
+    autodiff of the coupled objective at the returned controls."""
+    problem = _small_quadrotor()
+    x0 = problem.initial.sample(6, seed=7)
+    a = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=5), max_outer=2).solve(problem, x0).a
+    grad = jax.grad(lambda th: mfcx.coupled_objective(problem, jnp.asarray(x0), th, "expanded"))
+    reuse = mfcx.PrimalDual(outer=mfcx.Reuse(), stop="agents")
+    for tol, budget, converges in ((1e-6, 3, False), (0.5, 50, True)):
+        sol = replace(reuse, tol=tol, max_outer=budget).solve(problem, x0, a0=a)
+        assert sol.converged == converges and len(sol.history) > 1
+        measured = [h["mfc_grad_norm"] is not None for h in sol.history]
+        assert measured == [False] * (len(measured) - 1) + [converges], measured
+        expected = float(jnp.linalg.norm(grad(jnp.asarray(sol.theta))))
+        assert sol.final["mfc_grad_norm"] == pytest.approx(expected, rel=5e-15)
+        if converges:
+            assert sol.history[-1]["mfc_grad_norm"] == sol.final["mfc_grad_norm"]
+
+
 # 21 s on 2 cores, by `pytest -m slow`: the default run's reuse truths are the LQ optimum's prices answered with the
 # optimum (tests/test_linear_quadratic.py) and the CLI reuse resumed to the uninterrupted result (test_checkpoint)
 @pytest.mark.slow

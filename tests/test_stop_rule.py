@@ -21,6 +21,7 @@ from mfcx._config import from_dict
 from mfcx._pipeline import build_problem, solver_for
 from mfcx._presets import PRESETS, with_agents
 from mfcx._primal_dual import AGENT_STOP
+from mfcx.primal._protocol import HINT_MARGIN
 
 N_AGENTS = 16
 TOL = 0.5  # the paper's
@@ -105,6 +106,47 @@ def test_a_reuse_leaves_its_stopped_agents_out_of_the_blocks_with_the_same_resul
     for ours, theirs in zip(packed.history, every.history, strict=True):
         for key in ("objective_Jr", "primal_grad_norm", "worst_agent_grad_norm", "unconverged_agents"):
             np.testing.assert_allclose(ours[key], theirs[key], rtol=1e-12, err_msg=key)
+
+
+def test_a_reuse_takes_its_moving_check_from_the_measures_of_the_pass_before(swarm, monkeypatch):
+    """A reuse's prices never move, so an agent's gradient measured at the end of a pass is the one its next pass
+    starts from: the packed step's moving check is read from it (PrimalSolver.moving_at), and no gradient of the
+    protocol's own moving check is computed (it is made to fail here). The packed result equals that of every
+    block running every agent: the test above."""
+
+    def refuse(self, fun, theta, state):
+        raise AssertionError("the moving check computed a gradient of its own")
+
+    monkeypatch.setattr(mfcx.PrimalSolver, "moving", refuse)
+    problem, x0, a = swarm
+    sol = _reuse("agents").solve(problem, x0, a0=a)
+    assert sol.converged and sol.outer_iterations > 2
+    assert _agent_gradient_norms(problem, x0, sol.theta, a).max() <= TOL
+
+
+def test_moving_at_says_moving_unless_the_measured_gradient_is_inside_tol_by_the_margin():
+    """Against the protocol's moving check (a gradient of its own) on a quadratic whose gradient norm is chosen:
+    the same answer outside the margin; inside it (and for a non-finite measure) moving, so that round-off between
+    two computations of the gradient never leaves out an agent the step would move."""
+    tol = 0.45
+    solver = mfcx.LBFGS(tol=tol)
+    direction = jnp.ones((3, 2)) / jnp.sqrt(6.0)
+    for g in (0.0, 0.1, tol * (1 - 2 * HINT_MARGIN), tol * (1 - HINT_MARGIN / 2), tol, tol * 1.01, 3.0):
+        theta = g * direction  # the gradient of |theta|^2 / 2 is theta
+        own = bool(solver.moving(lambda t: 0.5 * jnp.sum(t**2), theta, solver.init(theta)))
+        told = bool(solver.moving_at(jnp.asarray(g**2)))
+        assert told == (own or g > tol * (1 - HINT_MARGIN)), (g, own, told)
+    assert bool(solver.moving_at(jnp.asarray(jnp.nan))) and bool(solver.moving_at(jnp.asarray(jnp.inf)))
+    # a switch is moving where either phase is; a solver with a moving check of its own is not told
+    switch = mfcx.Switch(first=mfcx.LBFGS(tol=0.1), then=mfcx.ILQR(tol=tol))
+    assert bool(switch.moving_at(jnp.asarray(0.2**2))) and not bool(switch.moving_at(jnp.asarray(0.05**2)))
+
+    class OwnCheck(mfcx.LBFGS):
+        def moving(self, fun, theta, state):
+            return jnp.asarray(True)
+
+    assert OwnCheck(tol=tol).moving_at(jnp.asarray(0.0)) is None
+    assert switch.in_phase(1).moving_at(jnp.asarray(0.2**2)) is not None
 
 
 def test_the_config_default_is_the_averaged_rule_for_a_solve_and_the_agents_rule_for_a_reuse():

@@ -91,7 +91,7 @@ def fault_message(rec: dict, counts: dict[str, int], n_agents: int) -> str | Non
         ("mfc_grad_norm", "MFC criterion"),
         ("objective_Jr", "objective J_r"),
     ):
-        if not np.isfinite(rec[key]):
+        if rec[key] is not None and not np.isfinite(rec[key]):
             return f"numerical fault at outer iteration {rec['iteration']}: non-finite {name}"
     return None
 
@@ -258,7 +258,7 @@ class PrimalDual:
         allowed = np.floor((1.0 - self.quantile) * n_agents + 1e-9)
         return {
             "primal_grad_norm": self.tol + self.rtol * first["primal_grad_norm"],
-            "mfc_grad_norm": self.tol + self.rtol * first["mfc_grad_norm"],
+            "mfc_grad_norm": self.tol + self.rtol * (first["mfc_grad_norm"] or 0.0),
             "dual_residual": self.tol + self.rtol * prices_norm,
             "unconverged_agents": float(allowed) + 0.5,
         }
@@ -342,6 +342,12 @@ class PrimalDual:
         if kernel_distance:
             problem.expansion.distance_kernel()  # a ValueError naming solver.jacobi.metric where there is none
 
+        # the prices never move (a reuse): the measures that end a pass give the next pass's moving check
+        fixed = outer.fixed_prices
+
+        def hinted(solver) -> bool:  # whether the solver's packed step takes its moving check from those measures
+            return fixed and solver.skips_stopped and solver.moving_at(jnp.zeros((), dtype)) is not None
+
         def primal_step_of(solver):  # the primal step of one of the solver's phases
             def agent_of(x, th, a, weight):
                 anchor = None if weight is None else step_anchors(problem, rollout(problem, x, th), kernel_distance)
@@ -354,14 +360,21 @@ class PrimalDual:
             if not solver.skips_stopped:
                 return primal_step
             # the agents within the solver's tol are left out of its blocks (their measures: a pass of their own)
+            if hinted(solver):  # ... told by each agent's squared gradient norm at the end of the previous pass
+                return Packed(
+                    lambda x, th, mem, sq, a, weight: primal_step(x, th, mem, a, weight),
+                    moving=lambda x, th, mem, sq, a, weight: solver.moving_at(sq),
+                    idle=lambda x, th, mem, sq, a, weight: (th, mem),
+                )
             return Packed(
                 primal_step,
                 moving=lambda x, th, mem, a, weight: solver.moving(agent_of(x, th, a, weight), th, mem),
                 idle=lambda x, th, mem, a, weight: (th, mem),
             )
 
-        def measure_pass(x, th, prices):  # every agent's measures at given prices: K_r c (the MFC pass), or 0 (a0)
-            return None, *_agent_measures(problem, x, th, prices, tol)
+        def measure_pass(x, th, prices):  # every agent's measures at given prices: K_r c (the MFC pass), 0 (a0), a
+            summed, maxed = _agent_measures(problem, x, th, prices, tol)
+            return summed["sq"], summed, maxed  # its squared gradient norm kept: the next pass's moving check
 
         feature_mean = jax.jit(lambda feats: (feats / n_agents, (feats / n_agents) @ K_r))
         measures = jax.jit(lambda tot, sq_mfc, a, c, kc: _measures(problem, n_agents, tot, sq_mfc, a, c, kc))
@@ -409,15 +422,21 @@ class PrimalDual:
             )
         shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
         # one per (the agents' proximal term on or off (ProximalJacobi), the primal solver's phase (Switch))
-        primal_programs: dict[tuple[bool, int], Callable] = {}
+        primal_programs: dict[tuple[bool, int], tuple[Callable, bool]] = {}
         late_compile = [0.0]  # a later stage's program compiles when the stage starts: its time, reported apart
 
-        def primal_program(args: tuple, shared_args: tuple, it: int) -> Callable:
+        def primal_program(args: tuple, shared_args: tuple, it: int) -> tuple[Callable, bool]:
+            """The primal step of update ``it`` and whether it takes the agents' squared gradient norms (``sq``) as
+            a fourth per-agent argument (:func:`hinted`)."""
             key = (shared_args[1] is not None, primal.phase(it))
             if key not in primal_programs:
                 t = time.perf_counter()
-                step = primal_step_of(primal.in_phase(key[1]))
-                primal_programs[key] = prepare(("primal", *key), step, args, shared_args, donate=(2,))
+                solver = primal.in_phase(key[1])
+                step, takes_sq = primal_step_of(solver), hinted(solver)
+                if takes_sq:
+                    args = (*args, be.place(plan, np.zeros(n_agents), dtype))
+                program = prepare(("primal", *key, takes_sq), step, args, shared_args, donate=(2,))
+                primal_programs[key] = (program, takes_sq)
                 late_compile[0] += time.perf_counter() - t
             return primal_programs[key]
 
@@ -438,21 +457,38 @@ class PrimalDual:
                 "value": resume.history[resume.best_iteration - 1]["objective_Jr"],
             }
 
+        # each agent's squared gradient norm at the end of the last pass, where a hinted step takes its moving check
+        # from it (the prices fixed); measured before the first pass of this process (a resume's too)
+        hint: dict = {"sq": None}
+        # The MFC criterion needs a pass over the swarm of its own (at K_r c); a loop that does not stop on it (a
+        # reuse) measures it where it converges and for the iterate it returns otherwise; other records hold None.
+        mfc_every = "mfc_grad_norm" in self.criteria() or mean_field
+
+        def mfc_at(theta, kc=None) -> float:  # the MFC criterion of controls theta (their K_r c measured if not given)
+            if kc is None:
+                kc = feature_mean(combine(run_measures((xs, theta), (zero,))[1])["feats"])[1]
+            return float(jnp.sqrt(combine(run_measures((xs, theta), (kc,))[1])["sq"]) / n_agents)
+
         def iterate(state, it: int) -> Outcome:
             theta, memory, ostate = state
             a, weight = shared(ostate)
             args = (xs, theta, memory)
-            (theta, memory), parts = primal_program(args, (a, weight), it)(args, (a, weight))
+            program, takes_sq = primal_program(args, (a, weight), it)
+            if takes_sq:
+                if hint["sq"] is None:
+                    hint["sq"] = run_measures((xs, theta), (a,))[0]
+                args = (*args, hint["sq"])
+            (theta, memory), parts = program(args, (a, weight))
             if not parts:  # a packed primal step (Packed): the agents' measures at a, over the unpacked blocks
-                parts = run_measures((xs, theta), (a,))[1]
+                hint["sq"], parts = run_measures((xs, theta), (a,))
             tot = combine(parts)
             c, kc = feature_mean(tot["feats"])
-            at_kc = combine(run_measures((xs, theta), (kc,))[1])
-            m = measures(tot, at_kc["sq"], a, c, kc)
+            at_kc = combine(run_measures((xs, theta), (kc,))[1]) if mfc_every else None
+            m = measures(tot, tot["sq"] if at_kc is None else at_kc["sq"], a, c, kc)
             rec = {
                 "primal_grad_norm": float(m.primal),
                 "dual_residual": float(m.dual),
-                "mfc_grad_norm": float(m.mfc),
+                "mfc_grad_norm": float(m.mfc) if mfc_every else None,
                 "worst_agent_grad_norm": float(m.worst_agent),
                 "objective_Jr": float(m.objective_Jr),
                 "lagrangian": float(m.lagrangian),
@@ -466,6 +502,10 @@ class PrimalDual:
             fault = fault_message({"iteration": it, **rec}, counts, n_agents)
             first = rec if it == 1 else history0[0]
             converged = fault is None and self.converged(rec, self.thresholds(first, a, n_agents))
+            if fault is None and not mfc_every and converged:
+                rec["mfc_grad_norm"] = mfc_at(theta, kc)
+                fault = fault_message({"iteration": it, **rec}, counts, n_agents)
+                converged = fault is None
             if it == 1:
                 history0.append(rec)
             if mean_field and fault is None and not converged:
@@ -532,6 +572,10 @@ class PrimalDual:
             # out of budget: the iterate with the lowest J_r, with the prices it answered
             theta, a = best["theta"], best["a"]
             final = history[best["iteration"] - 1] | {"best_iteration": best["iteration"]}
+        if final.get("mfc_grad_norm", 0.0) is None and driven.result != RESULTS.nonfinite:
+            final = final | {
+                "mfc_grad_norm": mfc_at(theta)
+            }  # the returned iterate's, where its iteration did not measure it
         states = prepare("states", lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
         return Solution(
             theta=be.gather(plan, theta),

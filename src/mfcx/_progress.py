@@ -59,12 +59,17 @@ def _fmt_time(s: float | None) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
 
+def _criterion(value: float | None) -> str:
+    """A criterion as the plain line shows it; "-" where the iteration did not measure it (a reuse's MFC)."""
+    return "-" if value is None else f"{value:.3e}"
+
+
 def describe_record(rec: dict) -> str:
     """One plain line for an iteration record (primal-dual, reuse or coupled)."""
     if "primal_grad_norm" in rec:
         line = (
             f"iter {rec['iteration']:4d}  primal {rec['primal_grad_norm']:.3e}  dual {rec['dual_residual']:.3e}  "
-            f"mfc {rec['mfc_grad_norm']:.3e}  worst agent {rec['worst_agent_grad_norm']:.2e}  "
+            f"mfc {_criterion(rec['mfc_grad_norm'])}  worst agent {rec['worst_agent_grad_norm']:.2e}  "
             f"J_r {rec['objective_Jr']:.6g}"
         )
         if rec.get("unconverged_agents") is not None:

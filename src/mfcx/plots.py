@@ -160,7 +160,8 @@ def criteria(history: Sequence[Mapping], tol: float = 0.5, *, title: str = "") -
     for ax, x, label in ((axes[0], it, "outer iteration"), (axes[1], t, "cumulative wall time (s)")):
         for key, name in series:
             y = _column(history, key)
-            ax.semilogy(x, np.where(y > 0, y, np.nan), marker="." if len(y) < 30 else None, label=name)
+            # a reuse measures its MFC criterion in its last iteration only: a marker where points are few
+            ax.semilogy(x, np.where(y > 0, y, np.nan), marker="." if np.isfinite(y).sum() < 30 else None, label=name)
         ax.axhline(tol, color="k", ls="--", lw=0.8, label=f"ε = {tol:g}")
         ax.set_xlabel(label)
         ax.set_ylabel("criterion")

@@ -44,6 +44,9 @@ class OuterLoop(eqx.Module):
     criteria: ClassVar[tuple[str, ...]] = ("primal_grad_norm", "dual_residual", "mfc_grad_norm")
     needs_prices: ClassVar[bool] = False  # True: the solve must be given the prices a0
     may_restart: ClassVar[bool] = False  # True: ``restarts`` may send the agents back to their start controls
+    # True: ``prices`` never changes and there is no anchor (a reuse): an agent's measures at the end of a pass are
+    # those its next pass starts from, which a solve then takes for the next pass's moving check
+    fixed_prices: ClassVar[bool] = False
 
     @abc.abstractmethod
     def init(self, problem: Problem, a0: Array) -> object:

@@ -16,6 +16,7 @@ class Reuse(OuterLoop):
 
     criteria: ClassVar[tuple[str, ...]] = ("primal_grad_norm",)
     needs_prices: ClassVar[bool] = True
+    fixed_prices: ClassVar[bool] = True
 
     def init(self, problem: Problem, a0: Array) -> Array:
         return a0

@@ -25,6 +25,10 @@ from jax import Array
 from .. import _validate as v
 from .._identity import settings_of
 
+# :meth:`PrimalSolver.moving_at`: a measured gradient norm within ``tol`` by less than this share counts as moving.
+# The two computations of a quadrotor agent's gradient gave the same bits for 5,000 agents in float32 (measured).
+HINT_MARGIN = 1e-3
+
 
 class PrimalSolver(eqx.Module):
     """The primal-solver protocol: ONE agent's approximate minimiser of a smooth scalar function of its controls.
@@ -81,6 +85,18 @@ class PrimalSolver(eqx.Module):
         non-finite one counts as moving), at the cost of one value and gradient. Only meaningful where
         :attr:`skips_stopped` holds."""
         return ~(jnp.linalg.norm(jax.grad(fun)(theta)) <= self.tol)
+
+    def moving_at(self, sq: Array) -> Array | None:
+        """:meth:`moving` from the squared gradient norm ``sq`` of the same agent at the same controls and prices,
+        measured by another computation of the same function (a reuse's measures of the pass before: its prices
+        never move), or None where that does not say it (a solver whose :meth:`moving` is its own). An agent is
+        idle only when ``sq`` is inside ``tol`` by :data:`HINT_MARGIN`, so that round-off between the two
+        computations never leaves out an agent that :meth:`step` would move; one inside the margin is moving and
+        its step leaves it as it is (:attr:`skips_stopped`), so the result is the same either way."""
+        tol = getattr(self, "tol", None)
+        if type(self).moving is not PrimalSolver.moving or tol is None:
+            return None
+        return ~(sq <= (tol * (1.0 - HINT_MARGIN)) ** 2)
 
     def minimise(self, fun: Callable[[Array], Array], theta0: Array) -> Array:
         """One inner budget from a fresh state; the new controls."""

@@ -79,6 +79,10 @@ class Switch(PrimalSolver):
     def moving(self, fun, theta: Array, state: SwitchState) -> Array:
         return self.first.moving(fun, theta, state.first) | self.then.moving(fun, theta, state.then)
 
+    def moving_at(self, sq: Array) -> Array | None:
+        first, then = self.first.moving_at(sq), self.then.moving_at(sq)
+        return None if first is None or then is None else first | then
+
     def step(self, fun, theta: Array, state: SwitchState) -> tuple[Array, SwitchState]:
         theta, state = _Phase(self, 0).step(fun, theta, state)
         return _Phase(self, 1).step(fun, theta, state)
@@ -102,6 +106,9 @@ class _Phase(PrimalSolver):
 
     def moving(self, fun, theta: Array, state: SwitchState) -> Array:
         return self._solver().moving(fun, theta, state.first if self.index == 0 else state.then)
+
+    def moving_at(self, sq: Array) -> Array | None:
+        return self._solver().moving_at(sq)
 
     def step(self, fun, theta: Array, state: SwitchState) -> tuple[Array, SwitchState]:
         if self.index == 0:
