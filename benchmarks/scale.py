@@ -12,7 +12,7 @@ between consecutive sizes and over all of them; and what the largest measured ti
 and 1e6 agents (issue 11's targets: 1e5 in <= 2 min and <= 4 GB, 1e6 in <= 20 min and <= 8 GB, slope <= 1.05).
 
     python benchmarks/scale.py [--sizes 1000,10000] [--estimate-agents 100] [--shard-agents 25000]
-        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--start fitted,initial] [--out FILE]
+        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--start fitted,source,initial] [--out FILE]
 
 ``--start``: the fresh agents' first controls (``mfcx reuse --start``), one reuse per size and start, the starts
 interleaved size by size so that their ratio is measured in the same run; the slopes and predictions are of the
@@ -81,12 +81,12 @@ def main() -> int:
     ap.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a solver.* key for the reuses (repeatable)"
     )
-    ap.add_argument("--start", default="fitted", help="comma-separated: fitted (the default), initial")
+    ap.add_argument("--start", default="fitted", help="comma-separated: fitted (the default), source, initial")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "scale.json"))
     args = ap.parse_args()
     starts = args.start.split(",")
-    if not starts or any(x not in ("fitted", "initial") for x in starts):
-        ap.error(f"--start: expected fitted and/or initial, got {args.start!r}")
+    if not starts or any(x not in ("fitted", "source", "initial") for x in starts):
+        ap.error(f"--start: expected fitted, source or initial, got {args.start!r}")
     sizes = [int(float(x)) for x in args.sizes.split(",")]
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mfcx-scale-"))
     work.mkdir(parents=True, exist_ok=True)

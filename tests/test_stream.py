@@ -46,20 +46,27 @@ def _stream_into(out, problem, a, solver, **kw):
     )
 
 
-# from the start controls (a reuse's --start initial; about 30 s on 2 cores) by `pytest -m slow`: the default run
-# streams from the fitted map (here, the resumed stream below and the command line's)
-@pytest.mark.parametrize("warm", [pytest.param(False, marks=pytest.mark.slow), True], ids=["initial", "fitted"])
+# from the start controls (a reuse's --start initial) and from the estimate's map for every shard (--start source;
+# about 30 s each on 2 cores) by `pytest -m slow`: the default run streams from the fitted map, the first shard's
+# after the first (here, the resumed stream below and the command line's)
+@pytest.mark.parametrize(
+    "warm",
+    [pytest.param("initial", marks=pytest.mark.slow), pytest.param("source", marks=pytest.mark.slow), "fitted"],
+)
 def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_agents(
     tmp_path, case, warm, monkeypatch
 ):
-    """Each shard: its own reuse from the problem's start controls or from the warm start (the same map for every
-    shard, fitted to the estimate's 8 agents). The shards of one size share their compiled programs: the stream
-    prepares one set for its two shards of 5 agents and one for its last of 2."""
+    """Each shard: its own reuse from the problem's start controls, or from the warm start: the map fitted to the
+    estimate's 8 agents for the first shard and, by default, the same kind of map fitted to the first shard's own
+    solved agents (here recomputed from this test's own reuse of that shard) for the others. The shards of one size
+    share their compiled programs: the stream prepares one set for its two shards of 5 agents and one for its last
+    of 2."""
     problem, a, solver, fitted = case
-    start = fitted if warm else None
+    start = None if warm == "initial" else fitted
+    learn = warm == "fitted"
     prepared = record_prepares(monkeypatch)
     with jax.enable_x64(True):
-        sol, summary = _stream_into(tmp_path, problem, a, solver, start=start)
+        sol, summary = _stream_into(tmp_path, problem, a, solver, start=start, learn_start=learn)
         streamed = list(prepared)
         assert len(set(streamed)) == 2 and len(streamed) % 2 == 0, streamed  # two sizes, one set each
         plan = _stream.StreamPlan(N_AGENTS, SHARD)
@@ -69,7 +76,10 @@ def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_
         x0s, thetas, states = [], [], []
         for k, entry in enumerate(index["shards"]):
             x0 = _stream.shard_states(problem.initial, plan, SEED, k)
-            theta0 = None if start is None else start(x0)
+            warm_map = start
+            if learn and k > 0:  # fitted to the first shard's agents as this test solved them
+                warm_map = mfcx.FittedStart.fit(x0s[0], thetas[0], ridge=start.ridge)
+            theta0 = None if warm_map is None else warm_map(x0)
             before = len(prepared)
             own = solver.solve(problem, x0, a0=a, theta0=theta0)  # the shard's own reuse, apart from the stream
             assert len(prepared) - before == len(streamed) // 2  # what one shard compiles on its own
@@ -97,6 +107,8 @@ def test_each_shard_is_the_reuse_of_its_agents_and_the_swarm_metrics_are_of_all_
     )
     assert summary["min_pair_distance"] == pytest.approx(pair.min(), rel=1e-6)
     assert summary["streamed"]["shards"] == 3 and summary["stopped"] in ("tolerance", "max_outer")
+    learnt = summary["streamed"].get("start_after_first_shard")
+    assert (learnt is not None) == learn and (not learn or (learnt["agents"], learnt["from_shard"]) == (SHARD, 0))
 
 
 def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a_changed_shard(tmp_path, case):
@@ -128,6 +140,8 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
             _stream_into(tmp_path / "cut", problem, a, solver, start=start)
         with pytest.raises(ValueError, match="another reuse"):  # the shards started from the fitted map
             _stream_into(tmp_path / "full", problem, a, solver)
+        with pytest.raises(ValueError, match="another reuse"):  # ... the first shard's for the later ones
+            _stream_into(tmp_path / "full", problem, a, solver, start=start, learn_start=False)
         with pytest.raises(ValueError, match="another reuse"):
             _stream.stream_reuse(
                 problem, a, solver, problem.initial, N_AGENTS + 1, SEED, tmp_path / "full", shard_agents=SHARD
@@ -146,7 +160,12 @@ def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
     assert summary["agents"] == 9 and summary["streamed"]["shards"] == 3 and summary["stop"] == "agents"
     assert summary["start"]["kind"] == "fitted" and summary["start"]["agents"] == 6  # the toy run's 6 agents
     assert (out / "start.npz").is_file()
-    assert json.loads((out / "meta.json").read_text())["streamed"] == {"shard_agents": 4, "sample": 5}
+    assert json.loads((out / "meta.json").read_text())["streamed"] == {
+        "shard_agents": 4,
+        "sample": 5,
+        "learn_start": True,
+    }
+    assert summary["streamed"]["start_after_first_shard"]["agents"] == 4  # the first shard's 4 agents
     with np.load(out / "solution.npz", allow_pickle=False) as f:
         assert f["theta"].shape[0] == 5  # the sample
     assert sorted(p.name for p in (out / "agents").iterdir()) == [

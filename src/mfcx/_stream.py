@@ -15,6 +15,12 @@ replaced atomically after each one: a run killed at any moment resumes at the fi
 most that shard's work. Shard ``k``'s initial states are drawn from rho_0 with their own seed
 (``SeedSequence(seed).spawn``): the same N, seed and shard size give the same agents (another shard size draws
 others); given states (``problem.x0_file``) are sliced instead.
+
+Where the agents start from a map fitted to solved agents (:class:`mfcx.FittedStart`, the source run's), the shards
+after the first start, by default, from the same kind of map fitted to the first shard's own solved agents
+(``learn_start``): thousands of agents solved against this ``a`` by this solver, where the source run's are a
+hundred solved by the primal-dual. A broadcast quantity like ``a`` (the agents stay independent given it), read
+again from the first shard's file on a resume.
 """
 
 from __future__ import annotations
@@ -156,11 +162,19 @@ def combine_partials(problem: Problem, parts: list[dict]) -> dict:
 
 
 def stream_settings(
-    problem: Problem, a: np.ndarray, solver: PrimalDual, plan: StreamPlan, seed: int, start: FittedStart | None = None
+    problem: Problem,
+    a: np.ndarray,
+    solver: PrimalDual,
+    plan: StreamPlan,
+    seed: int,
+    start: FittedStart | None = None,
+    learn_start: bool = False,
 ) -> dict:
     """What determines a streamed reuse's shards (recorded in the index, checked on resume)."""
     a = np.ascontiguousarray(np.asarray(a, np.float64))
     warm = {} if start is None else {"start_sha256": start.digest()}
+    if start is not None and learn_start:
+        warm["start_learned_from_shard"] = 0
     return warm | {
         "problem": problem.fingerprint(),
         "solver": settings_fingerprint(solver.settings()),
@@ -232,6 +246,7 @@ def stream_reuse(
     callback: Callable[[dict], None] | None = None,
     checkpoint_every: int = 5,
     start: FittedStart | None = None,
+    learn_start: bool = True,
 ) -> tuple[Solution | None, dict]:
     """Reuse ``a`` for ``n_agents`` agents shard by shard into ``out/agents/`` (resuming at the first unfinished
     shard); returns the sample's :class:`Solution` and the whole swarm's summary entries (None and a summary that
@@ -241,15 +256,17 @@ def stream_reuse(
     shards (True: stop there, the summary says ``"interrupted"``); the shard in progress is checkpointed every
     ``checkpoint_every`` passes (``agents/current.npz``, per shard like every checkpoint), so a stop or a kill in
     the middle of a shard loses at most that many passes. ``callback`` gets every pass's record of a shard.
-    ``start``: the agents' first controls fitted to solved agents (:class:`mfcx.FittedStart`, the same map for
-    every shard; None: the problem's start controls).
+    ``start``: the agents' first controls fitted to solved agents (:class:`mfcx.FittedStart`; None: the problem's
+    start controls); with ``learn_start`` the shards after the first start from the map of the same kind (and
+    ridge) fitted to the first shard's solved agents, else every shard from ``start``.
     """
     plan = StreamPlan(n_agents, shard_agents)
     v.positive_int("reuse.sample", sample)
     folder = out / AGENTS_DIR
     folder.mkdir(parents=True, exist_ok=True)
     _io.remove_stale_temporaries(folder)
-    settings = stream_settings(problem, a, solver, plan, seed, start)
+    learn_start = learn_start and start is not None and plan.shards > 1
+    settings = stream_settings(problem, a, solver, plan, seed, start, learn_start)
     shards = read_index(folder, settings)
     for stale in folder.glob("shard-*.npz"):  # written by a killed run after its index's last entry
         if stale.name not in {e["file"] for e in shards}:
@@ -259,6 +276,16 @@ def stream_reuse(
         start.check_for(*dims)
     stopped = False
     programs: dict = {}  # the shards of one size share their compiled per-agent programs (PrimalDual.solve's cache)
+    learned: list[FittedStart] = []  # the map fitted to the first shard's solved agents, once it is done
+
+    def start_of(k: int) -> FittedStart | None:
+        if not learn_start or k == 0:
+            return start
+        if not learned:
+            first = read_shard(folder, shards[0], dims)
+            learned.append(FittedStart.fit(first["x0"], first["theta"], ridge=start.ridge))
+        return learned[0]
+
     for k in range(len(shards), plan.shards):
         if should_stop is not None and should_stop():
             stopped = True
@@ -268,7 +295,8 @@ def stream_reuse(
         t0 = time.perf_counter()
         ck = Checkpointer.for_solve(folder / CURRENT, problem, solver, every=checkpoint_every)
         resume = _shard_resume(ck, solver, problem, x0)
-        theta0 = None if resume is not None or start is None else start(x0)
+        warm = start_of(k)
+        theta0 = None if resume is not None or warm is None else warm(x0)
         sol = solver.solve(
             problem,
             x0,
@@ -314,7 +342,10 @@ def stream_reuse(
         remove_checkpoint(folder / CURRENT)  # the shard is in the index: its checkpoint is done with
         if on_shard is not None:
             on_shard(entry)
-    return _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped)
+    sol, summary = _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped)
+    if learn_start and len(shards) > 1:
+        summary["streamed"]["start_after_first_shard"] = start_of(1).describe() | {"from_shard": 0}
+    return sol, summary
 
 
 def _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped) -> tuple[Solution | None, dict]:

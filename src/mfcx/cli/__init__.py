@@ -136,10 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--start",
-        choices=("fitted", "initial"),
+        choices=("fitted", "source", "initial"),
         default=None,
         help="the fresh agents' first controls: fitted to the run's solved agents (an affine map of the initial "
-        "state, the default) or the problem's start controls",
+        "state, the default; streamed, the shards after the first fitted to the first shard's solved agents), "
+        "'source': the run's map for every shard, or the problem's start controls",
     )
     s.add_argument(
         "--set",

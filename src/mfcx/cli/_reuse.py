@@ -109,6 +109,8 @@ def cmd_reuse(args: argparse.Namespace) -> int:
         streamed = {
             "shard_agents": args.shard_agents or DEFAULT_SHARD_AGENTS,
             "sample": args.sample or DEFAULT_SAMPLE,
+            # the shards after the first start from the map fitted to the first one's solved agents
+            "learn_start": start is not None and args.start != "source",
         }
     elif args.sample is not None and not args.resume:
         raise UsageError(f"--sample: only for a streamed reuse (--shard-agents, or more than {STREAM_ABOVE} agents)")

@@ -90,6 +90,7 @@ def run_streamed(
                     should_stop=stop,
                     checkpoint_every=args.checkpoint_every,
                     start=start,
+                    learn_start=bool(streamed.get("learn_start", False)),  # a reuse of an earlier release: False
                 )
             except WorkerLost as exc:
                 return _worker_lost(log, exc, "reuse", out)
