@@ -573,9 +573,8 @@ class PrimalDual:
             theta, a = best["theta"], best["a"]
             final = history[best["iteration"] - 1] | {"best_iteration": best["iteration"]}
         if final.get("mfc_grad_norm", 0.0) is None and driven.result != RESULTS.nonfinite:
-            final = final | {
-                "mfc_grad_norm": mfc_at(theta)
-            }  # the returned iterate's, where its iteration did not measure it
+            # the returned iterate's MFC criterion, where its iteration did not measure it (a reuse)
+            final = final | {"mfc_grad_norm": mfc_at(theta)}
         states = prepare("states", lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
         return Solution(
             theta=be.gather(plan, theta),

@@ -173,7 +173,7 @@ def stream_settings(
     """What determines a streamed reuse's shards (recorded in the index, checked on resume)."""
     a = np.ascontiguousarray(np.asarray(a, np.float64))
     warm = {} if start is None else {"start_sha256": start.digest()}
-    if start is not None and learn_start:
+    if learn_start:  # only with a start to learn from (stream_reuse)
         warm["start_learned_from_shard"] = 0
     return warm | {
         "problem": problem.fingerprint(),
