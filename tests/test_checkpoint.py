@@ -30,7 +30,7 @@ from mfcx._agent import agent_cost
 from mfcx._config import load_toml
 from mfcx._presets import PRESETS
 from mfcx._progress import Progress, RunLog, estimate_remaining
-from mfcx._run_files import load_solution
+from mfcx._run_files import load_preconditioner, load_solution
 
 # a float64 quadrotor solve long enough (tol unreachable) to be killed in the middle: LONG_OUTER outer iterations
 # take about 5 s on 2 busy cores (measured: 100 took about 10 s)
@@ -500,6 +500,7 @@ def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path,
     assert res.returncode == 0, res.stderr
     summary = json.loads((full / "summary.json").read_text())  # the reuse's default solver (solver.primal auto)
     assert summary["primal_solver"] == "LBFGS for 4 updates, then ILQR", summary["primal_solver"]
+    assert summary["precondition"]["agents"] > 0  # its L-BFGS preconditioned by the source run's solved agents
     out = tmp_path / "cut"
     proc = _start("reuse", str(reference_dir), *args, "--out", str(out), "--quiet")
     _wait_for(out / "checkpoint.npz", proc)
@@ -508,8 +509,10 @@ def test_reuse_is_checkpointed_and_resumes_to_the_uninterrupted_result(tmp_path,
     assert proc.returncode == 130
     cut = json.loads((out / "summary.json").read_text())
     assert cut["stopped"] == "interrupted" and cut["outer_iterations"] < 4, cut  # stopped before the switch
+    kept = load_preconditioner(out / "precondition.npz")
     res = mfcx_cli("reuse", "--resume", str(out), "--quiet", "--no-plots", "--no-exact")
     assert res.returncode == 0, res.stderr
+    assert load_preconditioner(out / "precondition.npz") == kept == load_preconditioner(full / "precondition.npz")
     ref, _ = load_solution(full / "solution.npz")
     _assert_same_iterates(out, ref)
     np.testing.assert_array_equal(ref["a"], load_solution(reference_dir / "solution.npz")[0]["a"])  # a fixed

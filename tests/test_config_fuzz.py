@@ -83,6 +83,7 @@ AT_MOST = {
     f"{FALLBACK}.progress": 1,
     f"{FALLBACK}.restart_above": 1,
     "solver.quantile": 1,
+    "solver.precondition_floor": 1,
 }  # finite numbers > 0 and <= a bound (the bound allowed)
 NONNEGATIVE = ["problem.gravity", "problem.alpha2", "problem.alpha3", "kernel.alpha1", "solver.rtol", "expansion.tol"]
 INTS = {
@@ -122,6 +123,7 @@ CHOICES = {
     "solver.outer": ("fallback", *LOOPS),
     "solver.stop": ("auto", "averaged", "agents"),
     "solver.finish": ("iterate", "mean_field"),
+    "solver.precondition": ("auto", "none"),
     f"{JACOBI}.metric": ("auto", "features", "kernel"),
     "solver.lbfgs.search": ("backtracking", "parallel"),
     "backend.type": ("local", "ray"),
@@ -829,6 +831,7 @@ def valid_overrides(draw, base: RunConfig, weights: str) -> tuple[dict, dict]:
         field(key, st.sampled_from(CHOICES[key]))
     field("solver.stop", st.sampled_from(CHOICES["solver.stop"]))
     field("solver.finish", st.sampled_from(CHOICES["solver.finish"]))
+    field("solver.precondition", st.sampled_from(CHOICES["solver.precondition"]))
     field(f"{JACOBI}.metric", st.sampled_from(CHOICES[f"{JACOBI}.metric"]))
     field("solver.lbfgs.search", st.sampled_from(CHOICES["solver.lbfgs.search"]))
     field("backend.type", st.sampled_from(CHOICES["backend.type"]))
@@ -1141,8 +1144,9 @@ def test_presets_and_their_toml_round_trip(tmp_path):
 @pytest.mark.parametrize("name", [*PRIMALS, *OUTERS])
 def test_config_tables_have_the_fields_of_their_solvers(name):
     """A solver's table holds the solver's own fields, in its order and with its defaults, but the per-agent primal
-    ``tol`` (0 from a config: every agent spends its budget) and the descent loop's ``quiet`` (from a config, the
-    solve's ``solver.tol``): the two cannot drift apart."""
+    ``tol`` (0 from a config: every agent spends its budget), the descent loop's ``quiet`` (from a config, the
+    solve's ``solver.tol``) and L-BFGS's ``precondition`` (a matrix a reuse computes from its source run's solved
+    agents, by ``solver.precondition``): the two cannot drift apart."""
     choice = (PRIMALS | OUTERS)[name]
     cls = choice.build.target()
     nested = getattr(choice.build, "nested", ())  # fields naming another loop (solver): its class, from its table
@@ -1151,7 +1155,7 @@ def test_config_tables_have_the_fields_of_their_solvers(name):
     theirs = [
         (f.name, f.default_factory if f.name in nested else f.default)
         for f in fields(cls)
-        if f.name not in ("tol", "quiet")
+        if f.name not in ("tol", "quiet", "precondition")
     ]
     assert mine == theirs, (name, cls)
     assert choice.build(choice.config()).describe() == cls().describe()  # the table's defaults: the class's

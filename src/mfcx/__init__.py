@@ -88,8 +88,10 @@ from .outer import ProximalJacobi as ProximalJacobi
 from .outer import Reuse as Reuse
 from .primal import ILQR as ILQR
 from .primal import LBFGS as LBFGS
+from .primal import Preconditioner as Preconditioner
 from .primal import PrimalSolver as PrimalSolver
 from .primal import Switch as Switch
 from .primal import ZoomLBFGS as ZoomLBFGS
+from .primal import mean_curvature as mean_curvature
 
 __version__ = "0.1.0"

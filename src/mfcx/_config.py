@@ -477,6 +477,7 @@ STOPS = ("auto", "averaged", "agents")
 # rule but in other local minima, 1.1 % higher J_r; README, "Both primal solvers")
 AUTO_PRIMAL = {"solve": "lbfgs", "reuse": "switch"}
 FINISHES = ("iterate", "mean_field")
+PRECONDITIONS = ("auto", "none")
 
 
 @dataclass(frozen=True)
@@ -496,6 +497,11 @@ class SolverConfig:
     chunk: int = AGENT_CHUNK
     reuse_chunk: int = 32  # the same in a reuse: smaller, because there the moving agents are packed into full blocks and a block stops once its agents have all met the tolerance (timed on quadrotor and double-integrator reuses: README, "Each agent stops on its own")
     precision: str = "float32"  # "float32" or "float64"
+    # L-BFGS's initial inverse-Hessian model: "auto" (a reuse: the mean Hessian of its source run's solved agents at
+    # the source a, eigenvalues floored at precondition_floor times the largest, inverted, one matrix for every
+    # agent; a solve: none) or "none" (gamma I, the paper's); README, "A reuse preconditions its L-BFGS"
+    precondition: str = "auto"
+    precondition_floor: float = 1e-2  # that floor, relative to the largest eigenvalue (in (0, 1])
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"
     zoom_lbfgs: ZoomLBFGSConfig = field(default_factory=ZoomLBFGSConfig)  # settings of primal = "zoom_lbfgs"
     ilqr: ILQRConfig = field(default_factory=ILQRConfig)  # settings of primal = "ilqr"
@@ -517,6 +523,8 @@ class SolverConfig:
         _int("solver.chunk", self.chunk, 1, 10_000_000)
         _int("solver.reuse_chunk", self.reuse_chunk, 1, 10_000_000)
         _choice("solver.precision", self.precision, PRECISIONS)
+        _choice("solver.precondition", self.precondition, PRECONDITIONS)
+        _number("solver.precondition_floor", self.precondition_floor, maximum=1.0)
         for name, choice in (PRIMALS | OUTERS).items():
             if not isinstance(getattr(self, name), choice.config):
                 raise ValueError(

@@ -27,6 +27,7 @@ from ._refine import Stage, continued_solver, solve_to_tolerance, solve_with_tar
 from ._warm import FittedStart
 from .outer import Reuse
 from .primal import Switch
+from .primal._precondition import Preconditioner, mean_curvature, takes_preconditioner, with_preconditioner
 
 SUMMARY_KEYS = (
     "converged",
@@ -50,6 +51,7 @@ SUMMARY_KEYS = (
 )
 CHECKPOINT_FILE = "checkpoint.npz"
 START_FILE = "start.npz"  # a reuse's warm start (mfcx._warm)
+PRECONDITION_FILE = "precondition.npz"  # a reuse's L-BFGS preconditioner (mfcx.primal._precondition)
 EXPANSION_FILE = "expansion.npz"  # a refined expansion (mfcx._refine), written when a solve refits its features
 LOG_FILE = "log.txt"
 STOPPED = {
@@ -69,10 +71,33 @@ def resolve_config(spec: str) -> RunConfig:
     raise ValueError(f"preset: unknown preset or config file {spec!r} (presets: {', '.join(PRESETS)})")
 
 
-def solver_for(cfg: RunConfig, *, reuse: bool = False) -> PrimalDual:
-    """The solver of a config's solve, or (``reuse``) of a reuse of a saved ``a``: the same with :class:`mfcx.Reuse`."""
+def solver_for(cfg: RunConfig, *, reuse: bool = False, precondition: Preconditioner | None = None) -> PrimalDual:
+    """The solver of a config's solve, or (``reuse``) of a reuse of a saved ``a``: the same with :class:`mfcx.Reuse`;
+    its L-BFGS preconditioned by ``precondition`` (:func:`source_preconditioner`) when one is given."""
     solver = replace(build_solver(cfg.solver, reuse=reuse), backend=build_backend(cfg.backend))
+    solver = replace(solver, primal=with_preconditioner(solver.primal, precondition))
     return replace(solver, outer=Reuse()) if reuse else solver
+
+
+def source_preconditioner(cfg: RunConfig, run: Path, problem: Problem, a: np.ndarray) -> Preconditioner | None:
+    """A reuse's L-BFGS preconditioner (``solver.precondition = "auto"``): the mean curvature of the source run's
+    solved agents at its ``a`` (:func:`mfcx.mean_curvature`); None with ``"none"``, for a primal solver without
+    L-BFGS, a run without ``solution.npz`` or controls too many for a dense matrix."""
+    solver = build_solver(cfg.solver, reuse=True)
+    if cfg.solver.precondition == "none" or not takes_preconditioner(solver.primal):
+        return None
+    path = Path(run) / "solution.npz"
+    if not path.is_file():
+        return None
+    arrays, _ = rd.load_solution(path)
+    return mean_curvature(problem, arrays["x0"], arrays["theta"], a, floor=cfg.solver.precondition_floor)
+
+
+def precondition_label(precondition: Preconditioner | None) -> dict:
+    """The summary's record of a reuse's L-BFGS preconditioner."""
+    if precondition is None:
+        return {"kind": "none"}
+    return precondition.describe() | ({"seconds": precondition.seconds} if precondition.seconds else {})
 
 
 def stop_rule(solver: PrimalDual) -> dict:
@@ -204,6 +229,7 @@ def solve_in_dir(
     problem: Problem | None = None,
     reuse_a: np.ndarray | None = None,
     reuse_start: FittedStart | None = None,
+    reuse_precondition: Preconditioner | None = None,
     meta: dict | None = None,
 ) -> tuple[Problem, Solution, dict]:
     """A checkpointed solve into the run directory ``out``, or (``resume``) the continuation of one.
@@ -211,7 +237,8 @@ def solve_in_dir(
     With ``reuse_a`` it is a reuse run (primal only, ``a`` fixed, paper §V-E): ``problem`` must then be the
     problem rebuilt with the stored features (:func:`load_run`), and ``dual.npz`` with that ``a`` is written
     into ``out`` at the start, so that the run directory alone suffices to resume it; so is its warm start
-    ``reuse_start`` (``start.npz``: the agents' first controls, :class:`mfcx.FittedStart`). ``meta`` is added to
+    ``reuse_start`` (``start.npz``: the agents' first controls, :class:`mfcx.FittedStart`) and its L-BFGS
+    preconditioner ``reuse_precondition`` (``precondition.npz``, :class:`mfcx.Preconditioner`). ``meta`` is added to
     ``meta.json``. Resuming reads ``out/checkpoint.npz`` (checked against the problem and solver settings of ``cfg``) and
     continues with the same iterates as an uninterrupted run; the initial states are drawn again from the
     seed and must equal the checkpoint's. ``on_start`` is called once everything is checked, before solving.
@@ -222,7 +249,10 @@ def solve_in_dir(
     problem = build_problem(cfg) if problem is None else problem
     initial = problem.initial if initial is None else initial
     x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
-    solver = solver_for(cfg, reuse=reuse_a is not None)
+    if reuse_a is not None and resume:  # a resumed reuse keeps the preconditioner it began with (or none)
+        found = (out / PRECONDITION_FILE).is_file()
+        reuse_precondition = rd.load_preconditioner(out / PRECONDITION_FILE) if found else None
+    solver = solver_for(cfg, reuse=reuse_a is not None, precondition=reuse_precondition)
     target = cfg.expansion if reuse_a is None else replace(cfg.expansion, tol=0.0)  # a reuse keeps its a's features
     state, extra, start = None, None, None
     done: list[Stage] = []
@@ -253,6 +283,8 @@ def solve_in_dir(
             rd.save_dual(out / "dual.npz", problem, reuse_a)
         if reuse_start is not None:
             rd.save_start(out / START_FILE, reuse_start)
+        if reuse_a is not None and reuse_precondition is not None:
+            rd.save_preconditioner(out / PRECONDITION_FILE, reuse_precondition)
     if reuse_a is not None and resume and (out / START_FILE).is_file():
         reuse_start = rd.load_start(out / START_FILE)
     if reuse_a is not None and start is None and state is None:  # a reuse's first controls (a resume has its own)
@@ -287,6 +319,7 @@ def solve_in_dir(
     summary = summarise(problem, sol, exact=exact, seed=cfg.problem.seed, target=report) | stop_rule(solver)
     if reuse_a is not None:
         summary["start"] = start_label(reuse_start)
+        summary["precondition"] = precondition_label(reuse_precondition)
     summary |= meta or {}
     finish_run_dir(out, problem, sol, summary, extra=extra)
     return problem, sol, summary
@@ -353,12 +386,14 @@ def reuse(
     progress: Callable[[dict], None] | None = None,
     start: FittedStart | None = None,
     programs: dict | None = None,
+    precondition: Preconditioner | None = None,
 ) -> Solution:
     """Solve the primal alone, agents independent given the fixed ``a`` (paper §V-E); ``start``: the agents' first
     controls fitted to solved agents (:class:`mfcx.FittedStart`; None: the problem's start controls).
     ``programs``: the compiled per-agent programs of earlier reuses of the same problem object and swarm size
-    (``PrimalDual.solve``'s cache: ``a`` and the start are arguments of those programs, not constants)."""
-    solver = solver_for(cfg, reuse=True)
+    (``PrimalDual.solve``'s cache: ``a`` and the start are arguments of those programs, not constants).
+    ``precondition``: the agents' L-BFGS preconditioner (:func:`source_preconditioner`; None: ``gamma I``)."""
+    solver = solver_for(cfg, reuse=True, precondition=precondition)
     if a.shape != (problem.n, problem.r):
         raise ValueError(f"a: expected shape ({problem.n}, {problem.r}) (time steps x features), got {a.shape}")
     theta0 = warm_controls(problem, start, x0)

@@ -33,9 +33,11 @@ from ._kernels import Kernel, kernel_from_description
 from ._nystrom import NystromFeatures
 from ._problem import Problem
 from ._warm import FittedStart
+from .primal._precondition import Preconditioner
 
 DUAL_FORMAT = "mfcx.dual"
 START_FORMAT = "mfcx.start"
+PRECONDITION_FORMAT = "mfcx.precondition"
 SOLUTION_FORMAT = "mfcx.solution"
 RUN_MARKERS = ("summary.json", "config.toml", "dual.npz")
 
@@ -346,6 +348,23 @@ def load_start(path: Path) -> FittedStart:
         return FittedStart.from_arrays(arrays, meta)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: not a warm start of mfcx ({exc})") from None
+
+
+def save_preconditioner(path: Path, precondition: Preconditioner) -> None:
+    """A reuse's L-BFGS preconditioner (:class:`mfcx.Preconditioner`), so that a resume or a later shard uses the
+    same matrix."""
+    meta = {"format": PRECONDITION_FORMAT, "version": 1, "agents": precondition.agents, "floor": precondition.floor}
+    _io.write_npz(path, {"matrix": precondition.matrix}, meta | {"clipped": precondition.clipped})
+
+
+def load_preconditioner(path: Path) -> Preconditioner:
+    arrays, meta = _io.read_npz(path, PRECONDITION_FORMAT, {"matrix": (("dim", "dim"), "f")})
+    try:
+        return Preconditioner(
+            arrays["matrix"], agents=int(meta["agents"]), floor=float(meta["floor"]), clipped=int(meta["clipped"])
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not an L-BFGS preconditioner of mfcx ({exc})") from None
 
 
 def start_from_run(run: Path) -> FittedStart | None:

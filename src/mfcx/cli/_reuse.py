@@ -99,9 +99,11 @@ def cmd_reuse(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     _cli.configure_jax(cfg.solver.precision)
-    from .._pipeline import load_run
+    from .._pipeline import load_run, source_preconditioner
 
     _, problem, a, _ = load_run(run)
+    # every agent's L-BFGS starts from the source run's solved agents' mean curvature (a resume reads its own)
+    precondition = None if args.resume else source_preconditioner(cfg, run, problem, a)
     meta = None if args.resume else {"reused_from": str(run)}
     if not args.resume and (args.shard_agents is not None or cfg.problem.agents > STREAM_ABOVE):
         from .._stream import DEFAULT_SAMPLE, DEFAULT_SHARD_AGENTS
@@ -117,9 +119,18 @@ def cmd_reuse(args: argparse.Namespace) -> int:
     if streamed is not None:
         from ._stream import run_streamed
 
-        return run_streamed(args, cfg, out, problem, a, streamed, meta, start)
+        return run_streamed(args, cfg, out, problem, a, streamed, meta, start, precondition)
     exact = not args.no_exact and cfg.problem.agents <= 20_000  # the exact O(N^2) objective: affordable only so far
     verb = "resuming reuse of a in" if args.resume else f"reusing a of {run} (primal only) for"
     return _cli._run_checkpointed(
-        args, cfg, out, verb, exact=exact, problem=problem, reuse_a=a, reuse_start=start, meta=meta
+        args,
+        cfg,
+        out,
+        verb,
+        exact=exact,
+        problem=problem,
+        reuse_a=a,
+        reuse_start=start,
+        reuse_precondition=precondition,
+        meta=meta,
     )

@@ -11,7 +11,15 @@ from ._solve import _with_backend
 
 
 def run_streamed(
-    args: argparse.Namespace, cfg, out: Path, problem, a, streamed: dict, meta: dict | None, start=None
+    args: argparse.Namespace,
+    cfg,
+    out: Path,
+    problem,
+    a,
+    streamed: dict,
+    meta: dict | None,
+    start=None,
+    precondition=None,
 ) -> int:
     """The streamed reuse of ``a`` into ``out`` (or its continuation, ``--resume``): one log line per shard,
     a graceful stop between shards, figures of the sample, exit status as for a checkpointed solve."""
@@ -20,9 +28,11 @@ def run_streamed(
     from .._interrupt import GracefulStop
     from .._pipeline import (
         LOG_FILE,
+        PRECONDITION_FILE,
         START_FILE,
         _jsonable,
         finish_run_dir,
+        precondition_label,
         solver_for,
         start_label,
         start_run_dir,
@@ -36,7 +46,10 @@ def run_streamed(
     cfg = _with_backend(cfg, args)
     if cfg.backend.type == "ray":  # no Ray, or a bad address: one line and status 2 before anything is written
         build_backend(cfg.backend).connect()
-    solver = solver_for(cfg, reuse=True)
+    if args.resume:  # the preconditioner the reuse began with (or none)
+        found = (out / PRECONDITION_FILE).is_file()
+        precondition = rd.load_preconditioner(out / PRECONDITION_FILE) if found else None
+    solver = solver_for(cfg, reuse=True, precondition=precondition)
     if not args.resume:
         start_run_dir(
             out,
@@ -49,6 +62,8 @@ def run_streamed(
         rd.save_dual(out / "dual.npz", problem, a)
         if start is not None:
             rd.save_start(out / START_FILE, start)
+        if precondition is not None:
+            rd.save_preconditioner(out / PRECONDITION_FILE, precondition)
     else:
         _io.write_text(out / "config.toml", cfg.to_toml())  # [backend] may have changed
         start = rd.load_start(out / START_FILE) if (out / START_FILE).is_file() else None
@@ -104,7 +119,10 @@ def run_streamed(
             log.close()
             return EXIT_SIGNAL.get(stop.name or "", 130)
         summary = (
-            whole | stop_rule(solver) | {"start": start_label(start), "reused_from": (meta or {}).get("reused_from")}
+            whole
+            | stop_rule(solver)
+            | {"start": start_label(start), "precondition": precondition_label(precondition)}
+            | {"reused_from": (meta or {}).get("reused_from")}
         )
         summary = {k: x for k, x in summary.items() if x is not None}
         if args.resume:

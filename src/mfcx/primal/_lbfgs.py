@@ -8,16 +8,21 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from .._config import LBFGS_MEMORY, LINE_SEARCH_STEPS, LINE_SEARCHES
+from ._precondition import Preconditioner
 from ._protocol import PrimalSolver, check_budget
 
 DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
 
 
-def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array) -> Array:
-    """L-BFGS two-loop recursion: ``H g`` from the (circular) memory ``S, Y`` of shape (m, dim)."""
+def _two_loop(
+    g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array, P: Array | None = None
+) -> Array:
+    """L-BFGS two-loop recursion: ``H g`` from the (circular) memory ``S, Y`` of shape (m, dim), from the initial
+    matrix ``H_0 = gamma I`` (or ``gamma P`` with a preconditioner ``P``)."""
     m = S.shape[0]
     order = (newest - jnp.arange(m)) % m  # newest first
     q = g
@@ -27,7 +32,7 @@ def _two_loop(g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Ar
         a = jnp.where(valid[i], rho[i] * (S[i] @ q), 0.0)
         q = q - a * Y[i]
         alphas.append(a)
-    r = gamma * q
+    r = gamma * (q if P is None else P @ q)
     for j in reversed(range(m)):
         i = order[j]
         b = jnp.where(valid[i], rho[i] * (Y[i] @ r), 0.0)
@@ -57,24 +62,28 @@ class CurvatureMemory(NamedTuple):
         )
 
 
-def _direction(g: Array, S, Y, rho, valid, k, gamma, memory: int, lr: float) -> tuple[Array, Array, Array]:
+def _direction(
+    g: Array, S, Y, rho, valid, k, gamma, memory: int, lr: float, P: Array | None = None
+) -> tuple[Array, Array, Array]:
     """The search direction (quasi-Newton from the memory, or scaled steepest descent), its slope ``g @ d`` and
-    ``|g|``; a direction that does not descend is replaced by steepest descent of length at most 1."""
+    ``|g|``; a direction that does not descend is replaced by steepest descent of length at most 1. With a
+    preconditioner ``P`` (an inverse Hessian model) the first direction, before any pair is stored, is ``-P g``."""
     m = S.shape[0]
     gnorm = jnp.linalg.norm(g)
     if memory > 0:
         first = ~jnp.any(valid)
-        d = -_two_loop(g, S, Y, rho, valid, (k - 1) % m, gamma)
-        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0), d)
+        d = -_two_loop(g, S, Y, rho, valid, (k - 1) % m, gamma, P)
+        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0) if P is None else -(P @ g), d)
     else:
         d = -lr * g
     d = jnp.where(g @ d < 0, d, -g / jnp.maximum(gnorm, 1.0))
     return d, g @ d, gnorm
 
 
-def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int):
+def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int, P: Array | None = None):
     """The memory after a step ``s_vec`` whose gradient changed by ``y_vec``: the pair is stored when the step was
-    taken (``ok``) and its curvature ``s @ y`` is positive."""
+    taken (``ok``) and its curvature ``s @ y`` is positive; ``gamma`` scales ``H_0`` (``I``, or the preconditioner
+    ``P``) to the pair: ``s^T y / y^T H_0 y``."""
     m = S.shape[0]
     sy = s_vec @ y_vec
     store = ok & (sy > 1e-10 * jnp.linalg.norm(s_vec) * jnp.linalg.norm(y_vec)) & (memory > 0)
@@ -84,7 +93,8 @@ def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int):
     S = S.at[slot].set(jnp.where(store, s_vec, S[slot]))
     Y = Y.at[slot].set(jnp.where(store, y_vec, Y[slot]))
     rho = rho.at[slot].set(jnp.where(store, 1.0 / jnp.where(sy > 0, sy, 1.0), rho[slot]))
-    gamma = jnp.where(store, sy / jnp.maximum(y_vec @ y_vec, 1e-300), gamma)
+    yhy = y_vec @ y_vec if P is None else y_vec @ (P @ y_vec)
+    gamma = jnp.where(store, sy / jnp.maximum(yhy, 1e-300), gamma)
     return S, Y, rho, valid.at[slot].set(valid[slot] | store), k + store.astype(k.dtype), gamma
 
 
@@ -106,6 +116,7 @@ def _candidate_descent(
     lr: float,
     mem: CurvatureMemory | None = None,
     search: str = LINE_SEARCHES[0],
+    precondition: np.ndarray | None = None,
 ) -> tuple[Array, CurvatureMemory]:
     """Quasi-Newton (``memory > 0``) or gradient (``memory == 0``) descent with a line search of fixed cost.
 
@@ -121,6 +132,9 @@ def _candidate_descent(
     the slope and the trial value, kept within [0.1 t, 0.5 t]), its memory kept; after a trial below
     ``steps[-1]`` times the first the memory is cleared. One value and gradient per iteration, the same for
     every agent: about a third of the parallel search's cost, an iteration lost where the first trial fails.
+
+    ``precondition`` (dim, dim), symmetric positive definite: the initial inverse-Hessian model ``H_0 = gamma P``
+    instead of ``gamma I`` (:class:`mfcx.primal.Preconditioner`); the memory and the stopping test are unchanged.
     """
     shape = x0.shape
     f = lambda x: fun(x.reshape(shape))  # noqa: E731
@@ -133,28 +147,29 @@ def _candidate_descent(
     val, g = vg(x)
     mem = CurvatureMemory.empty(m, dim, dtype) if mem is None else mem
     first_step = alphas[0]
+    P = None if precondition is None else jnp.asarray(precondition, dtype)
 
     def parallel(_, carry):
         x, val, g, S, Y, rho, valid, k, gamma, t = carry
-        d, slope, gnorm = _direction(g, S, Y, rho, valid, k, gamma, memory, lr)
+        d, slope, gnorm = _direction(g, S, Y, rho, valid, k, gamma, memory, lr, P)
         trial = jax.vmap(lambda s: f(x + s * d))(alphas)
         trial = jnp.where(jnp.isfinite(trial), trial, jnp.inf)
         best = jnp.argmin(trial)
         ok = _armijo(trial[best], val, alphas[best], slope, gnorm, tol)
         x_new = jnp.where(ok, x + alphas[best] * d, x)
         val_new, g_new = vg(x_new)
-        S, Y, rho, valid, k, gamma = _remember(ok, x_new - x, g_new - g, S, Y, rho, valid, k, gamma, memory)
+        S, Y, rho, valid, k, gamma = _remember(ok, x_new - x, g_new - g, S, Y, rho, valid, k, gamma, memory, P)
         valid = valid & ok  # a failed search restarts from steepest descent
         return x_new, jnp.where(ok, val_new, val), jnp.where(ok, g_new, g), S, Y, rho, valid, k, gamma, t
 
     def backtracking(_, carry):
         x, val, g, S, Y, rho, valid, k, gamma, t = carry
-        d, slope, gnorm = _direction(g, S, Y, rho, valid, k, gamma, memory, lr)
+        d, slope, gnorm = _direction(g, S, Y, rho, valid, k, gamma, memory, lr, P)
         x_try = x + t * d
         v_try, g_try = vg(x_try)
         finite = jnp.isfinite(v_try) & jnp.all(jnp.isfinite(g_try))
         ok = finite & _armijo(v_try, val, t, slope, gnorm, tol)
-        S, Y, rho, valid, k, gamma = _remember(ok, x_try - x, g_try - g, S, Y, rho, valid, k, gamma, memory)
+        S, Y, rho, valid, k, gamma = _remember(ok, x_try - x, g_try - g, S, Y, rho, valid, k, gamma, memory, P)
         # the quadratic model's minimiser along d, safeguarded; a non-finite trial shrinks by 10
         curv = v_try - val - slope * t
         t_quad = -slope * t * t / (2 * jnp.where(curv > 0, curv, 1.0))
@@ -202,6 +217,9 @@ class LBFGS(PrimalSolver):
         search: ``"parallel"`` (every step of ``steps`` tried at once, values only) or ``"backtracking"`` (one
             value and gradient per iteration at ``steps[0]``, shorter after a failed trial): see
             :func:`_candidate_descent`.
+        precondition: None (``H_0 = gamma I``, the paper's) or a :class:`mfcx.primal.Preconditioner`, the same for
+            every agent (a broadcast quantity: a reuse takes the mean curvature of its source run's solved agents),
+            whose matrix is the initial inverse-Hessian model ``H_0 = gamma P`` of every L-BFGS iteration.
     """
 
     iterations: int = eqx.field(default=20, static=True)
@@ -211,6 +229,7 @@ class LBFGS(PrimalSolver):
     gd_learning_rate: float = eqx.field(default=1e-2, static=True)
     tol: float = eqx.field(default=0.0, static=True)
     search: str = eqx.field(default=LINE_SEARCHES[0], static=True)
+    precondition: Preconditioner | None = eqx.field(default=None, static=True)
 
     def __check_init__(self) -> None:
         check_budget(self)
@@ -218,6 +237,10 @@ class LBFGS(PrimalSolver):
             raise ValueError(f"primal.search: expected one of {', '.join(LINE_SEARCHES)}, got {self.search!r}")
         if not self.steps or any(not (isinstance(s, (int, float)) and s > 0) for s in self.steps):
             raise ValueError(f"primal.steps: expected positive step lengths, got {self.steps!r}")
+        if self.precondition is not None and not isinstance(self.precondition, Preconditioner):
+            raise ValueError(
+                f"primal.precondition: expected None or an mfcx.primal.Preconditioner, got {type(self.precondition).__name__}"
+            )
 
     @property
     def skips_stopped(self) -> bool:
@@ -235,8 +258,9 @@ class LBFGS(PrimalSolver):
         """
         theta, mem = theta0, state
         if self.iterations:
+            P = None if self.precondition is None else self.precondition.for_size(theta.size)
             theta, mem = _candidate_descent(
-                fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem, self.search
+                fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem, self.search, P
             )
         if self.gd_iterations:
             theta, _ = _candidate_descent(
