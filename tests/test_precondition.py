@@ -88,6 +88,8 @@ def test_equal_matrices_are_one_setting_and_the_file_round_trips(tmp_path):
     assert back == one and back.describe() == one.describe()
     with pytest.raises(ValueError, match="symmetric"):
         mfcx.Preconditioner(np.array([[1.0, 2.0], [0.0, 1.0]]))
+    with pytest.raises(ValueError, match="positive definite"):
+        mfcx.Preconditioner(np.diag([1.0, -1.0]))
     with pytest.raises(ValueError, match="precondition: fitted to controls of 3 entries, got 4"):
         one.for_size(4)
     with pytest.raises(ValueError, match=r"primal\.precondition: expected None or an mfcx\.primal\.Preconditioner"):

@@ -57,6 +57,10 @@ class Preconditioner:
             raise ValueError("precondition: expected finite values")
         if not np.allclose(m, m.T, rtol=1e-10, atol=1e-12 * np.abs(m).max()):
             raise ValueError("precondition: expected a symmetric matrix")
+        try:
+            np.linalg.cholesky(m)
+        except np.linalg.LinAlgError:
+            raise ValueError("precondition: expected a positive definite matrix") from None
         m.setflags(write=False)
         object.__setattr__(self, "matrix", m)
         object.__setattr__(self, "digest", hashlib.sha256(m.tobytes()).hexdigest())
