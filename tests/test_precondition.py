@@ -115,3 +115,23 @@ def test_a_reuse_preconditions_by_its_runs_solved_agents_and_says_so(tmp_path, t
     assert res.returncode in (0, 1), res.stderr
     assert json.loads((none / "summary.json").read_text())["precondition"] == {"kind": "none"}
     assert not (none / "precondition.npz").exists()
+
+
+def test_a_floored_preconditioner_is_applied_as_a_level_and_its_few_own_directions():
+    """The floor levels most eigenvalues (190 of 200 at the quadrotor): L-BFGS then applies ``P = c I + U^T diag(d)
+    U`` with the k directions of their own (2 k dim multiplications instead of dim^2), the same matrix."""
+    from mfcx.primal._lbfgs import _applier
+
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.normal(size=(40, 40)))
+    w = np.concatenate([[500.0, 200.0, 90.0, 30.0], rng.uniform(0.01, 0.9, size=36)])
+    P = mfcx.Preconditioner.from_hessians(((Q * w) @ Q.T)[None], floor=0.01)  # floor 5: 36 levelled
+    kind, c, U, d = P.factors(40)
+    assert kind == "lowrank" and U.shape == (4, 40) and P.clipped == 36
+    np.testing.assert_allclose(c * np.eye(40) + U.T @ np.diag(d) @ U, P.matrix, atol=1e-12 * c)
+    v = rng.normal(size=40)
+    np.testing.assert_allclose(
+        np.asarray(_applier(P.factors(40), jnp.float64)(jnp.asarray(v))), P.matrix @ v, rtol=1e-12
+    )
+    dense = mfcx.Preconditioner(np.diag(np.arange(1.0, 41.0)))  # every eigenvalue its own: the matrix itself
+    assert dense.factors(40)[0] == "dense"

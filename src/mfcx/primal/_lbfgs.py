@@ -8,7 +8,6 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import Array
 
 from .._config import LBFGS_MEMORY, LINE_SEARCH_STEPS, LINE_SEARCHES
@@ -19,7 +18,14 @@ DEFAULT_STEPS: tuple[float, ...] = LINE_SEARCH_STEPS
 
 
 def _two_loop(
-    g: Array, S: Array, Y: Array, rho: Array, valid: Array, newest: Array, gamma: Array, P: Array | None = None
+    g: Array,
+    S: Array,
+    Y: Array,
+    rho: Array,
+    valid: Array,
+    newest: Array,
+    gamma: Array,
+    P: Callable[[Array], Array] | None = None,
 ) -> Array:
     """L-BFGS two-loop recursion: ``H g`` from the (circular) memory ``S, Y`` of shape (m, dim), from the initial
     matrix ``H_0 = gamma I`` (or ``gamma P`` with a preconditioner ``P``)."""
@@ -32,12 +38,23 @@ def _two_loop(
         a = jnp.where(valid[i], rho[i] * (S[i] @ q), 0.0)
         q = q - a * Y[i]
         alphas.append(a)
-    r = gamma * (q if P is None else P @ q)
+    r = gamma * (q if P is None else P(q))
     for j in reversed(range(m)):
         i = order[j]
         b = jnp.where(valid[i], rho[i] * (Y[i] @ r), 0.0)
         r = r + S[i] * (alphas[j] - b)
     return r
+
+
+def _applier(factors: tuple, dtype) -> Callable[[Array], Array]:
+    """``v -> P v`` from :meth:`mfcx.primal.Preconditioner.factors`: the dense matrix, or ``c v + U^T (d * (U v))``
+    (a level ``c`` and k directions of their own: 2 k dim multiplications instead of dim^2)."""
+    if factors[0] == "dense":
+        M = jnp.asarray(factors[1], dtype)
+        return lambda v: M @ v
+    _, c, U, d = factors
+    U, d = jnp.asarray(U, dtype), jnp.asarray(d, dtype)
+    return lambda v: c * v + (d * (U @ v)) @ U
 
 
 class CurvatureMemory(NamedTuple):
@@ -63,7 +80,7 @@ class CurvatureMemory(NamedTuple):
 
 
 def _direction(
-    g: Array, S, Y, rho, valid, k, gamma, memory: int, lr: float, P: Array | None = None
+    g: Array, S, Y, rho, valid, k, gamma, memory: int, lr: float, P: Callable[[Array], Array] | None = None
 ) -> tuple[Array, Array, Array]:
     """The search direction (quasi-Newton from the memory, or scaled steepest descent), its slope ``g @ d`` and
     ``|g|``; a direction that does not descend is replaced by steepest descent of length at most 1. With a
@@ -73,14 +90,14 @@ def _direction(
     if memory > 0:
         first = ~jnp.any(valid)
         d = -_two_loop(g, S, Y, rho, valid, (k - 1) % m, gamma, P)
-        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0) if P is None else -(P @ g), d)
+        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0) if P is None else -P(g), d)
     else:
         d = -lr * g
     d = jnp.where(g @ d < 0, d, -g / jnp.maximum(gnorm, 1.0))
     return d, g @ d, gnorm
 
 
-def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int, P: Array | None = None):
+def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int, P: Callable[[Array], Array] | None = None):
     """The memory after a step ``s_vec`` whose gradient changed by ``y_vec``: the pair is stored when the step was
     taken (``ok``) and its curvature ``s @ y`` is positive; ``gamma`` scales ``H_0`` (``I``, or the preconditioner
     ``P``) to the pair: ``s^T y / y^T H_0 y``."""
@@ -93,7 +110,7 @@ def _remember(ok, s_vec, y_vec, S, Y, rho, valid, k, gamma, memory: int, P: Arra
     S = S.at[slot].set(jnp.where(store, s_vec, S[slot]))
     Y = Y.at[slot].set(jnp.where(store, y_vec, Y[slot]))
     rho = rho.at[slot].set(jnp.where(store, 1.0 / jnp.where(sy > 0, sy, 1.0), rho[slot]))
-    yhy = y_vec @ y_vec if P is None else y_vec @ (P @ y_vec)
+    yhy = y_vec @ y_vec if P is None else y_vec @ P(y_vec)
     gamma = jnp.where(store, sy / jnp.maximum(yhy, 1e-300), gamma)
     return S, Y, rho, valid.at[slot].set(valid[slot] | store), k + store.astype(k.dtype), gamma
 
@@ -116,7 +133,7 @@ def _candidate_descent(
     lr: float,
     mem: CurvatureMemory | None = None,
     search: str = LINE_SEARCHES[0],
-    precondition: np.ndarray | None = None,
+    precondition: tuple | None = None,
 ) -> tuple[Array, CurvatureMemory]:
     """Quasi-Newton (``memory > 0``) or gradient (``memory == 0``) descent with a line search of fixed cost.
 
@@ -133,8 +150,9 @@ def _candidate_descent(
     ``steps[-1]`` times the first the memory is cleared. One value and gradient per iteration, the same for
     every agent: about a third of the parallel search's cost, an iteration lost where the first trial fails.
 
-    ``precondition`` (dim, dim), symmetric positive definite: the initial inverse-Hessian model ``H_0 = gamma P``
-    instead of ``gamma I`` (:class:`mfcx.primal.Preconditioner`); the memory and the stopping test are unchanged.
+    ``precondition``: the factors (:meth:`mfcx.primal.Preconditioner.factors`) of a symmetric positive definite
+    ``P``, the initial inverse-Hessian model ``H_0 = gamma P`` instead of ``gamma I``; the memory and the stopping
+    test are unchanged.
     """
     shape = x0.shape
     f = lambda x: fun(x.reshape(shape))  # noqa: E731
@@ -147,7 +165,7 @@ def _candidate_descent(
     val, g = vg(x)
     mem = CurvatureMemory.empty(m, dim, dtype) if mem is None else mem
     first_step = alphas[0]
-    P = None if precondition is None else jnp.asarray(precondition, dtype)
+    P = None if precondition is None else _applier(precondition, dtype)
 
     def parallel(_, carry):
         x, val, g, S, Y, rho, valid, k, gamma, t = carry
@@ -258,7 +276,7 @@ class LBFGS(PrimalSolver):
         """
         theta, mem = theta0, state
         if self.iterations:
-            P = None if self.precondition is None else self.precondition.for_size(theta.size)
+            P = None if self.precondition is None else self.precondition.factors(theta.size)
             theta, mem = _candidate_descent(
                 fun, theta, self.iterations, self.memory, self.steps, self.tol, 1.0, mem, self.search, P
             )

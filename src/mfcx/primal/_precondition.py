@@ -81,6 +81,19 @@ class Preconditioner:
             raise ValueError(f"precondition: fitted to controls of {self.dim} entries, got {size}")
         return self.matrix
 
+    def factors(self, size: int) -> tuple:
+        """How L-BFGS applies it to controls of ``size`` entries: ``("lowrank", c, U, d)`` with ``P = c I + U^T
+        diag(d) U`` where ``c`` is its largest eigenvalue and the k rows of ``U`` the eigenvectors of the others,
+        when k is at most a quarter of dim (the floor of :meth:`from_hessians` levels most eigenvalues: 10 of 200
+        are left at the quadrotor), else ``("dense", P)``."""
+        m = self.for_size(size)
+        w, v = np.linalg.eigh(m)
+        c = w[-1]
+        own = np.abs(w - c) > 1e-9 * c
+        if own.sum() > self.dim // 4:
+            return ("dense", m)
+        return ("lowrank", float(c), v[:, own].T, w[own] - c)
+
     def describe(self) -> dict:
         """What it is, for the summary and a solver's settings fingerprint (its matrix by digest; not its time)."""
         return {
