@@ -93,6 +93,13 @@ def source_preconditioner(cfg: RunConfig, run: Path, problem: Problem, a: np.nda
     return mean_curvature(problem, arrays["x0"], arrays["theta"], a, floor=cfg.solver.precondition_floor)
 
 
+def resumed_preconditioner(out: Path) -> Preconditioner | None:
+    """The preconditioner a reuse in ``out`` began with (``precondition.npz``), or None (none, or a reuse of an
+    earlier release): what its resume runs with."""
+    path = Path(out) / PRECONDITION_FILE
+    return rd.load_preconditioner(path) if path.is_file() else None
+
+
 def precondition_label(precondition: Preconditioner | None) -> dict:
     """The summary's record of a reuse's L-BFGS preconditioner."""
     if precondition is None:
@@ -250,8 +257,7 @@ def solve_in_dir(
     initial = problem.initial if initial is None else initial
     x0 = initial.sample(cfg.problem.agents, cfg.problem.seed)
     if reuse_a is not None and resume:  # a resumed reuse keeps the preconditioner it began with (or none)
-        found = (out / PRECONDITION_FILE).is_file()
-        reuse_precondition = rd.load_preconditioner(out / PRECONDITION_FILE) if found else None
+        reuse_precondition = resumed_preconditioner(out)
     solver = solver_for(cfg, reuse=reuse_a is not None, precondition=reuse_precondition)
     target = cfg.expansion if reuse_a is None else replace(cfg.expansion, tol=0.0)  # a reuse keeps its a's features
     state, extra, start = None, None, None

@@ -33,6 +33,7 @@ def run_streamed(
         _jsonable,
         finish_run_dir,
         precondition_label,
+        resumed_preconditioner,
         solver_for,
         start_label,
         start_run_dir,
@@ -47,8 +48,7 @@ def run_streamed(
     if cfg.backend.type == "ray":  # no Ray, or a bad address: one line and status 2 before anything is written
         build_backend(cfg.backend).connect()
     if args.resume:  # the preconditioner the reuse began with (or none)
-        found = (out / PRECONDITION_FILE).is_file()
-        precondition = rd.load_preconditioner(out / PRECONDITION_FILE) if found else None
+        precondition = resumed_preconditioner(out)
     solver = solver_for(cfg, reuse=True, precondition=precondition)
     if not args.resume:
         start_run_dir(

@@ -90,7 +90,9 @@ def _direction(
     if memory > 0:
         first = ~jnp.any(valid)
         d = -_two_loop(g, S, Y, rho, valid, (k - 1) % m, gamma, P)
-        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0) if P is None else -P(g), d)
+        # before any pair is stored the recursion is -gamma H_0 g: with P, -P g is that divided by gamma (no second
+        # application of P in the per-agent loop); with I, steepest descent of length at most 1
+        d = jnp.where(first, -g / jnp.maximum(gnorm, 1.0) if P is None else d / gamma, d)
     else:
         d = -lr * g
     d = jnp.where(g @ d < 0, d, -g / jnp.maximum(gnorm, 1.0))

@@ -63,6 +63,7 @@ class Preconditioner:
             raise ValueError("precondition: expected a positive definite matrix") from None
         m.setflags(write=False)
         object.__setattr__(self, "matrix", m)
+        object.__setattr__(self, "_factors", [])  # factors(): its eigen-decomposition, once
         object.__setattr__(self, "digest", hashlib.sha256(m.tobytes()).hexdigest())
 
     def __hash__(self) -> int:
@@ -87,6 +88,11 @@ class Preconditioner:
         when k is at most a quarter of dim (the floor of :meth:`from_hessians` levels most eigenvalues: 10 of 200
         are left at the quadrotor), else ``("dense", P)``."""
         m = self.for_size(size)
+        if not self._factors:
+            self._factors.append(self._split(m))
+        return self._factors[0]
+
+    def _split(self, m: np.ndarray) -> tuple:
         w, v = np.linalg.eigh(m)
         c = w[-1]
         own = np.abs(w - c) > 1e-9 * c
