@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from helpers import mfcx
+from mfcx import Preconditioner, mean_curvature
 from mfcx._run_files import load_solution
 from test_commands import check_fit_report, check_timing
 from test_metrics import check_summary_against_history, check_summary_against_solution, read_csv
@@ -91,6 +92,10 @@ def check_reuse(out, stdout: str) -> None:
         assert rel_z[-1] == 0.0 and 0 < rel_z[0] < np.inf, key
     assert 0 <= seed["reference_averaged_vs_agents"] < np.inf
     assert metrics["reuse_rule"]["stop"] == "agents" and metrics["reuse_start"] == "fitted"
+    # each reuse preconditioned by its own estimate's solved agents (all 6 and 10 of them), as `mfcx reuse` is
+    assert metrics["reuse_precondition"] == "auto"
+    assert [p["agents"] for p in seed["reuse_precondition"]] == [6, 10]
+    assert seed["reuse_precondition"][0]["sha256"] != seed["reuse_precondition"][1]["sha256"]
     assert json.loads((out / "seed1.json").read_text()) == seed
     assert not (out.parent / f".{out.name}.cache").exists()  # the finished pieces' cache is gone once out is written
     for n in (6, 10):
@@ -180,9 +185,17 @@ def test_an_interrupted_reuse_experiment_goes_on_from_its_cache(tmp_path, monkey
     # a cache of other settings is not used: a changed config solves again
     monkeypatch.setattr(ex, "solve_config", real_solve)
     start = ex.FittedStart.fit(np.zeros((2, 12)), np.zeros((2, 10, 4)))
-    ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True}, start)
+    sample = (np.ones((2, 12)), np.full((2, 10, 4), 2.0))
+    ex._Cache(cache).save("estimate-seed1-N6", "another-tag", np.zeros((10, 100)), {"converged": True}, start, sample)
     assert ex._Cache(cache).load("estimate-seed1-N6", "the-tag", (10, 100, 12, 4)) is None
-    assert ex._Cache(cache).load("estimate-seed1-N6", "another-tag", (10, 100, 12, 4)) is not None
+    kept = ex._Cache(cache).load("estimate-seed1-N6", "another-tag", (10, 100, 12, 4))
+    assert kept is not None and all(np.array_equal(x, y) for x, y in zip(kept[3], sample, strict=True))
+    # the previous release's estimate (version 2: without the solved agents its reuses' preconditioner needs)
+    arrays = {"a": np.zeros((10, 100))} | {f"start_{k}": v for k, v in start.arrays().items()}
+    ex._io.write_npz(
+        cache / "estimate-seed1-N6.npz", arrays, {"format": "mfcx.reuse-cache", "version": 2, "tag": "another-tag"}
+    )
+    assert ex._Cache(cache).load("estimate-seed1-N6", "another-tag", (10, 100, 12, 4)) is None
     # an earlier release's estimate (version 1: its a alone, no start) is solved again
     mfcx_io = ex._io
     mfcx_io.write_npz(
@@ -211,9 +224,10 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
         )
         return problem, sol, {"converged": True, "outer_iterations": 1}
 
-    def stop_at_reuse(problem, a, x0, cfg, progress=None, start=None, programs=None):
+    def stop_at_reuse(problem, a, x0, cfg, progress=None, start=None, programs=None, precondition=None):
         seen["reuses"].append((cfg.solver.primal_name(reuse=True), cfg.problem.seed, start.agents))
         np.testing.assert_allclose(start(x0), 1.0)  # the map fitted to the estimate's agents (all controls 1)
+        seen["precondition"], seen["problem"], seen["a"] = precondition, problem, a
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ex, "solve_config", fake_estimate)
@@ -225,6 +239,21 @@ def test_reuse_settings_change_the_reuses_and_not_the_estimates(tmp_path, monkey
         )  # fmt: skip
     assert seen["estimates"] == [("lbfgs", 7), ("lbfgs", 7)]  # N = 6 and 10, the preset's solver
     assert seen["reuses"] == [("ilqr", 10_007, 6)]  # the fresh agents' seed, started from a*_6's 6 solved agents
+    assert seen["precondition"] is None  # iLQR runs no L-BFGS to precondition
+    # the default reuse (L-BFGS, then iLQR) is preconditioned, as `mfcx reuse` is, by the mean curvature of its own
+    # estimate's solved agents at its a (computed here again, independently, from what the fake estimate returned)
+    with pytest.raises(KeyboardInterrupt):
+        ex.run_reuse(tmp_path / "d", quick=True, force=False, quiet=True, plots=False, seeds=(7,))
+    pre, problem = seen["precondition"], seen["problem"]
+    d, q = problem.dynamics.state_dim, problem.dynamics.control_dim
+    expected = mean_curvature(problem, np.eye(6, d), np.ones((6, problem.n, q)), seen["a"])  # a*_6's solved agents
+    assert isinstance(pre, Preconditioner) and pre.agents == 6 and pre == expected
+    with pytest.raises(KeyboardInterrupt):
+        ex.run_reuse(
+            tmp_path / "n", quick=True, force=False, quiet=True, plots=False, seeds=(7,),
+            reuse_overrides=('solver.precondition="none"',),
+        )  # fmt: skip
+    assert seen["precondition"] is None
     with pytest.raises(ValueError, match="only for the reuse experiment"):
         ex.run_experiment("quad-1k", tmp_path / "q", quick=True, seeds=(1,))
     seen["estimates"].clear()
@@ -287,3 +316,11 @@ def test_the_reuses_of_one_problem_share_their_compiled_programs_with_the_same_r
     assert [r["objective_Jr"] for r in shared.history] == [r["objective_Jr"] for r in alone.history]
     reuse(problem, a2, x0, averaged, start=start, programs=programs)
     assert len(prepared) > 2 * first  # the averaged rule's programs (its primal step) are not the agents' rule's
+    # a preconditioned L-BFGS (the experiment's reuses: each its own estimate's curvature) is another program, and the
+    # shared cache gives the result of one compiled on its own
+    P = mean_curvature(problem, x0, start(x0), a2)
+    before = len(prepared)
+    shared = reuse(problem, a2, x0, cfg, start=start, programs=programs, precondition=P)
+    assert len(prepared) > before
+    alone = reuse(problem, a2, x0, cfg, start=start, precondition=P)
+    np.testing.assert_array_equal(shared.theta, alone.theta)

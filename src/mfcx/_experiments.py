@@ -20,11 +20,19 @@ from . import _run_files as rd
 from ._config import RunConfig, apply_overrides
 from ._fit import FitConfig, fit_features
 from ._kernels import GaussianKernel, InverseMultiquadricKernel
-from ._pipeline import coupled_solve, reuse, solve_config, solve_in_dir
+from ._pipeline import (
+    coupled_solve,
+    curvature_preconditioner,
+    reuse,
+    solve_config,
+    solve_in_dir,
+    wants_preconditioner,
+)
 from ._presets import PRESETS, build_problem, build_solver, with_agents
 from ._progress import describe_record
 from ._timing import growth_exponents, interaction_timing
 from ._warm import FittedStart
+from .primal._precondition import DEFAULT_SAMPLE
 
 EXPERIMENTS = ("di-1k", "quad-1k", "quad-5k", "coupled-vs-pd", "reuse", "interaction-timing", "kernel-fit")
 
@@ -240,7 +248,10 @@ def run_reuse(
     ``mfcx reuse --set``) change the reuses' settings alone, e.g. ``solver.primal="ilqr"``. ``reuse_start``: where
     the fresh agents start, ``"fitted"`` (the default of ``mfcx reuse``: the affine map fitted to the estimate's own
     solved agents, :class:`mfcx.FittedStart`, so each reuse starts from what its own estimate learnt) or
-    ``"initial"`` (the problem's start controls, the same for every estimate).
+    ``"initial"`` (the problem's start controls, the same for every estimate). As ``mfcx reuse`` does, each reuse's
+    L-BFGS is preconditioned by the mean curvature of its own estimate's first solved agents at its a
+    (``solver.precondition = "auto"``, :func:`mfcx.mean_curvature`; ``--reuse-set solver.precondition='"none"'``
+    runs the reuses without).
 
     Finished work is kept in ``.NAME.cache`` beside ``out`` (each estimate's a and summary, each seed's result,
     checked against the problem and solver settings): a run killed or interrupted goes on from there when run
@@ -263,7 +274,7 @@ def run_reuse(
             test_cfg = apply_overrides(test_cfg, list(reuse_overrides))
             averaged_cfg = replace(test_cfg, solver=replace(test_cfg.solver, stop="averaged"))
             problem = build_problem(test_cfg)
-            a_star, estimates, starts = {}, {}, {}
+            a_star, estimates, starts, samples = {}, {}, {}, {}
             dims = (problem.n, problem.r, problem.dynamics.state_dim, problem.dynamics.control_dim)
             for n in sizes:
                 cfg = with_agents(base, n, seed=seed)
@@ -275,29 +286,36 @@ def run_reuse(
                 if hit is None:
                     _log(quiet, f"reuse: seed {seed}: estimating a with N = {n}")
                     _, sol, summary = solve_config(cfg, exact=False)
-                    hit = (sol.a, _clean(summary), FittedStart.fit(sol.x0, sol.theta))
+                    sample = (np.asarray(sol.x0)[:DEFAULT_SAMPLE], np.asarray(sol.theta)[:DEFAULT_SAMPLE])
+                    hit = (sol.a, _clean(summary), FittedStart.fit(sol.x0, sol.theta), sample)
                     cache.save(key, tag, *hit)
                 else:
                     _log(quiet, f"reuse: seed {seed}: the estimate with N = {n} from the cache")
-                a_star[n], summary, starts[n] = hit
+                a_star[n], summary, starts[n], samples[n] = hit
                 if reuse_start == "initial":
                     starts[n] = None
                 a_store[f"a_seed{seed}_N{n}"] = a_star[n]
                 estimates[n] = {"converged": summary["converged"], "outer_iterations": summary["outer_iterations"]}
                 w.json(f"{key}.json", summary)
             fitted = [arr for n in sizes if starts[n] is not None for arr in starts[n].arrays().values()]
-            tag = _fingerprint(test_cfg, *(a_star[n] for n in sizes), *fitted)
+            # the reuses' preconditioners are functions of their estimates' solved agents (and the settings)
+            curvature = [arr for n in sizes for arr in samples[n]] if wants_preconditioner(test_cfg) else []
+            tag = _fingerprint(test_cfg, *(a_star[n] for n in sizes), *fitted, *curvature)
             result = cache.load_json(f"seed{seed}", tag)
             if result is None or (seed == seeds[0] and cache.load_arrays(f"trajectories-seed{seed}", tag) is None):
                 x0 = problem.initial.sample(test_agents, test_seed)
-                z, z_avg, passes, passes_avg, worst = {}, {}, {}, {}, {}
+                z, z_avg, passes, passes_avg, worst, labels = {}, {}, {}, {}, {}, {}
                 programs: dict = {}  # the seed's reuses share one problem and swarm: each program compiles once
                 for n in sizes:
                     _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
-                    sol = reuse(problem, a_star[n], x0, test_cfg, start=starts[n], programs=programs)
+                    pre = curvature_preconditioner(test_cfg, problem, *samples[n], a_star[n])
+                    labels[n] = {"kind": "none"} if pre is None else pre.describe()  # (its time apart)
+                    sol = reuse(problem, a_star[n], x0, test_cfg, start=starts[n], programs=programs, precondition=pre)
                     z[n], passes[n] = sol.states, sol.outer_iterations
                     worst[n] = sol.final["worst_agent_grad_norm"]
-                    sol_avg = reuse(problem, a_star[n], x0, averaged_cfg, start=starts[n], programs=programs)
+                    sol_avg = reuse(
+                        problem, a_star[n], x0, averaged_cfg, start=starts[n], programs=programs, precondition=pre
+                    )
                     z_avg[n], passes_avg[n] = sol_avg.states, sol_avg.outer_iterations
 
                 def rel(x, y):
@@ -313,6 +331,7 @@ def run_reuse(
                     "reuse_passes": [passes[n] for n in sizes],
                     "reuse_passes_averaged": [passes_avg[n] for n in sizes],
                     "reuse_worst_agent_grad_norm": [worst[n] for n in sizes],
+                    "reuse_precondition": [labels[n] for n in sizes],
                 }
                 cache.save_json(f"seed{seed}", tag, result)
                 if seed == seeds[0]:
@@ -341,6 +360,7 @@ def run_reuse(
             "reuse_overrides": list(reuse_overrides),
             "reuse_primal": test_cfg.solver.primal_name(reuse=True),
             "reuse_start": reuse_start,
+            "reuse_precondition": test_cfg.solver.precondition,
             "per_seed": per_seed,
             **stats,
             "reference_averaged_vs_agents": float(np.mean([s["reference_averaged_vs_agents"] for s in per_seed])),
@@ -373,7 +393,9 @@ def _fingerprint(cfg: RunConfig, *arrays: np.ndarray) -> str:
 
     solvers = [build_solver(cfg.solver, reuse=r).settings() for r in (False, True)]
     h = hashlib.sha256(build_problem(cfg).fingerprint().encode())
-    h.update(json.dumps([*_clean(solvers), cfg.solver.precision, cfg.problem.agents], sort_keys=True).encode())
+    settings = [*_clean(solvers), cfg.solver.precision, cfg.problem.agents]
+    settings += [cfg.solver.precondition, cfg.solver.precondition_floor]  # a reuse's L-BFGS preconditioner
+    h.update(json.dumps(settings, sort_keys=True).encode())
     for arr in arrays:
         h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
     return h.hexdigest()
@@ -392,26 +414,32 @@ class _Cache:
         except (OSError, ValueError):
             return None
 
-    def save(self, name: str, tag: str, a: np.ndarray, summary: dict, start: FittedStart) -> None:
-        """An estimate: its a, its summary and the warm start fitted to its solved agents."""
+    def save(
+        self, name: str, tag: str, a: np.ndarray, summary: dict, start: FittedStart, sample: tuple[np.ndarray, ...]
+    ) -> None:
+        """An estimate: its a, its summary, the warm start fitted to its solved agents and the initial states and
+        controls of its first solved agents (``sample``: what its reuses' preconditioner is computed from)."""
         self.folder.mkdir(parents=True, exist_ok=True)
         _io.write_json(self.folder / f"{name}.json", {"tag": tag, "summary": summary, "start": start.describe()})
         arrays = {"a": a} | {f"start_{k}": arr for k, arr in start.arrays().items()}
-        _io.write_npz(self.folder / f"{name}.npz", arrays, {"format": "mfcx.reuse-cache", "version": 2, "tag": tag})
+        arrays |= {"sample_x0": sample[0], "sample_theta": sample[1]}
+        _io.write_npz(self.folder / f"{name}.npz", arrays, {"format": "mfcx.reuse-cache", "version": 3, "tag": tag})
 
-    def load(self, name: str, tag: str, dims: tuple[int, int, int, int]) -> tuple[np.ndarray, dict, FittedStart] | None:
-        """An estimate saved by :meth:`save` (None: none, another tag, or an earlier release's, without its start);
-        ``dims``: (n, r, d, q)."""
+    def load(self, name: str, tag: str, dims: tuple[int, int, int, int]) -> tuple | None:
+        """An estimate saved by :meth:`save`: (a, summary, start, sample); None: none, another tag, or an earlier
+        release's (without its start or its sample); ``dims``: (n, r, d, q)."""
         entry = self.load_json(name, tag, key=None)
         meta = self._meta(name) or {}
-        if entry is None or meta.get("tag") != tag or meta.get("version") != 2:
+        if entry is None or meta.get("tag") != tag or meta.get("version") != 3:
             return None
         n, r, d, q = dims
         schema = {"a": ((n, r), "f"), "start_mean": ((d,), "f"), "start_scale": ((d,), "f")}
         schema["start_coef"] = ((d + 1, n * q), "f")
-        arrays, _ = _io.read_npz(self.folder / f"{name}.npz", "mfcx.reuse-cache", schema, versions=(2,))
-        start = FittedStart.from_arrays({k[len("start_") :]: arrays[k] for k in schema if k != "a"}, entry["start"])
-        return arrays["a"], entry["summary"], start
+        schema |= {"sample_x0": (("m", d), "f"), "sample_theta": (("m", n, q), "f")}
+        arrays, _ = _io.read_npz(self.folder / f"{name}.npz", "mfcx.reuse-cache", schema, versions=(3,))
+        fitted = {k[len("start_") :]: arrays[k] for k in schema if k.startswith("start_")}
+        start = FittedStart.from_arrays(fitted, entry["start"])
+        return arrays["a"], entry["summary"], start, (arrays["sample_x0"], arrays["sample_theta"])
 
     def save_json(self, name: str, tag: str, data: dict) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)

@@ -80,17 +80,31 @@ def solver_for(cfg: RunConfig, *, reuse: bool = False, precondition: Preconditio
 
 
 def source_preconditioner(cfg: RunConfig, run: Path, problem: Problem, a: np.ndarray) -> Preconditioner | None:
-    """A reuse's L-BFGS preconditioner (``solver.precondition = "auto"``): the mean curvature of the source run's
-    solved agents at its ``a`` (:func:`mfcx.mean_curvature`); None with ``"none"``, for a primal solver without
-    L-BFGS, a run without ``solution.npz`` or controls too many for a dense matrix."""
-    solver = build_solver(cfg.solver, reuse=True)
-    if cfg.solver.precondition == "none" or not takes_preconditioner(solver.primal):
-        return None
+    """A reuse's L-BFGS preconditioner from the source run's solved agents (``solution.npz``) at its ``a``
+    (:func:`curvature_preconditioner`); None for a run without ``solution.npz``."""
     path = Path(run) / "solution.npz"
-    if not path.is_file():
+    if not path.is_file() or not wants_preconditioner(cfg):
         return None
     arrays, _ = rd.load_solution(path)
-    return mean_curvature(problem, arrays["x0"], arrays["theta"], a, floor=cfg.solver.precondition_floor)
+    return curvature_preconditioner(cfg, problem, arrays["x0"], arrays["theta"], a)
+
+
+def wants_preconditioner(cfg: RunConfig) -> bool:
+    """Whether a reuse of ``cfg`` is preconditioned: ``solver.precondition = "auto"`` and its primal solver runs
+    L-BFGS."""
+    return cfg.solver.precondition != "none" and takes_preconditioner(build_solver(cfg.solver, reuse=True).primal)
+
+
+def curvature_preconditioner(
+    cfg: RunConfig, problem: Problem, x0: np.ndarray, theta: np.ndarray, a: np.ndarray
+) -> Preconditioner | None:
+    """A reuse's L-BFGS preconditioner (``solver.precondition = "auto"``): the mean curvature of solved agents
+    (initial states ``x0``, controls ``theta``: the first :data:`mfcx.primal._precondition.DEFAULT_SAMPLE` are used)
+    at the prices ``a`` they were solved against (:func:`mfcx.mean_curvature`); None with ``"none"``, for a primal
+    solver without L-BFGS or controls too many for a dense matrix."""
+    if not wants_preconditioner(cfg):
+        return None
+    return mean_curvature(problem, x0, theta, a, floor=cfg.solver.precondition_floor)
 
 
 def resumed_preconditioner(out: Path) -> Preconditioner | None:
