@@ -202,8 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--reuse-set",
         action="append",
         metavar="KEY=VALUE",
-        help='reuse: a solver.* or backend.* key of the primal-only reuses, e.g. solver.primal="ilqr" (the '
-        "estimates keep the preset's solver)",
+        help='reuse: a solver.* or backend.* key of the primal-only reuses, e.g. solver.primal="ilqr" or '
+        "solver.precondition=\"none\" (each reuse's L-BFGS is preconditioned by its own estimate's solved agents by "
+        "default; the estimates keep the preset's solver)",
     )
     s.add_argument(
         "--reuse-start",
