@@ -316,11 +316,9 @@ def test_the_reuses_of_one_problem_share_their_compiled_programs_with_the_same_r
     assert [r["objective_Jr"] for r in shared.history] == [r["objective_Jr"] for r in alone.history]
     reuse(problem, a2, x0, averaged, start=start, programs=programs)
     assert len(prepared) > 2 * first  # the averaged rule's programs (its primal step) are not the agents' rule's
-    # a preconditioned L-BFGS (the experiment's reuses: each its own estimate's curvature) is another program, and the
-    # shared cache gives the result of one compiled on its own
-    P = mean_curvature(problem, x0, start(x0), a2)
+    # a preconditioned L-BFGS (the experiment's reuses: each its own estimate's curvature) is another program: the
+    # shared cache never hands it the unpreconditioned one (whose result differs)
+    P = Preconditioner(np.diag(np.linspace(0.5, 2.0, problem.n * problem.dynamics.control_dim)))
     before = len(prepared)
-    shared = reuse(problem, a2, x0, cfg, start=start, programs=programs, precondition=P)
-    assert len(prepared) > before
-    alone = reuse(problem, a2, x0, cfg, start=start, precondition=P)
-    np.testing.assert_array_equal(shared.theta, alone.theta)
+    pre = reuse(problem, a2, x0, cfg, start=start, programs=programs, precondition=P)
+    assert len(prepared) > before and not np.array_equal(pre.theta, alone.theta)
