@@ -23,6 +23,7 @@ from ._kernels import GaussianKernel, InverseMultiquadricKernel
 from ._pipeline import (
     coupled_solve,
     curvature_preconditioner,
+    precondition_label,
     reuse,
     solve_config,
     solve_in_dir,
@@ -309,7 +310,7 @@ def run_reuse(
                 for n in sizes:
                     _log(quiet, f"reuse: seed {seed}: primal only for {test_agents} fresh agents with a*_{n}")
                     pre = curvature_preconditioner(test_cfg, problem, *samples[n], a_star[n])
-                    labels[n] = {"kind": "none"} if pre is None else pre.describe()  # (its time apart)
+                    labels[n] = precondition_label(pre, timed=False)  # a result compared across runs
                     sol = reuse(problem, a_star[n], x0, test_cfg, start=starts[n], programs=programs, precondition=pre)
                     z[n], passes[n] = sol.states, sol.outer_iterations
                     worst[n] = sol.final["worst_agent_grad_norm"]

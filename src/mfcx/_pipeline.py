@@ -114,11 +114,12 @@ def resumed_preconditioner(out: Path) -> Preconditioner | None:
     return rd.load_preconditioner(path) if path.is_file() else None
 
 
-def precondition_label(precondition: Preconditioner | None) -> dict:
-    """The summary's record of a reuse's L-BFGS preconditioner."""
+def precondition_label(precondition: Preconditioner | None, *, timed: bool = True) -> dict:
+    """The summary's record of a reuse's L-BFGS preconditioner (``timed``: with the seconds its Hessians took, when
+    computed here; without, a record that compares equal across runs)."""
     if precondition is None:
         return {"kind": "none"}
-    return precondition.describe() | ({"seconds": precondition.seconds} if precondition.seconds else {})
+    return precondition.describe() | ({"seconds": precondition.seconds} if timed and precondition.seconds else {})
 
 
 def stop_rule(solver: PrimalDual) -> dict:
