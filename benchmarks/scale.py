@@ -2,9 +2,12 @@
 
 Estimates a once (the quadrotor preset with ``--estimate-agents`` agents, the paper's reuse source), then runs
 ``mfcx reuse SRC --agents N --shard-agents S`` for each N of ``--sizes``, each in its own process (its peak
-resident memory is that process's, read by the parent from ``getrusage(RUSAGE_CHILDREN)`` of a one-child
-wrapper; with ``--backend ray`` the Ray workers' memory is not in it: said in the output). Every size runs the
-same streamed code path, to the per-agent stopping rule (the reuse default, quantile 0.99), in float32.
+resident memory: the largest process of its tree, read by the parent from ``getrusage(RUSAGE_CHILDREN)`` of a
+one-child wrapper). The whole process tree (with ``--backend ray``: the local cluster's workers, raylet and GCS,
+all started under the command) is read from ``/proc`` every second: each process's own high-water mark (VmHWM)
+and the sampled peak of the tree's summed resident memory (pages shared between processes, such as Ray's object
+store, counted in each). Every size runs the same streamed code path, to the per-agent stopping rule (the reuse
+default, quantile 0.99), in float32.
 
 Reported per N: wall time of the reuse (the summary's sum over shards, compilation included, and the whole
 command), passes, agents above tolerance, peak memory, time per agent; the log-log slope of the time against N
@@ -29,6 +32,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -41,18 +45,89 @@ WRAPPER = (
 TARGETS = {"1e5": {"seconds": 120, "gib": 4}, "1e6": {"seconds": 1200, "gib": 8}, "slope": 1.05}
 
 
-def _mfcx(*args: str) -> tuple[float, float]:
-    """``mfcx ARGS`` in a child process: (wall seconds, peak resident GiB)."""
+def _descendants(root: int) -> list[int]:
+    """``root`` and every process under it (from ``/proc/*/stat``'s parent ids)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):  # gone meanwhile
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    found, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        found.append(pid)
+        todo += children.get(pid, [])
+    return found
+
+
+def _memory_kib(pid: int) -> tuple[str, int, int] | None:
+    """(its command's first 40 characters, VmRSS, VmHWM in KiB) of a live process, or None."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return None
+    fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+    kib = lambda key: int(fields.get(key, "0 kB").split()[0])  # noqa: E731
+    return cmd[:40], kib("VmRSS"), kib("VmHWM")
+
+
+class TreeMemory:
+    """Polls a process tree every ``every`` seconds: each process's high-water mark, the summed RSS's peak."""
+
+    def __init__(self, root: int, every: float = 1.0):
+        self.root, self.every = root, every
+        self.hwm: dict[int, tuple[str, int]] = {}
+        self.sum_peak = 0
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.done.wait(self.every):
+            total = 0
+            for pid in _descendants(self.root)[1:]:  # not the wrapper itself
+                got = _memory_kib(pid)
+                if got:
+                    cmd, rss, hwm = got
+                    total += rss
+                    self.hwm[pid] = (cmd, max(hwm, self.hwm.get(pid, ("", 0))[1]))
+            self.sum_peak = max(self.sum_peak, total)
+
+    def stop(self) -> dict:
+        self.done.set()
+        self.thread.join()
+        gib = lambda kib: round(kib / 1024**2, 3)  # noqa: E731
+        workers = [h for cmd, h in self.hwm.values() if cmd.startswith("ray::_Shard")]  # the shards' actors
+        return {
+            "tree_rss_sampled_peak_gib": gib(self.sum_peak),
+            "shard_workers_hwm_gib": sorted((gib(h) for h in workers), reverse=True)[:8],
+            "processes_hwm_gib": {
+                f"{pid} {cmd}": gib(h) for pid, (cmd, h) in sorted(self.hwm.items(), key=lambda kv: -kv[1][1])[:6]
+            },
+        }
+
+
+def _mfcx(*args: str) -> tuple[float, float, dict]:
+    """``mfcx ARGS`` in a child process: (wall seconds, peak resident GiB of its largest process, its tree's
+    memory as :class:`TreeMemory` read it)."""
     t0 = time.perf_counter()
-    res = subprocess.run(
+    proc = subprocess.Popen(
         [sys.executable, "-c", WRAPPER, sys.executable, "-m", "mfcx.cli", *args],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
     )
+    tree = TreeMemory(proc.pid)
+    out, err = proc.communicate()
     wall = time.perf_counter() - t0
-    if res.returncode != 0:
-        raise SystemExit(f"mfcx {' '.join(args)} failed ({res.returncode}): {res.stderr.strip()[-2000:]}")
-    return wall, int(res.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss: KiB on Linux
+    memory = tree.stop()
+    if proc.returncode != 0:
+        raise SystemExit(f"mfcx {' '.join(args)} failed ({proc.returncode}): {err.strip()[-2000:]}")
+    return wall, int(out.strip().splitlines()[-1]) / 1024**2, memory  # ru_maxrss: KiB on Linux
 
 
 def log_slopes(rows: list[dict]) -> tuple[list[float], float | None]:
@@ -93,7 +168,7 @@ def main() -> int:
     src = work / f"estimate-{args.estimate_agents}"
     t_est = 0.0
     if not (src / "summary.json").is_file():
-        t_est, _ = _mfcx(
+        t_est, _, _ = _mfcx(
             "solve", "quadrotor", "--agents", str(args.estimate_agents), "--seed", "1", "--no-plots", "--no-exact",
             "--quiet", "--force", "--out", str(src),
         )  # fmt: skip
@@ -117,7 +192,7 @@ def main() -> int:
     runs += [tuple(int(float(x)) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
     for (n, shard), start in itertools.product(runs, starts):
         out = work / f"reuse-{n}-{shard}-{start}"
-        wall, gib = _mfcx(
+        wall, gib, tree = _mfcx(
             "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(shard),
             "--no-plots", "--quiet", "--force", "--out", str(out), "--start", start, *backend,
             *(x for item in args.set for x in ("--set", item)),
@@ -134,6 +209,7 @@ def main() -> int:
                 "compile_s": st["compile_time_s"],
                 "command_s": wall,
                 "peak_gib": gib,
+                "memory": tree,
                 "passes_max": st["passes_max"],
                 "passes_mean": st["passes_mean"],
                 "converged": s["converged"],
@@ -163,7 +239,7 @@ def main() -> int:
     predicted = {f"1e{k}": per_agent * 10**k for k in (5, 6)}
     result = {
         "machine": {"cpus": os.cpu_count(), "load_average_at_end": os.getloadavg()},
-        "backend": args.backend + (f" ({args.workers} workers; their memory is not in peak_gib)" if backend else ""),
+        "backend": args.backend + (f" ({args.workers} workers)" if backend else ""),
         "reuse_settings": args.set,
         "estimate": {"agents": args.estimate_agents, "seconds": t_est, "converged": est.get("converged")},
         "shard_agents": args.shard_agents,

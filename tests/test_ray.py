@@ -8,8 +8,10 @@ blocks, and so the partial sums and every iterate, are the same whatever holds t
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import gc
+import json
 import os
 import signal
 
@@ -284,3 +286,68 @@ def test_a_killed_driver_resumes_from_the_workers_shard_checkpoints(tmp_path):
     with np.load(tmp_path / "local" / "solution.npz") as a, np.load(out / "solution.npz") as b:
         for key in ("theta", "states", "a"):
             np.testing.assert_array_equal(a[key], b[key])
+
+
+# about 30 s on 2 cores (two streams of three shards, a worker's restart), by `pytest -m slow`; the default run keeps a
+# replacement's replay within one solve (above), and `python benchmarks/scale.py --backend ray` streams on workers
+@pytest.mark.slow
+def test_a_streamed_reuse_on_ray_prepares_each_program_once_and_survives_a_kill_in_a_later_shard(case, tmp_path):
+    """The shards of one size share their programs on the workers as on the local backend (a million agents: 40
+    shards of 25,000 each prepared them again, 150 s of 2,658). Truth: the same stream on ONE local device, to the
+    last bit, shard file by shard file; a worker killed in the second shard is replaced by one that prepares the kept programs
+    from the journal (the driver no longer holds the first shard's arrays) and gives the same bits. Once the
+    stream has let go of its programs, the workers forget them at the next flush (a solve's first placement)."""
+    from mfcx import _stream
+
+    problem, _, solver, local = case
+    reuse = dataclasses.replace(solver, outer=mfcx.Reuse(), stop="agents", max_outer=2, chunk=2)
+    backend = mfcx.RayBackend(workers=2)
+    args = (problem, local.a)
+    kw = {"shard_agents": 5, "sample": 4}
+    one = dataclasses.replace(reuse, backend=mfcx.LocalBackend(devices=1))  # the workers' one-device programs
+    ref, ref_summary = _stream.stream_reuse(*args, one, problem.initial, N_AGENTS, 1, tmp_path / "local", **kw)
+    prepares, firsts, killed, replaced = [], [], [], []
+    original = mfcx.RayBackend.prepare
+
+    def count(self, plan, *a, **k):
+        prepares.append(plan)
+        return original(self, plan, *a, **k)
+
+    def kill_in_shard_2(rec: dict) -> None:
+        firsts.append(rec["iteration"] == 1)
+        if sum(firsts) == 2 and not killed:  # the second shard's first pass: its programs are the first shard's
+            killed.append(backend.actor_pids()[1])
+            os.kill(killed[0], signal.SIGKILL)
+
+    on_ray = dataclasses.replace(reuse, backend=backend)
+    mp = pytest.MonkeyPatch()
+    mp.setattr(mfcx.RayBackend, "prepare", count)
+    try:
+        sol, summary = _stream.stream_reuse(
+            *args, on_ray, problem.initial, N_AGENTS, 1, tmp_path / "ray", callback=kill_in_shard_2,
+            on_shard=lambda entry: replaced.append(backend.replacements), **kw,
+        )  # fmt: skip
+    finally:
+        mp.undo()
+    assert killed and replaced == [0, 1, 0] and killed[0] not in backend.actor_pids()  # each shard: its own count
+    # shards of 5, 5 and 2 agents: one set of programs for the first two (3 blocks of 2: both workers), one for the
+    # last (1 block: one worker)
+    sizes = collections.Counter(prepares)
+    assert len(sizes) == 2 and len(set(sizes.values())) == 1, sizes
+    # the swarm's metrics: from the shards' sums (as on the local backend: the same numbers, to round-off)
+    assert summary.keys() == ref_summary.keys()
+    for key in ("objective_Jr", "mean_final_distance", "max_final_distance", "fraction_within_0_5"):
+        assert summary[key] == pytest.approx(ref_summary[key], rel=1e-12), key
+    dims = (problem.dynamics.state_dim, problem.n, problem.dynamics.control_dim)
+    index = json.loads((tmp_path / "local" / "agents" / "index.json").read_text())["shards"]
+    for entry in index:
+        mine = _stream.read_shard(tmp_path / "ray" / "agents", entry, dims)
+        theirs = _stream.read_shard(tmp_path / "local" / "agents", entry, dims)
+        assert_same_bits(mine["theta"], theirs["theta"], err_msg=entry["file"])
+    assert_same_bits(sol.theta, ref.theta)
+    held = backend.worker_programs()
+    assert len(held[0]) == len(prepares)  # both sizes' programs, each once
+    del sol, ref
+    gc.collect()
+    backend.session.flush()  # what the next solve does first
+    assert backend.worker_programs() == [[], []]  # the stream let go of its programs: the workers forgot them

@@ -309,7 +309,8 @@ class PrimalDual:
                 ``"interrupted"``) after a final checkpoint.
             programs: a cache of the per-agent programs (a dict, empty at first) that later solves of the SAME
                 problem object, swarm size and primal settings take instead of tracing and compiling them again
-                (a stage that goes on after a check of the expansion); used with :class:`mfcx.LocalBackend` only,
+                (a stage that goes on after a check of the expansion, a streamed reuse's next shard); with the backends whose
+                runs outlive a solve (``Backend.programs_outlive_solve``: local and Ray),
                 emptied when another problem comes.
 
         A solve that reaches ``max_outer`` unconverged returns the iterate with the lowest J_r it saw, with the
@@ -387,7 +388,7 @@ class PrimalDual:
         start = None
         if outer.may_restart:  # the controls a restart goes back to (theta itself is never donated)
             start = theta if resume is None else be.place(plan, np.asarray(resume.start), dtype)
-        reuse_programs = programs is not None and isinstance(be, LocalBackend)
+        reuse_programs = programs is not None and be.programs_outlive_solve
         if reuse_programs and programs.get("problem") is not problem:
             programs.clear()  # the compiled programs of another problem (e.g. before a refit) are let go
             programs["problem"] = problem

@@ -32,6 +32,7 @@ class LocalBackend(Backend):
     """
 
     devices: int | None = None
+    programs_outlive_solve = True  # a run is a compiled program over the devices' blocks, holding no state
 
     def __post_init__(self) -> None:
         d = self.devices

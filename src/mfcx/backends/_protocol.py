@@ -33,6 +33,10 @@ class BackendUnavailable(ValueError):
 class Backend(abc.ABC):
     """Places agents, maps a per-agent function over them, returns partial sums, gathers results."""
 
+    #: whether a prepared run may be kept and run again by a later solve of the same shapes, on arrays placed
+    #: after it was prepared (``PrimalDual.solve``'s ``programs`` cache: a streamed reuse's shards, a refit's stages)
+    programs_outlive_solve: bool = False
+
     @abc.abstractmethod
     def place(self, plan: BlockPlan, tree: object, dtype=None) -> object:
         """A pytree of per-agent arrays (leaves (N, ...)) -> the backend's resident blocks of it."""

@@ -74,6 +74,10 @@ class _Shard:
     def pid(self) -> int:
         return os.getpid()
 
+    def program_ids(self) -> list[int]:
+        """The ids of the compiled programs this worker holds."""
+        return sorted(self.programs)
+
     def jax_settings(self) -> dict:
         """What this worker's JAX was set to (precision, compilation cache): for a check against the driver's."""
         import jax
@@ -90,9 +94,11 @@ class _Shard:
         for key, value in items.items():
             self.arrays[key] = jax.device_put(value)
 
-    def free(self, keys: list) -> None:
+    def free(self, keys: list, programs: list = ()) -> None:
         for key in keys:
             self.arrays.pop(key, None)
+        for pid in programs:  # programs the driver no longer holds (another problem's, after a refit)
+            self.programs.pop(pid, None)
 
     def _resolve(self, keys: object) -> object:
         """Resident arrays by key; a shape spec (a program prepared again in a replacement) stands for itself."""
@@ -190,13 +196,16 @@ class _Session:
     max_replacements: int
     actors: list = field(default_factory=list)
     x64: bool = False
-    # in order: ("put", key, parts) | ("prepare", args_of) | ("run", args_of) | ("free", keys)
+    # in order: ("put", key, parts) | ("prepare", args_of, pid) | ("run", args_of) | ("free", keys) | ("load", args_of)
     journal: list = field(default_factory=list)
     live: set = field(default_factory=set)  # keys the driver holds
     pending: list = field(default_factory=list)  # keys the driver let go of, to free in the actors
     replacements: int = 0
     cuts: int = 0  # journal cuts at checkpoints (see :meth:`cut`)
     consumed: set = field(default_factory=set)  # live keys whose buffers a program was given (donated): gone
+    generation: int = 0  # counts the times the actors lost their programs (started afresh): a program prepared
+    # before is prepared again at its next run
+    dropped: list = field(default_factory=list)  # programs the driver let go of, to forget in the actors
 
     def connect(self) -> None:
         try:
@@ -276,7 +285,8 @@ class _Session:
         for actor in self.actors:
             ray.kill(actor)
         self.actors, self.journal, self.pending, self.live = [], [], [], set()
-        self.consumed = set()
+        self.consumed, self.dropped = set(), []
+        self.generation += 1
 
     def resident(self, key: str) -> Resident:
         """The driver's handle of ``key``: when it is garbage, the key is freed in the actors (at the next call)."""
@@ -292,17 +302,27 @@ class _Session:
         self.pending.append(key)
 
     def flush(self) -> None:
-        """Frees in the actors the keys the driver let go of; with nothing live the journal starts afresh."""
+        """Frees in the actors the keys the driver let go of. With nothing live the journal starts afresh from the
+        programs the driver still holds (a later solve of the same shapes runs them: a streamed reuse's next shard),
+        and the actors forget the programs it let go of."""
         if not self.pending:
             return
         keys, self.pending = list(self.pending), []
         self.live.difference_update(keys)
         self.consumed.difference_update(keys)
-        if not self.live:  # nothing a replacement would need: a new journal (and a new solve's replacements)
-            self.journal, self.replacements = [], 0
+        if not self.live:  # nothing a replacement would need but the programs: a new journal and solve
+            gone, self.dropped = set(self.dropped), []
+            self.journal = [e for e in self.journal if e[0] == "prepare" and e[2] not in gone]
+            self.replacements = 0
+            self.call_all("free", lambda i: (keys, sorted(gone)), journaled=False)
         else:
             self.journal.append(("free", keys))
-        self.call_all("free", lambda i: (keys,), journaled=bool(self.live))
+            self.call_all("free", lambda i: (keys,), journaled=True)
+
+    def drop_program(self, pid: int) -> None:
+        """The driver no longer holds program ``pid``: forgotten in the actors when the journal next starts afresh
+        (until then a replacement may replay its runs)."""
+        self.dropped.append(pid)
 
     def cut(self, folder: str, entries: list[dict], keys: dict, layout: list[tuple[int, int]]) -> None:
         """The journal after a checkpoint whose shard files (``entries``, shard by shard) hold the resident arrays
@@ -341,18 +361,19 @@ class _Session:
                 out.append(ray.get(getattr(self.actors[i], method).remote(*args_of(i))))
         return out
 
+    def lose(self, i: int) -> None:
+        """Shard ``i``'s actor is gone for good: the solve ends, and a later one starts afresh (a new actor, its
+        programs prepared again)."""
+        self.actors[i], self.journal, self.live, self.pending, self.consumed = None, [], set(), [], set()
+        self.dropped = []
+        self.generation += 1
+
     def replace(self, i: int, journal: list) -> None:
         """A new actor for shard ``i``, brought to the state of the one that died by replaying ``journal``."""
         import ray
 
         if self.replacements >= self.max_replacements:
-            self.actors[i], self.journal, self.live, self.pending, self.consumed = (
-                None,
-                [],
-                set(),
-                [],
-                set(),
-            )  # a later solve starts afresh
+            self.lose(i)  # a later solve starts afresh
             raise WorkerLost(
                 f"backend: the worker of shard {i} died and the {self.max_replacements} replacement(s) allowed are "
                 "used up; resume the run from its last checkpoint"
@@ -361,7 +382,7 @@ class _Session:
         try:
             actor = self._new_actor(i)
         except Exception as exc:
-            self.actors[i], self.journal, self.live, self.pending, self.consumed = None, [], set(), [], set()
+            self.lose(i)
             raise WorkerLost(f"backend: the worker of shard {i} died and could not be started again ({exc})") from None
         self.actors[i] = actor
         for kind, *payload in journal:
@@ -396,6 +417,9 @@ class RayBackend(Backend):
     address: str | None = None
     cpus_per_worker: float = 1.0
     max_replacements: int = 3
+    # a run names its program in the actors, which keep it while the driver holds the run (prepared again if the
+    # actors were started afresh in between; see _Session.flush)
+    programs_outlive_solve = True
 
     def __post_init__(self) -> None:
         w = self.workers
@@ -426,6 +450,10 @@ class RayBackend(Backend):
     def actor_pids(self) -> list[int]:
         """The process ids of the shards' actors (for tests that kill one)."""
         return self.session.call_all("pid", lambda i: (), journaled=False)
+
+    def worker_programs(self) -> list[list[int]]:
+        """The ids of the compiled programs each shard's actor holds (a streamed reuse's shards share theirs)."""
+        return self.session.call_all("program_ids", lambda i: (), journaled=False)
 
     def worker_settings(self) -> list[dict]:
         """Each shard's actor's JAX settings (precision, compilation cache): a local cluster's are the driver's."""
@@ -502,13 +530,19 @@ class RayBackend(Backend):
         def prepare_args(i):
             return (pid, fn_ref, n_args, donated, specs[i], shared0, counts[i], masks[i])
 
-        s.journal.append(("prepare", prepare_args))
+        s.journal.append(("prepare", prepare_args, pid))
         made = s.call_all("prepare", prepare_args)
         skeleton = made[0][0]
         specs[:] = [shapes for _, shapes in made]  # a replay prepares from the shapes: the keys may be gone
+        made_in = [s.generation]
 
         def run(args: tuple, shared: tuple):
             s.flush()
+            if made_in[0] != s.generation:  # the actors were started afresh since (a lost worker, other settings)
+                s.ensure(self, len(ranges))
+                s.journal.append(("prepare", prepare_args, pid))
+                s.call_all("prepare", prepare_args)
+                made_in[0] = s.generation
             out = uuid.uuid4().hex
             keys, values = _keys(args), _host(shared)
 
@@ -521,6 +555,7 @@ class RayBackend(Backend):
             kept = jax.tree.map(lambda j: s.resident(f"{out}:{j}"), skeleton)
             return kept, {k: np.concatenate([p[k] for p in partials]) for k in partials[0]}
 
+        weakref.finalize(run, s.drop_program, pid)  # a cached program is kept as long as its run (see flush)
         return run
 
 
