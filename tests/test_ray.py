@@ -351,3 +351,26 @@ def test_a_streamed_reuse_on_ray_prepares_each_program_once_and_survives_a_kill_
     gc.collect()
     backend.session.flush()  # what the next solve does first
     assert backend.worker_programs() == [[], []]  # the stream let go of its programs: the workers forgot them
+
+
+@pytest.mark.slow  # two small solves and two Ray worker starts (about 15 s), by `pytest -m slow`
+def test_a_kept_program_is_prepared_again_on_workers_started_afresh(case):
+    """A program kept by the driver (``PrimalDual.solve``'s cache) whose workers were replaced by new ones (other
+    settings, or a worker lost for good) is prepared in the new workers at its next run, not re-traced by the
+    driver. Truth: the first solve's result, which the second repeats."""
+    problem, x0, solver, _ = case
+    backend = mfcx.RayBackend(workers=2)
+    on_ray = dataclasses.replace(solver, backend=backend, max_outer=2)
+    programs: dict = {}
+    first = on_ray.solve(problem, x0, programs=programs)
+    backend.session.close_actors()  # new workers at the next placement: none of the kept programs
+    prepares = []
+    mp = pytest.MonkeyPatch()
+    mp.setattr(mfcx.RayBackend, "prepare", lambda self, *a, **k: prepares.append(a) or None)
+    try:
+        again = on_ray.solve(problem, x0, programs=programs)
+    finally:
+        mp.undo()
+    assert prepares == []  # every program came from the cache
+    _same(again, first)
+    assert all(backend.worker_programs())  # the new workers hold them
