@@ -309,9 +309,9 @@ class PrimalDual:
                 ``"interrupted"``) after a final checkpoint.
             programs: a cache of the per-agent programs (a dict, empty at first) that later solves of the SAME
                 problem object, swarm size and primal settings take instead of tracing and compiling them again
-                (a stage that goes on after a check of the expansion, a streamed reuse's next shard); with the backends whose
-                runs outlive a solve (``Backend.programs_outlive_solve``: local and Ray),
-                emptied when another problem comes.
+                (a stage that goes on after a check of the expansion, a streamed reuse's next shard); used with the
+                backends whose runs outlive a solve (``Backend.programs_outlive_solve``: local and Ray), emptied when
+                another problem comes.
 
         A solve that reaches ``max_outer`` unconverged returns the iterate with the lowest J_r it saw, with the
         prices that iterate answered (``final`` is that iterate's record plus ``"best_iteration"``, when it is not

@@ -284,8 +284,13 @@ class _Session:
 
         for actor in self.actors:
             ray.kill(actor)
-        self.actors, self.journal, self.pending, self.live = [], [], [], set()
-        self.consumed, self.dropped = set(), []
+        self.actors = []
+        self.start_afresh()
+
+    def start_afresh(self) -> None:
+        """The actors lost their state (killed, or one gone for good): nothing is placed, the journal is empty, and
+        every program is prepared again at its next run (a new generation)."""
+        self.journal, self.pending, self.live, self.consumed, self.dropped = [], [], set(), set(), []
         self.generation += 1
 
     def resident(self, key: str) -> Resident:
@@ -362,11 +367,9 @@ class _Session:
         return out
 
     def lose(self, i: int) -> None:
-        """Shard ``i``'s actor is gone for good: the solve ends, and a later one starts afresh (a new actor, its
-        programs prepared again)."""
-        self.actors[i], self.journal, self.live, self.pending, self.consumed = None, [], set(), [], set()
-        self.dropped = []
-        self.generation += 1
+        """Shard ``i``'s actor is gone for good: the solve ends, and a later one starts afresh (a new actor)."""
+        self.actors[i] = None
+        self.start_afresh()
 
     def replace(self, i: int, journal: list) -> None:
         """A new actor for shard ``i``, brought to the state of the one that died by replaying ``journal``."""
@@ -530,8 +533,11 @@ class RayBackend(Backend):
         def prepare_args(i):
             return (pid, fn_ref, n_args, donated, specs[i], shared0, counts[i], masks[i])
 
-        s.journal.append(("prepare", prepare_args, pid))
-        made = s.call_all("prepare", prepare_args)
+        def install() -> list:  # in every actor, journaled for a replacement
+            s.journal.append(("prepare", prepare_args, pid))
+            return s.call_all("prepare", prepare_args)
+
+        made = install()
         skeleton = made[0][0]
         specs[:] = [shapes for _, shapes in made]  # a replay prepares from the shapes: the keys may be gone
         made_in = [s.generation]
@@ -540,8 +546,7 @@ class RayBackend(Backend):
             s.flush()
             if made_in[0] != s.generation:  # the actors were started afresh since (a lost worker, other settings)
                 s.ensure(self, len(ranges))
-                s.journal.append(("prepare", prepare_args, pid))
-                s.call_all("prepare", prepare_args)
+                install()
                 made_in[0] = s.generation
             out = uuid.uuid4().hex
             keys, values = _keys(args), _host(shared)
