@@ -15,11 +15,13 @@ between consecutive sizes and over all of them; and what the largest measured ti
 and 1e6 agents (issue 11's targets: 1e5 in <= 2 min and <= 4 GB, 1e6 in <= 20 min and <= 8 GB, slope <= 1.05).
 
     python benchmarks/scale.py [--sizes 1000,10000] [--estimate-agents 100] [--shard-agents 25000]
-        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--start fitted,source,initial] [--out FILE]
+        [--backend local|ray] [--workers 2] [--set solver.primal=ilqr ...] [--start fitted,source,initial]
+        [--checkpoint-seconds 60,0] [--runs N:S,...] [--out FILE]
 
 ``--start``: the fresh agents' first controls (``mfcx reuse --start``), one reuse per size and start, the starts
 interleaved size by size so that their ratio is measured in the same run; the slopes and predictions are of the
-first start given.
+first start given. ``--checkpoint-seconds``: likewise, one reuse per value (``mfcx reuse --checkpoint-seconds``:
+how long a shard works before its checkpoint), crossed with the starts; two variants in all give their ratio.
 """
 
 from __future__ import annotations
@@ -157,11 +159,18 @@ def main() -> int:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a solver.* key for the reuses (repeatable)"
     )
     ap.add_argument("--start", default="fitted", help="comma-separated: fitted (the default), source, initial")
+    ap.add_argument(
+        "--checkpoint-seconds",
+        default="",
+        help="comma-separated `mfcx reuse --checkpoint-seconds` values, each a variant (default: the command's)",
+    )
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "scale.json"))
     args = ap.parse_args()
     starts = args.start.split(",")
     if not starts or any(x not in ("fitted", "source", "initial") for x in starts):
         ap.error(f"--start: expected fitted, source or initial, got {args.start!r}")
+    waits = [float(x) for x in args.checkpoint_seconds.split(",") if x] or [None]
+    variants = list(itertools.product(starts, waits))  # (start, checkpoint seconds), interleaved size by size
     sizes = [int(float(x)) for x in args.sizes.split(",")]
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="mfcx-scale-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -190,12 +199,13 @@ def main() -> int:
     rows = []
     runs = [(n, args.shard_agents) for n in sizes]
     runs += [tuple(int(float(x)) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
-    for (n, shard), start in itertools.product(runs, starts):
-        out = work / f"reuse-{n}-{shard}-{start}"
+    for (n, shard), (start, wait) in itertools.product(runs, variants):
+        out = work / f"reuse-{n}-{shard}-{start}-{wait}"
         wall, gib, tree = _mfcx(
             "reuse", str(src), "--agents", str(n), "--seed", "2", "--shard-agents", str(shard),
             "--no-plots", "--quiet", "--force", "--out", str(out), "--start", start, *backend,
             *(x for item in args.set for x in ("--set", item)),
+            *(("--checkpoint-seconds", str(wait)) if wait is not None else ()),
         )  # fmt: skip
         s = json.loads((out / "summary.json").read_text())
         st = s["streamed"]
@@ -203,6 +213,7 @@ def main() -> int:
             {
                 "agents": n,
                 "start": start,
+                "checkpoint_seconds": wait,
                 "shard_agents": shard,
                 "shards": st["shards"],
                 "reuse_s": st["wall_time_s"],
@@ -221,19 +232,20 @@ def main() -> int:
             }
         )
         print(json.dumps(rows[-1]), flush=True)
-    first = [r for r in rows if r["start"] == starts[0]][: len(sizes)]  # one shard size and start: time against N
+    first = rows[:: len(variants)][: len(sizes)]  # one shard size and the first variant: time against N
     slopes, overall = log_slopes(first)
     per_agent = first[-1]["reuse_s"] / first[-1]["agents"]
+    label = lambda start, wait: start if len(waits) == 1 else f"{start}_wait{wait:g}"  # noqa: E731
     ratios = (
         [
             {
                 "agents": r["agents"],
                 "shard_agents": r["shard_agents"],
-                f"{starts[1]}_over_{starts[0]}": o["reuse_s"] / r["reuse_s"],
+                f"{label(*variants[1])}_over_{label(*variants[0])}": o["reuse_s"] / r["reuse_s"],
             }
-            for r, o in zip(rows[:: len(starts)], rows[1 :: len(starts)], strict=True)
+            for r, o in zip(rows[:: len(variants)], rows[1 :: len(variants)], strict=True)
         ]
-        if len(starts) == 2
+        if len(variants) == 2
         else []
     )
     predicted = {f"1e{k}": per_agent * 10**k for k in (5, 6)}
@@ -246,6 +258,7 @@ def main() -> int:
         "max_passes": args.max_passes,
         "rows": rows,
         "starts": starts,
+        "checkpoint_seconds": waits,
         "time_ratios": ratios,
         "slopes": slopes,
         "slope_overall": overall,

@@ -446,6 +446,28 @@ def test_unconverged_agents_are_counted_against_an_independent_gradient():
     assert 0 < sol.final["unconverged_agents"] <= 12
 
 
+def test_a_checkpoint_due_by_count_waits_for_its_seconds_since_the_last_write(tmp_path):
+    now = [100.0]
+    ck = mfcx.Checkpointer(tmp_path / "ck.npz", every=2, min_seconds=10.0, clock=lambda: now[0])
+    state = mfcx.Snapshot(
+        iteration=2, theta=np.zeros((3, 2, 1)), a=np.zeros((2, 1)), primal=(), outer=(), x0_digest="0" * 64
+    )
+    now[0] = 105.0
+    assert not ck.due(2) and not ck.due(3)  # 5 s since it was made
+    now[0] = 110.0
+    assert ck.due(2) and not ck.due(3)  # 10 s: every 2nd iteration again
+    ck.write(state)
+    assert (tmp_path / "ck.npz").is_file()
+    now[0] = 119.0
+    assert not ck.due(4)  # 9 s since the write
+    now[0] = 120.5
+    assert ck.due(4)
+    assert all(mfcx.Checkpointer(tmp_path / "b.npz", every=2).due(i) for i in (2, 4, 6))  # 0 s: by count alone
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="checkpoint_seconds"):
+            mfcx.Checkpointer(tmp_path / "c.npz", min_seconds=bad)
+
+
 def test_time_left_follows_a_geometric_decrease():
     # criteria halving every iteration from 64 x tol: log2(ratio) iterations are left
     hist = [{"primal_grad_norm": 0.5 * 64 / 2**i, "dual_residual": 0.1, "mfc_grad_norm": 0.1} for i in range(5)]

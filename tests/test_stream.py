@@ -148,6 +148,28 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
             )
 
 
+def test_a_shards_checkpoint_waits_for_its_seconds_and_changes_no_iterate(tmp_path, case):
+    # each pass's callback comes before that pass's checkpoint: it sees the checkpoints of the earlier passes
+    problem, a, solver, start = case
+    seen: dict[str, list[bool]] = {"every": [], "late": []}
+
+    def watch(name):
+        return lambda rec: seen[name].append((tmp_path / name / "agents" / "current.npz").is_file())
+
+    with jax.enable_x64(True):
+        every, every_summary = _stream_into(
+            tmp_path / "every", problem, a, solver, start=start, checkpoint_every=1, checkpoint_seconds=0,
+            callback=watch("every"),
+        )  # fmt: skip
+        late, late_summary = _stream_into(
+            tmp_path / "late", problem, a, solver, start=start, checkpoint_every=1, callback=watch("late")
+        )  # the default 60 s: the toy shards end first
+    assert len(seen["every"]) == len(seen["late"]) > 3
+    assert any(seen["every"]) and not any(seen["late"])
+    np.testing.assert_array_equal(every.theta, late.theta)
+    assert every_summary == late_summary | {"streamed": every_summary["streamed"]}
+
+
 def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
     out = tmp_path / "streamed"
     res = run_mfcx(
@@ -180,3 +202,7 @@ def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
     assert again["objective_Jr"] == summary["objective_Jr"] and again["start"] == summary["start"]
     bad = run_mfcx("reuse", str(toy_quad_run), "--agents", "9", "--shard-agents", "0", "--out", str(tmp_path / "b"))
     assert bad.returncode == 2 and "--shard-agents" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    for flags in (("--shard-agents", "4", "--checkpoint-seconds", "-1"), ("--checkpoint-seconds", "5")):
+        bad = run_mfcx("reuse", str(toy_quad_run), "--agents", "9", *flags, "--out", str(tmp_path / "c"))
+        assert bad.returncode == 2 and "--checkpoint-seconds" in bad.stderr, bad.stderr
+        assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "c").exists()

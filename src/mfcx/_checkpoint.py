@@ -28,6 +28,7 @@ import itertools
 import json
 import re
 import shutil
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -352,6 +353,11 @@ class Checkpointer:
         every: write after every ``every``-th outer iteration (and always when the solve stops early).
         problem_fingerprint, settings: recorded in the file and checked on resume.
         on_write: called with the iteration after each write (progress and logs).
+        min_seconds: an ``every``-th iteration writes only once at least this many seconds (of ``clock``) have
+            passed since the checkpointer was made or last wrote (0: always). A stop, and the budget's last
+            iteration, write regardless. A streamed reuse's shards use it: their checkpoint is the solver state
+            of every agent (32 KB a quadrotor), whose write cost as much as the passes it would save.
+        clock: the time source of ``min_seconds`` (monotonic seconds).
     """
 
     path: Path
@@ -360,12 +366,19 @@ class Checkpointer:
     settings: str = ""
     on_write: Callable[[int], None] | None = None
     identity_gaps: tuple[str, ...] = ()
+    min_seconds: float = 0.0
+    clock: Callable[[], float] = time.monotonic
+    _last_write: list[float] = field(default_factory=list, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         v.positive_int("checkpoint_every", self.every)
+        v.nonnegative("checkpoint_seconds", self.min_seconds)
+        self._last_write.append(self.clock())
 
     @classmethod
-    def for_solve(cls, path: str | Path, problem, solver, every: int = 5, on_write=None) -> Checkpointer:
+    def for_solve(
+        cls, path: str | Path, problem, solver, every: int = 5, on_write=None, min_seconds: float = 0.0
+    ) -> Checkpointer:
         """The checkpointer of ``solver.solve(problem, ...)`` (a :class:`mfcx.PrimalDual`): fingerprints filled in."""
         return cls(
             Path(path),
@@ -374,13 +387,15 @@ class Checkpointer:
             settings=settings_fingerprint(solver.settings()),
             on_write=on_write,
             identity_gaps=tuple(problem.identity_gaps()),
+            min_seconds=min_seconds,
         )
 
     def due(self, iteration: int) -> bool:
-        return iteration % self.every == 0
+        return iteration % self.every == 0 and self.clock() - self._last_write[0] >= self.min_seconds
 
     def write(self, state: Snapshot) -> None:
         save(self.path, state, problem_fingerprint=self.problem_fingerprint, settings=self.settings)
+        self._last_write[0] = self.clock()
         if self.on_write is not None:
             self.on_write(state.iteration)
 

@@ -57,6 +57,10 @@ INDEX_FORMAT = "mfcx.agents-index"
 DEFAULT_SHARD_AGENTS = 25_000  # ~0.3 GB of solver state for the quadrotor in float32
 DEFAULT_SAMPLE = 5_000  # agents kept for the pairwise metrics, the figures and the viewer
 MEASURE_CHUNK = 2_048  # agents per batch when a shard's partial sums are measured
+# a shard's checkpoint (every K passes) waits for this much of its work: it holds every agent's solver state
+# (25,000 quadrotors: 800 MB, about 2.4 s to write and remove, 7 % of a shard), and a shard that ends sooner loses
+# no more than this on a crash (the finished shards are in the index)
+SHARD_CHECKPOINT_SECONDS = 60.0
 
 
 @dataclass(frozen=True)
@@ -245,6 +249,7 @@ def stream_reuse(
     should_stop: Callable[[], bool] | None = None,
     callback: Callable[[dict], None] | None = None,
     checkpoint_every: int = 5,
+    checkpoint_seconds: float = SHARD_CHECKPOINT_SECONDS,
     start: FittedStart | None = None,
     learn_start: bool = True,
 ) -> tuple[Solution | None, dict]:
@@ -254,8 +259,10 @@ def stream_reuse(
 
     ``on_shard`` gets each finished shard's index entry; ``should_stop`` is polled after every pass and between
     shards (True: stop there, the summary says ``"interrupted"``); the shard in progress is checkpointed every
-    ``checkpoint_every`` passes (``agents/current.npz``, per shard like every checkpoint), so a stop or a kill in
-    the middle of a shard loses at most that many passes. ``callback`` gets every pass's record of a shard.
+    ``checkpoint_every`` passes once ``checkpoint_seconds`` of its work have passed since its start or its last
+    checkpoint (``agents/current.npz``, per shard like every checkpoint; a stop always writes it), so a kill in the
+    middle of a shard loses about the longer of that many passes and that many seconds of its work. ``callback``
+    gets every pass's record of a shard.
     ``start``: the agents' first controls fitted to solved agents (:class:`mfcx.FittedStart`; None: the problem's
     start controls); with ``learn_start`` the shards after the first start from the map of the same kind (and
     ridge) fitted to the first shard's solved agents, else every shard from ``start``.
@@ -293,7 +300,9 @@ def stream_reuse(
         first, last = plan.range(k)
         x0 = shard_states(initial, plan, seed, k)
         t0 = time.perf_counter()
-        ck = Checkpointer.for_solve(folder / CURRENT, problem, solver, every=checkpoint_every)
+        ck = Checkpointer.for_solve(
+            folder / CURRENT, problem, solver, every=checkpoint_every, min_seconds=checkpoint_seconds
+        )
         resume = _shard_resume(ck, solver, problem, x0)
         warm = start_of(k)
         theta0 = None if resume is not None or warm is None else warm(x0)

@@ -135,6 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--sample", type=int, metavar="K", help="streamed: agents kept for pairwise metrics and figures (5,000)"
     )
     s.add_argument(
+        "--checkpoint-seconds",
+        type=float,
+        metavar="S",
+        help="streamed: a shard's checkpoint (every K passes, --checkpoint-every) waits for S seconds of its work "
+        "since its start or its last checkpoint (60; 0: every K passes)",
+    )
+    s.add_argument(
         "--start",
         choices=("fitted", "source", "initial"),
         default=None,

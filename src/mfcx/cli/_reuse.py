@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -56,6 +57,9 @@ def cmd_reuse(args: argparse.Namespace) -> int:
         value = getattr(args, flag)
         if value is not None and value < 1:
             raise UsageError(f"--{flag.replace('_', '-')}: expected a positive integer, got {value}")
+    seconds = args.checkpoint_seconds
+    if seconds is not None and not (math.isfinite(seconds) and seconds >= 0):
+        raise UsageError(f"--checkpoint-seconds: expected a number of seconds >= 0, got {seconds}")
     streamed = None
     if args.resume:
         if args.run_dir is not None or args.agents is not None or args.seed is not None or args.x0 is not None:
@@ -116,6 +120,10 @@ def cmd_reuse(args: argparse.Namespace) -> int:
         }
     elif args.sample is not None and not args.resume:
         raise UsageError(f"--sample: only for a streamed reuse (--shard-agents, or more than {STREAM_ABOVE} agents)")
+    if streamed is None and seconds is not None:
+        raise UsageError(
+            f"--checkpoint-seconds: only for a streamed reuse (--shard-agents, or more than {STREAM_ABOVE} agents)"
+        )
     if streamed is not None:
         from ._stream import run_streamed
 

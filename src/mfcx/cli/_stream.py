@@ -41,7 +41,7 @@ def run_streamed(
     )
     from .._presets import build_backend
     from .._progress import Progress, RunLog
-    from .._stream import stream_reuse
+    from .._stream import SHARD_CHECKPOINT_SECONDS, stream_reuse
     from ..backends import WorkerLost
 
     cfg = _with_backend(cfg, args)
@@ -89,6 +89,7 @@ def run_streamed(
         stop = GracefulStop(
             on_signal=lambda name: progress.note(f"{name}: stopping after the current pass (again to abort)")
         )
+        shard_checkpoint_s = SHARD_CHECKPOINT_SECONDS if args.checkpoint_seconds is None else args.checkpoint_seconds
         with stop:
             try:
                 sol, whole = stream_reuse(
@@ -104,6 +105,7 @@ def run_streamed(
                     on_shard=on_shard,
                     should_stop=stop,
                     checkpoint_every=args.checkpoint_every,
+                    checkpoint_seconds=shard_checkpoint_s,
                     start=start,
                     learn_start=bool(streamed.get("learn_start", False)),  # a reuse of an earlier release: False
                 )
