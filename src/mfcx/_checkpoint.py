@@ -356,7 +356,7 @@ class Checkpointer:
         min_seconds: an ``every``-th iteration writes only once at least this many seconds (of ``clock``) have
             passed since the checkpointer was made or last wrote (0: always). A stop, and the budget's last
             iteration, write regardless. A streamed reuse's shards use it: their checkpoint is the solver state
-            of every agent (32 KB a quadrotor), whose write cost as much as the passes it would save.
+            of every agent (32 KB a quadrotor; writing it took 7 % of a 25,000-agent shard that ends sooner).
         clock: the time source of ``min_seconds`` (monotonic seconds).
     """
 
