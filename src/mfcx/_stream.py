@@ -35,6 +35,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from . import _io
 from . import _validate as v
@@ -98,33 +99,66 @@ def sample_indices(n_agents: int, size: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng([seed, 7]).choice(n_agents, size, replace=False))
 
 
-def shard_partials(problem: Problem, a: np.ndarray, x0: np.ndarray, theta: np.ndarray, states: np.ndarray) -> dict:
-    """One shard's sums over its agents (JSON-able), measured batch by batch at its controls and trajectories."""
+def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) -> tuple[Callable, Callable]:
+    """(the compiled measure of ``size`` agents, the function that places a batch for it), built once per problem
+    and batch size: ``a`` is an argument, so every shard of a stream runs the same program. The batch is split over
+    this process's devices (the agents are independent, so each device measures its own rows; the sums are taken
+    on the host, in float64)."""
+    key = (id(problem), size, np.dtype(dtype).name)
+    if key in cache:
+        return cache[key]
+    pdim = problem.dynamics.position_dim
+    obstacles = isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
+
+    def one(a, x, th, z):
+        _cost, (feats, ok, private) = agent_cost_and_features(problem, x, th, a)
+        inside = jax.vmap(problem.state_cost.inside)(z[1:, :pdim]) if obstacles else jnp.zeros(z.shape[0] - 1, bool)
+        return feats, private, ok, inside
+
+    measure = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+    d = len(jax.devices())
+    if d > 1 and size % d == 0:
+        mesh = jax.make_mesh((d,), ("agents",), devices=jax.devices()[:d])
+        rows, whole = NamedSharding(mesh, PartitionSpec("agents")), NamedSharding(mesh, PartitionSpec())
+        place = lambda a, *batch: (jax.device_put(a, whole), *(jax.device_put(b, rows) for b in batch))  # noqa: E731
+    else:
+        place = lambda *arrays: tuple(jnp.asarray(x) for x in arrays)  # noqa: E731
+    cache[key] = (measure, place)
+    return cache[key]
+
+
+def shard_partials(
+    problem: Problem,
+    a: np.ndarray,
+    x0: np.ndarray,
+    theta: np.ndarray,
+    states: np.ndarray,
+    cache: dict | None = None,
+) -> dict:
+    """One shard's sums over its agents (JSON-able), measured batch by batch at its controls and trajectories.
+
+    ``cache``: where the compiled measure is kept between the shards of a stream (one per problem and batch size;
+    None: compiled for this call alone)."""
     pdim = problem.dynamics.position_dim
     target = getattr(problem.terminal_cost, "target", None)
     obstacles = isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
-    a = jnp.asarray(a, theta.dtype)
-
-    @jax.jit
-    def measure(x, th, z):
-        def one(x, th, z):
-            _cost, (feats, ok, private) = agent_cost_and_features(problem, x, th, a)
-            inside = jax.vmap(problem.state_cost.inside)(z[1:, :pdim]) if obstacles else jnp.zeros(z.shape[0] - 1, bool)
-            return feats, private, ok, inside
-
-        return jax.vmap(one)(x, th, z)
-
+    theta, states = np.asarray(theta), np.asarray(states)  # once: slicing a device array is a dispatch per batch
+    dtype = theta.dtype
+    x0 = np.asarray(x0, dtype)
     n = x0.shape[0]
-    size = min(n, MEASURE_CHUNK)  # one compiled shape for every batch (the last one padded)
+    d = len(jax.devices())
+    size = min(n, MEASURE_CHUNK)
+    size += -size % d  # one compiled shape for every batch (the last one padded), a whole number of rows per device
+    measure, place = _measure_program(problem, size, dtype, {} if cache is None else cache)
+    a = np.asarray(a, dtype)
     feats = np.zeros((problem.n, problem.r))
     private, bad, steps_in, agents_in = 0.0, 0, 0, 0
     for s in range(0, n, size):
         e = min(s + size, n)
-        xs, ths, zs = (_padded(arr, s, e, size) for arr in (x0, theta, states))
-        out = measure(jnp.asarray(xs, theta.dtype), jnp.asarray(ths), jnp.asarray(zs))
+        out = measure(*place(a, *(_padded(arr, s, e, size) for arr in (x0, theta, states))))
         f, p, ok, ins = (np.asarray(t)[: e - s] for t in out)
-        feats += f.astype(np.float64).sum(axis=0)
-        private += float(p.astype(np.float64).sum())
+        feats += f.sum(axis=0, dtype=np.float64)
+        private += float(p.sum(dtype=np.float64))
         bad += int((~ok).sum())
         steps_in += int(ins.sum())
         agents_in += int(ins.any(axis=1).sum())
@@ -283,6 +317,7 @@ def stream_reuse(
         start.check_for(*dims)
     stopped = False
     programs: dict = {}  # the shards of one size share their compiled per-agent programs (PrimalDual.solve's cache)
+    measures: dict = {}  # and their compiled measure (shard_partials')
     learned: list[FittedStart] = []  # the map fitted to the first shard's solved agents, once it is done
 
     def start_of(k: int) -> FittedStart | None:
@@ -322,7 +357,7 @@ def stream_reuse(
             break
         if sol.stop_reason == "nonfinite":
             raise FloatingPointError(f"shard {k} (agents {first}..{last - 1}): {sol.fault}")
-        parts = shard_partials(problem, a, x0, sol.theta, sol.states)
+        parts = shard_partials(problem, a, x0, sol.theta, sol.states, measures)
         name = f"shard-{k:05d}.npz"
         _io.write_npz(
             folder / name,
