@@ -105,8 +105,8 @@ def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) ->
     this process's devices (the agents are independent, so each device measures its own rows; the sums are taken
     on the host, in float64)."""
     key = (id(problem), size, np.dtype(dtype).name)
-    if key in cache:
-        return cache[key]
+    if key in cache and cache[key][0] is problem:  # the problem itself is kept: an id is not reused while it lives
+        return cache[key][1:]
     pdim = problem.dynamics.position_dim
     obstacles = isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
 
@@ -117,14 +117,14 @@ def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) ->
 
     measure = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
     d = len(jax.devices())
-    if d > 1 and size % d == 0:
+    if d > 1:  # the caller makes size a multiple of d
         mesh = jax.make_mesh((d,), ("agents",), devices=jax.devices()[:d])
         rows, whole = NamedSharding(mesh, PartitionSpec("agents")), NamedSharding(mesh, PartitionSpec())
         place = lambda a, *batch: (jax.device_put(a, whole), *(jax.device_put(b, rows) for b in batch))  # noqa: E731
     else:
         place = lambda *arrays: tuple(jnp.asarray(x) for x in arrays)  # noqa: E731
-    cache[key] = (measure, place)
-    return cache[key]
+    cache[key] = (problem, measure, place)
+    return measure, place
 
 
 def shard_partials(
