@@ -13,6 +13,8 @@ with the expansion and coupled with the exact kernel, at N in --coupled-sizes). 
                                  search, in the same run; the first is the default's)
         [--memory 20,10]         (L-BFGS's curvature pairs: likewise, once per value; the first is the default's)
         [--chunk 256,128]        (agents per block, solver.chunk: likewise, once per value, every primal solver)
+        [--set KEY=VALUE ...]    (config overrides of every primal-dual case, as `mfcx solve --set`, after the
+                                 variant's own settings; solver.precision=float64 runs the benchmark in float64)
 With several variants of a case, its repeats are interleaved (variant 1, 2, ..., then again), so that a drift of
 the machine's speed falls on all of them alike, and each variant's time is also given as the median of its
 per-repeat ratios to the first variant's.
@@ -30,6 +32,13 @@ from dataclasses import replace
 from pathlib import Path
 
 
+def _preset_to_check():
+    """The quadrotor preset, to check ``--set`` against before JAX is configured."""
+    from mfcx._presets import PRESETS
+
+    return PRESETS["quadrotor"]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="quad-1k,di-1k,quad-5k,coupled-vs-pd")
@@ -43,15 +52,23 @@ def main() -> int:
     ap.add_argument("--memory", default="", help="comma-separated L-BFGS memories to run (default: the preset's)")
     ap.add_argument("--chunk", default="", help="comma-separated solver.chunk values to run (default: the preset's)")
     ap.add_argument("--max-outer", type=int, default=0, help="cap on the dual updates (0: the preset's)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override of every primal-dual case"
+    )
     args = ap.parse_args()
+    from mfcx._config import apply_overrides
     from mfcx.cli import configure_jax
 
-    configure_jax("float32")
+    try:  # checked once, and the precision read, before the first array
+        precision = apply_overrides(_preset_to_check(), args.set).solver.precision
+    except ValueError as exc:
+        ap.error(str(exc))
+    configure_jax(precision)
     from mfcx._pipeline import coupled_solve, solve_config
     from mfcx._presets import PRESETS, with_agents
     from mfcx._run_files import device_info
 
-    results: dict = {"device": device_info(), "cases": {}}
+    results: dict = {"device": device_info(), "overrides": args.set, "cases": {}}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
 
@@ -76,7 +93,7 @@ def main() -> int:
                         solver = replace(solver, chunk=chunk)
                     if args.max_outer:
                         solver = replace(solver, max_outer=args.max_outer)
-                    cfg = replace(cfg, solver=solver)
+                    cfg = apply_overrides(replace(cfg, solver=solver), args.set)
                     parts = [primal] if primal != "lbfgs" else []
                     parts += [search] if search != searches[0] else []
                     parts += [f"memory {memory}"] if memory is not None and memory != memories[0] else []
