@@ -99,6 +99,11 @@ def sample_indices(n_agents: int, size: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng([seed, 7]).choice(n_agents, size, replace=False))
 
 
+def _has_obstacles(problem: Problem) -> bool:
+    """Whether a shard's steps inside obstacles are counted (the paper's obstacle cost with obstacles)."""
+    return isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
+
+
 def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) -> tuple[Callable, Callable]:
     """(the compiled measure of ``size`` agents, the function that places a batch for it), built once per problem
     and batch size: ``a`` is an argument, so every shard of a stream runs the same program. The batch is split over
@@ -108,7 +113,7 @@ def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) ->
     if key in cache and cache[key][0] is problem:  # the problem itself is kept: an id is not reused while it lives
         return cache[key][1:]
     pdim = problem.dynamics.position_dim
-    obstacles = isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
+    obstacles = _has_obstacles(problem)
 
     def one(a, x, th, z):
         _cost, (feats, ok, private) = agent_cost_and_features(problem, x, th, a)
@@ -141,7 +146,7 @@ def shard_partials(
     None: compiled for this call alone)."""
     pdim = problem.dynamics.position_dim
     target = getattr(problem.terminal_cost, "target", None)
-    obstacles = isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
+    obstacles = _has_obstacles(problem)
     theta, states = np.asarray(theta), np.asarray(states)  # once: slicing a device array is a dispatch per batch
     dtype = theta.dtype
     x0 = np.asarray(x0, dtype)
