@@ -19,6 +19,7 @@ import pytest
 
 import mfcx
 from mfcx._agent import agent_cost, rollout, step_anchors, step_features
+from mfcx._pipeline import summarise
 from mfcx._presets import PRESETS, build_problem, with_agents
 
 
@@ -186,6 +187,11 @@ def test_an_unconverged_solve_returns_its_best_iterate():
     np.testing.assert_array_equal(sol.theta, stopped.theta)
     # the prices are those the best iterate answered (a stopped solve returns the next ones: K_r c moved on)
     assert "best_iteration" not in stopped.final
+    # summary.json: the returned iterate's criteria and number, and the whole run's time (it was the best's)
+    summary = summarise(problem, sol, exact=False)
+    assert summary["best_iteration"] == best and summary["objective_Jr"] == min(jr)
+    assert summary["wall_time_s"] == sol.history[-1]["wall_time_s"] > sol.history[best - 1]["wall_time_s"]
+    assert "best_iteration" not in summarise(problem, stopped, exact=False)
 
 
 @pytest.mark.slow  # an option, not a default (23 s on 2 cores)

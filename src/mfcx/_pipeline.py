@@ -47,6 +47,7 @@ SUMMARY_KEYS = (
     "min_pair_distance",
     "kernel_rel_error",
     "stopped",
+    "best_iteration",
     "unconverged_agents",
 )
 CHECKPOINT_FILE = "checkpoint.npz"
@@ -155,11 +156,15 @@ def summarise(
         "mfc_grad_norm": last.get("mfc_grad_norm"),
         "worst_agent_grad_norm": last.get("worst_agent_grad_norm"),
         "objective_Jr": last.get("objective_Jr"),
-        "wall_time_s": last.get("wall_time_s", sol.wall_time_s),
+        # the whole run's (its last record's: cumulative over a resume), not the returned iterate's, which is an
+        # earlier one (best_iteration) when the budget ran out first
+        "wall_time_s": sol.history[-1].get("wall_time_s", sol.wall_time_s) if sol.history else sol.wall_time_s,
         "compile_time_s": sol.compile_time_s,
         "stopped": STOPPED.get(sol.stop_reason, sol.stop_reason),
         "unconverged_agents": last.get("unconverged_agents"),
     }
+    if "best_iteration" in last:  # out of budget: the criteria and J_r above are this iteration's
+        out["best_iteration"] = last["best_iteration"]
     if sol.fault is not None:
         out["fault"] = sol.fault
     if sol.checkpoint_iteration is not None:

@@ -40,16 +40,12 @@ def cmd_coupled(args: argparse.Namespace) -> int:
         problem, sol, target = coupled_solve(
             cfg, args.form, max_iterations=args.max_iterations, progress=progress, pairs=args.pairs
         )
-        summary = (
-            summarise(problem, sol, target=target)
-            | {
-                "form": args.form,
-                "pairs": args.pairs,
-                "objective": sol.final["objective"],
-                "grad_norm": sol.final["grad_norm"],
-            }
-            | ({"best_iteration": sol.final["best_iteration"]} if "best_iteration" in sol.final else {})
-        )
+        summary = summarise(problem, sol, target=target) | {
+            "form": args.form,
+            "pairs": args.pairs,
+            "objective": sol.final["objective"],
+            "grad_norm": sol.final["grad_norm"],
+        }
         path = write_run(out, cfg, problem, sol, summary, force=args.force, command=["mfcx", *sys.argv[1:]])
         _write_history_log(path / "log.txt", sol.history)
         _write_figures(path, args, progress)
