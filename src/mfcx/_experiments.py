@@ -10,14 +10,14 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import _io
 from . import _run_files as rd
-from ._config import RunConfig, apply_overrides
+from ._config import PRIMALS, RunConfig, apply_overrides
 from ._fit import FitConfig, fit_features
 from ._kernels import GaussianKernel, InverseMultiquadricKernel
 from ._pipeline import (
@@ -44,17 +44,24 @@ def _log(quiet: bool, msg: str) -> None:
 
 
 QUICK_STEPS = 10  # --quick: time steps (the presets have 50)
+INNER_ITERATIONS = ("iterations", "gd_iterations")  # a primal table's iterations per dual update (--quick: <= 5)
 
 
 def _quick(cfg: RunConfig, agents: int, outer: int = 3) -> RunConfig:
-    """A toy size of the same code path: few agents, ``QUICK_STEPS`` steps, a few outer and inner iterations."""
-    s, p = cfg.solver, cfg.solver.primal_settings
-    budget = replace(p, iterations=min(p.iterations, 5), gd_iterations=min(p.gd_iterations, 5))
+    """A toy size of the same code path: few agents, ``QUICK_STEPS`` steps, a few outer and inner iterations
+    (every primal solver's table capped: the one the preset names, and those a switch runs)."""
+    s = cfg.solver
+    budgets = {}
+    for name in PRIMALS:
+        table = getattr(s, name)
+        caps = {f.name: min(getattr(table, f.name), 5) for f in fields(table) if f.name in INNER_ITERATIONS}
+        if caps:
+            budgets[name] = replace(table, **caps)
     return with_agents(
         replace(
             cfg,
             problem=replace(cfg.problem, n=min(cfg.problem.n, QUICK_STEPS)),
-            solver=replace(s, max_outer=outer, **{s.primal_name(): budget}),
+            solver=replace(s, max_outer=outer, **budgets),
         ),
         agents,
     )
