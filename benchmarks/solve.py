@@ -8,7 +8,8 @@ with the expansion and coupled with the exact kernel, at N in --coupled-sizes). 
     python benchmarks/solve.py [--cases quad-1k,di-1k,quad-5k,coupled-vs-pd] [--repeats 3] [--repeats-large 1]
         [--out FILE] [--max-outer K]   (a cap on the dual updates, e.g. to time di-1k's first K per update)
         [--primal lbfgs,ilqr]   (the primal-dual cases once per primal solver, in the same run: a ratio on
-                                 the same machine; iLQR with its [solver.ilqr] defaults)
+                                 the same machine; iLQR with its [solver.ilqr] defaults; the default, preset:
+                                 each case's preset's own, L-BFGS for quad-N, iLQR for di-N)
         [--search backtracking,parallel]   (L-BFGS's line search: each primal-dual case with L-BFGS once per
                                  search, in the same run; the first is the default's)
         [--memory 20,10]         (L-BFGS's curvature pairs: likewise, once per value; the first is the default's)
@@ -47,7 +48,11 @@ def main() -> int:
     ap.add_argument("--coupled-sizes", default="20,50,100,200,500,1000")
     ap.add_argument("--exact-max", type=int, default=1000, help="largest N for the exact coupled form")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "solve.json"))
-    ap.add_argument("--primal", default="lbfgs", help="comma-separated primal solvers (config names) to run")
+    ap.add_argument(
+        "--primal",
+        default="preset",
+        help="comma-separated primal solvers (config names) to run; preset: each case's preset's own (default)",
+    )
     ap.add_argument("--search", default="backtracking", help="comma-separated L-BFGS line searches to run")
     ap.add_argument("--memory", default="", help="comma-separated L-BFGS memories to run (default: the preset's)")
     ap.add_argument("--chunk", default="", help="comma-separated solver.chunk values to run (default: the preset's)")
@@ -81,7 +86,8 @@ def main() -> int:
 
     def pd_case(name, preset, n, seed, repeats):
         variants = []
-        for primal in args.primal.split(","):
+        for named in args.primal.split(","):
+            primal = PRESETS[preset].solver.primal_name() if named == "preset" else named
             for search in searches if primal == "lbfgs" else searches[:1]:
                 for memory, chunk in itertools.product(memories if primal == "lbfgs" else memories[:1], chunks):
                     cfg = with_agents(PRESETS[preset], n, seed)

@@ -1221,19 +1221,23 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     )
     assert build_solver(cfg.solver).outer.describe() == want.describe()
     # the presets build the solvers they always did, and the default outer loop with its defaults
-    di = build_solver(PRESETS["double-integrator"].solver)
-    assert di.primal.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
+    # the double integrator names iLQR, the solve's and the reuse's; the paper's L-BFGS table is one key away
+    di = PRESETS["double-integrator"].solver
+    assert build_solver(di).primal.describe() == mfcx.ILQR().describe()
+    assert build_solver(di, reuse=True).primal.describe() == mfcx.ILQR().describe()
+    paper = build_solver(apply_overrides(PRESETS["double-integrator"], ["solver.primal=lbfgs"]).solver).primal
+    assert paper.describe() == mfcx.LBFGS(iterations=250, gd_iterations=750).describe()
     assert build_solver(PRESETS["quadrotor"].solver).primal.describe() == mfcx.LBFGS(iterations=20).describe()
-    # primal = "auto" (the presets' and the default): a reuse runs L-BFGS with the preset's table, then iLQR
-    di_reuse = build_solver(PRESETS["double-integrator"].solver, reuse=True).primal
-    assert di_reuse.describe() == mfcx.Switch(first=mfcx.LBFGS(iterations=250, gd_iterations=750)).describe()
-    assert di_reuse.describe()["then"] == mfcx.ILQR().describe() and di_reuse.describe()["after"] == 10
+    # primal = "auto" (the quadrotor's and the default): a reuse runs L-BFGS with the preset's table, then iLQR
+    quad_reuse = build_solver(PRESETS["quadrotor"].solver, reuse=True).primal
+    assert quad_reuse.describe() == mfcx.Switch(first=mfcx.LBFGS(iterations=20)).describe()
+    assert quad_reuse.describe()["then"] == mfcx.ILQR().describe() and quad_reuse.describe()["after"] == 10
     for named in ("lbfgs", "ilqr"):  # a primal solver named is the solve's and the reuse's
         cfg = apply_overrides(PRESETS["quadrotor"], [f"solver.primal={named}"]).solver
         assert build_solver(cfg, reuse=True).primal.describe() == build_solver(cfg).primal.describe()
         assert type(build_solver(cfg).primal).__name__ == {"lbfgs": "LBFGS", "ilqr": "ILQR"}[named]
+    assert [p.solver.primal for p in PRESETS.values()] == ["auto", "ilqr"]
     for preset in PRESETS.values():
-        assert preset.solver.primal == "auto"
         assert build_solver(preset.solver).outer.describe() == mfcx.Fallback().describe()
         assert mfcx.Fallback().describe()["first"] == mfcx.AndersonDual().describe()
         assert mfcx.Fallback().describe()["then"] == mfcx.ProximalJacobi().describe()

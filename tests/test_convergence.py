@@ -71,16 +71,16 @@ def test_quadrotor_preset_converges_with_its_default_settings():
         assert ours[key] < solver.tol, (key, ours[key])
 
 
-@pytest.mark.slow  # 5.5 to 7 minutes on 2 busy cores (3.5 min of CPU time): 200 x (250 L-BFGS + 750 GD) iterations
+@pytest.mark.slow  # 28 s on 2 cores: 200 dual updates of 5 iLQR iterations (the paper's L-BFGS + GD: 5.5-7 min)
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
     reason="issues 9 and 10: the double-integrator preset with its default solver settings does not converge. "
     "Measured with the paper's plain dual step and L-BFGS + GD budget, 10 agents: the primal criterion stalls "
     "between 125 and 145 from the 10th to the 200th dual update, the dual residual between 13 and 120; it still "
-    "fails with the Anderson-accelerated default loop. Agents whose best path runs along a box face of the "
-    "paper's indicator-gated obstacles sit on a jump of their cost, where the gradient cannot vanish (README, "
-    "known limits)",
+    "fails with the Anderson-accelerated default loop, and with the preset's iLQR (primal 44.6, dual 3.3 after "
+    "200 updates). Agents whose best path runs along a box face of the paper's indicator-gated obstacles sit on a "
+    "jump of their cost, where the gradient cannot vanish (README, known limits)",
 )
 def test_double_integrator_preset_converges_with_its_default_settings():
     solver, sol = _solve_preset_float32("double-integrator", 10)

@@ -57,13 +57,15 @@ PRESETS: dict[str, RunConfig] = {
         ),
         kernel=KernelConfig(alpha1=2e5),
         features=FeaturesConfig(),
-        solver=SolverConfig(lbfgs=LBFGSConfig(iterations=250, gd_iterations=750)),
+        # iLQR: the paper's L-BFGS budget (the [solver.lbfgs] table kept, `solver.primal = "lbfgs"`) took 4-5x
+        # as long per dual update and ended further from the criteria at 10 and 1,000 agents (README, "Presets")
+        solver=SolverConfig(primal="ilqr", lbfgs=LBFGSConfig(iterations=250, gd_iterations=750)),
     ),
 }
 
 PRESET_NOTES = {
     "quadrotor": "quadrotor (d=12, q=4, m=1, g=9.81), alpha1=5e4, alpha2=0, alpha3=2e3, 20 L-BFGS its per dual step",
-    "double-integrator": "double integrator (d=6, q=3), alpha1=2e5, alpha2=1e7 (two box-gated Gaussian obstacles), alpha3=1e4, 250 L-BFGS + 750 GD its",
+    "double-integrator": "double integrator (d=6, q=3), alpha1=2e5, alpha2=1e7 (two box-gated Gaussian obstacles), alpha3=1e4, iLQR (5 its per dual step; the paper's 250 L-BFGS + 750 GD its: --set solver.primal=lbfgs)",
 }
 
 
