@@ -57,7 +57,7 @@ PRESETS: dict[str, RunConfig] = {
         ),
         kernel=KernelConfig(alpha1=2e5),
         features=FeaturesConfig(),
-        # iLQR: the paper's L-BFGS budget (the [solver.lbfgs] table kept, `solver.primal = "lbfgs"`) took 4-5x
+        # iLQR: the paper's L-BFGS budget (the [solver.lbfgs] table kept, `solver.primal = "lbfgs"`) took 1.3-5x
         # as long per dual update and ended further from the criteria at 10 and 1,000 agents (README, "Presets")
         solver=SolverConfig(primal="ilqr", lbfgs=LBFGSConfig(iterations=250, gd_iterations=750)),
     ),
