@@ -88,3 +88,24 @@ def test_double_integrator_preset_converges_with_its_default_settings():
     ours = _criteria_float64("double-integrator", sol)
     for key in ("primal_grad_norm", "dual_residual", "mfc_grad_norm"):
         assert ours[key] < solver.tol, (key, ours[key])
+
+
+@pytest.mark.slow  # about 1 minute on 2 cores: 200 dual updates of iLQR, then 5,000 coupled L-BFGS iterations
+def test_ten_double_integrators_end_within_five_percent_of_the_coupled_exact_solve():
+    """Issue 9's small-swarm target for the double integrator: the preset with its DEFAULT settings (iLQR, the
+    error target), as the command line runs it (float32), 10 agents. It does not meet the gradient criteria (the
+    box faces, the strict expected failure above), but the exact J of what it returns is within 5 % of the coupled
+    exact-kernel L-BFGS solve's from the same start (the issue measured 23 % above with the paper's fixed step).
+    Measured here: 24,481.0 against 24,542.8 (0.25 % below); the command lines (`mfcx solve` / `mfcx coupled --form
+    exact`): 24,498.7 against 24,347.4 (0.6 % above; the paper's L-BFGS budget 25,171.8, 3.4 %), and with the smooth
+    obstacles 24,774.5 against 23,904.1 (3.6 %; the paper's L-BFGS budget 5.3 %)."""
+    cfg = mfcx.preset("double-integrator")
+    with jax.enable_x64(False):
+        problem = mfcx.build_problem(cfg)
+        x0 = problem.initial.sample(10, cfg.problem.seed)
+        _, sol, _ = mfcx.solve_with_target(mfcx.build_solver(cfg.solver), problem, x0, cfg.expansion)
+        coupled = mfcx.Coupled(form="exact").solve(problem, x0)
+        J_pd = float(mfcx.exact_objective(problem, x0, sol.theta))
+        J_c = float(mfcx.exact_objective(problem, x0, coupled.theta))
+    print(f"primal-dual {sol.stop_reason} after {sol.outer_iterations}: exact J {J_pd:.1f}; coupled {J_c:.1f}")
+    assert J_pd <= 1.05 * J_c, (J_pd, J_c)
