@@ -300,7 +300,7 @@ def test_the_out_of_budget_line_names_the_criteria_its_solver_misses(capsys, tmp
 
     cfg = apply_overrides(PRESETS["quadrotor"], ["solver.rtol=0.1"])
     first = {"primal_grad_norm": 100.0, "mfc_grad_norm": 100.0, "dual_residual": 50.0}
-    sol = SimpleNamespace(history=[first], a=np.full((cfg.problem.n, 2), 3.0))  # max_k ||a_k|| = 3 sqrt(2)
+    sol = SimpleNamespace(history=[first], a=np.full((cfg.problem.n, 2), 3.0), stop_reason="max_outer")  # |a| 3 sqrt 2
     # thresholds: 0.5 + 0.1 * 100 = 10.5 for both gradients, 0.5 + 0.1 * 4.24 = 0.92 for the dual residual
     summary = {"primal_grad_norm": 9.0, "mfc_grad_norm": 11.0, "dual_residual": 0.9, "unconverged_agents": 0}
     summary |= {"agents": 6, "outer_iterations": 7}
@@ -308,8 +308,15 @@ def test_the_out_of_budget_line_names_the_criteria_its_solver_misses(capsys, tmp
     line = capsys.readouterr().err.strip()
     assert line.startswith("mfcx: not converged in 7 outer iterations (mfc_grad_norm above tol 0.5 + rtol 0.1"), line
     assert "primal_grad_norm" not in line and "dual_residual" not in line
-    reuse = SimpleNamespace(history=[first], a=sol.a)
+    reuse = SimpleNamespace(history=[first], a=sol.a, stop_reason="max_outer")
     _say_unconverged(cfg, solver_for(cfg, reuse=True), reuse, summary | {"unconverged_agents": 3}, tmp_path, "reuse")
     line = capsys.readouterr().err.strip()
     assert "(3 agents' own gradient norms above tol" in line, line
     assert "primal_grad_norm" not in line and "mfc_grad_norm" not in line, line
+    # a stalled reuse: what stopped it, and that more passes are not the remedy
+    stalled = SimpleNamespace(history=[first], a=sol.a, stop_reason="stalled")
+    _say_unconverged(cfg, solver_for(cfg, reuse=True), stalled, summary | {"unconverged_agents": 3}, tmp_path, "reuse")
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("mfcx: stalled after 7 passes, not converged (3 agents' own gradient norms above"), line
+    assert "its last 10 passes lowered neither" in line and "--set solver.stall=0" in line, line
+    assert "max_outer" not in line, line

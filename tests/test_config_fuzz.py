@@ -98,6 +98,7 @@ INTS = {
     "expansion.coupled_check_every": (0, 100_000_000),
     "expansion.max_r": (2, 100_000),
     "solver.max_outer": (1, 10_000_000),
+    "solver.stall": (0, 10_000_000),
     "solver.chunk": (1, 10_000_000),
     "solver.reuse_chunk": (1, 10_000_000),
     "backend.workers": (1, 100_000),

@@ -180,6 +180,8 @@ def test_the_config_default_is_the_averaged_rule_for_a_solve_and_the_agents_rule
         ({"stop": "every"}, "solver.stop"),
         ({"quantile": 0.0}, "solver.quantile"),
         ({"quantile": 1.5}, "solver.quantile"),
+        ({"stall": -1}, "solver.stall"),
+        ({"stall": 2.5}, "solver.stall"),
     ],
 )
 def test_a_bad_stopping_rule_is_refused_by_name(table, message):
@@ -187,6 +189,42 @@ def test_a_bad_stopping_rule_is_refused_by_name(table, message):
         from_dict({"solver": table}, PRESETS["quadrotor"])
     with pytest.raises(ValueError, match=message):
         mfcx.PrimalDual(**{k: v for k, v in table.items()})
+
+
+def test_a_reuse_whose_agents_stop_improving_stops_as_stalled_with_the_iterate_of_that_pass():
+    """Double integrators on the paper's box-gated obstacles, fixed prices: agents pressed on a box face keep a
+    nonzero gradient, so the agents' rule is never met. The reuse stops ("stalled") at the first pass whose record,
+    compared with the one ``stall`` passes before, has no fewer agents above tol and a primal criterion less than
+    1 % lower: checked on the history itself, and the controls are those of a reuse without the rule stopped at
+    that pass (the same bits). A converging reuse (the quadrotors above) is not stopped by it."""
+    cfg = mfcx.preset("double-integrator")
+    cfg = replace(cfg, problem=replace(cfg.problem, n=12))
+    problem = build_problem(cfg)
+    x0 = np.asarray(problem.initial.sample(12, 2))
+    a = mfcx.PrimalDual(primal=mfcx.ILQR(), max_outer=5).solve(problem, x0).a
+    reuse = mfcx.PrimalDual(primal=mfcx.ILQR(), outer=mfcx.Reuse(), stop="agents", stall=3, max_outer=100)
+    sol = reuse.solve(problem, x0, a0=a)
+    marks = [(h["unconverged_agents"], h["primal_grad_norm"]) for h in sol.history]
+
+    def flat(i: int) -> bool:  # pass i + 1 against pass i + 1 - 3
+        return i >= 3 and marks[i][0] >= marks[i - 3][0] and marks[i][1] >= 0.99 * marks[i - 3][1]
+
+    assert sol.stop_reason == "stalled" and not sol.converged, sol.final
+    assert sol.outer_iterations < 100 and marks[-1][0] > 0
+    assert flat(len(marks) - 1) and not any(flat(i) for i in range(len(marks) - 1)), marks
+    budget = replace(reuse, stall=0, max_outer=sol.outer_iterations).solve(problem, x0, a0=a)
+    untimed = [[{k: v for k, v in h.items() if k != "wall_time_s"} for h in x.history] for x in (budget, sol)]
+    assert budget.stop_reason == "max_outer" and untimed[0] == untimed[1]
+    np.testing.assert_array_equal(budget.theta, sol.theta)
+    assert "stall" in reuse.settings() and "stall" not in replace(reuse, stall=10).settings()
+
+
+def test_the_stall_rule_does_not_stop_a_converging_reuse(swarm):
+    problem, x0, a = swarm
+    ruled = _reuse("agents").solve(problem, x0, a0=a)
+    unruled = replace(_reuse("agents"), stall=0).solve(problem, x0, a0=a)
+    assert ruled.converged and ruled.outer_iterations == unruled.outer_iterations
+    np.testing.assert_array_equal(ruled.theta, unruled.theta)
 
 
 def _lagrangian_gradient_norm(problem, x0, theta, a) -> float:

@@ -35,6 +35,9 @@ ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forw
 LINE_SEARCHES: tuple[str, ...] = ("backtracking", "parallel")  # L-BFGS's line searches, the default first
 LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 in earlier releases: README, "L-BFGS memory")
 AGENT_CHUNK = 128  # agents per block at most, in a solve (256 unbalanced before: README, "Blocks of agents")
+# a reuse (fixed prices) stops, unconverged, after this many passes in a row that lowered neither the count of agents
+# above tol nor the primal criterion by more than 1 % (agents stuck on a box face): mfcx.PrimalDual.stall
+STALL_PASSES = 10
 
 
 MAX_CONFIG_BYTES = 1024**2  # a config file larger than this is refused unread
@@ -490,6 +493,7 @@ class SolverConfig:
     tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
+    stall: int = STALL_PASSES  # a reuse: passes without progress before it stops, unconverged (0: never)
     stop: str = "auto"  # primal criterion: "averaged" (the paper's norm of the agent-averaged gradient), "agents" (a share `quantile` of the agents each with its own gradient norm <= tol) or "auto" (averaged for a solve, agents for a reuse)
     quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; 0.99 lets go the 1 % that a reuse's budget leaves far above tol: README, "Stopping rule")
     finish: str = "iterate"  # pairs (theta, a) the stop rule tests: "iterate" (the paper's: the controls with the prices they answered) or "mean_field" (also the controls with the prices K_r c of their own mean features, where the dual residual is 0 and the primal criterion is the MFC one; returned when it meets them: fewer updates, but with the averaged criteria it stops further from the minimum the larger N is)
@@ -517,6 +521,7 @@ class SolverConfig:
         _number("solver.tol", self.tol)
         _number("solver.rtol", self.rtol, strict=False)
         _int("solver.max_outer", self.max_outer, 1, 10_000_000)
+        _int("solver.stall", self.stall, 0, 10_000_000)
         _choice("solver.stop", self.stop, STOPS)
         _number("solver.quantile", self.quantile, maximum=1.0)
         _choice("solver.finish", self.finish, FINISHES)

@@ -24,6 +24,7 @@ class RESULTS(enum.StrEnum):
     max_iterations = "max_iterations"
     interrupted = "interrupted"
     nonfinite = "nonfinite"
+    stalled = "stalled"
 
     @property
     def message(self) -> str:
@@ -33,6 +34,7 @@ class RESULTS(enum.StrEnum):
             "max_iterations": "stopped at the iteration budget before converging",
             "interrupted": "stopped on request (a signal or should_stop) after a checkpoint",
             "nonfinite": "stopped at a numerical fault; the last good iterate is returned",
+            "stalled": "stopped: the agents still above the tolerance have stopped improving (solver.stall)",
         }[self.value]
 
 
@@ -43,6 +45,7 @@ class Outcome(NamedTuple):
     state: Any  # the state after the iteration (discarded on a fault)
     fault: str | None = None  # the numerical-fault report, or None
     converged: bool = False
+    stalled: bool = False  # no progress left to make (the algorithm says when): the loop stops, unconverged
 
 
 @dataclass(frozen=True)
@@ -97,6 +100,9 @@ def drive(
         state = out.state
         if out.converged:
             result = RESULTS.converged
+            break
+        if out.stalled:
+            result = RESULTS.stalled
             break
         stop = should_stop is not None and should_stop()
         if checkpoint is not None and (stop or checkpoint.due(it) or it == max_steps):

@@ -58,6 +58,7 @@ LOG_FILE = "log.txt"
 STOPPED = {
     "tolerance": "converged",
     "max_outer": "max_outer",
+    "stalled": "stalled",
     "interrupted": "interrupted",
     "nonfinite": "numerical_fault",
 }

@@ -201,6 +201,7 @@ def build_solver(cfg: SolverConfig, *, reuse: bool = False) -> PrimalDual:
         tol=cfg.tol,
         rtol=cfg.rtol,
         max_outer=cfg.max_outer,
+        stall=cfg.stall,
         chunk=cfg.reuse_chunk if reuse else cfg.chunk,
         stop=stop,
         quantile=cfg.quantile,

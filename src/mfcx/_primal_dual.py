@@ -31,7 +31,7 @@ from jax import Array
 from . import _validate as v
 from ._agent import AgentProblem, agent_cost_and_features, rollout, step_anchors
 from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
-from ._config import AGENT_CHUNK
+from ._config import AGENT_CHUNK, STALL_PASSES
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
@@ -146,6 +146,9 @@ STOP_RULES = ("averaged", "agents")  # the primal criterion of :class:`PrimalDua
 AGENT_STOP = 0.9  # a reuse's per-agent primal tol under the agents' rule, as a share of tol (PrimalDual.agents_primal)
 # which pairs (theta, a) :class:`PrimalDual` tests and returns (its ``finish``)
 FINISH_RULES = ("iterate", "mean_field")
+# a loop with fixed prices (a reuse) stops as stalled after STALL_PASSES passes in a row in which neither the count
+# of agents above tol fell nor the primal criterion by more than this share (PrimalDual.stall)
+STALL_FALL = 0.01
 
 
 @dataclass(frozen=True)
@@ -185,6 +188,11 @@ class PrimalDual:
             ``J_r``-stationary pair is met earlier the larger the swarm (the averaged gradient of N agents each at
             gradient g is g/sqrt(N)), and the solve then stops further from the minimum (README, "Which pair the
             stop rule tests").
+        stall: a loop that keeps given prices (:class:`mfcx.Reuse`) stops, unconverged (``stop_reason``
+            ``"stalled"``), once ``stall`` passes in a row have neither lowered the count of agents above ``tol``
+            nor the primal criterion by more than :data:`STALL_FALL` (1 %): the agents left cannot get below
+            ``tol`` (double integrators pressed on a box face of the paper's obstacles: 180 of 300 fresh agents
+            unchanged from pass 6 to pass 200). 0: never; the prices' loops do not use it.
     """
 
     primal: PrimalSolver = field(default_factory=LBFGS)
@@ -197,6 +205,7 @@ class PrimalDual:
     stop: str = "averaged"
     quantile: float = 0.99
     finish: str = "iterate"
+    stall: int = STALL_PASSES
 
     def __post_init__(self) -> None:
         if not isinstance(self.primal, PrimalSolver):
@@ -215,6 +224,7 @@ class PrimalDual:
             raise ValueError(f"solver.quantile: expected a number in (0, 1], got {self.quantile!r}")
         if self.finish not in FINISH_RULES:
             raise ValueError(f"solver.finish: expected one of {', '.join(FINISH_RULES)}, got {self.finish!r}")
+        v.positive_int("solver.stall", self.stall, minimum=0)
 
     def agents_primal(self) -> PrimalSolver:
         """The primal solver the agents run: :attr:`primal`, except in a reuse (the prices fixed) under the agents'
@@ -240,6 +250,7 @@ class PrimalDual:
             }
             | ({"stop": self.stop, "quantile": self.quantile} if self.stop != "averaged" else {})
             | ({"finish": self.finish} if self.finish != "iterate" and not self.outer.needs_prices else {})
+            | ({"stall": self.stall} if self.stall != STALL_PASSES and self.outer.fixed_prices else {})
         )
 
     def criteria(self) -> tuple[str, ...]:
@@ -446,6 +457,9 @@ class PrimalDual:
         compile_time = time.perf_counter() - t_compile
 
         history0 = [] if resume is None else resume.history[:1]  # the first record: the relative criteria's scale
+        # fixed prices: each record's (agents above tol, primal criterion), for the stall rule (a resume's too)
+        marks = [] if resume is None else [(h["unconverged_agents"], h["primal_grad_norm"]) for h in resume.history]
+        watch_stall = outer.fixed_prices and self.stall > 0
         # the iterate with the lowest J_r (returned if the budget runs out first): its controls, prices, iteration
         best: dict = {"theta": None, "a": None, "iteration": 0, "value": np.inf}
         mean_field = self.finish == "mean_field" and not outer.needs_prices
@@ -527,7 +541,13 @@ class PrimalDual:
                 before, ostate = ostate, outer_step(ostate, m)
                 if outer.restarts(before, ostate):  # back to the start controls, with a fresh primal state
                     theta, memory = start, init_memory((start,), ())[0]
-            return Outcome(rec, (theta, memory, ostate), fault, converged)
+            stalled = False
+            if watch_stall and fault is None:
+                marks.append((rec["unconverged_agents"], rec["primal_grad_norm"]))
+                if not converged and len(marks) > self.stall:
+                    count, primal = marks[-1 - self.stall]
+                    stalled = marks[-1][0] >= count and marks[-1][1] >= (1.0 - STALL_FALL) * primal
+            return Outcome(rec, (theta, memory, ostate), fault, converged, stalled)
 
         x0_digest = states_digest(x0)
 

@@ -414,6 +414,8 @@ def _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped) -> tu
     x0, theta, states = (np.concatenate(rows[k]) for k in ("x0", "theta", "states"))
     whole = combine_partials(problem, [e["partials"] for e in shards])
     converged = all(e["converged"] for e in shards) and done == plan.n_agents
+    # unconverged: out of passes in some shard, else stalled in some (the stall rule: solver.stall)
+    ended = "max_outer" if any(e["stop_reason"] == "max_outer" for e in shards) else "stalled"
     sampled = swarm_metrics(problem, x0, theta, states, exact=False, seed=seed)
     pairwise = {
         k: sampled[k] for k in ("min_pair_distance", "min_pair_distance_per_step", "kernel_rel_error") if k in sampled
@@ -436,7 +438,7 @@ def _gather(problem, a, plan, shards, folder, dims, sample, seed, stopped) -> tu
             "compile_time_s": sum(e["compile_time_s"] for e in shards),
         },
         "converged": converged,
-        "stopped": "interrupted" if stopped or done < plan.n_agents else ("tolerance" if converged else "max_outer"),
+        "stopped": "interrupted" if stopped or done < plan.n_agents else ("tolerance" if converged else ended),
     }
     sol = Solution(
         theta=theta,

@@ -151,7 +151,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
             _write_figures(out, args, progress)
     log.close()
     _print_summary(summary, out)
-    if sol.stop_reason == "max_outer":
+    if sol.stop_reason in ("max_outer", "stalled"):
         _say_unconverged(cfg, solver, sol, summary, out, args.command)
     if sol.stop_reason == "nonfinite":
         kept = f"iteration {sol.checkpoint_iteration}" if sol.checkpoint_iteration else "none written yet"
@@ -175,17 +175,27 @@ def _say_unconverged(cfg, solver, sol, summary: dict, out: Path, command: str) -
     if summary.get("unconverged_agents"):
         n = summary["unconverged_agents"]
         above.append(f"{n} agent's own gradient norm" if n == 1 else f"{n} agents' own gradient norms")
-    line = f"mfcx: not converged in {summary['outer_iterations']} outer iterations" + (
+    stalled = sol.stop_reason == "stalled"
+    line = (
+        f"mfcx: stalled after {summary['outer_iterations']} passes, not converged"
+        if stalled
+        else f"mfcx: not converged in {summary['outer_iterations']} outer iterations"
+    ) + (
         f" ({', '.join(above)} above tol {tol:g}{f' + rtol {solver.rtol:g} x scale' if solver.rtol else ''})"
         if above
         else ""
     )
     more = 2 * cfg.solver.max_outer
-    if command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
+    if stalled:  # more passes would not help: say what stopped it and how to spend the budget anyway
+        line += (
+            f"; its last {solver.stall} passes lowered neither the count of agents above tol nor the primal"
+            f" criterion by 1 % (a {command} with --set solver.stall=0 runs to its budget)"
+        )
+    elif command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
         line += f"; continue with: mfcx solve --resume {out} --set solver.max_outer={more}"
     else:
         line += f"; a {command} with --set solver.max_outer={more} has more passes"
-    if cfg.problem.obstacles in INDICATOR_GATED and "primal_grad_norm" in above:
+    if cfg.problem.obstacles in INDICATOR_GATED and ("primal_grad_norm" in above or summary.get("unconverged_agents")):
         line += (
             "; the paper's box-gated obstacles: an agent on a box face has a cost jump and a nonzero gradient, so"
             ' the gradient criteria may stay above tol whatever the budget (README "Known limits")'
