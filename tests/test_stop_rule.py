@@ -52,7 +52,7 @@ def test_the_averaged_criterion_stops_with_agents_above_tol_and_the_agents_rule_
     tol = TOL
     averaged = _reuse("averaged").solve(problem, x0, a0=a)
     agents = _reuse("agents").solve(problem, x0, a0=a)
-    assert averaged.converged and agents.converged
+    assert averaged.converged and agents.converged  # the stall rule (solver.stall, on) stops neither of them
     g_avg = _agent_gradient_norms(problem, x0, averaged.theta, a)
     g_all = _agent_gradient_norms(problem, x0, agents.theta, a)
     # the paper's criterion is the averaged norm: sqrt(sum g_i^2) / N, below tol while agents are far above it
@@ -196,7 +196,8 @@ def test_a_reuse_whose_agents_stop_improving_stops_as_stalled_with_the_iterate_o
     nonzero gradient, so the agents' rule is never met. The reuse stops ("stalled") at the first pass whose record,
     compared with the one ``stall`` passes before, has no fewer agents above tol and a primal criterion less than
     1 % lower: checked on the history itself, and the controls are those of a reuse without the rule stopped at
-    that pass (the same bits). A converging reuse (the quadrotors above) is not stopped by it."""
+    that pass (the same bits). A converging reuse (the quadrotors above, with the default rule on) is not stopped
+    by it."""
     cfg = mfcx.preset("double-integrator")
     cfg = replace(cfg, problem=replace(cfg.problem, n=12))
     problem = build_problem(cfg)
@@ -217,14 +218,6 @@ def test_a_reuse_whose_agents_stop_improving_stops_as_stalled_with_the_iterate_o
     assert budget.stop_reason == "max_outer" and untimed[0] == untimed[1]
     np.testing.assert_array_equal(budget.theta, sol.theta)
     assert "stall" in reuse.settings() and "stall" not in replace(reuse, stall=10).settings()
-
-
-def test_the_stall_rule_does_not_stop_a_converging_reuse(swarm):
-    problem, x0, a = swarm
-    ruled = _reuse("agents").solve(problem, x0, a0=a)
-    unruled = replace(_reuse("agents"), stall=0).solve(problem, x0, a0=a)
-    assert ruled.converged and ruled.outer_iterations == unruled.outer_iterations
-    np.testing.assert_array_equal(ruled.theta, unruled.theta)
 
 
 def _lagrangian_gradient_norm(problem, x0, theta, a) -> float:
