@@ -167,6 +167,7 @@ def _say_unconverged(cfg, solver, sol, summary: dict, out: Path, command: str) -
     returned iterate still misses (:meth:`mfcx.PrimalDual.thresholds`, relative tolerances included), how to
     continue it, and, with the paper's box-gated obstacles, why the gradient criteria may never be met."""
     from .._costs import INDICATOR_GATED
+    from .._primal_dual import STALL_FALL
 
     tol = cfg.solver.tol
     limits = solver.thresholds(sol.history[0], sol.a, summary["agents"])
@@ -189,13 +190,13 @@ def _say_unconverged(cfg, solver, sol, summary: dict, out: Path, command: str) -
     if stalled:  # more passes would not help: say what stopped it and how to spend the budget anyway
         line += (
             f"; its last {solver.stall} passes lowered neither the count of agents above tol nor the primal"
-            f" criterion by 1 % (a {command} with --set solver.stall=0 runs to its budget)"
+            f" criterion by {STALL_FALL:.0%} (a {command} with --set solver.stall=0 runs to its budget)"
         )
     elif command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
         line += f"; continue with: mfcx solve --resume {out} --set solver.max_outer={more}"
     else:
         line += f"; a {command} with --set solver.max_outer={more} has more passes"
-    if cfg.problem.obstacles in INDICATOR_GATED and ("primal_grad_norm" in above or summary.get("unconverged_agents")):
+    if cfg.problem.obstacles in INDICATOR_GATED and ("primal_grad_norm" in above or "unconverged_agents" in missed):
         line += (
             "; the paper's box-gated obstacles: an agent on a box face has a cost jump and a nonzero gradient, so"
             ' the gradient criteria may stay above tol whatever the budget (README "Known limits")'
