@@ -206,3 +206,20 @@ def test_the_command_line_streams_a_reuse_in_shards(tmp_path, toy_quad_run):
         bad = run_mfcx("reuse", str(toy_quad_run), "--agents", "9", *flags, "--out", str(tmp_path / "c"))
         assert bad.returncode == 2 and "--checkpoint-seconds" in bad.stderr, bad.stderr
         assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "c").exists()
+
+
+def test_an_unconverged_stream_says_why_in_one_line(capsys, tmp_path):
+    """Out of passes in a shard, or stalled shards (``solver.stall``): one line on stderr with the agents left
+    above tol, the reason, the setting that changes it and where the shards' own account is."""
+    from mfcx._config import SolverConfig
+    from mfcx.cli._stream import say_stream_unconverged
+
+    summary = {"streamed": {"unconverged_agents": 180, "shards": 3, "agents_done": 7000}, "stopped": "stalled"}
+    say_stream_unconverged(summary, SolverConfig(), tmp_path)
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("mfcx: not converged: 180 agents of 7000 above tol 0.5 on their own gradient over 3"), line
+    assert "stalled: 10 passes in a row" in line and "--set solver.stall=0" in line and "\n" not in line, line
+    assert str(tmp_path / "agents" / "index.json") in line, line
+    say_stream_unconverged(summary | {"stopped": "max_outer"}, SolverConfig(max_outer=50), tmp_path)
+    line = capsys.readouterr().err.strip()
+    assert "ran out of its 50 passes" in line and "solver.max_outer=100" in line and "stall" not in line, line

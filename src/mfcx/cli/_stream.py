@@ -140,6 +140,32 @@ def run_streamed(
             _write_figures(out, args, progress)
     log.close()
     _print_summary(summary, out)
+    if sol.stop_reason in ("max_outer", "stalled"):
+        say_stream_unconverged(summary, cfg.solver, out)
     if sol.stop_reason == "interrupted":
         return EXIT_SIGNAL.get(stop.name or "", 130)
     return 0
+
+
+def say_stream_unconverged(summary: dict, solver_cfg, out: Path) -> None:
+    """One line on stderr for a streamed reuse whose shards did not all meet the rule: how many agents are left
+    above tol, why their shards stopped (out of passes, or stalled: :attr:`mfcx.PrimalDual.stall`), and where each
+    shard's own account is (the index)."""
+    from .._stream import AGENTS_DIR, INDEX_FILE
+
+    streamed = summary["streamed"]
+    n = streamed["unconverged_agents"]
+    why = (
+        f"a shard ran out of its {solver_cfg.max_outer} passes (a reuse with --set solver.max_outer="
+        f"{2 * solver_cfg.max_outer} has more)"
+        if summary["stopped"] == "max_outer"
+        else f"its shards stalled: {solver_cfg.stall} passes in a row without progress (--set solver.stall=0 runs"
+        " them to the budget)"
+    )
+    print(
+        f"mfcx: not converged: {n} agent{'' if n == 1 else 's'} of {streamed['agents_done']} above tol"
+        f" {solver_cfg.tol:g} on their own gradient over {streamed['shards']} shards; {why}; each shard's passes"
+        f" and stop are in {out / AGENTS_DIR / INDEX_FILE}",
+        file=sys.stderr,
+        flush=True,
+    )
