@@ -49,6 +49,7 @@ from ._metrics import distance_to_target, swarm_metrics
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
 from ._warm import FittedStart
+from .backends._local import agent_sharding
 
 AGENTS_DIR = "agents"
 INDEX_FILE = "index.json"
@@ -123,8 +124,8 @@ def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) ->
     measure = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
     d = len(jax.devices())
     if d > 1:  # the caller makes size a multiple of d
-        mesh = jax.make_mesh((d,), ("agents",), devices=jax.devices()[:d])
-        rows, whole = NamedSharding(mesh, PartitionSpec("agents")), NamedSharding(mesh, PartitionSpec())
+        rows = agent_sharding(d)  # the local backend's layout of agent rows
+        whole = NamedSharding(rows.mesh, PartitionSpec())
         place = lambda a, *batch: (jax.device_put(a, whole), *(jax.device_put(b, rows) for b in batch))  # noqa: E731
     else:
         place = lambda *arrays: tuple(jnp.asarray(x) for x in arrays)  # noqa: E731

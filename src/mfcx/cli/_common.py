@@ -52,6 +52,16 @@ def _out_dir(args: argparse.Namespace, kind: str) -> Path:
     return out
 
 
+def more_passes(command: str, max_outer: int) -> str:
+    """What gives an unconverged reuse (or other fixed-price run: no resume with --set) more passes."""
+    return f"a {command} with --set solver.max_outer={2 * max_outer} has more passes"
+
+
+def stall_off(command: str) -> str:
+    """How to run a stalled one to its budget anyway (:attr:`mfcx.PrimalDual.stall`)."""
+    return f"a {command} with --set solver.stall=0 runs to its budget"
+
+
 def _print_summary(summary: dict, path: Path) -> None:
     from .._pipeline import SUMMARY_KEYS
 

@@ -18,6 +18,8 @@ from ._common import (
     _print_summary,
     _worker_lost,
     _write_figures,
+    more_passes,
+    stall_off,
 )
 
 
@@ -190,12 +192,12 @@ def _say_unconverged(cfg, solver, sol, summary: dict, out: Path, command: str) -
     if stalled:  # more passes would not help: say what stopped it and how to spend the budget anyway
         line += (
             f"; its last {solver.stall} passes lowered neither the count of agents above tol nor the primal"
-            f" criterion by {STALL_FALL:.0%} (a {command} with --set solver.stall=0 runs to its budget)"
+            f" criterion by {STALL_FALL:.0%} ({stall_off(command)})"
         )
     elif command == "solve":  # a solve's resume may raise max_outer; a reuse's resume takes no --set
         line += f"; continue with: mfcx solve --resume {out} --set solver.max_outer={more}"
     else:
-        line += f"; a {command} with --set solver.max_outer={more} has more passes"
+        line += f"; {more_passes(command, cfg.solver.max_outer)}"
     if cfg.problem.obstacles in INDICATOR_GATED and ("primal_grad_norm" in above or "unconverged_agents" in missed):
         line += (
             "; the paper's box-gated obstacles: an agent on a box face has a cost jump and a nonzero gradient, so"

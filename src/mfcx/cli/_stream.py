@@ -6,7 +6,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from ._common import EXIT_FAULT, EXIT_SIGNAL, _mode, _print_summary, _worker_lost, _write_figures
+from ._common import (
+    EXIT_FAULT,
+    EXIT_SIGNAL,
+    _mode,
+    _print_summary,
+    _worker_lost,
+    _write_figures,
+    more_passes,
+    stall_off,
+)
 from ._solve import _with_backend
 
 
@@ -156,11 +165,9 @@ def say_stream_unconverged(summary: dict, solver_cfg, out: Path) -> None:
     streamed = summary["streamed"]
     n = streamed["unconverged_agents"]
     why = (
-        f"a shard ran out of its {solver_cfg.max_outer} passes (a reuse with --set solver.max_outer="
-        f"{2 * solver_cfg.max_outer} has more)"
+        f"a shard ran out of its {solver_cfg.max_outer} passes ({more_passes('reuse', solver_cfg.max_outer)})"
         if summary["stopped"] == "max_outer"
-        else f"its shards stalled: {solver_cfg.stall} passes in a row without progress (--set solver.stall=0 runs"
-        " them to the budget)"
+        else f"its shards stalled: {solver_cfg.stall} passes in a row without progress ({stall_off('reuse')})"
     )
     print(
         f"mfcx: not converged: {n} agent{'' if n == 1 else 's'} of {streamed['agents_done']} above tol"
