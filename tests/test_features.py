@@ -385,3 +385,25 @@ def test_features_along_a_path_are_the_features_of_each_step(centred):
         assert along.shape == (n, ex.r), name
         np.testing.assert_allclose(along, one_by_one, rtol=1e-12, atol=1e-12, err_msg=name)
         np.testing.assert_allclose(g_along, g_steps, rtol=1e-10, atol=1e-11, err_msg=name)
+
+
+@pytest.mark.parametrize("centred", [False, True])
+def test_a_swarms_feature_sum_from_its_summands_is_the_sum_of_its_features(centred):
+    """``feature_sum`` of the agents' summed ``summand_along`` (what the reduction over agents adds) against the
+    sum of each agent's own features, float64, for every map; the maps with a linear output layer (Nystrom's ``W``,
+    the network's ``w2``, ``b2``: here with a nonzero bias, which the sum counts once per agent) leave it out of the
+    summands, the others sum their features."""
+    n, maps = _maps_along()
+    net = maps["network"]
+    maps["network"] = eqx.tree_at(lambda f: f.b2, net, jnp.linspace(-1.0, 1.0, net.r))
+    rng = np.random.default_rng(8)
+    paths = jnp.asarray(rng.normal(size=(23, n, 3)) * 2.0)
+    before_layer = {"network": 16} | {name: maps[name].m for name in maps if name.startswith("Nystrom")}
+    for name, feats in maps.items():
+        centers = jnp.asarray(rng.normal(size=(n, 3))) if centred else None
+        ex = KernelExpansion(feats, centers=centers)
+        each = np.stack([np.asarray(ex.zeta_along(p)) for p in paths])
+        summands = jax.vmap(ex.summand_along)(paths)
+        assert summands.shape == (len(paths), n, before_layer.get(name, ex.r)), name
+        total = ex.feature_sum(jnp.sum(summands, axis=0), len(paths))
+        np.testing.assert_allclose(total, each.sum(axis=0), rtol=1e-12, atol=1e-12, err_msg=name)

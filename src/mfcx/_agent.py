@@ -108,14 +108,16 @@ def agent_cost(
     return cost + weight * feature_proximity(problem, states, anchor, kernel_distance)
 
 
-def agent_cost_and_features(
+def agent_cost_and_summands(
     problem: Problem, x: Array, theta: Array, a: Array
 ) -> tuple[Array, tuple[Array, Array, Array]]:
-    """``agent_cost`` and, as auxiliary output, the features ``zeta_k(p(z_k))`` (n, r) of the same rollout,
-    whether all its states are finite (for the numerical-fault report) and the private cost. The cost (and so its
-    gradient) goes through the priced features, as in :func:`agent_cost`; the features are an output only."""
+    """``agent_cost`` and, as auxiliary output, the agent's share of the swarm's feature sum along the same
+    rollout (:meth:`mfcx.KernelExpansion.summand_along`, (n, s): the features ``zeta_k(p(z_k))`` before a linear
+    output layer, which :meth:`~mfcx.KernelExpansion.feature_sum` applies once to the swarm's sum), whether all its
+    states are finite (for the numerical-fault report) and the private cost. The cost (and so its gradient) goes
+    through the priced features, as in :func:`agent_cost`; the summands are an output only."""
     states = rollout(problem, x, theta)
-    feats = step_features(problem, states)
+    feats = problem.expansion.summand_along(positions(problem, states[1:]))
     private = private_cost_from_states(problem, states, theta)
     cost = private + problem.grid.h * step_interaction(problem, states, a)
     return cost, (feats, jnp.all(jnp.isfinite(states)), private)

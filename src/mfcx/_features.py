@@ -60,6 +60,18 @@ class FeatureMap(eqx.Module):
         and step: 2-3x slower for Nystrom features on this CPU); others take the ``vmap`` of :meth:`at`."""
         return jax.vmap(self.at)(xs, jnp.arange(1, xs.shape[0] + 1))
 
+    def summand_along(self, xs: Array) -> Array:
+        """What one agent at positions ``xs`` (n, dim) adds to a sum of features over agents: (n, s) values that
+        :meth:`feature_sum` maps to the features' sum, ``sum_i along(xs_i) = feature_sum(sum_i summand_along(xs_i),
+        N)``. A map with a linear output layer returns the values before it, so that a swarm's sum goes through
+        that layer once instead of once per agent; the others (the default) :meth:`along` itself."""
+        return self.along(xs)
+
+    def feature_sum(self, total: Array, count: Array | int) -> Array:
+        """The features summed over ``count`` agents, (n, r), from the sum ``total`` of their
+        :meth:`summand_along` (the default: ``total`` itself)."""
+        return total
+
     def priced(self, a: Array) -> PricedFeatures:
         """The interaction term of prices ``a`` (n, r) as one scalar field per step: ``(x, k) -> a_k^T zeta(x)``
         (``k`` 1-based). Maps with a linear output layer override it to fold ``a`` into that layer."""
@@ -182,6 +194,13 @@ class NeuralFeatures(FeatureMap):
     def along(self, xs: Array) -> Array:
         act = ACTIVATIONS[self.activation]
         return self.scale * (act(xs @ self.w1.T + self.b1) @ self.w2.T + self.b2)
+
+    def summand_along(self, xs: Array) -> Array:
+        """The hidden layer's activations (n, hidden): the output layer is linear."""
+        return ACTIVATIONS[self.activation](xs @ self.w1.T + self.b1)
+
+    def feature_sum(self, total: Array, count: Array | int) -> Array:
+        return self.scale * (total @ self.w2.T + count * self.b2)
 
     def priced(self, a: Array) -> NetworkPrices:
         a = jnp.asarray(a)
@@ -396,6 +415,16 @@ class KernelExpansion(eqx.Module):
         """``zeta_k(x_k)`` for one agent's positions ``xs`` (n, dim) at the steps k = 1..n, centres included:
         (n, r), by :meth:`FeatureMap.along` (equal to a ``vmap`` of :meth:`zeta` over the steps, tested)."""
         return self.features.along(xs if self.centers is None else xs - self.centers)
+
+    def summand_along(self, xs: Array) -> Array:
+        """One agent's share of a sum of features over agents (centres included): :meth:`FeatureMap.summand_along`,
+        mapped to the sum by :meth:`feature_sum`."""
+        return self.features.summand_along(xs if self.centers is None else xs - self.centers)
+
+    def feature_sum(self, total: Array, count: Array | int) -> Array:
+        """``sum_i zeta_k(x_{i,k})`` (n, r) over ``count`` agents from the sum ``total`` of their
+        :meth:`summand_along` (a swarm's mean features: ``feature_sum(total, N) / N``)."""
+        return self.features.feature_sum(total, count)
 
     def priced(self, a: Array) -> PricedFeatures:
         """``(x, k) -> a_k^T zeta_k(x)`` for prices ``a`` (n, r), centres included (see :meth:`FeatureMap.priced`)."""

@@ -154,17 +154,23 @@ class NystromFeatures(FeatureMap):
         return self.W[k - 1] @ kernel_columns(self.kernel, self.landmarks[k - 1], x)
 
     def along(self, xs: Array) -> Array:
-        """The kernel's columns of all n steps at once (squared distances from one product for a radial kernel,
-        as :func:`kernel_block`), then ``W`` (or each step's ``W_k``) as a product over the steps."""
+        """The kernel's columns of all n steps at once (:meth:`summand_along`), then ``W`` (or each step's ``W_k``)
+        as a product over the steps."""
+        return self.feature_sum(self.summand_along(xs), 1)
+
+    def summand_along(self, xs: Array) -> Array:
+        """The kernel's columns ``k(Z_k, x_k)`` (n, m) of all n steps at once (squared distances from one product
+        for a radial kernel, as :func:`kernel_block`): the features before ``W``, which is linear."""
         if not self.stepwise:
-            return kernel_block(self.kernel, self.landmarks, xs) @ self.W.T
+            return kernel_block(self.kernel, self.landmarks, xs)
         if isinstance(self.kernel, RadialKernel):
             z = self.landmarks  # step k's position against step k's landmarks: (n, m) squared distances
             d2 = jnp.sum(xs * xs, -1)[:, None] + jnp.sum(z * z, -1) - 2.0 * jnp.einsum("kd,kmd->km", xs, z)
-            cols = self.kernel.profile(jnp.maximum(d2, 0.0))
-        else:
-            cols = jax.vmap(lambda z, x: kernel_columns(self.kernel, z, x))(self.landmarks, xs)
-        return jnp.einsum("krm,km->kr", self.W, cols)
+            return self.kernel.profile(jnp.maximum(d2, 0.0))
+        return jax.vmap(lambda z, x: kernel_columns(self.kernel, z, x))(self.landmarks, xs)
+
+    def feature_sum(self, total: Array, count: Array | int) -> Array:
+        return jnp.einsum("krm,km->kr", self.W, total) if self.stepwise else total @ self.W.T
 
     @property
     def contracted_kernel(self) -> Kernel:

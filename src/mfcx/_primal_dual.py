@@ -29,7 +29,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._agent import AgentProblem, agent_cost_and_features, rollout, step_anchors
+from ._agent import AgentProblem, agent_cost_and_summands, rollout, step_anchors
 from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
 from ._config import AGENT_CHUNK, STALL_PASSES
 from ._driver import RESULTS, Outcome, drive
@@ -97,9 +97,11 @@ def fault_message(rec: dict, counts: dict[str, int], n_agents: int) -> str | Non
 
 
 def _agent_measures(problem: Problem, x: Array, theta: Array, a: Array, tol: float) -> tuple[dict, dict]:
-    """ONE agent's contributions to the swarm's criteria at (theta, a): values to sum and values to max."""
+    """ONE agent's contributions to the swarm's criteria at (theta, a): values to sum and values to max. Its
+    features enter as its share of their sum (``"feats"``: :meth:`mfcx.KernelExpansion.summand_along`, mapped to
+    the swarm's feature sum by ``feature_sum`` after the reduction)."""
     (cost, (feats, states_ok, private)), g = jax.value_and_grad(
-        lambda t: agent_cost_and_features(problem, x, t, a), has_aux=True
+        lambda t: agent_cost_and_summands(problem, x, t, a), has_aux=True
     )(theta)
     sq = jnp.sum(g**2)
     bad = jnp.stack([~states_ok, ~jnp.isfinite(cost), ~jnp.all(jnp.isfinite(g)), ~jnp.all(jnp.isfinite(feats))])
@@ -388,7 +390,12 @@ class PrimalDual:
             summed, maxed = _agent_measures(problem, x, th, prices, tol)
             return summed["sq"], summed, maxed  # its squared gradient norm kept: the next pass's moving check
 
-        feature_mean = jax.jit(lambda feats: (feats / n_agents, (feats / n_agents) @ K_r))
+        # the swarm's sum of feature summands -> (c, K_r c): the features' linear layer once, not once per agent
+        def feature_mean(summands):
+            c = problem.expansion.feature_sum(summands, n_agents) / n_agents
+            return c, c @ K_r
+
+        feature_mean = jax.jit(feature_mean)
         measures = jax.jit(lambda tot, sq_mfc, a, c, kc: _measures(problem, n_agents, tot, sq_mfc, a, c, kc))
         outer_step = jax.jit(lambda state, m: outer.step(problem, state, m))
 

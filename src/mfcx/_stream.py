@@ -39,7 +39,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from . import _io
 from . import _validate as v
-from ._agent import agent_cost_and_features
+from ._agent import agent_cost_and_summands
 from ._checkpoint import Checkpointer, Snapshot, settings_fingerprint
 from ._checkpoint import remove as remove_checkpoint
 from ._costs import Obstacles
@@ -117,7 +117,7 @@ def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) ->
     obstacles = _has_obstacles(problem)
 
     def one(a, x, th, z):
-        _cost, (feats, ok, private) = agent_cost_and_features(problem, x, th, a)
+        _cost, (feats, ok, private) = agent_cost_and_summands(problem, x, th, a)
         inside = jax.vmap(problem.state_cost.inside)(z[1:, :pdim]) if obstacles else jnp.zeros(z.shape[0] - 1, bool)
         return feats, private, ok, inside
 
@@ -157,17 +157,19 @@ def shard_partials(
     size += -size % d  # one compiled shape for every batch (the last one padded), a whole number of rows per device
     measure, place = _measure_program(problem, size, dtype, {} if cache is None else cache)
     a = np.asarray(a, dtype)
-    feats = np.zeros((problem.n, problem.r))
+    summands = 0.0  # the agents' feature summands (mfcx.KernelExpansion.summand_along), summed in float64
     private, bad, steps_in, agents_in = 0.0, 0, 0, 0
     for s in range(0, n, size):
         e = min(s + size, n)
         out = measure(*place(a, *(_padded(arr, s, e, size) for arr in (x0, theta, states))))
         f, p, ok, ins = (np.asarray(t)[: e - s] for t in out)
-        feats += f.sum(axis=0, dtype=np.float64)
+        summands = summands + f.sum(axis=0, dtype=np.float64)
         private += float(p.sum(dtype=np.float64))
         bad += int((~ok).sum())
         steps_in += int(ins.sum())
         agents_in += int(ins.any(axis=1).sum())
+    # the features' linear output layer once, on the shard's sum, in the solve's precision
+    feats = np.asarray(problem.expansion.feature_sum(jnp.asarray(summands, dtype), n), np.float64)
     out: dict = {"agents": n, "feats": feats.tolist(), "private": private, "nonfinite_agents": bad}
     if target is not None:
         dist = distance_to_target(states[:, -1, :pdim], target)
