@@ -395,10 +395,14 @@ def test_a_swarms_feature_sum_from_its_summands_is_the_sum_of_its_features(centr
     summands, the others sum their features."""
     n, maps = _maps_along()
     net = maps["network"]
-    maps["network"] = eqx.tree_at(lambda f: f.b2, net, jnp.linspace(-1.0, 1.0, net.r))
+    maps["network"] = eqx.tree_at(lambda f: f.b2, net, jnp.asarray(np.random.default_rng(9).normal(size=net.r)))
+    # the pipeline's networks keep their stored float32 weights in a float64 solve
+    maps["network, float32 weights"] = jax.tree.map(lambda w: w.astype(jnp.float32), maps["network"])
     rng = np.random.default_rng(8)
     paths = jnp.asarray(rng.normal(size=(23, n, 3)) * 2.0)
-    before_layer = {"network": 16} | {name: maps[name].m for name in maps if name.startswith("Nystrom")}
+    before_layer = {"network": 16, "network, float32 weights": 16} | {
+        name: maps[name].m for name in maps if name.startswith("Nystrom")
+    }
     for name, feats in maps.items():
         centers = jnp.asarray(rng.normal(size=(n, 3))) if centred else None
         ex = KernelExpansion(feats, centers=centers)

@@ -192,6 +192,21 @@ def test_an_unconverged_solve_returns_its_best_iterate():
     assert summary["best_iteration"] == best and summary["objective_Jr"] == min(jr)
     assert summary["wall_time_s"] == sol.history[-1]["wall_time_s"] > sol.history[best - 1]["wall_time_s"]
     assert "best_iteration" not in summarise(problem, stopped, exact=False)
+    # the sums over agents it returns (a streamed shard's partial sums) are those of the returned controls: the
+    # best iterate's (measured again) and the last one's (its own iteration's), against each agent's own rollout
+    for result in (sol, stopped):
+        _assert_totals_are_the_agents_sums(problem, x0, result)
+
+
+def _assert_totals_are_the_agents_sums(problem, x0, sol):
+    from mfcx._agent import private_cost
+
+    states = jax.vmap(lambda x, th: rollout(problem, x, th))(jnp.asarray(x0), jnp.asarray(sol.theta))
+    feats = np.sum(jax.vmap(lambda z: step_features(problem, z))(states), axis=0)
+    private = np.sum(jax.vmap(lambda x, th: private_cost(problem, x, th))(jnp.asarray(x0), jnp.asarray(sol.theta)))
+    np.testing.assert_allclose(sol.totals["feats"], feats, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(sol.totals["private"], private, rtol=1e-12)
+    assert sol.totals["nonfinite_agents"] == 0
 
 
 @pytest.mark.slow  # an option, not a default (23 s on 2 cores)

@@ -200,7 +200,8 @@ class NeuralFeatures(FeatureMap):
         return ACTIVATIONS[self.activation](xs @ self.w1.T + self.b1)
 
     def feature_sum(self, total: Array, count: Array | int) -> Array:
-        return self.scale * (total @ self.w2.T + count * self.b2)
+        # the bias times the count in the sum's precision (stored float32 weights in a float64 solve round it)
+        return self.scale * (total @ self.w2.T + jnp.asarray(count, total.dtype) * self.b2.astype(total.dtype))
 
     def priced(self, a: Array) -> NetworkPrices:
         a = jnp.asarray(a)

@@ -56,6 +56,9 @@ class Solution:
     final: dict = field(default_factory=dict)
     fault: str | None = None  # the numerical-fault report when stop_reason == "nonfinite"
     checkpoint_iteration: int | None = None  # iteration of the last checkpoint written (None: not checkpointed)
+    # sums over the agents at the returned pair (theta, a), from the solver's own reduction: "feats" (n, r) the
+    # features' sum, "private" the private costs', "nonfinite_agents" (None where a fault ended the solve)
+    totals: dict | None = None
 
     @property
     def outer_iterations(self) -> int:
@@ -491,6 +494,8 @@ class PrimalDual:
                 kc = feature_mean(combine(run_measures((xs, theta), (zero,))[1])["feats"])[1]
             return float(jnp.sqrt(combine(run_measures((xs, theta), (kc,))[1])["sq"]) / n_agents)
 
+        latest: dict = {"theta": None, "tot": None}  # the last measured controls and their sums over agents
+
         def iterate(state, it: int) -> Outcome:
             theta, memory, ostate = state
             a, weight = shared(ostate)
@@ -504,6 +509,7 @@ class PrimalDual:
             if not parts:  # a packed primal step (Packed): the agents' measures at a, over the unpacked blocks
                 hint["sq"], parts = run_measures((xs, theta), (a,))
             tot = combine(parts)
+            latest.update(theta=theta, tot=tot)  # the sums at these controls (and a), should they be returned
             c, kc = feature_mean(tot["feats"])
             at_kc = combine(run_measures((xs, theta), (kc,))[1]) if mfc_every else None
             m = measures(tot, tot["sq"] if at_kc is None else at_kc["sq"], a, c, kc)
@@ -603,6 +609,12 @@ class PrimalDual:
         if final.get("mfc_grad_norm", 0.0) is None and driven.result != RESULTS.nonfinite:
             # the returned iterate's MFC criterion, where its iteration did not measure it (a reuse)
             final = final | {"mfc_grad_norm": mfc_at(theta)}
+        totals = None
+        if driven.result != RESULTS.nonfinite:
+            # the returned controls' sums: their own iteration's where they are its controls, else a pass of their own
+            tot = latest["tot"] if theta is latest["theta"] else combine(run_measures((xs, theta), (a,))[1])
+            sums = np.asarray(problem.expansion.feature_sum(jnp.asarray(tot["feats"]), n_agents), np.float64)
+            totals = {"feats": sums, "private": float(tot["private"]), "nonfinite_agents": int(tot["nonfinite_agents"])}
         states = prepare("states", lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
         return Solution(
             theta=be.gather(plan, theta),
@@ -617,4 +629,5 @@ class PrimalDual:
             final=final,
             fault=driven.fault,
             checkpoint_iteration=driven.checkpoint_iteration,
+            totals=totals,
         )

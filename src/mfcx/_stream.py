@@ -32,14 +32,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from . import _io
 from . import _validate as v
-from ._agent import agent_cost_and_summands
 from ._checkpoint import Checkpointer, Snapshot, settings_fingerprint
 from ._checkpoint import remove as remove_checkpoint
 from ._costs import Obstacles
@@ -49,7 +48,6 @@ from ._metrics import distance_to_target, swarm_metrics
 from ._primal_dual import PrimalDual, Solution
 from ._problem import Problem
 from ._warm import FittedStart
-from .backends._local import agent_sharding
 
 AGENTS_DIR = "agents"
 INDEX_FILE = "index.json"
@@ -58,7 +56,6 @@ SHARD_FORMAT = "mfcx.agents-shard"
 INDEX_FORMAT = "mfcx.agents-index"
 DEFAULT_SHARD_AGENTS = 25_000  # ~0.3 GB of solver state for the quadrotor in float32
 DEFAULT_SAMPLE = 5_000  # agents kept for the pairwise metrics, the figures and the viewer
-MEASURE_CHUNK = 2_048  # agents per batch when a shard's partial sums are measured
 # a shard's checkpoint (every K passes) waits for this much of its work: it holds every agent's solver state
 # (25,000 quadrotors: 800 MB, about 2.4 s to write and remove, 7 % of a shard), and a shard that ends sooner loses
 # no more than this on a crash (the finished shards are in the index)
@@ -105,83 +102,36 @@ def _has_obstacles(problem: Problem) -> bool:
     return isinstance(problem.state_cost, Obstacles) and bool(problem.state_cost.obstacles)
 
 
-def _measure_program(problem: Problem, size: int, dtype: object, cache: dict) -> tuple[Callable, Callable]:
-    """(the compiled measure of ``size`` agents, the function that places a batch for it), built once per problem
-    and batch size: ``a`` is an argument, so every shard of a stream runs the same program. The batch is split over
-    this process's devices (the agents are independent, so each device measures its own rows; the sums are taken
-    on the host, in float64)."""
-    key = (id(problem), size, np.dtype(dtype).name)
-    if key in cache and cache[key][0] is problem:  # the problem itself is kept: an id is not reused while it lives
-        return cache[key][1:]
-    pdim = problem.dynamics.position_dim
-    obstacles = _has_obstacles(problem)
-
-    def one(a, x, th, z):
-        _cost, (feats, ok, private) = agent_cost_and_summands(problem, x, th, a)
-        inside = jax.vmap(problem.state_cost.inside)(z[1:, :pdim]) if obstacles else jnp.zeros(z.shape[0] - 1, bool)
-        return feats, private, ok, inside
-
-    measure = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
-    d = len(jax.devices())
-    if d > 1:  # the caller makes size a multiple of d
-        rows = agent_sharding(d)  # the local backend's layout of agent rows
-        whole = NamedSharding(rows.mesh, PartitionSpec())
-        place = lambda a, *batch: (jax.device_put(a, whole), *(jax.device_put(b, rows) for b in batch))  # noqa: E731
-    else:
-        place = lambda *arrays: tuple(jnp.asarray(x) for x in arrays)  # noqa: E731
-    cache[key] = (problem, measure, place)
-    return measure, place
-
-
-def shard_partials(
-    problem: Problem,
-    a: np.ndarray,
-    x0: np.ndarray,
-    theta: np.ndarray,
-    states: np.ndarray,
-    cache: dict | None = None,
-) -> dict:
-    """One shard's sums over its agents (JSON-able), measured batch by batch at its controls and trajectories.
-
-    ``cache``: where the compiled measure is kept between the shards of a stream (one per problem and batch size;
-    None: compiled for this call alone)."""
+def shard_partials(problem: Problem, sol: Solution) -> dict:
+    """One shard's sums over its agents (JSON-able) at its solve's returned controls: the features' and private
+    costs' sums from the solver's own reduction over agents (:attr:`Solution.totals`), the distances to the target
+    and the steps inside obstacles from its trajectories."""
+    if sol.totals is None:
+        raise ValueError("shard_partials: the shard's solve ended without its sums (a numerical fault)")
     pdim = problem.dynamics.position_dim
     target = getattr(problem.terminal_cost, "target", None)
-    obstacles = _has_obstacles(problem)
-    theta, states = np.asarray(theta), np.asarray(states)  # once: slicing a device array is a dispatch per batch
-    dtype = theta.dtype
-    x0 = np.asarray(x0, dtype)
-    n = x0.shape[0]
-    d = len(jax.devices())
-    size = min(n, MEASURE_CHUNK)
-    size += -size % d  # one compiled shape for every batch (the last one padded), a whole number of rows per device
-    measure, place = _measure_program(problem, size, dtype, {} if cache is None else cache)
-    a = np.asarray(a, dtype)
-    summands = 0.0  # the agents' feature summands (mfcx.KernelExpansion.summand_along), summed in float64
-    private, bad, steps_in, agents_in = 0.0, 0, 0, 0
-    for s in range(0, n, size):
-        e = min(s + size, n)
-        out = measure(*place(a, *(_padded(arr, s, e, size) for arr in (x0, theta, states))))
-        f, p, ok, ins = (np.asarray(t)[: e - s] for t in out)
-        summands = summands + f.sum(axis=0, dtype=np.float64)
-        private += float(p.sum(dtype=np.float64))
-        bad += int((~ok).sum())
-        steps_in += int(ins.sum())
-        agents_in += int(ins.any(axis=1).sum())
-    # the features' linear output layer once, on the shard's sum, in the solve's precision
-    feats = np.asarray(problem.expansion.feature_sum(jnp.asarray(summands, dtype), n), np.float64)
-    out: dict = {"agents": n, "feats": feats.tolist(), "private": private, "nonfinite_agents": bad}
+    states = np.asarray(sol.states)
+    n = states.shape[0]
+    tot = sol.totals
+    out: dict = {
+        "agents": n,
+        "feats": np.asarray(tot["feats"], np.float64).tolist(),
+        "private": float(tot["private"]),
+        "nonfinite_agents": int(tot["nonfinite_agents"]),
+    }
     if target is not None:
         dist = distance_to_target(states[:, -1, :pdim], target)
         out |= {"dist_sum": float(dist.sum()), "dist_max": float(dist.max()), "within_0_5": int((dist <= 0.5).sum())}
-    if obstacles:
-        out |= {"steps_in_obstacles": steps_in, "agents_in_obstacles": agents_in}
+    if _has_obstacles(problem):
+        inside = np.asarray(_inside(problem, jnp.asarray(states[:, 1:, :pdim])))
+        out |= {"steps_in_obstacles": int(inside.sum()), "agents_in_obstacles": int(inside.any(axis=1).sum())}
     return out
 
 
-def _padded(arr: np.ndarray, start: int, stop: int, size: int) -> np.ndarray:
-    """Rows ``start:stop`` of ``arr``, padded to ``size`` rows with copies of the first."""
-    return np.concatenate([arr[start:stop], np.repeat(arr[start : start + 1], size - (stop - start), 0)])
+@eqx.filter_jit
+def _inside(problem: Problem, positions: jax.Array) -> jax.Array:
+    """Whether each agent's position at each step lies inside an obstacle: (N, n) booleans."""
+    return jax.vmap(jax.vmap(problem.state_cost.inside))(positions)
 
 
 def combine_partials(problem: Problem, parts: list[dict]) -> dict:
@@ -325,7 +275,6 @@ def stream_reuse(
         start.check_for(*dims)
     stopped = False
     programs: dict = {}  # the shards of one size share their compiled per-agent programs (PrimalDual.solve's cache)
-    measures: dict = {}  # and their compiled measure (shard_partials')
     learned: list[FittedStart] = []  # the map fitted to the first shard's solved agents, once it is done
 
     def start_of(k: int) -> FittedStart | None:
@@ -365,7 +314,7 @@ def stream_reuse(
             break
         if sol.stop_reason == "nonfinite":
             raise FloatingPointError(f"shard {k} (agents {first}..{last - 1}): {sol.fault}")
-        parts = shard_partials(problem, a, x0, sol.theta, sol.states, measures)
+        parts = shard_partials(problem, sol)
         name = f"shard-{k:05d}.npz"
         _io.write_npz(
             folder / name,
