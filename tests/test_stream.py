@@ -24,6 +24,7 @@ from mfcx import _stream
 from mfcx._metrics import distance_to_target
 from mfcx._pipeline import build_problem
 from mfcx._presets import PRESETS, with_agents
+from test_metrics import inside_paper_boxes
 
 N_AGENTS, SHARD, SAMPLE, SEED = 12, 5, 7, 3
 
@@ -146,6 +147,31 @@ def test_an_interrupted_stream_resumes_to_the_uninterrupted_result_and_refuses_a
             _stream.stream_reuse(
                 problem, a, solver, problem.initial, N_AGENTS + 1, SEED, tmp_path / "full", shard_agents=SHARD
             )
+
+
+def test_a_streamed_double_integrators_obstacle_counts_and_j_r_are_those_of_all_its_agents(tmp_path):
+    """The paper's obstacles: the steps inside a box counted shard by shard (from each shard's trajectories) are
+    those of the paper's closed boxes over all the agents together, and ``J_r`` (from the solver's own sums in
+    each shard) is the coupled objective of all of them."""
+    with jax.enable_x64(True):
+        cfg = with_agents(PRESETS["double-integrator"], 7, SEED)
+        cfg = dataclasses.replace(cfg, problem=dataclasses.replace(cfg.problem, n=10))
+        problem = build_problem(cfg)
+        a = np.zeros((problem.n, problem.r))  # agents alone: they fly straight through the boxes
+        solver = mfcx.PrimalDual(primal=mfcx.LBFGS(iterations=3), outer=mfcx.Reuse(), max_outer=2, stop="agents")
+        _sol, summary = _stream.stream_reuse(
+            problem, a, solver, problem.initial, 7, SEED, tmp_path, shard_agents=3, sample=4
+        )
+        index = json.loads((tmp_path / "agents" / "index.json").read_text())
+        dims = (problem.dynamics.state_dim, problem.n, problem.dynamics.control_dim)
+        shards = [_stream.read_shard(tmp_path / "agents", e, dims) for e in index["shards"]]
+        x0, theta, states = (np.concatenate([sh[k] for sh in shards]) for k in ("x0", "theta", "states"))
+        j_r = float(mfcx.coupled_objective(problem, jnp.asarray(x0), jnp.asarray(theta), "expanded"))
+    inside = inside_paper_boxes(states[:, 1:, :3])
+    assert len(index["shards"]) == 3 and inside.any() and not inside.all()
+    assert summary["agent_steps_in_obstacles"] == np.count_nonzero(inside)
+    assert summary["agents_ever_in_obstacles"] == np.count_nonzero(inside.any(axis=1))
+    assert summary["objective_Jr"] == pytest.approx(j_r, rel=1e-12)
 
 
 def test_a_shards_checkpoint_waits_for_its_seconds_and_changes_no_iterate(tmp_path, case):
