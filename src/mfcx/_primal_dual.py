@@ -606,15 +606,16 @@ class PrimalDual:
             # out of budget: the iterate with the lowest J_r, with the prices it answered
             theta, a = best["theta"], best["a"]
             final = history[best["iteration"] - 1] | {"best_iteration": best["iteration"]}
-        if final.get("mfc_grad_norm", 0.0) is None and driven.result != RESULTS.nonfinite:
-            # the returned iterate's MFC criterion, where its iteration did not measure it (a reuse)
-            final = final | {"mfc_grad_norm": mfc_at(theta)}
         totals = None
         if driven.result != RESULTS.nonfinite:
             # the returned controls' sums: their own iteration's where they are its controls, else a pass of their own
             tot = latest["tot"] if theta is latest["theta"] else combine(run_measures((xs, theta), (a,))[1])
             sums = np.asarray(problem.expansion.feature_sum(jnp.asarray(tot["feats"]), n_agents), np.float64)
             totals = {"feats": sums, "private": float(tot["private"]), "nonfinite_agents": int(tot["nonfinite_agents"])}
+            if final.get("mfc_grad_norm", 0.0) is None:
+                # the returned iterate's MFC criterion, where its iteration did not measure it (a reuse), at the
+                # prices K_r c of the features just summed (their summands do not depend on the prices measured at)
+                final = final | {"mfc_grad_norm": mfc_at(theta, feature_mean(tot["feats"])[1])}
         states = prepare("states", lambda x, th: (rollout(problem, x, th), {}, {}), (xs, theta), ())((xs, theta), ())[0]
         return Solution(
             theta=be.gather(plan, theta),

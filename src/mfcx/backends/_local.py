@@ -23,14 +23,6 @@ from ._protocol import Backend, PerAgent, Run
 AGENTS = "agents"
 
 
-def agent_sharding(devices: int) -> NamedSharding:
-    """Rows split over this process's first ``devices`` devices: a one-axis mesh along the agents."""
-    mesh = jax.make_mesh(
-        (devices,), (AGENTS,), axis_types=(jax.sharding.AxisType.Explicit,), devices=jax.devices()[:devices]
-    )
-    return NamedSharding(mesh, PartitionSpec(AGENTS))
-
-
 @dataclass(frozen=True)
 class LocalBackend(Backend):
     """Blocks on the local devices.
@@ -55,7 +47,8 @@ class LocalBackend(Backend):
     def _layout(self, plan: BlockPlan) -> tuple[int, int, NamedSharding]:
         """(devices D, slots per device m, the sharding of the slot axis)."""
         d = self.device_count(plan.blocks)
-        return d, -(-plan.blocks // d), agent_sharding(d)
+        mesh = jax.make_mesh((d,), (AGENTS,), axis_types=(jax.sharding.AxisType.Explicit,), devices=jax.devices()[:d])
+        return d, -(-plan.blocks // d), NamedSharding(mesh, PartitionSpec(AGENTS))
 
     def place(self, plan: BlockPlan, tree: object, dtype=None) -> object:
         d, m, sharding = self._layout(plan)
