@@ -192,8 +192,8 @@ class NeuralFeatures(FeatureMap):
         return self.scale * (self.w2 @ act(self.w1 @ x + self.b1) + self.b2)
 
     def along(self, xs: Array) -> Array:
-        act = ACTIVATIONS[self.activation]
-        return self.scale * (act(xs @ self.w1.T + self.b1) @ self.w2.T + self.b2)
+        """The hidden layer of all n steps at once, then the output layer (:meth:`feature_sum` of one agent)."""
+        return self.feature_sum(self.summand_along(xs), 1)
 
     def summand_along(self, xs: Array) -> Array:
         """The hidden layer's activations (n, hidden): the output layer is linear."""

@@ -393,9 +393,12 @@ class PrimalDual:
             summed, maxed = _agent_measures(problem, x, th, prices, tol)
             return summed["sq"], summed, maxed  # its squared gradient norm kept: the next pass's moving check
 
-        # the swarm's sum of feature summands -> (c, K_r c): the features' linear layer once, not once per agent
+        # the swarm's sum of feature summands -> its features' sum, and (c, K_r c): the features' linear layer once,
+        # not once per agent
+        feature_total = jax.jit(lambda summands: problem.expansion.feature_sum(summands, n_agents))
+
         def feature_mean(summands):
-            c = problem.expansion.feature_sum(summands, n_agents) / n_agents
+            c = feature_total(summands) / n_agents
             return c, c @ K_r
 
         feature_mean = jax.jit(feature_mean)
@@ -610,7 +613,7 @@ class PrimalDual:
         if driven.result != RESULTS.nonfinite:
             # the returned controls' sums: their own iteration's where they are its controls, else a pass of their own
             tot = latest["tot"] if theta is latest["theta"] else combine(run_measures((xs, theta), (a,))[1])
-            sums = np.asarray(problem.expansion.feature_sum(jnp.asarray(tot["feats"]), n_agents), np.float64)
+            sums = np.asarray(feature_total(tot["feats"]), np.float64)
             totals = {"feats": sums, "private": float(tot["private"]), "nonfinite_agents": int(tot["nonfinite_agents"])}
             if final.get("mfc_grad_norm", 0.0) is None:
                 # the returned iterate's MFC criterion, where its iteration did not measure it (a reuse), at the
