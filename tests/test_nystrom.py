@@ -84,6 +84,21 @@ def test_kmeans_landmarks_cover_the_cloud_and_the_error_falls_with_r():
     assert errs[0] > errs[1] > errs[2] and errs[2] < 0.05, errs
 
 
+@pytest.mark.parametrize("size, m, scale", [(3000, 40, 1.4), (400, 100, 0.05), (120, 120, 30.0)])
+def test_kmeans_landmarks_are_scipys_kmeans_plus_plus_centres(size, m, scale):
+    """The incremental seeding draws what SciPy's ``kmeans2(minit="++")`` draws, so the centres are SciPy's to the
+    last bit (one centre per point included: every point then seeds one)."""
+    import warnings
+
+    from scipy.cluster.vq import kmeans2
+
+    cloud = np.random.default_rng(size).normal(size=(size, 3)) * scale
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        centres, labels = kmeans2(cloud, m, iter=30, minit="++", seed=np.random.default_rng(5))
+    np.testing.assert_array_equal(kmeans_landmarks(cloud, m, seed=5), centres[np.unique(labels)])
+
+
 def _swarm(n_agents=60, n_steps=6, seed=4):
     """Positions of a swarm that drifts along z and spreads: (N, n, 3)."""
     rng = np.random.default_rng(seed)

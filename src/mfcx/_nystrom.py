@@ -240,8 +240,25 @@ class LandmarkPrices(PricedFeatures):
         return grad, hess
 
 
+def kmeanspp_start(points: np.ndarray, m: int, rng: np.random.Generator) -> np.ndarray:
+    """The k-means++ start (Arthur & Vassilvitskii 2007) of ``m`` centres among ``points`` (M, dim): SciPy's
+    ``kmeans2(minit="++")`` seeding, the same draws from ``rng`` and the same centres, with each point's squared
+    distance to its nearest centre kept from one centre to the next (M distances per centre) instead of recomputed
+    to all the centres so far (M i at centre i): 2 s of the 4.4 s of quad-1k's refit (50 steps of 4,000 points and
+    100 landmarks) was SciPy's seeding."""
+    start = np.empty((m, points.shape[1]))
+    start[0] = points[rng.integers(points.shape[0])]
+    nearest = None
+    for i in range(1, m):
+        new = np.sum((points - start[i - 1]) ** 2, axis=1)
+        nearest = new if nearest is None else np.minimum(nearest, new)
+        start[i] = points[int(np.searchsorted((nearest / nearest.sum()).cumsum(), rng.uniform()))]
+    return start
+
+
 def kmeans_landmarks(points: object, m: int, seed: int = 0) -> np.ndarray:
-    """``m`` landmarks: the k-means centres of ``points`` (M, dim) (k-means++ start, Lloyd iterations; SciPy).
+    """``m`` landmarks: the k-means centres of ``points`` (M, dim) (the k-means++ start, :func:`kmeanspp_start`,
+    then SciPy's 30 Lloyd iterations: ``kmeans2(points, m, iter=30, minit="++")``'s centres).
 
     Clusters that end empty are dropped, so fewer than ``m`` may come back when the points have fewer distinct
     values than ``m``.
@@ -256,7 +273,8 @@ def kmeans_landmarks(points: object, m: int, seed: int = 0) -> np.ndarray:
         )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # SciPy warns about an empty cluster; those are dropped below
-        centres, labels = kmeans2(pts, m, iter=30, minit="++", seed=np.random.default_rng(seed))
+        start = kmeanspp_start(pts, m, np.random.default_rng(seed))
+        centres, labels = kmeans2(pts, start, iter=30, minit="matrix")
     used = np.unique(labels)
     return centres[used]
 
