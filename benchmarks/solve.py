@@ -1,5 +1,9 @@
 """Time to tolerance of the paper's solves (compile time apart), median/best of repeats, as a table + JSON.
 
+The time to tolerance is the outer iterations' and the expansion's error target's (its checks along the solution
+and its refits: `expansion_time_s`, neither iterations nor compilation); each run also records the iterations'
+alone (`wall_time_s`, what the tables of releases before this one reported).
+
 Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance; any quad-<N>, di-<N>, with k for thousands and an
 optional seed as in quad-500s1), and coupled-vs-pd (quadrotor, time to ||grad J_r|| < 0.5 for primal-dual, coupled
 with the expansion and coupled with the exact kernel, at N in --coupled-sizes). Targets on the 2-core CPU (issue
@@ -114,10 +118,13 @@ def main() -> int:
             rs = runs[label]
             results["cases"][label] = {
                 "runs": rs,
+                "median_time_s": statistics.median(r["time_s"] for r in rs),
+                "best_time_s": min(r["time_s"] for r in rs),
                 "median_wall_time_s": statistics.median(r["wall_time_s"] for r in rs),
                 "best_wall_time_s": min(r["wall_time_s"] for r in rs),
+                "median_expansion_time_s": statistics.median(r["expansion_time_s"] for r in rs),
                 "median_ratio_to_first": statistics.median(
-                    r["wall_time_s"] / f["wall_time_s"] for r, f in zip(rs, first, strict=True)
+                    r["time_s"] / f["time_s"] for r, f in zip(rs, first, strict=True)
                 ),
             }
         save()
@@ -126,7 +133,9 @@ def main() -> int:
         _, sol, summary = solve_config(cfg, exact=False)
         run = {
             "converged": sol.converged,
+            "time_s": sol.wall_time_s + sol.expansion_time_s,  # to tolerance, compilation apart
             "wall_time_s": sol.wall_time_s,
+            "expansion_time_s": sol.expansion_time_s,
             "compile_time_s": sol.compile_time_s,
             "outer_iterations": len(sol.history),
             "primal": summary["primal_grad_norm"],
@@ -164,7 +173,7 @@ def main() -> int:
                         _, sol, _ = solve_config(replace(cfg), exact=False)
                     else:
                         _, sol, _ = coupled_solve(cfg, method.split("-")[1], max_iterations=20_000)
-                    times.append(sol.wall_time_s)
+                    times.append(sol.wall_time_s + sol.expansion_time_s)  # the coupled J_r form is checked too
                     conv.append(sol.converged)
                 row[method] = {
                     "best_s": min(times),
@@ -179,7 +188,10 @@ def main() -> int:
     print(f"device: {results['device']}")
     for name, case in results["cases"].items():
         if name == "coupled-vs-pd":
-            print("\ncoupled-vs-pd (time to ||grad J_r|| < 0.5, best of repeats, seconds; compile time excluded)")
+            print(
+                "\ncoupled-vs-pd (time to ||grad J_r|| < 0.5, best of repeats, seconds; compile time excluded, the "
+                "expansion's checks and refits included)"
+            )
             print(f"{'N':>6s} {'primal-dual':>12s} {'coupled J_r':>12s} {'coupled exact':>14s}")
             for row in case:
 
@@ -193,7 +205,9 @@ def main() -> int:
         else:
             r0 = case["runs"]
             print(
-                f"{name}: median {case['median_wall_time_s']:.1f} s, best {case['best_wall_time_s']:.1f} s over {len(r0)} run(s); converged {[r['converged'] for r in r0]}; "
+                f"{name}: median {case['median_time_s']:.1f} s, best {case['best_time_s']:.1f} s over {len(r0)} run(s) "
+                f"(the iterations alone: median {case['median_wall_time_s']:.1f} s; the expansion's checks and refits: "
+                f"median {case['median_expansion_time_s']:.1f} s); converged {[r['converged'] for r in r0]}; "
                 f"outer iterations {[r['outer_iterations'] for r in r0]}; compile {r0[0]['compile_time_s']:.1f} s; "
                 f"time / first variant's, median of the repeats: {case['median_ratio_to_first']:.2f}"
             )

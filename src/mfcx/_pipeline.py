@@ -40,6 +40,7 @@ SUMMARY_KEYS = (
     "objective_J_exact",
     "wall_time_s",
     "compile_time_s",
+    "expansion_time_s",
     "agents",
     "mean_final_distance",
     "max_final_distance",
@@ -161,6 +162,8 @@ def summarise(
         # earlier one (best_iteration) when the budget ran out first
         "wall_time_s": sol.history[-1].get("wall_time_s", sol.wall_time_s) if sol.history else sol.wall_time_s,
         "compile_time_s": sol.compile_time_s,
+        # the error target's checks and refits (this session's, and those of the stages a resume read back)
+        "expansion_time_s": sol.expansion_time_s,
         "stopped": STOPPED.get(sol.stop_reason, sol.stop_reason),
         "unconverged_agents": last.get("unconverged_agents"),
     }

@@ -59,6 +59,9 @@ class Solution:
     # sums over the agents at the returned pair (theta, a), from the solver's own reduction: "feats" (n, r) the
     # features' sum, "private" the private costs', "nonfinite_agents" (None where a fault ended the solve)
     totals: dict | None = None
+    # the expansion's error target (mfcx._refine): its checks along the solution and its refits, in seconds; part
+    # of the time to a solution, neither the iterations' nor compilation (0 without a target)
+    expansion_time_s: float = 0.0
 
     @property
     def outer_iterations(self) -> int:

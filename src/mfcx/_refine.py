@@ -16,6 +16,7 @@ the solve already gathers, between outer iterations.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -316,6 +317,7 @@ class Stage:
     history: list[dict]
     wall_time_s: float
     compile_time_s: float
+    expansion_time_s: float = 0.0  # its checks of the expansion and the refit that ended it
 
     @property
     def outer_iterations(self) -> int:
@@ -323,14 +325,21 @@ class Stage:
 
     @staticmethod
     def of(sol: Solution) -> Stage:
-        return Stage([dict(h) for h in sol.history], float(sol.wall_time_s), float(sol.compile_time_s))
+        times = (sol.wall_time_s, sol.compile_time_s, sol.expansion_time_s)
+        return Stage([dict(h) for h in sol.history], *(float(t) for t in times))
 
     def to_dict(self) -> dict:
-        return {"history": self.history, "wall_time_s": self.wall_time_s, "compile_time_s": self.compile_time_s}
+        return {
+            "history": self.history,
+            "wall_time_s": self.wall_time_s,
+            "compile_time_s": self.compile_time_s,
+            "expansion_time_s": self.expansion_time_s,
+        }
 
     @staticmethod
-    def from_dict(d: dict) -> Stage:
-        return Stage(list(d["history"]), float(d["wall_time_s"]), float(d["compile_time_s"]))
+    def from_dict(d: dict) -> Stage:  # a run of an earlier release stored no expansion time: 0
+        times = (d["wall_time_s"], d["compile_time_s"], d.get("expansion_time_s", 0.0))
+        return Stage(list(d["history"]), *(float(t) for t in times))
 
 
 def merge_stages(done: list[Stage], last: Solution) -> Solution:
@@ -356,6 +365,7 @@ def merge_stages(done: list[Stage], last: Solution) -> Solution:
         final=final,
         wall_time_s=sum(s.wall_time_s for s in done) + last.wall_time_s,
         compile_time_s=sum(s.compile_time_s for s in done) + last.compile_time_s,
+        expansion_time_s=sum(s.expansion_time_s for s in done) + last.expansion_time_s,
     )
 
 
@@ -436,7 +446,22 @@ def solve_to_tolerance(
             return min(config.first_check, regular)
         return regular
 
-    carried = [0.0, 0.0]  # wall and compile time of the earlier segments of a stage continued after a check
+    # wall, compile and expansion time of the earlier segments of a stage continued after a check, and of its checks
+    carried = [0.0, 0.0, 0.0]
+
+    def timed(fn, *args, **kwargs):  # a check or refit of the expansion, its seconds carried by the current stage
+        t = time.perf_counter()
+        out = fn(*args, **kwargs)
+        carried[2] += time.perf_counter() - t
+        return out
+
+    def with_carried(sol: Solution) -> Solution:
+        return replace(
+            sol,
+            wall_time_s=sol.wall_time_s + carried[0],
+            compile_time_s=sol.compile_time_s + carried[1],
+            expansion_time_s=sol.expansion_time_s + carried[2],
+        )
 
     def offset() -> tuple[int, float]:
         return max_outer - left(), sum(float(s.history[-1]["wall_time_s"]) for s in done if s.history)
@@ -447,12 +472,12 @@ def solve_to_tolerance(
     )
     error = None
     while sol.converged or checked:
-        error = expansion_error(problem, sol.states)
+        error = timed(expansion_error, problem, sol.states)
         if needs_refinement(error, config, len(steps), left() - sol.outer_iterations):
             # the next stage's loop goes on where this one was (OuterLoop.continued); a later stage of the loop
             # starts from the current iterate's own prices, the first from the mapped ones
             loop_stage = loop_stage_of(sol)
-            new, a0 = refine(problem, sol, config, len(steps), mapped=loop_stage == 1, prices=carry_prices)
+            new, a0 = timed(refine, problem, sol, config, len(steps), mapped=loop_stage == 1, prices=carry_prices)
             steps.append(
                 {
                     "error_before": error,
@@ -461,30 +486,24 @@ def solve_to_tolerance(
                     "loop_stage": loop_stage,
                 }
             )
-            done.append(
-                Stage.of(
-                    replace(
-                        sol, wall_time_s=sol.wall_time_s + carried[0], compile_time_s=sol.compile_time_s + carried[1]
-                    )
-                )
-            )
-            carried = [0.0, 0.0]
+            done.append(Stage.of(with_carried(sol)))
+            carried = [0.0, 0.0, 0.0]
             if on_refine is not None:
                 on_refine(new, sol.theta, a0, steps, done)
             problem, error = new, None
             every = every if config.refinements > len(steps) else 0
             sol, snap, checked = solve_stage(problem, sol.theta, a0, left(), None, next_check(0), offset(), loop_stage)
         elif checked:  # on target: the same stage goes on from where it stopped
-            carried = [carried[0] + sol.wall_time_s, carried[1] + sol.compile_time_s]
+            carried[:2] = [carried[0] + sol.wall_time_s, carried[1] + sol.compile_time_s]
             sol, snap, checked = solve_stage(
                 problem, None, None, left(), snap, next_check(sol.outer_iterations), offset(), loop_stage
             )
             error = None
         else:
             break
-    sol = replace(sol, wall_time_s=sol.wall_time_s + carried[0], compile_time_s=sol.compile_time_s + carried[1])
     if error is None:
-        error = expansion_error(problem, sol.states)
+        error = timed(expansion_error, problem, sol.states)
+    sol = with_carried(sol)
     stages = [s.outer_iterations for s in done] + [sol.outer_iterations]
     return problem, merge_stages(done, sol), report(config, error, steps, stages, problem)
 
