@@ -8,6 +8,7 @@ resumed run must end on the same iterates, float64, to 1e-12).
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -97,6 +98,20 @@ def test_a_crash_between_stages_resumes_to_the_uninterrupted_result(refined_run,
     want, _ = load_solution(ref_out / "solution.npz")
     for key in ("theta", "a", "states"):
         np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-12)
+
+
+def test_checkpoints_are_reported_numbered_on_across_the_stages(tmp_path):
+    """The log's "checkpoint written after iteration K" and the summary's ``checkpoint_iteration`` count the outer
+    iterations of the whole run, as the records do, not those of the stage (they said 1, 2, 1, 2, 1, 2 here)."""
+    # no stage converges (tol 1e-12): the target is checked every 2 updates, so the stages are updates 1-2, 3-4, 5-6
+    cfg = from_dict(CONFIG | {"solver": CONFIG["solver"] | {"tol": 1e-12, "max_outer": 6}}, PRESETS["quadrotor"])
+    cfg = replace(cfg, expansion=replace(cfg.expansion, check_every=2, first_check=0))
+    written: list[int] = []
+    _, sol, summary = solve_in_dir(cfg, tmp_path / "run", exact=False, checkpoint_every=1, on_checkpoint=written.append)
+    assert [h["iteration"] for h in sol.history] == [1, 2, 3, 4, 5, 6]
+    assert [h["expansion_stage"] for h in sol.history] == [0, 0, 1, 1, 2, 2]
+    assert written == [1, 2, 3, 4, 5, 6], written
+    assert summary["checkpoint_iteration"] == sol.checkpoint_iteration == 6
 
 
 def test_the_checks_and_refits_are_timed_apart_and_a_resume_keeps_the_earlier_stages_time(tmp_path, monkeypatch):

@@ -322,12 +322,16 @@ def solve_in_dir(
         start = None if warm is None else (warm, None)
     if on_start is not None:
         on_start()
+
+    def numbered_on(before: int) -> Callable[[int], None] | None:  # a stage's checkpoints, numbered on as the log is
+        return None if on_checkpoint is None else lambda it: on_checkpoint(before + it)
+
     run = stage_runner(
         solver,
         x0,
         callback=progress,
         should_stop=should_stop,
-        checkpointer=lambda prob: _checkpointer(out, prob, solver, checkpoint_every, on_checkpoint),
+        checkpointer=lambda prob, before: _checkpointer(out, prob, solver, checkpoint_every, numbered_on(before)),
         a_default=reuse_a,
     )
 

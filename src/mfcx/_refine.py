@@ -197,14 +197,15 @@ def stage_runner(
     *,
     callback: Callable[[dict], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
-    checkpointer: Callable[[Problem], object] | None = None,
+    checkpointer: Callable[[Problem, int], object] | None = None,
     a_default: np.ndarray | None = None,
 ) -> Callable[..., StageRun]:
     """The ``solve_stage`` of :func:`solve_to_tolerance` for a :class:`mfcx.PrimalDual`: ``run(problem, theta0, a0,
     budget, resume, stop_at)`` solves at most ``budget`` outer iterations (``resume``: a snapshot of this stage to
     continue from), stopping after iteration ``stop_at`` for a check of the expansion; the callback sees iterations
-    and times counted on from ``offset`` (the stages before: their iterations and seconds). ``checkpointer(problem)``
-    makes the stage's checkpointer; ``a_default`` is the ``a0`` when none is given (a reuse's fixed prices)."""
+    and times counted on from ``offset`` (the stages before: their iterations and seconds). ``checkpointer(problem,
+    before)`` makes the stage's checkpointer (``before``: the outer iterations of the stages before it, so that what
+    it reports is numbered on); ``a_default`` is the ``a0`` when none is given (a reuse's fixed prices)."""
     programs: dict = {}  # the compiled per-agent programs of the current problem (PrimalDual.solve's cache)
 
     def run(
@@ -217,7 +218,7 @@ def stage_runner(
         offset: tuple[int, float] = (0, 0.0),
         loop_stage: int = 1,
     ) -> StageRun:
-        keep = KeepLast(None if checkpointer is None else checkpointer(problem))
+        keep = KeepLast(None if checkpointer is None else checkpointer(problem, offset[0]))
         seen = [0 if resume is None else resume.iteration]
         check = [False]
         stage_solver = continued_solver(solver, loop_stage, offset[0])
@@ -363,6 +364,8 @@ def merge_stages(done: list[Stage], last: Solution) -> Solution:
         last,
         history=history,
         final=final,
+        # numbered on, as the records are (a stage's checkpoint counts its own iterations)
+        checkpoint_iteration=None if last.checkpoint_iteration is None else before + last.checkpoint_iteration,
         wall_time_s=sum(s.wall_time_s for s in done) + last.wall_time_s,
         compile_time_s=sum(s.compile_time_s for s in done) + last.compile_time_s,
         expansion_time_s=sum(s.expansion_time_s for s in done) + last.expansion_time_s,
