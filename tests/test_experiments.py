@@ -69,6 +69,9 @@ def check_coupled_vs_pd(out, stdout: str) -> None:
         assert done or len(hist) == caps[method], method
         times = [h["wall_time_s"] for h in hist]
         assert times == sorted(times) and times[-1] <= rec["wall_time_s"], method  # cumulative, within the run
+        # the time to tolerance adds the expansion's checks and refits (none in the exact form)
+        assert rec["time_s"] == rec["wall_time_s"] + rec["expansion_time_s"], method
+        assert rec["expansion_time_s"] > 0 if method != "coupled-exact" else rec["expansion_time_s"] == 0, method
     assert (out / "gradnorm-N6.png").is_file() and (out / "gradnorm-N6.svg").is_file()
 
 
