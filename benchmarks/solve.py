@@ -167,17 +167,20 @@ def main() -> int:
                 if method == "coupled-exact" and n > args.exact_max:
                     continue
                 reps = args.repeats if n <= 50 else 1
-                times, conv = [], []
+                times, conv, parts = [], [], []
                 for _ in range(reps):
                     if method == "primal-dual":
                         _, sol, _ = solve_config(replace(cfg), exact=False)
                     else:
                         _, sol, _ = coupled_solve(cfg, method.split("-")[1], max_iterations=20_000)
                     times.append(sol.wall_time_s + sol.expansion_time_s)  # the coupled J_r form is checked too
+                    parts.append({"wall_time_s": sol.wall_time_s, "expansion_time_s": sol.expansion_time_s})
                     conv.append(sol.converged)
                 row[method] = {
                     "best_s": min(times),
                     "median_s": statistics.median(times),
+                    "best_parts": parts[times.index(min(times))],  # the best repeat's iterations and expansion
+                    "median_wall_time_s": statistics.median(p["wall_time_s"] for p in parts),
                     "converged": all(conv),
                     "repeats": reps,
                 }
