@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,11 +83,35 @@ def _field_rows(expansion: KernelExpansion, x: Array, k: Array, scale: float) ->
 def consistent_prices(expansion: KernelExpansion, positions: np.ndarray) -> np.ndarray:
     """``K_r c``: the prices of the mean features of agents at ``positions`` (N, n, dim) under ``expansion``,
     (n, r): the fixed point of every outer loop's dual step (its dual residual is 0)."""
-    pos = jnp.asarray(positions)
-    steps = jnp.arange(1, pos.shape[1] + 1)
-    # one step at a time: a step's features of all agents, (N, r), are the largest array
-    c = jax.lax.map(lambda xk: mean_features(expansion, xk[0], xk[1]), (jnp.swapaxes(pos, 0, 1), steps))
+    c = _step_means(expansion, jnp.asarray(positions))
     return np.asarray(c @ expansion.K_r.astype(c.dtype), dtype=np.float64)
+
+
+@eqx.filter_jit  # one program per shape, the map's arrays its arguments: a later refit of the same shape reuses it
+def _step_means(expansion: KernelExpansion, pos: Array) -> Array:
+    """The mean features ``c_k`` (n, r) of positions (N, n, dim), one step at a time: a step's features of all
+    agents, (N, r), are the largest array."""
+    steps = jnp.arange(1, pos.shape[1] + 1)
+    return jax.lax.map(lambda xk: mean_features(expansion, xk[0], xk[1]), (jnp.swapaxes(pos, 0, 1), steps))
+
+
+@eqx.filter_jit  # one program, the maps' arrays its arguments (op by op, quad-1k's rows took 4 s, most of it compiling)
+def _price_rows(
+    old: KernelExpansion, new: KernelExpansion, pos: Array, a: Array, length_scale: float
+) -> tuple[Array, Array]:
+    """Per step: the rows of :func:`map_prices`' least squares (the new features and ``length_scale`` times their
+    Jacobian at each position) and their targets (the old field ``a_k^T zeta_k`` and its scaled gradient)."""
+    priced = old.priced(a)
+
+    def one_step(xs: Array, k: Array) -> tuple[Array, Array]:
+        target_v, target_g = jax.vmap(jax.value_and_grad(lambda p: priced(p, k)))(xs)
+        phi, jac = jax.vmap(lambda p: _field_rows(new, p, k, length_scale))(xs)
+        return (
+            jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])]),
+            jnp.concatenate([target_v, length_scale * target_g.reshape(-1)]),
+        )
+
+    return jax.vmap(one_step, in_axes=(1, 0))(pos, jnp.arange(1, pos.shape[1] + 1))
 
 
 def map_prices(
@@ -113,21 +138,7 @@ def map_prices(
     if pos.shape[0] > MAX_MAP_AGENTS:
         pos = pos[np.linspace(0, pos.shape[0] - 1, MAX_MAP_AGENTS).round().astype(int)]
 
-    @jax.jit  # one program: op by op, the rows of quad-1k's refit took 4 s, most of it compiling each primitive
-    def all_rows(pos: Array, a: Array) -> tuple[Array, Array]:
-        priced = old.priced(a)
-
-        def one_step(xs: Array, k: Array) -> tuple[Array, Array]:
-            target_v, target_g = jax.vmap(jax.value_and_grad(lambda p: priced(p, k)))(xs)
-            phi, jac = jax.vmap(lambda p: _field_rows(new, p, k, length_scale))(xs)
-            return (
-                jnp.concatenate([phi, jac.reshape(-1, phi.shape[1])]),
-                jnp.concatenate([target_v, length_scale * target_g.reshape(-1)]),
-            )
-
-        return jax.vmap(one_step, in_axes=(1, 0))(pos, jnp.arange(1, pos.shape[1] + 1))
-
-    rows, targets = all_rows(pos, jnp.asarray(a))
+    rows, targets = _price_rows(old, new, pos, jnp.asarray(a), length_scale)
     rcond = max(rows.shape[1:]) * float(jnp.finfo(rows.dtype).eps)
     rows, targets = np.asarray(rows, np.float64), np.asarray(targets, np.float64)
     out = np.zeros((rows.shape[0], new.r)) if prior is None else np.array(prior, np.float64)
