@@ -481,6 +481,35 @@ def test_time_left_follows_a_geometric_decrease():
     assert estimate_remaining(stalled, 0.5, budget=100, keys=("primal_grad_norm",)) == pytest.approx(2.0)
 
 
+def test_time_left_is_the_trend_of_the_current_stage_only():
+    """After a refit (a new ``expansion_stage``) or the outer loop's switch (``outer_stage``) the criteria jump; the
+    estimate is the trend of the records since then: "?" until it has three, then the new stage's own rate (over
+    the jump it said 120 iterations left at quad-1k, which converged 8 updates later)."""
+    import io
+
+    def rec(i, value, expansion_stage=0, outer_stage=1):
+        crit = {"primal_grad_norm": value, "dual_residual": 0.1, "mfc_grad_norm": 0.1, "worst_agent_grad_norm": value}
+        crit |= {"objective_Jr": 1.0, "unconverged_agents": 0}
+        return {"iteration": i, **crit, "wall_time_s": float(i), "expansion_stage": expansion_stage,
+                "outer_stage": outer_stage}  # fmt: skip
+
+    before = [rec(i + 1, 0.5 * 64 / 2**i) for i in range(5)]  # halving to 4 x tol
+    after = [rec(6 + i, 0.5 * 32 / 4**i, expansion_stage=1) for i in range(3)]  # jumps to 32 x tol, then / 4
+    with Progress(100, 0.5, mode="quiet", stream=io.StringIO(), live=False) as p:
+        for r in before + after[:2]:
+            p(r)
+        assert p.eta_seconds() is None  # two records of the new stage: no trend yet
+        p(after[2])
+        # log2(32 / 16) / 2 = 0.5 iterations of the new stage's rate, at the run's 1 s per iteration
+        assert p.eta_seconds() == pytest.approx(0.5)
+        assert estimate_remaining(before + after, 0.5, budget=100) != pytest.approx(0.5)  # the mixed trend
+    switched = before + [rec(6 + i, 0.5 * 32 / 4**i, outer_stage=2) for i in range(3)]
+    with Progress(100, 0.5, mode="quiet", stream=io.StringIO(), live=False) as p:
+        for r in switched:
+            p(r)
+        assert p.eta_seconds() == pytest.approx(0.5)
+
+
 def test_progress_plain_lines_and_log(tmp_path):
     import io
 

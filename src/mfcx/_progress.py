@@ -8,8 +8,9 @@ the plain log file of the run directory (``log.txt``), line by line with a times
 holds every finished iteration.
 
 The time left is estimated from the recent convergence rate of the largest criterion relative to the
-tolerance (a straight line in log scale over the last iterations), capped by the iteration budget; it is shown
-as "?" while the criteria are not decreasing.
+tolerance (a straight line in log scale over the last iterations of the current stage: since the last refit of
+the expansion or switch of the outer loop), capped by the iteration budget; it is shown as "?" while the criteria
+are not decreasing.
 """
 
 from __future__ import annotations
@@ -50,6 +51,20 @@ def estimate_remaining(
     if slope >= 0:
         return None
     return min(ratios[-1] / -slope, float(budget))
+
+
+def current_stage(history: list[dict]) -> list[dict]:
+    """The records of the last one's stage (its ``expansion_stage`` and ``outer_stage``): a refit of the expansion
+    or the outer loop's switch makes the criteria jump, so a trend over the records before it said 0:12, 0:38, 1:05
+    left at quad-1k's three updates after its refit, which converged in 11."""
+    if not history:
+        return history
+    stage = lambda rec: (rec.get("expansion_stage"), rec.get("outer_stage"))  # noqa: E731
+    last = stage(history[-1])
+    start = len(history)
+    while start > 0 and stage(history[start - 1]) == last:
+        start -= 1
+    return history[start:]
 
 
 def _fmt_time(s: float | None) -> str:
@@ -180,7 +195,9 @@ class Progress:
         if self.history and "loss" in self.history[-1]:  # a fit: a fixed number of iterations
             done = self.history[-1]["iteration"]
             return (time.perf_counter() - self.t0) / max(done, 1) * (self.total - done)
-        remaining = estimate_remaining(self.history, self.tol, self.total - len(self.history), keys=self.criteria)
+        remaining = estimate_remaining(
+            current_stage(self.history), self.tol, self.total - len(self.history), keys=self.criteria
+        )
         if remaining is None or not self.history:
             return None
         per_iter = self.history[-1].get("wall_time_s", time.perf_counter() - self.t0) / len(self.history)

@@ -214,7 +214,8 @@ def stage_runner(
     """The ``solve_stage`` of :func:`solve_to_tolerance` for a :class:`mfcx.PrimalDual`: ``run(problem, theta0, a0,
     budget, resume, stop_at)`` solves at most ``budget`` outer iterations (``resume``: a snapshot of this stage to
     continue from), stopping after iteration ``stop_at`` for a check of the expansion; the callback sees iterations
-    and times counted on from ``offset`` (the stages before: their iterations and seconds). ``checkpointer(problem,
+    and times counted on from ``offset`` (the stages before: their iterations, their seconds and their count, the
+    records' ``expansion_stage``). ``checkpointer(problem,
     before)`` makes the stage's checkpointer (``before``: the outer iterations of the stages before it, so that what
     it reports is numbered on); ``a_default`` is the ``a0`` when none is given (a reuse's fixed prices)."""
     programs: dict = {}  # the compiled per-agent programs of the current problem (PrimalDual.solve's cache)
@@ -226,7 +227,7 @@ def stage_runner(
         budget: int,
         resume=None,
         stop_at: int | None = None,
-        offset: tuple[int, float] = (0, 0.0),
+        offset: tuple[int, float, int] = (0, 0.0, 0),
         loop_stage: int = 1,
     ) -> StageRun:
         keep = KeepLast(None if checkpointer is None else checkpointer(problem, offset[0]))
@@ -267,9 +268,11 @@ def stage_runner(
     return run
 
 
-def _counted_on(rec: dict, offset: tuple[int, float]) -> dict:
-    """A stage's record numbered and timed on from ``offset`` (the iterations and seconds of the stages before)."""
-    return rec | {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
+def _counted_on(rec: dict, offset: tuple[int, float, int]) -> dict:
+    """A stage's record numbered and timed on from ``offset`` (the iterations and seconds of the stages before, and
+    the stage's index: the merged history's ``expansion_stage``)."""
+    counted = {"iteration": offset[0] + rec["iteration"], "wall_time_s": offset[1] + rec["wall_time_s"]}
+    return rec | counted | {"expansion_stage": offset[2]}
 
 
 @dataclass(frozen=True)
@@ -293,7 +296,7 @@ def coupled_stage_runner(
     if solver.form != "expanded":
         raise ValueError(f"coupled.form: an error target needs the expanded form (J_r), got {solver.form!r}")
 
-    def run(problem: Problem, theta0, a0, budget: int, resume=None, stop_at=None, offset=(0, 0.0), loop_stage=1):
+    def run(problem: Problem, theta0, a0, budget: int, resume=None, stop_at=None, offset=(0, 0.0, 0), loop_stage=1):
         on_record = None if callback is None else lambda rec: callback(_counted_on(rec, offset))
         start, history = (theta0, None) if resume is None else (resume.theta, resume.history)
         cap = budget if stop_at is None else min(budget, stop_at)
@@ -477,8 +480,9 @@ def solve_to_tolerance(
             expansion_time_s=sol.expansion_time_s + carried[2],
         )
 
-    def offset() -> tuple[int, float]:
-        return max_outer - left(), sum(float(s.history[-1]["wall_time_s"]) for s in done if s.history)
+    def offset() -> tuple[int, float, int]:  # the stages before the current one: iterations, seconds, count
+        seconds = sum(float(s.history[-1]["wall_time_s"]) for s in done if s.history)
+        return max_outer - left(), seconds, len(done)
 
     loop_stage = int(steps[-1].get("loop_stage", 1)) if steps else 1  # where the current stage's loop began
     sol, snap, checked = solve_stage(
