@@ -133,7 +133,7 @@ def main() -> int:
         _, sol, summary = solve_config(cfg, exact=False)
         run = {
             "converged": sol.converged,
-            "time_s": sol.wall_time_s + sol.expansion_time_s,  # to tolerance, compilation apart
+            "time_s": sol.time_to_tolerance_s,  # the iterations and the expansion's work, compilation apart
             "wall_time_s": sol.wall_time_s,
             "expansion_time_s": sol.expansion_time_s,
             "compile_time_s": sol.compile_time_s,
@@ -173,7 +173,7 @@ def main() -> int:
                         _, sol, _ = solve_config(replace(cfg), exact=False)
                     else:
                         _, sol, _ = coupled_solve(cfg, method.split("-")[1], max_iterations=20_000)
-                    times.append(sol.wall_time_s + sol.expansion_time_s)  # the coupled J_r form is checked too
+                    times.append(sol.time_to_tolerance_s)  # the coupled J_r form is checked too
                     parts.append({"wall_time_s": sol.wall_time_s, "expansion_time_s": sol.expansion_time_s})
                     conv.append(sol.converged)
                 row[method] = {

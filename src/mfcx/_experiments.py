@@ -184,11 +184,6 @@ def run_interaction_timing(
     return rows
 
 
-def _to_tolerance(sol) -> float:
-    """A solve's time to its tolerance: its iterations and its expansion's checks and refits, compilation apart."""
-    return sol.wall_time_s + sol.expansion_time_s
-
-
 def run_coupled_vs_pd(
     out: Path, *, quick: bool, force: bool, quiet: bool, plots: bool, sizes=(20, 50), repeats: int = 3
 ) -> dict:
@@ -210,12 +205,11 @@ def run_coupled_vs_pd(
                         _, sol, _ = solve_config(cfg, exact=False)
                     else:
                         _, sol, _ = coupled_solve(cfg, method.split("-")[1], max_iterations=20 if quick else 20_000)
-                    # to tolerance: the iterations and the expansion's checks and refits (compilation apart)
-                    if best is None or _to_tolerance(sol) < _to_tolerance(best):
+                    if best is None or sol.time_to_tolerance_s < best.time_to_tolerance_s:
                         best = sol
                 row[method] = {
                     "converged": best.converged,
-                    "time_s": _to_tolerance(best),
+                    "time_s": best.time_to_tolerance_s,
                     "wall_time_s": best.wall_time_s,
                     "expansion_time_s": best.expansion_time_s,
                     "compile_time_s": best.compile_time_s,

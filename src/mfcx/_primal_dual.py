@@ -67,6 +67,11 @@ class Solution:
     def outer_iterations(self) -> int:
         return len(self.history)
 
+    @property
+    def time_to_tolerance_s(self) -> float:
+        """The iterations and the expansion's checks and refits: the solve's time, compilation apart."""
+        return self.wall_time_s + self.expansion_time_s
+
 
 def initial_controls(problem: Problem, n_agents: int) -> np.ndarray:
     """Every agent starts from ``problem.initial_control`` (default 0) at every step."""
