@@ -1,7 +1,8 @@
 """Time to tolerance of the paper's solves (compile time apart), median/best of repeats, as a table + JSON.
 
 The time to tolerance is the outer iterations' and the expansion's error target's (its checks along the solution
-and its refits: `expansion_time_s`, neither iterations nor compilation); each run also records the iterations'
+and its refits: `expansion_time_s`, neither iterations nor compilation, their programs' compilation in
+`compile_time_s`); each run also records the iterations'
 alone (`wall_time_s`, what the tables of releases before this one reported).
 
 Cases: quad-1k, di-1k, quad-5k (primal-dual to tolerance; any quad-<N>, di-<N>, with k for thousands and an

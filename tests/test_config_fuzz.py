@@ -97,6 +97,7 @@ INTS = {
     "expansion.first_check": (0, 1_000_000),
     "expansion.coupled_check_every": (0, 100_000_000),
     "expansion.max_r": (2, 100_000),
+    "expansion.follow": (0, 1000),
     "solver.max_outer": (1, 10_000_000),
     "solver.stall": (0, 10_000_000),
     "solver.chunk": (1, 10_000_000),

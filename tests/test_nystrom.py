@@ -99,6 +99,53 @@ def test_kmeans_landmarks_are_scipys_kmeans_plus_plus_centres(size, m, scale):
     np.testing.assert_array_equal(kmeans_landmarks(cloud, m, seed=5), centres[np.unique(labels)])
 
 
+def test_later_steps_landmarks_follow_the_step_before_as_well_as_their_own_kmeans():
+    """Each later step's landmarks start from the step before's (``follow`` Lloyd iterations): against every step's
+    own k-means++ start and 30 iterations (``follow = 0``) they place the centres as well (the k-means distortion of
+    each step's positions within 10 %, the worst step's and the mean) and the expansion is as accurate along the
+    swarm (the exact O(N^2) interaction, every step; the sampled pairs)."""
+    from scipy.cluster.vq import vq
+
+    from mfcx import fit_nystrom_steps, kernel_relative_error
+
+    kernel = GaussianKernel(alpha=10.0)
+    pos = _swarm(300, 16, seed=7)
+    own = fit_nystrom_steps(kernel, pos, 40, seed=3, follow=0)
+    followed = fit_nystrom_steps(kernel, pos, 40, seed=3)
+    np.testing.assert_array_equal(followed.landmarks[0], own.landmarks[0])  # the first step: its own k-means++
+    assert not np.array_equal(followed.landmarks[1], own.landmarks[1])
+
+    def distortion(z, k):  # the mean squared distance of steps k-2..k+2's positions to their nearest landmark
+        pts = pos[:, max(0, k - 2) : k + 3].reshape(-1, 3)
+        return np.mean(vq(pts, np.asarray(z, np.float64))[1] ** 2)
+
+    ratio = np.array([distortion(followed.landmarks[k], k) / distortion(own.landmarks[k], k) for k in range(16)])
+    assert ratio.max() < 1.1 and ratio.mean() < 1.03, ratio
+    err_own = kernel_relative_error(kernel, KernelExpansion(own), pos, seed=0)
+    err_followed = kernel_relative_error(kernel, KernelExpansion(followed), pos, seed=0)
+    for key in ("interaction_rel_error_max", "interaction_rel_error_mean", "pair_rel_error"):
+        assert err_followed[key] < 1.25 * err_own[key] + 1e-3, (key, err_followed, err_own)
+    with pytest.raises(ValueError, match="follow: expected an integer >= 0"):
+        fit_nystrom_steps(kernel, pos, 40, follow=-1)
+
+
+def test_a_step_whose_followed_clusters_end_empty_gets_its_own_kmeans():
+    """A swarm that jumps 20 kernel widths a step (each step's cloud alone, ``window = 0``) leaves the step before's
+    centres far from every point but the nearest few: those clusters end empty, and the step's landmarks are its
+    own k-means++ ones, as with ``follow = 0``, not the followed centres refilled at random."""
+    from mfcx import fit_nystrom_steps
+
+    kernel = GaussianKernel(alpha=10.0)
+    pos = _swarm(40, 5, seed=8) + np.arange(5)[None, :, None] * np.array([20.0, 0.0, 0.0])
+    own = fit_nystrom_steps(kernel, pos, 30, seed=2, window=0, follow=0)
+    followed = fit_nystrom_steps(kernel, pos, 30, seed=2, window=0)
+    np.testing.assert_array_equal(followed.landmarks, own.landmarks)
+    # the step's own centres sit among its own points (within 3 kernel widths of one), every step
+    for k in range(5):
+        d = np.linalg.norm(np.asarray(followed.landmarks[k])[:, None] - pos[None, :, k], axis=-1).min(axis=1)
+        assert d.max() < 3.0
+
+
 def _swarm(n_agents=60, n_steps=6, seed=4):
     """Positions of a swarm that drifts along z and spreads: (N, n, 3)."""
     rng = np.random.default_rng(seed)
@@ -211,6 +258,27 @@ def test_mapped_prices_in_float32_are_those_of_float64():
     (f_old, g_old), (f_new, g_new) = _field(old32, a, pos), _field(new32, got, pos)
     np.testing.assert_allclose(f_new, f_old, atol=1e-5 * np.abs(f_old).max())
     np.testing.assert_allclose(g_new, g_old, atol=1e-5 * np.abs(g_old).max())
+
+
+@pytest.mark.parametrize("agents", [20, 60])
+def test_the_maps_normal_equations_are_the_truncated_svd_of_each_step(agents, monkeypatch):
+    """float32 rows: the map's eigen-decomposition of every step's Gram at once keeps what LAPACK's truncated SVD
+    of each step's rows keeps (the same cut), with fewer rows than prices (20 agents: 80 rows, 100 prices) and more
+    (60: 240 rows)."""
+    import mfcx._refine as refine
+
+    kernel = GaussianKernel(alpha=7.0)
+    pos = _swarm(agents, 6).astype(np.float32)
+    old = _float32(KernelExpansion(fit_nystrom(kernel, _swarm(400, 1).reshape(-1, 3), 60, 0, float32_values=True)))
+    states = np.concatenate([np.zeros((agents, 1, 3)), pos], axis=1)
+    new = _float32(refit_expansion(_Problem(kernel, old), states, 100).expansion)
+    a, prior = consistent_prices(old, pos) * 1.3, consistent_prices(new, pos)
+    got = map_prices(old, new, a, pos, prior=prior)
+    monkeypatch.setattr(refine, "GRAM_FLOOR", 1.0)  # every cut below it: each step's own least squares
+    want = map_prices(old, new, a, pos, prior=prior)
+    # to the round-off of the normal equations, which square the kept directions' condition (1.3e-9 at 20 agents)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())
+    assert np.abs(got - prior).max() > 1e-3 * np.abs(want).max()  # the rows moved the prices
 
 
 def test_the_directions_the_field_leaves_free_keep_the_prior():

@@ -116,20 +116,25 @@ def test_checkpoints_are_reported_numbered_on_across_the_stages(tmp_path):
 
 def test_the_checks_and_refits_are_timed_apart_and_a_resume_keeps_the_earlier_stages_time(tmp_path, monkeypatch):
     """``expansion_time_s`` is the time of every check and refit of the error target (each made to take 0.2 s
-    more here, and timed by the test as well): no more, no less; and a run resumed after a crash in stage 1 adds
-    the time of its first stage's check and refit, read back from the run directory, to this session's."""
+    more here, and timed by the test as well) less the compilation of their programs' first calls (JAX's own
+    count, reported in ``compile_time_s`` as the solver's programs are): no more, no less; and a run resumed after
+    a crash in stage 1 adds the time of its first stage's check and refit, read back from the run directory, to
+    this session's."""
     import time
 
     import mfcx._refine as refine_module
+    from mfcx._compile_clock import compile_seconds
 
     spent: list[float] = []
+    compiling: list[float] = []
 
     def slowed(fn):
         def slow(*args, **kwargs):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), compile_seconds()
             time.sleep(0.2)
             out = fn(*args, **kwargs)
             spent.append(time.perf_counter() - t)
+            compiling.append(compile_seconds() - c)
             return out
 
         return slow
@@ -138,7 +143,8 @@ def test_the_checks_and_refits_are_timed_apart_and_a_resume_keeps_the_earlier_st
     monkeypatch.setattr(refine_module, "refine", slowed(refine_module.refine))
     whole = solve_in_dir(_cfg(), tmp_path / "whole", exact=False)[1]
     assert len(spent) == 5  # a check per stage and two refits
-    assert whole.expansion_time_s == pytest.approx(sum(spent), abs=0.05)
+    assert 0 <= sum(compiling) <= sum(spent) - 5 * 0.2  # the sleeps are no compilation
+    assert whole.expansion_time_s == pytest.approx(sum(spent) - sum(compiling), abs=0.05)
     assert json.loads((tmp_path / "whole" / "summary.json").read_text())["expansion_time_s"] == whole.expansion_time_s
 
     calls = []
@@ -152,11 +158,14 @@ def test_the_checks_and_refits_are_timed_apart_and_a_resume_keeps_the_earlier_st
     with pytest.raises(RuntimeError, match="crash"):
         solve_in_dir(_cfg(), out, exact=False, progress=crash_in_stage_1, checkpoint_every=1)
     stages = load_refined(out / EXPANSION_FILE, build_problem(_cfg()))[4]
-    assert len(stages) == 1 and stages[0]["expansion_time_s"] == pytest.approx(sum(spent[5:]), abs=0.05)
+    first = sum(spent[5:]) - sum(compiling[5:])
+    assert len(stages) == 1 and stages[0]["expansion_time_s"] == pytest.approx(first, abs=0.05)
     spent.clear()
+    compiling.clear()
     resumed = solve_in_dir(_cfg(), out, resume=True, exact=False)[1]
     assert len(spent) == 3  # this session: the checks of stages 1 and 2 and the second refit
-    assert resumed.expansion_time_s == pytest.approx(stages[0]["expansion_time_s"] + sum(spent), abs=0.05)
+    now = sum(spent) - sum(compiling)
+    assert resumed.expansion_time_s == pytest.approx(stages[0]["expansion_time_s"] + now, abs=0.05)
 
 
 def test_a_single_agent_solve_has_no_pairs_to_measure_and_says_so(tmp_path):

@@ -209,6 +209,9 @@ class ExpansionConfig:
     coupled_check_every: int = 0
     growth: float = 1.5  # landmarks x this at each refit after the first (the first only moves them)
     max_r: int = 400  # the most landmarks a refit may use
+    # a refit's landmarks at every step after the first: this many Lloyd iterations from the step before's (0: each
+    # step its own k-means++ start and 30 iterations, the earlier releases'; mfcx.fit_nystrom_steps)
+    follow: int = 10
 
     def __post_init__(self) -> None:
         _number("expansion.tol", self.tol, strict=False)
@@ -218,6 +221,7 @@ class ExpansionConfig:
         _int("expansion.coupled_check_every", self.coupled_check_every, 0, 100_000_000)
         _number("expansion.growth", self.growth, minimum=1.0, strict=False)
         _int("expansion.max_r", self.max_r, 2, 100_000)
+        _int("expansion.follow", self.follow, 0, 1000)
 
 
 def _budget(key: str, c: LBFGSConfig | ZoomLBFGSConfig) -> None:

@@ -263,20 +263,24 @@ def kmeans_landmarks(points: object, m: int, seed: int = 0) -> np.ndarray:
     Clusters that end empty are dropped, so fewer than ``m`` may come back when the points have fewer distinct
     values than ``m``.
     """
-    from scipy.cluster.vq import kmeans2
-
     pts = np.asarray(v.finite_array("points", points, (None, None)), dtype=np.float64)
     m = v.positive_int("features.r", m)
     if pts.shape[0] < m:
         raise ValueError(
             f"features.r: expected at most {pts.shape[0]} landmarks (the points to place them on), got {m}"
         )
+    return _lloyd(pts, kmeanspp_start(pts, m, np.random.default_rng(seed)), 30)
+
+
+def _lloyd(points: np.ndarray, start: np.ndarray, iterations: int) -> np.ndarray:
+    """SciPy's ``kmeans2`` Lloyd iterations from the centres ``start``; the centres whose cluster ended empty are
+    dropped."""
+    from scipy.cluster.vq import kmeans2
+
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # SciPy warns about an empty cluster; those are dropped below
-        start = kmeanspp_start(pts, m, np.random.default_rng(seed))
-        centres, labels = kmeans2(pts, start, iter=30, minit="matrix")
-    used = np.unique(labels)
-    return centres[used]
+        warnings.simplefilter("ignore")  # SciPy warns about an empty cluster; those are dropped
+        centres, labels = kmeans2(points, start, iter=iterations, minit="matrix")
+    return centres[np.unique(labels)]
 
 
 def fit_nystrom(
@@ -297,11 +301,22 @@ def fit_nystrom_steps(
     spread: float = 0.5,
     copies: int = 3,
     max_points: int = 4000,
+    follow: int = 10,
     float32_values: bool = False,
 ) -> NystromFeatures:
     """Nystrom features with per-step landmarks: at every step ``k``, ``r`` landmarks at the k-means centres of the
     positions ``positions`` ((N, n, dim)) of steps ``k - window .. k + window``, each also with ``copies`` copies
     moved by ``spread`` kernel widths at random (at most ``max_points`` of them, a fixed random subsample).
+
+    The first step's centres are :func:`kmeans_landmarks`' (k-means++ and 30 Lloyd iterations); every later step's
+    start from the step before's and take ``follow`` Lloyd iterations (SciPy's ``kmeans2`` from that start): the
+    neighbouring steps' clouds share most of their points, so the centres move little from one step to the next. A
+    step where a followed cluster ends empty (the swarm moved away from a centre, typical of a few agents and many
+    landmarks) gets its own k-means++ start and 30 iterations instead: refilled with points of the cloud at random,
+    the landmarks of 20 quadrotors left their solves unconverged (3 seeds of 3).
+    Measured on quad-1k's refit (50 steps of 4,000 points, 100 landmarks), against a k-means++ start and 30
+    iterations at every step: 3.4x less time and the same or a lower interaction error along the solution.
+    ``follow = 0``: every step its own k-means++ start and 30 iterations (the landmarks of earlier releases).
 
     The neighbouring steps and the moved copies make the landmarks cover the neighbourhood of the swarm, not only
     the points it occupied: an optimiser that moves the agents a little finds no hole in the expansion there (with
@@ -311,6 +326,7 @@ def fit_nystrom_steps(
     """
     pos = np.asarray(v.finite_array("positions", positions, (None, None, kernel.dim)), dtype=np.float64)
     r = v.positive_int("features.r", r)
+    follow = v.positive_int("follow", follow, 0)
     _, n_steps, dim = pos.shape
     width = kernel.length_scale
     rng = np.random.default_rng(seed)
@@ -324,7 +340,9 @@ def fit_nystrom_steps(
     m = min(r, min(c.shape[0] for c in clouds))
     sets = []
     for k, pts in enumerate(clouds):
-        z = kmeans_landmarks(pts, m, seed + k)
+        z = _lloyd(pts, sets[-1], follow) if k > 0 and follow > 0 else None
+        if z is None or z.shape[0] < m:  # a followed cluster ended empty: the step's own k-means++ start instead
+            z = kmeans_landmarks(pts, m, seed + k)
         if z.shape[0] < m:  # clusters ended empty (repeated positions): points of the cloud make up the number
             z = np.concatenate([z, pts[rng.choice(pts.shape[0], m - z.shape[0], replace=False)]])
         sets.append(z)

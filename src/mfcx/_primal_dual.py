@@ -60,7 +60,8 @@ class Solution:
     # features' sum, "private" the private costs', "nonfinite_agents" (None where a fault ended the solve)
     totals: dict | None = None
     # the expansion's error target (mfcx._refine): its checks along the solution and its refits, in seconds; part
-    # of the time to a solution, neither the iterations' nor compilation (0 without a target)
+    # of the time to a solution, neither the iterations' nor compilation (its programs' compilation is in
+    # compile_time_s; 0 without a target)
     expansion_time_s: float = 0.0
 
     @property

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._compile_clock import compile_seconds
 from ._config import ExpansionConfig
 from ._coupled import Coupled
 from ._driver import RESULTS
@@ -40,6 +41,10 @@ from ._problem import Problem
 MAX_FIT_AGENTS = 5_000
 #: agents per step whose values and gradients the price map is fitted on
 MAX_MAP_AGENTS = 500
+#: the smallest singular value, relative to the largest, that the price map's float64 normal equations resolve
+#: (their Gram's round-off is about rows x 1e-16 of its largest eigenvalue): a finer cut (float64 rows) takes the
+#: SVD of each step's rows instead
+GRAM_FLOOR = 1e-6
 
 
 def positions_of(problem: Problem, states: np.ndarray) -> np.ndarray:
@@ -55,12 +60,12 @@ def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> d
     return kernel_relative_error(problem.kernel, problem.expansion, positions_of(problem, states), seed=seed)
 
 
-def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0) -> Problem:
+def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0, follow: int = 10) -> Problem:
     """The problem with Nystrom features of ``r`` landmarks per time step, placed at the k-means centres of the
     agents' positions around that step along ``states`` (:func:`mfcx.fit_nystrom_steps`; at most
-    :data:`MAX_FIT_AGENTS` agents, a fixed subsample):
-    every step's landmarks cover the swarm where it is then, so no reference path is needed (any kernel). Its
-    arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of a float64 run is the
+    :data:`MAX_FIT_AGENTS` agents, a fixed subsample; ``follow``: Lloyd iterations of each later step from the step
+    before's landmarks): every step's landmarks cover the swarm where it is then, so no reference path is needed
+    (any kernel). Its arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of a float64 run is the
     same map when a float32 session reuses it. Hermite features stay Hermite: ``r`` of them per step, for the
     Gaussian measure of the swarm around that step (:func:`mfcx.fit_hermite_steps`, float32 values too)."""
     pos = positions_of(problem, states)
@@ -69,7 +74,7 @@ def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int =
     if isinstance(problem.expansion.features, HermiteFeatures):
         features = fit_hermite_steps(problem.kernel, pos, r, float32_values=True)
     else:
-        features = fit_nystrom_steps(problem.kernel, pos, r, seed, float32_values=True)
+        features = fit_nystrom_steps(problem.kernel, pos, r, seed, follow=follow, float32_values=True)
     return replace(problem, expansion=KernelExpansion(features))
 
 
@@ -129,7 +134,8 @@ def map_prices(
     by the kernel's ``length_scale`` so that both are in the field's units) at the agents' positions
     ``positions`` (N, n, dim) (at most :data:`MAX_MAP_AGENTS` of them). The rows are evaluated in the session's
     precision and solved in float64 by a truncated SVD (singular values below ``max(rows, r)`` times the rows'
-    machine epsilon of the largest are noise); the directions of the new prices that the field does not
+    machine epsilon of the largest are noise; from the rows' Gram, every step at once, where that cut is above
+    :data:`GRAM_FLOOR`); the directions of the new prices that the field does not
     determine (20 agents, 100 landmarks per step) keep the value of ``prior`` (n, r_new; default 0): with
     :func:`consistent_prices`, the dual step's own fixed point. Normal equations in float32 made those directions
     noise of any size: quad-20's first refit put the dual residual at 1.1e5. Returns (n, r_new).
@@ -142,9 +148,17 @@ def map_prices(
     rcond = max(rows.shape[1:]) * float(jnp.finfo(rows.dtype).eps)
     rows, targets = np.asarray(rows, np.float64), np.asarray(targets, np.float64)
     out = np.zeros((rows.shape[0], new.r)) if prior is None else np.array(prior, np.float64)
-    for k in range(rows.shape[0]):  # the change from the prior, in the rows' span only
-        out[k] += np.linalg.lstsq(rows[k], targets[k] - rows[k] @ out[k], rcond=rcond)[0]
-    return out
+    rhs = targets - np.einsum("kij,kj->ki", rows, out)  # the change from the prior, in the rows' span only
+    if rcond < GRAM_FLOOR:
+        for k in range(rows.shape[0]):
+            out[k] += np.linalg.lstsq(rows[k], rhs[k], rcond=rcond)[0]
+        return out
+    # the same truncated SVD from the rows' Gram, every step at once: its eigenvalues are the squared singular
+    # values (7x faster than a LAPACK least squares per step at quad-1k's 50 steps of 2,000 rows and 100 prices)
+    lam, vec = np.linalg.eigh(np.matmul(rows.transpose(0, 2, 1), rows))
+    keep = lam > rcond**2 * lam[:, -1:]
+    proj = np.einsum("kji,kj->ki", vec, np.einsum("kij,ki->kj", rows, rhs))
+    return out + np.einsum("kij,kj->ki", vec, np.where(keep, proj / np.where(keep, lam, 1.0), 0.0))
 
 
 def next_landmarks(problem: Problem, config: ExpansionConfig, done: int) -> int:
@@ -161,7 +175,7 @@ def refine(
     swarm's :func:`consistent_prices` where the agents' field leaves it free); otherwise those prices alone (the
     start of a loop that prices the current iterate, :class:`mfcx.ProximalJacobi`); ``prices=False``: none (a
     solver without prices, the coupled baseline)."""
-    new = refit_expansion(problem, sol.states, next_landmarks(problem, config, done), seed=done)
+    new = refit_expansion(problem, sol.states, next_landmarks(problem, config, done), seed=done, follow=config.follow)
     if not prices:
         return new, None
     pos = positions_of(problem, sol.states)
@@ -467,9 +481,11 @@ def solve_to_tolerance(
     carried = [0.0, 0.0, 0.0]
 
     def timed(fn, *args, **kwargs):  # a check or refit of the expansion, its seconds carried by the current stage
-        t = time.perf_counter()
+        t, c = time.perf_counter(), compile_seconds()
         out = fn(*args, **kwargs)
-        carried[2] += time.perf_counter() - t
+        compiling = compile_seconds() - c  # its programs' first calls: compilation, reported apart as the solver's
+        carried[1] += compiling
+        carried[2] += time.perf_counter() - t - compiling
         return out
 
     def with_carried(sol: Solution) -> Solution:

@@ -140,7 +140,7 @@ def _run_checkpointed(args: argparse.Namespace, cfg, out: Path, verb: str, *, ex
         progress.note(
             f"stopped: {summary['stopped']} after {sol.outer_iterations} outer iterations; compile "
             f"{sol.compile_time_s:.1f} s, iterations {sol.wall_time_s:.1f} s this session; expansion checks and "
-            f"refits {sol.expansion_time_s:.1f} s (with those of the stages a resume read back)",
+            f"refits {sol.expansion_time_s:.1f} s, compilation apart (with those of the stages a resume read back)",
             verbose_only=True,
         )
         if sol.stop_reason == "interrupted":
