@@ -260,15 +260,18 @@ def test_mapped_prices_in_float32_are_those_of_float64():
     np.testing.assert_allclose(g_new, g_old, atol=1e-5 * np.abs(g_old).max())
 
 
-@pytest.mark.parametrize("agents", [20, 60])
-def test_the_maps_normal_equations_are_the_truncated_svd_of_each_step(agents, monkeypatch):
-    """float32 rows: the map's eigen-decomposition of every step's Gram at once keeps what LAPACK's truncated SVD
-    of each step's rows keeps (the same cut), with fewer rows than prices (20 agents: 80 rows, 100 prices) and more
-    (60: 240 rows)."""
+@pytest.mark.parametrize("twins", [False, True])
+def test_the_maps_normal_equations_are_the_truncated_svd_of_each_step(twins, monkeypatch):
+    """float32 rows, more rows than prices: the map's eigen-decomposition of every step's Gram at once keeps what
+    LAPACK's truncated SVD of each step's rows keeps (the same cut), with rows of full rank (60 agents: 240 rows,
+    100 prices) and without (40 agents in 20 pairs at the same positions: 160 rows of rank 80 at most)."""
     import mfcx._refine as refine
 
     kernel = GaussianKernel(alpha=7.0)
-    pos = _swarm(agents, 6).astype(np.float32)
+    pos = _swarm(20 if twins else 60, 6)
+    pos = np.concatenate([pos, pos]) if twins else pos
+    pos = pos.astype(np.float32)
+    agents = pos.shape[0]
     old = _float32(KernelExpansion(fit_nystrom(kernel, _swarm(400, 1).reshape(-1, 3), 60, 0, float32_values=True)))
     states = np.concatenate([np.zeros((agents, 1, 3)), pos], axis=1)
     new = _float32(refit_expansion(_Problem(kernel, old), states, 100).expansion)
@@ -276,8 +279,9 @@ def test_the_maps_normal_equations_are_the_truncated_svd_of_each_step(agents, mo
     got = map_prices(old, new, a, pos, prior=prior)
     monkeypatch.setattr(refine, "GRAM_FLOOR", 1.0)  # every cut below it: each step's own least squares
     want = map_prices(old, new, a, pos, prior=prior)
-    # to the round-off of the normal equations, which square the kept directions' condition (1.3e-9 at 20 agents)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())
+    # to the round-off of the normal equations, which square the kept directions' condition (1e-8 of the largest
+    # price here; a wrong cut, noise directions kept or real ones dropped, moves prices by their own size)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-7 * np.abs(want).max())
     assert np.abs(got - prior).max() > 1e-3 * np.abs(want).max()  # the rows moved the prices
 
 

@@ -43,7 +43,7 @@ MAX_FIT_AGENTS = 5_000
 MAX_MAP_AGENTS = 500
 #: the smallest singular value, relative to the largest, that the price map's float64 normal equations resolve
 #: (their Gram's round-off is about rows x 1e-16 of its largest eigenvalue): a finer cut (float64 rows) takes the
-#: SVD of each step's rows instead
+#: SVD of each step's rows instead, as do fewer rows than prices
 GRAM_FLOOR = 1e-6
 
 
@@ -135,7 +135,7 @@ def map_prices(
     ``positions`` (N, n, dim) (at most :data:`MAX_MAP_AGENTS` of them). The rows are evaluated in the session's
     precision and solved in float64 by a truncated SVD (singular values below ``max(rows, r)`` times the rows'
     machine epsilon of the largest are noise; from the rows' Gram, every step at once, where that cut is above
-    :data:`GRAM_FLOOR`); the directions of the new prices that the field does not
+    :data:`GRAM_FLOOR` and the rows are at least as many as the prices); the directions of the new prices that the field does not
     determine (20 agents, 100 landmarks per step) keep the value of ``prior`` (n, r_new; default 0): with
     :func:`consistent_prices`, the dual step's own fixed point. Normal equations in float32 made those directions
     noise of any size: quad-20's first refit put the dual residual at 1.1e5. Returns (n, r_new).
@@ -149,8 +149,8 @@ def map_prices(
     rows, targets = np.asarray(rows, np.float64), np.asarray(targets, np.float64)
     out = np.zeros((rows.shape[0], new.r)) if prior is None else np.array(prior, np.float64)
     rhs = targets - np.einsum("kij,kj->ki", rows, out)  # the change from the prior, in the rows' span only
-    if rcond < GRAM_FLOOR:
-        for k in range(rows.shape[0]):
+    if rcond < GRAM_FLOOR or rows.shape[1] < rows.shape[2]:  # a finer cut, or fewer rows than prices (a small
+        for k in range(rows.shape[0]):  # swarm's: each step's SVD is then the smaller problem)
             out[k] += np.linalg.lstsq(rows[k], rhs[k], rcond=rcond)[0]
         return out
     # the same truncated SVD from the rows' Gram, every step at once: its eigenvalues are the squared singular
