@@ -110,8 +110,8 @@ def test_later_steps_landmarks_follow_the_step_before_as_well_as_their_own_kmean
 
     kernel = GaussianKernel(alpha=10.0)
     pos = _swarm(300, 16, seed=7)
-    own = fit_nystrom_steps(kernel, pos, 40, seed=3, follow=0)
-    followed = fit_nystrom_steps(kernel, pos, 40, seed=3)
+    own = fit_nystrom_steps(kernel, pos, 40, seed=3)
+    followed = fit_nystrom_steps(kernel, pos, 40, seed=3, follow=10)
     np.testing.assert_array_equal(followed.landmarks[0], own.landmarks[0])  # the first step: its own k-means++
     assert not np.array_equal(followed.landmarks[1], own.landmarks[1])
 
@@ -137,8 +137,8 @@ def test_a_step_whose_followed_clusters_end_empty_gets_its_own_kmeans():
 
     kernel = GaussianKernel(alpha=10.0)
     pos = _swarm(40, 5, seed=8) + np.arange(5)[None, :, None] * np.array([20.0, 0.0, 0.0])
-    own = fit_nystrom_steps(kernel, pos, 30, seed=2, window=0, follow=0)
-    followed = fit_nystrom_steps(kernel, pos, 30, seed=2, window=0)
+    own = fit_nystrom_steps(kernel, pos, 30, seed=2, window=0)
+    followed = fit_nystrom_steps(kernel, pos, 30, seed=2, window=0, follow=10)
     np.testing.assert_array_equal(followed.landmarks, own.landmarks)
     # the step's own centres sit among its own points (within 3 kernel widths of one), every step
     for k in range(5):

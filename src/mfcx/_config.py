@@ -209,9 +209,10 @@ class ExpansionConfig:
     coupled_check_every: int = 0
     growth: float = 1.5  # landmarks x this at each refit after the first (the first only moves them)
     max_r: int = 400  # the most landmarks a refit may use
-    # a refit's landmarks at every step after the first: this many Lloyd iterations from the step before's (0: each
-    # step its own k-means++ start and 30 iterations, the earlier releases'; mfcx.fit_nystrom_steps)
-    follow: int = 10
+    # a refit's landmarks at every step after the first: this many Lloyd iterations from the step before's (0, the
+    # default: each step its own k-means++ start and 30 iterations; mfcx.fit_nystrom_steps). 10 made quad-1k's
+    # k-means 2-3x faster and as accurate, but 50-agent solves took 50 % more updates (README, "Kernel expansion")
+    follow: int = 0
 
     def __post_init__(self) -> None:
         _number("expansion.tol", self.tol, strict=False)

@@ -301,22 +301,21 @@ def fit_nystrom_steps(
     spread: float = 0.5,
     copies: int = 3,
     max_points: int = 4000,
-    follow: int = 10,
+    follow: int = 0,
     float32_values: bool = False,
 ) -> NystromFeatures:
     """Nystrom features with per-step landmarks: at every step ``k``, ``r`` landmarks at the k-means centres of the
     positions ``positions`` ((N, n, dim)) of steps ``k - window .. k + window``, each also with ``copies`` copies
     moved by ``spread`` kernel widths at random (at most ``max_points`` of them, a fixed random subsample).
 
-    The first step's centres are :func:`kmeans_landmarks`' (k-means++ and 30 Lloyd iterations); every later step's
-    start from the step before's and take ``follow`` Lloyd iterations (SciPy's ``kmeans2`` from that start): the
-    neighbouring steps' clouds share most of their points, so the centres move little from one step to the next. A
-    step where a followed cluster ends empty (the swarm moved away from a centre, typical of a few agents and many
-    landmarks) gets its own k-means++ start and 30 iterations instead: refilled with points of the cloud at random,
-    the landmarks of 20 quadrotors left their solves unconverged (3 seeds of 3).
-    Measured on quad-1k's refit (50 steps of 4,000 points, 100 landmarks), against a k-means++ start and 30
-    iterations at every step: 3.4x less time and the same or a lower interaction error along the solution.
-    ``follow = 0``: every step its own k-means++ start and 30 iterations (the landmarks of earlier releases).
+    Every step's centres are :func:`kmeans_landmarks`' (k-means++ and 30 Lloyd iterations). With ``follow`` > 0,
+    every step after the first starts from the step before's centres instead and takes ``follow`` Lloyd iterations
+    (SciPy's ``kmeans2`` from that start): the neighbouring steps' clouds share most of their points. A step where
+    a followed cluster ends empty (the swarm moved away from a centre, typical of a few agents and many landmarks)
+    gets its own k-means++ start and 30 iterations: refilled with points of the cloud at random, the landmarks of
+    20 quadrotors left their solves unconverged (4 seeds of 4). Measured with ``follow = 10``: quad-1k's refit (50
+    steps of 4,000 points, 100 landmarks) 2-3x faster and as accurate along the solution, but 50-agent solves took
+    50 % more dual updates, so the default is 0.
 
     The neighbouring steps and the moved copies make the landmarks cover the neighbourhood of the swarm, not only
     the points it occupied: an optimiser that moves the agents a little finds no hole in the expansion there (with

@@ -60,11 +60,11 @@ def expansion_error(problem: Problem, states: np.ndarray, *, seed: int = 0) -> d
     return kernel_relative_error(problem.kernel, problem.expansion, positions_of(problem, states), seed=seed)
 
 
-def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0, follow: int = 10) -> Problem:
+def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int = 0, follow: int = 0) -> Problem:
     """The problem with Nystrom features of ``r`` landmarks per time step, placed at the k-means centres of the
     agents' positions around that step along ``states`` (:func:`mfcx.fit_nystrom_steps`; at most
-    :data:`MAX_FIT_AGENTS` agents, a fixed subsample; ``follow``: Lloyd iterations of each later step from the step
-    before's landmarks): every step's landmarks cover the swarm where it is then, so no reference path is needed
+    :data:`MAX_FIT_AGENTS` agents, a fixed subsample; ``follow`` > 0: Lloyd iterations of each later step from the
+    step before's landmarks): every step's landmarks cover the swarm where it is then, so no reference path is needed
     (any kernel). Its arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of a float64 run is the
     same map when a float32 session reuses it. Hermite features stay Hermite: ``r`` of them per step, for the
     Gaussian measure of the swarm around that step (:func:`mfcx.fit_hermite_steps`, float32 values too)."""
