@@ -245,13 +245,18 @@ def kmeanspp_start(points: np.ndarray, m: int, rng: np.random.Generator) -> np.n
     ``kmeans2(minit="++")`` seeding, the same draws from ``rng`` and the same centres, with each point's squared
     distance to its nearest centre kept from one centre to the next (M distances per centre) instead of recomputed
     to all the centres so far (M i at centre i): 2 s of the 4.4 s of quad-1k's refit (50 steps of 4,000 points and
-    100 landmarks) was SciPy's seeding."""
+    100 landmarks) was SciPy's seeding, 0.75 s of this function's before its distances were summed by column."""
+    cols = np.ascontiguousarray(points.T)  # (dim, M): each coordinate's M values contiguous
     start = np.empty((m, points.shape[1]))
     start[0] = points[rng.integers(points.shape[0])]
     nearest = None
     for i in range(1, m):
-        new = np.sum((points - start[i - 1]) ** 2, axis=1)
-        nearest = new if nearest is None else np.minimum(nearest, new)
+        # the squared distance summed coordinate by coordinate, as np.sum over a row adds them (the same bits),
+        # on whole columns: a sum over each row of (M, 3) was 3x slower (a reduction call per point)
+        new = (cols[0] - start[i - 1, 0]) ** 2
+        for d in range(1, cols.shape[0]):
+            new += (cols[d] - start[i - 1, d]) ** 2
+        nearest = new if nearest is None else np.minimum(nearest, new, out=nearest)
         start[i] = points[int(np.searchsorted((nearest / nearest.sum()).cumsum(), rng.uniform()))]
     return start
 
