@@ -144,18 +144,15 @@ def test_fallback_refuses_a_loop_that_does_not_move_the_prices():
         mfcx.Fallback(patience=0)
 
 
-@pytest.mark.slow  # about 3 minutes (float64, up to 400 outer iterations): `pytest -m slow` runs it
+@pytest.mark.slow  # about 1-3 minutes (float64, up to 200 outer iterations): `pytest -m slow` runs it
 def test_twenty_quadrotors_reach_the_coupled_optimum_with_the_defaults():
-    """The issue's small-swarm target, float64, default solver and expansion target but a larger budget: the
+    """The issue's small-swarm target, float64, with the default solver, budget and expansion target: the
     primal-dual solve converges and its exact J (the exact kernel, no expansion) is within 1 % of the coupled
-    exact-kernel L-BFGS solve from the same start (passed with the first expansion check at update 10, the
-    default since; not measured how far below). Measured a release ago (the descent loop's weight rule that
-    ignores a dual residual's growth below tol): stages of 25, 75 and 17, exact J 0.37 % BELOW the coupled
-    solve's (its L-BFGS stops in a worse local minimum); a release ago stages of 25, 25 and 104, 0.55 % below;
-    with the network features of two releases ago 0.79 % above after 104 updates."""
+    exact-kernel L-BFGS solve from the same start. Measured (this release): stages of 10, 50 and 88 updates (148
+    of the 200), exact J 0.37 % BELOW the coupled solve's (its L-BFGS stops in a worse local minimum); earlier
+    releases needed a budget of 400 here (stages of 25, 75 and 17; of 25, 25 and 104)."""
     problem, x0 = _quadrotors(20)
-    # 400 outer iterations, not the default 200: the descent loop's tail at 20 agents is slow
-    problem, sol, report = mfcx.solve_with_target(mfcx.PrimalDual(max_outer=400), problem, x0)
+    problem, sol, report = mfcx.solve_with_target(mfcx.PrimalDual(), problem, x0)
     assert sol.converged, sol.final
     coupled = mfcx.Coupled(form="exact").solve(problem, x0)
     assert coupled.converged
