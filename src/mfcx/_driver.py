@@ -58,6 +58,7 @@ class Driven:
     fault: str | None
     wall_time_s: float
     checkpoint_iteration: int | None
+    uncounted_s: float = 0.0  # the seconds the clock left out (``drive``'s ``uncounted``)
 
 
 def drive(
@@ -71,6 +72,7 @@ def drive(
     should_stop: Callable[[], bool] | None = None,
     checkpoint=None,
     snapshot: Callable[[int, Any, list[dict]], object] | None = None,
+    uncounted: Callable[[], float] | None = None,
 ) -> Driven:
     """Iterate ``step`` from ``state`` until it converges, faults, is stopped or reaches ``max_steps``.
 
@@ -79,6 +81,9 @@ def drive(
         exhausted: the result when the budget runs out.
         checkpoint: a :class:`mfcx.Checkpointer` (``due(it)``, ``write(snapshot)``), with ``snapshot(it, state,
             history)`` making what it writes.
+        uncounted: a running count of seconds the clock leaves out (the programs compiled on the way, reported
+            apart as compilation): the records' and the result's wall time are the wall clock less its increase,
+            and the result's ``uncounted_s`` is that increase.
 
     A faulty iteration is recorded (and passed to the callback) but its state is dropped: the returned state and
     the last checkpoint are the last good ones.
@@ -87,10 +92,11 @@ def drive(
     start = len(history)
     t_offset = history[-1]["wall_time_s"] if history else 0.0
     result, fault, last_saved = exhausted, None, start
-    t0 = time.perf_counter()
+    t0, u0 = time.perf_counter(), 0.0 if uncounted is None else uncounted()
+    left_out = lambda: 0.0 if uncounted is None else uncounted() - u0  # noqa: E731
     for it in range(start + 1, max_steps + 1):
         out = step(state, it)
-        rec = {"iteration": it, **out.record, "wall_time_s": t_offset + time.perf_counter() - t0}
+        rec = {"iteration": it, **out.record, "wall_time_s": t_offset + time.perf_counter() - t0 - left_out()}
         history.append(rec)
         if callback is not None:
             callback(rec)
@@ -116,6 +122,7 @@ def drive(
         history=history,
         result=result,
         fault=fault,
-        wall_time_s=time.perf_counter() - t0,
+        wall_time_s=time.perf_counter() - t0 - left_out(),
         checkpoint_iteration=last_saved if checkpoint is not None else None,
+        uncounted_s=left_out(),
     )

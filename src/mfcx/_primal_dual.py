@@ -31,6 +31,7 @@ from jax import Array
 from . import _validate as v
 from ._agent import AgentProblem, agent_cost_and_summands, rollout, step_anchors
 from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
+from ._compile_clock import compile_seconds
 from ._config import AGENT_CHUNK, STALL_PASSES
 from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
@@ -457,21 +458,24 @@ class PrimalDual:
         shared = lambda ostate: (outer.prices(ostate), outer.anchor_weight(ostate))  # noqa: E731
         # one per (the agents' proximal term on or off (ProximalJacobi), the primal solver's phase (Switch))
         primal_programs: dict[tuple[bool, int], tuple[Callable, bool]] = {}
-        late_compile = [0.0]  # a later stage's program compiles when the stage starts: its time, reported apart
+        # Compilation during the iterations is reported apart from their wall time: JAX's own count of it
+        # (compile_seconds: the helpers jitted on first call, a later phase's program when the phase starts), and
+        # of the time a later phase's program took to prepare, what that count does not see (a Ray worker's)
+        late_compile = [0.0]
 
         def primal_program(args: tuple, shared_args: tuple, it: int) -> tuple[Callable, bool]:
             """The primal step of update ``it`` and whether it takes the agents' squared gradient norms (``sq``) as
             a fourth per-agent argument (:func:`hinted`)."""
             key = (shared_args[1] is not None, primal.phase(it))
             if key not in primal_programs:
-                t = time.perf_counter()
+                t, c = time.perf_counter(), compile_seconds()
                 solver = primal.in_phase(key[1])
                 step, takes_sq = primal_step_of(solver), hinted(solver)
                 if takes_sq:
                     args = (*args, be.place(plan, np.zeros(n_agents), dtype))
                 program = prepare(("primal", *key, takes_sq), step, args, shared_args, donate=(2,))
                 primal_programs[key] = (program, takes_sq)
-                late_compile[0] += time.perf_counter() - t
+                late_compile[0] += max(0.0, time.perf_counter() - t - (compile_seconds() - c))
             return primal_programs[key]
 
         primal_program((xs, theta, memory), shared(ostate), 1 if resume is None else len(resume.history) + 1)
@@ -607,6 +611,7 @@ class PrimalDual:
             should_stop=should_stop,
             checkpoint=checkpoint,
             snapshot=snapshot,
+            uncounted=lambda: compile_seconds() + late_compile[0],
         )
         theta, _, ostate = driven.state
         a = outer.prices(ostate)
@@ -637,8 +642,8 @@ class PrimalDual:
             history=history,
             converged=driven.result == RESULTS.converged,
             stop_reason=driven.result,
-            wall_time_s=driven.wall_time_s - late_compile[0],
-            compile_time_s=compile_time + late_compile[0],
+            wall_time_s=driven.wall_time_s,
+            compile_time_s=compile_time + driven.uncounted_s,
             final=final,
             fault=driven.fault,
             checkpoint_iteration=driven.checkpoint_iteration,
