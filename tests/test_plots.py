@@ -237,8 +237,9 @@ def check_kernel(fig, dual: dict, n: int = N_STEPS, alpha1: float = 5e4) -> None
     """K, K_r and K_r - K on the x-y square m ± 3 through m, evaluated here in numpy from dual.npz.
 
     Centred features: m = m_{n/2}, the straight reference path from the start mean (0, -0.5, 0) to the target
-    (0, 0, 7) (README, "centred features"), and K_r(x, m) = zeta(x - m)^T K_r zeta(0). The stored map is the
-    network (s^2 zeta~ with its scale s) or Nystrom features, ``zeta(x) = W k(Z, x)`` with the Gaussian kernel;
+    (0, 0, 7) (docs/expansions.md, "The paper's network"), and K_r(x, m) = zeta(x - m)^T K_r zeta(0). The
+    stored map is the network (s^2 zeta~ with its scale s) or Nystrom features, ``zeta(x) = W k(Z, x)`` with the
+    Gaussian kernel;
     Nystrom features with per-step landmarks are uncentred and the square is through the mean of step n/2's
     landmarks. Measured: the figure's arrays equal these to 7e-16 of max K.
     """

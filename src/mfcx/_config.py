@@ -33,8 +33,8 @@ PAIRS: tuple[str, ...] = ("all", "distinct", "unbiased")  # which pairs an inter
 LINE_SEARCH_STEPS: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.01)  # multiples of the quasi-Newton step
 ILQR_STEPS: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)  # iLQR's forward-pass step lengths, tried at once
 LINE_SEARCHES: tuple[str, ...] = ("backtracking", "parallel")  # L-BFGS's line searches, the default first
-LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 in earlier releases: README, "L-BFGS memory")
-AGENT_CHUNK = 128  # agents per block at most, in a solve (256 unbalanced before: README, "Blocks of agents")
+LBFGS_MEMORY = 20  # L-BFGS curvature pairs per agent (10 in earlier releases: docs/solver.md, "L-BFGS memory")
+AGENT_CHUNK = 128  # agents per block at most, in a solve (256 unbalanced before: docs/solver.md, "Blocks of agents")
 # a reuse (fixed prices) stops, unconverged, after this many passes in a row that lowered neither the count of agents
 # above tol nor the primal criterion by more than 1 % (agents stuck on a box face): mfcx.PrimalDual.stall
 STALL_PASSES = 10
@@ -201,17 +201,19 @@ class ExpansionConfig:
     check_every: int = 25
     # the first check of a solve after this many outer iterations, when that is before check_every (0: at
     # check_every): early, so that a refit of the prior comes before the dual loop has spent much of its patience
-    # (measured on 20-5,000 quadrotors, README)
+    # (measured on 20-5,000 quadrotors, docs/expansions.md, "The error target")
     first_check: int = 10
     # the coupled solver (`mfcx coupled`, form expanded): check every this many L-BFGS iterations too, not only when
     # it converges (0, the default: only then); the run goes on from its controls after a check, with L-BFGS's
-    # memory afresh (measured on 10 double integrators that never converge: 1000 gave a worse exact J, README)
+    # memory afresh (measured on 10 double integrators that never converge: 1000 gave a worse exact J,
+    # docs/expansions.md)
     coupled_check_every: int = 0
     growth: float = 1.5  # landmarks x this at each refit after the first (the first only moves them)
     max_r: int = 400  # the most landmarks a refit may use
     # a refit's landmarks at every step after the first: this many Lloyd iterations from the step before's (0, the
     # default: each step its own k-means++ start and 30 iterations; mfcx.fit_nystrom_steps). 10 made quad-1k's
-    # k-means 2-3x faster and as accurate, but 50-agent solves took 50 % more updates (README, "Kernel expansion")
+    # k-means 2-3x faster and as accurate, but 50-agent solves took 50 % more updates (docs/expansions.md, "The
+    # error target")
     follow: int = 0
 
     def __post_init__(self) -> None:
@@ -373,8 +375,8 @@ class JacobiConfig:
     restart: float = 1.2  # dual-residual growth that counts as a failed step (one below solver.tol never does)
     min_weight: float = 1e-3  # the smallest weight
     # the proximal term: "features" (the K_r norm of each agent's feature change), "kernel" (the kernel's distance
-    # to its previous positions: Nystrom or Hermite features; 2-5x cheaper per update, a looser bound; README) or
-    # "auto" ("kernel" where the features allow it, "features" otherwise)
+    # to its previous positions: Nystrom or Hermite features; 2-5x cheaper per update, a looser bound;
+    # docs/solver.md) or "auto" ("kernel" where the features allow it, "features" otherwise)
     metric: str = "auto"
 
     def __post_init__(self) -> None:
@@ -482,7 +484,7 @@ MOVED = {
 STOPS = ("auto", "averaged", "agents")
 # solver.primal = "auto": the paper's L-BFGS for a solve; for a reuse, whose rule asks every agent to converge, L-BFGS
 # then iLQR (measured on 1,000 fresh quadrotors: L-BFGS alone used its 200 passes unconverged, iLQR alone met the
-# rule but in other local minima, 1.1 % higher J_r; README, "Both primal solvers")
+# rule but in other local minima, 1.1 % higher J_r; docs/solver.md, "Both primal solvers")
 AUTO_PRIMAL = {"solve": "lbfgs", "reuse": "switch"}
 FINISHES = ("iterate", "mean_field")
 PRECONDITIONS = ("auto", "none")
@@ -500,15 +502,16 @@ class SolverConfig:
     max_outer: int = 200  # maximum number of dual updates
     stall: int = STALL_PASSES  # a reuse: passes without progress before it stops, unconverged (0: never)
     stop: str = "auto"  # primal criterion: "averaged" (the paper's norm of the agent-averaged gradient), "agents" (a share `quantile` of the agents each with its own gradient norm <= tol) or "auto" (averaged for a solve, agents for a reuse)
-    quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; 0.99 lets go the 1 % that a reuse's budget leaves far above tol: README, "Stopping rule")
+    quantile: float = 0.99  # share of agents the "agents" rule asks to be converged (1: every agent; 0.99 lets go the 1 % that a reuse's budget leaves far above tol: docs/solver.md, "Stopping rule")
     finish: str = "iterate"  # pairs (theta, a) the stop rule tests: "iterate" (the paper's: the controls with the prices they answered) or "mean_field" (also the controls with the prices K_r c of their own mean features, where the dual residual is 0 and the primal criterion is the MFC one; returned when it meets them: fewer updates, but with the averaged criteria it stops further from the minimum the larger N is)
     # agents per block at most (blocks as equal as possible, at least two when N >= 2): the unit of batching and of the reduction order
     chunk: int = AGENT_CHUNK
-    reuse_chunk: int = 32  # the same in a reuse: smaller, because there the moving agents are packed into full blocks and a block stops once its agents have all met the tolerance (timed on quadrotor and double-integrator reuses: README, "Each agent stops on its own")
+    reuse_chunk: int = 32  # the same in a reuse: smaller, because there the moving agents are packed into full blocks and a block stops once its agents have all met the tolerance (timed on quadrotor and double-integrator reuses: docs/solver.md, "Each agent stops on its own")
     precision: str = "float32"  # "float32" or "float64"
     # L-BFGS's initial inverse-Hessian model: "auto" (a reuse: the mean Hessian of its source run's solved agents at
     # the source a, eigenvalues floored at precondition_floor times the largest, inverted, one matrix for every
-    # agent; a solve: none) or "none" (gamma I, the paper's); README, "A reuse preconditions its L-BFGS"
+    # agent; a solve: none) or "none" (gamma I, the paper's); docs/reuse-and-scale.md, "A reuse preconditions
+    # its L-BFGS"
     precondition: str = "auto"
     precondition_floor: float = 1e-2  # that floor, relative to the largest eigenvalue (in (0, 1])
     lbfgs: LBFGSConfig = field(default_factory=LBFGSConfig)  # settings of primal = "lbfgs"

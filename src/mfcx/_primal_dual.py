@@ -201,7 +201,7 @@ class PrimalDual:
             returns that pair (its record has ``mean_field_prices = 1``). A loop that keeps given prices
             (:class:`mfcx.Reuse`) tests its iterate only. Not the default: with the paper's averaged criteria a
             ``J_r``-stationary pair is met earlier the larger the swarm (the averaged gradient of N agents each at
-            gradient g is g/sqrt(N)), and the solve then stops further from the minimum (README, "Which pair the
+            gradient g is g/sqrt(N)), and the solve then stops further from the minimum (docs/solver.md, "Which pair the
             stop rule tests").
         stall: a loop that keeps given prices (:class:`mfcx.Reuse`) stops, unconverged (``stop_reason``
             ``"stalled"``), once ``stall`` passes in a row have neither lowered the count of agents above ``tol``

@@ -26,7 +26,7 @@ weights, which the weight rule allowed only once a dual residual's growth below 
 (``quiet``, below): before, with ``restart`` = 1.2 the float64 20-quadrotor solve with the error target ran out
 of 400 updates, and with ``restart`` = 2 100 quadrotors (seed 3) oscillated. With ``quiet`` it converges in about
 as many updates as the features' term at half to a fifth of the cost per update, so ``metric = "auto"`` (the
-default) takes it wherever the features allow (README, "The default outer loop").
+default) takes it wherever the features allow (docs/solver.md, "The default outer loop").
 
 With many agents the bound is loose (one agent's change moves ``c`` by 1/N of it, the bound charges it fully), so
 the plain or accelerated dual loop is faster there; with few agents, where the dual loop can stall on a duality

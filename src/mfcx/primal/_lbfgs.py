@@ -229,7 +229,7 @@ class LBFGS(PrimalSolver):
         iterations: L-BFGS iterations per call.
         memory: number of stored curvature pairs (20 by default: at the quadrotor, whose terminal cost weighs all 12
             state coordinates, 1,000 agents met the criteria in 37 dual updates with 10 pairs and in 22 with 20;
-            README, "L-BFGS memory").
+            docs/solver.md, "L-BFGS memory").
         steps: the candidate step lengths of the line search (multiples of the quasi-Newton step).
         gd_iterations: gradient-descent iterations after the L-BFGS ones.
         gd_learning_rate: base step of gradient descent (scaled by the candidate steps).
