@@ -47,7 +47,8 @@ def test_the_drivers_clock_leaves_out_what_it_is_told_to():
     driven = drive(step, None, max_steps=3, uncounted=lambda: left_out[0] + 7.0)
     walls = [h["wall_time_s"] for h in driven.history]
     assert driven.uncounted_s == pytest.approx(0.3, abs=1e-12)
-    assert 0.05 <= walls[0] and 0.05 <= walls[1] - walls[0] < 0.2 and 0.05 <= walls[2] - walls[1] < 0.2, walls
+    # each step is its 0.05 s sleep (a loaded machine may oversleep): iteration 2 without its 0.3 s left out
+    assert 0.05 <= walls[0] and 0.05 <= walls[1] - walls[0] < 0.3 and 0.05 <= walls[2] - walls[1] < 0.3, walls
     assert driven.wall_time_s == pytest.approx(walls[2], abs=0.05)
 
 

@@ -117,12 +117,13 @@ def drive(
         if stop:
             result = RESULTS.interrupted
             break
+    elapsed, uncounted_s = time.perf_counter() - t0, left_out()
     return Driven(
         state=state,
         history=history,
         result=result,
         fault=fault,
-        wall_time_s=time.perf_counter() - t0 - left_out(),
+        wall_time_s=elapsed - uncounted_s,
         checkpoint_iteration=last_saved if checkpoint is not None else None,
-        uncounted_s=left_out(),
+        uncounted_s=uncounted_s,
     )

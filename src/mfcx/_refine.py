@@ -66,8 +66,9 @@ def refit_expansion(problem: Problem, states: np.ndarray, r: int, *, seed: int =
     :data:`MAX_FIT_AGENTS` agents, a fixed subsample; ``follow`` > 0: Lloyd iterations of each later step from the
     step before's landmarks): every step's landmarks cover the swarm where it is then, so no reference path is
     needed (any kernel). Its arrays are float32 values (:meth:`mfcx.NystromFeatures.from_landmarks`): the refit of
-    a float64 run is the same map when a float32 session reuses it. Hermite features stay Hermite: ``r`` of them per step, for the
-    Gaussian measure of the swarm around that step (:func:`mfcx.fit_hermite_steps`, float32 values too)."""
+    a float64 run is the same map when a float32 session reuses it. Hermite features stay Hermite: ``r`` of them
+    per step, for the Gaussian measure of the swarm around that step (:func:`mfcx.fit_hermite_steps`, float32
+    values too)."""
     pos = positions_of(problem, states)
     if pos.shape[0] > MAX_FIT_AGENTS:
         pos = pos[np.sort(np.random.default_rng(seed).choice(pos.shape[0], MAX_FIT_AGENTS, replace=False))]
@@ -136,9 +137,9 @@ def map_prices(
     precision and solved in float64 by a truncated SVD (singular values below ``max(rows, r)`` times the rows'
     machine epsilon of the largest are noise; from the rows' Gram, every step at once, where that cut is above
     :data:`GRAM_FLOOR` and the rows are at least as many as the prices); the directions of the new prices that
-    the field does not determine (20 agents, 100 landmarks per step) keep the value of ``prior`` (n, r_new; default 0): with
-    :func:`consistent_prices`, the dual step's own fixed point. Normal equations in float32 made those directions
-    noise of any size: quad-20's first refit put the dual residual at 1.1e5. Returns (n, r_new).
+    the field does not determine (20 agents, 100 landmarks per step) keep the value of ``prior`` (n, r_new;
+    default 0): with :func:`consistent_prices`, the dual step's own fixed point. Normal equations in float32 made
+    those directions noise of any size: quad-20's first refit put the dual residual at 1.1e5. Returns (n, r_new).
     """
     pos = jnp.asarray(positions)
     if pos.shape[0] > MAX_MAP_AGENTS:
