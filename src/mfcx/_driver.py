@@ -92,8 +92,9 @@ def drive(
     start = len(history)
     t_offset = history[-1]["wall_time_s"] if history else 0.0
     result, fault, last_saved = exhausted, None, start
-    t0, u0 = time.perf_counter(), 0.0 if uncounted is None else uncounted()
-    left_out = lambda: 0.0 if uncounted is None else uncounted() - u0  # noqa: E731
+    count = (lambda: 0.0) if uncounted is None else uncounted
+    t0, u0 = time.perf_counter(), count()
+    left_out = lambda: count() - u0  # noqa: E731
     for it in range(start + 1, max_steps + 1):
         out = step(state, it)
         rec = {"iteration": it, **out.record, "wall_time_s": t_offset + time.perf_counter() - t0 - left_out()}

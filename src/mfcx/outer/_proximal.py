@@ -22,7 +22,7 @@ class ProximalDual(OuterLoop):
         gamma: proximal parameter; ``h_a = h * gamma``. With ``K_r = I`` the step moves ``a`` a fraction
             ``h_a / (1 + h_a)`` of the way to ``K_r c``. The default 10 (``h_a = 0.2`` at h = 0.02) was chosen by
             a sweep on the quadrotor: ``h_a = 1`` oscillates (the dual residual stalls near 100), ``h_a = 0.04``
-            converges steadily but five times slower (README, "Choosing gamma").
+            converges steadily but five times slower (README, "Choosing γ").
     """
 
     gamma: float = eqx.field(default=10.0, static=True)
