@@ -14,8 +14,10 @@ Pieces, for all N agents at once (vmap, jitted, float32 by default, one CPU devi
   ilqr linearise      Jacobians of the dynamics and Hessians of every stage cost
   ilqr backward       the Riccati pass (one regularisation term)
   ilqr iteration      one whole iLQR iteration (ladder of 4 backward passes, 6 forward passes)
-Each row: GFLOP (XLA cost analysis of the compiled program), median time of --repeats, the GFLOP/s reached and
-that rate as a fraction of the measured matmul rate (a 1024 x 1024 float32 matmul, the best this machine does).
+Each row: GFLOP (XLA cost analysis of the compiled program, every loop's body counted as often as it runs:
+benchmarks/flops.py; XLA's own figure counts a loop's body once, and is reported beside it), median time of
+--repeats, the GFLOP/s reached and that rate as a fraction of the measured matmul rate (a 1024 x 1024 float32
+matmul, the best this machine does).
 
     python benchmarks/roofline.py [--agents 1000] [--repeats 5] [--precision float32] [--out FILE]
 """
@@ -43,6 +45,8 @@ def main() -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    import flops  # this folder's loop-aware count (python benchmarks/roofline.py puts it on the path)
+
     import mfcx
     from mfcx._agent import positions, rollout
     from mfcx._presets import PRESETS, build_problem, with_agents
@@ -68,17 +72,14 @@ def main() -> int:
         return jax.vmap(problem.expansion.zeta_along)(p)  # the solver's path (mfcx._agent.step_features)
 
     def measure(name, fn, *xs):
-        compiled = jax.jit(fn).lower(*xs).compile()
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list) else cost
-        flops = float(cost.get("flops", 0.0)) if cost else 0.0
+        counted, compiled = flops.count(fn, *xs)
         jax.block_until_ready(compiled(*xs))
         times = []
         for _ in range(args.repeats):
             t = time.perf_counter()
             jax.block_until_ready(compiled(*xs))
             times.append(time.perf_counter() - t)
-        return name, flops, statistics.median(times)
+        return name, counted, statistics.median(times)
 
     # the machine's own matmul rate, in the same run
     m = jnp.ones((1024, 1024), dtype)
@@ -122,20 +123,23 @@ def main() -> int:
         "rows": [
             {
                 "piece": name,
-                "gflop": flops / 1e9,
+                "gflop": c.flops / 1e9,
+                "xla_gflop_loops_once": c.xla_flops / 1e9,
+                "while_loops": c.while_loops,
                 "time_s": t,
-                "gflops_per_s": flops / t / 1e9,
-                "fraction_of_matmul": flops / t / peak,
+                "gflops_per_s": c.flops / t / 1e9,
+                "fraction_of_matmul": c.flops / t / peak,
             }
-            for name, flops, t in rows
+            for name, c, t in rows
         ],
     }
     print(f"matmul rate (1024 x 1024, {args.precision}): {peak / 1e9:.1f} GFLOP/s; {n_agents} agents, n = {n}")
-    print(f"{'piece':<34} {'GFLOP':>9} {'time s':>9} {'GFLOP/s':>9} {'of matmul':>10}")
+    print(f"{'piece':<34} {'GFLOP':>9} {'(loops 1x)':>10} {'time s':>9} {'GFLOP/s':>9} {'of matmul':>10}")
     for r in out["rows"]:
+        bound = " (a while loop counted once: a lower bound)" if r["while_loops"] else ""
         print(
-            f"{r['piece']:<34} {r['gflop']:9.3f} {r['time_s']:9.4f} {r['gflops_per_s']:9.2f} "
-            f"{100 * r['fraction_of_matmul']:9.1f}%"
+            f"{r['piece']:<34} {r['gflop']:9.3f} {r['xla_gflop_loops_once']:10.3f} {r['time_s']:9.4f} "
+            f"{r['gflops_per_s']:9.2f} {100 * r['fraction_of_matmul']:9.1f}%{bound}"
         )
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
