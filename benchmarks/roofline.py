@@ -46,7 +46,6 @@ def main() -> int:
     import numpy as np
 
     import flops  # this folder's loop-aware count (python benchmarks/roofline.py puts it on the path)
-
     import mfcx
     from mfcx._agent import positions, rollout
     from mfcx._presets import PRESETS, build_problem, with_agents
