@@ -1,5 +1,6 @@
 """The catalogues that solver tests run over: adding a primal solver, an outer loop or a backend here adds it to
-every parametrised test (batched equals alone, the linear-quadratic optimum, bit-exact resume).
+every parametrised test (batched equals alone, the linear-quadratic optimum, bit-exact resume). The dual Newton
+loop pairs only with the primal solvers that keep a curvature model (:data:`CURVATURE_MODELS`).
 
 Entries are classes (or, for a solver made of others, a function of the same arguments); a test makes one with its own budget (``iterations=...`` for primal solvers) and, for an
 outer loop, with the settings the test names for that class (none: the loop's defaults).
@@ -40,7 +41,10 @@ OUTER_LOOPS = [
     pytest.param(mfcx.AndersonDual, id="anderson"),
     pytest.param(mfcx.ProximalJacobi, id="jacobi"),
     pytest.param(mfcx.Fallback, id="fallback"),
+    pytest.param(mfcx.NewtonDual, id="newton"),
 ]
+# the primal solvers that keep a curvature model (PrimalSolver.inverse_hessian), which the dual Newton step needs
+CURVATURE_MODELS = (mfcx.LBFGS, parallel)
 REUSE_TOO = [*OUTER_LOOPS, pytest.param(mfcx.Reuse, id="reuse")]
 
 BACKENDS = [
@@ -63,6 +67,7 @@ def pairs(firsts: list, seconds: list, slow=lambda first, second: False) -> list
         )
         for a in firsts
         for b in seconds
+        if b.values[0] is not mfcx.NewtonDual or a.values[0] in CURVATURE_MODELS  # the others refuse it (tested)
     ]
 
 

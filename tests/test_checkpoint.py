@@ -294,14 +294,15 @@ SWITCH_AFTER_RESUME = {mfcx.Fallback: {"patience": 6, "progress": 1e-9}}
 def _resume_cases() -> list:
     """Run by default: the shipped primal solvers (L-BFGS, iLQR) with the default outer loop (Fallback: the largest
     state, holding an AndersonDual and a ProximalJacobi state, with its switch and restart after the resume), and
-    L-BFGS with Reuse; the other pairs (L-BFGS then iLQR, optax's zoom L-BFGS, the paper's ProximalDual, whose
+    L-BFGS with Reuse and with NewtonDual (its adaptive step's share and last residual in its state); the other pairs (L-BFGS then iLQR, optax's zoom L-BFGS, the paper's ProximalDual, whose
     state is ``a`` alone, ...) by `pytest -m slow` (each case is mostly compilation: 15-45 s on 2 cores). The
     switch's resume runs by default from the command line: the checkpointed reuse below resumes the default reuse
     solver, L-BFGS then iLQR, and goes past its switch."""
 
     def default(p, o) -> bool:
         shipped = p.values[0] in (mfcx.LBFGS, mfcx.ILQR)
-        return (shipped and o.values[0] is mfcx.Fallback) or (p.values[0] is mfcx.LBFGS and o.values[0] is mfcx.Reuse)
+        lbfgs_with = p.values[0] is mfcx.LBFGS and o.values[0] in (mfcx.Reuse, mfcx.NewtonDual)
+        return (shipped and o.values[0] is mfcx.Fallback) or lbfgs_with
 
     return pairs(PRIMAL_SOLVERS, REUSE_TOO, slow=lambda p, o: not default(p, o))
 

@@ -82,6 +82,7 @@ from .backends import RayBackend as RayBackend
 from .backends import WorkerLost as WorkerLost
 from .outer import AndersonDual as AndersonDual
 from .outer import Fallback as Fallback
+from .outer import NewtonDual as NewtonDual
 from .outer import OuterLoop as OuterLoop
 from .outer import ProximalDual as ProximalDual
 from .outer import ProximalJacobi as ProximalJacobi

@@ -89,6 +89,18 @@ def feature_proximity(problem: Problem, states: Array, anchor: Array, kernel_dis
     return 0.5 * problem.grid.h * jnp.sum(d)
 
 
+def curvature_summand(problem: Problem, x: Array, theta: Array, v: Array, inverse_hessian) -> Array:
+    """ONE agent's share of ``M v = mean_i J_i H_i^-1 J_i^T v`` (:class:`mfcx.outer.NewtonDual`), as a summand of
+    the swarm's feature sum (:meth:`mfcx.KernelExpansion.summand_along`; ``feature_sum(total, 0)`` maps the total to
+    features): ``J^T v`` is the gradient of ``v``'s priced features along the rollout in the controls, ``H^-1`` the
+    agent's own curvature model (``inverse_hessian``, a function of ``J^T v``), and ``J`` applied by a forward-mode
+    product of the summands. Shape (n, s)."""
+    along = lambda th: positions(problem, rollout(problem, x, th)[1:])  # noqa: E731
+    w = jax.grad(lambda th: jnp.sum(problem.expansion.priced(v).along(along(th))))(theta)
+    direction = inverse_hessian(w)
+    return jax.jvp(lambda th: problem.expansion.summand_along(along(th)), (theta,), (direction,))[1]
+
+
 def agent_cost(
     problem: Problem,
     x: Array,

@@ -364,6 +364,27 @@ class AndersonConfig:
 
 
 @dataclass(frozen=True)
+class NewtonConfig:
+    """``[solver.newton]``: :class:`mfcx.outer.NewtonDual` (a damped Newton step on the dual function, from the
+    agents' own L-BFGS curvature pairs; needs solver.primal = "lbfgs")."""
+
+    KEY: ClassVar[str] = "solver.newton"
+    damping: float = 0.5  # the first share of the Newton step taken
+    grow: float = 1.5  # the share's factor after a step that went as its model predicted (at most 1)
+    min_damping: float = 0.1  # the smallest share (halved after a step at which the dual residual rose)
+    cg: int = 4  # conjugate-gradient iterations per update (each one pass over the swarm)
+    gamma: float = 10.0  # the proximal step's parameter where there is no finite Newton direction
+
+    def __post_init__(self) -> None:
+        key = self.KEY
+        _number(f"{key}.damping", self.damping, maximum=1.0)
+        _number(f"{key}.grow", self.grow, minimum=1.0, strict=False)
+        _number(f"{key}.min_damping", self.min_damping, maximum=1.0)
+        _int(f"{key}.cg", self.cg, 1, 1000)
+        _number(f"{key}.gamma", self.gamma)
+
+
+@dataclass(frozen=True)
 class JacobiConfig:
     """``[solver.jacobi]``: :class:`mfcx.outer.ProximalJacobi` (descent on J_r: the current prices and a proximal
     term on each agent's own features)."""
@@ -468,6 +489,7 @@ OUTERS: dict[str, Choice] = {
     "anderson": Choice(AndersonConfig, Builder(".outer", "AndersonDual")),
     "jacobi": Choice(JacobiConfig, Builder(".outer", "ProximalJacobi")),
     "proximal": Choice(ProximalConfig, Builder(".outer", "ProximalDual")),
+    "newton": Choice(NewtonConfig, Builder(".outer", "NewtonDual")),
 }
 
 # keys of the flat [solver] section before each solver had its own table: refused, naming where each went
@@ -496,7 +518,7 @@ class SolverConfig:
     stopping rule and the batching."""
 
     primal: str = "auto"  # "auto" (lbfgs for a solve, switch for a reuse), "lbfgs" (per-agent L-BFGS, parallel candidate line search; the paper's), "zoom_lbfgs" (optax L-BFGS, zoom line search), "ilqr" (per-agent iLQR) or "switch" (one of them for the first dual updates, another after them); settings in [solver.NAME]
-    outer: str = "fallback"  # "fallback" (anderson, then jacobi if its dual residual stalls), "anderson" (the proximal step, Anderson-accelerated), "jacobi" (descent on J_r, a proximal term on each agent's features) or "proximal" (the paper's fixed proximal step); settings in [solver.NAME]
+    outer: str = "fallback"  # "fallback" (anderson, then jacobi if its dual residual stalls), "anderson" (the proximal step, Anderson-accelerated), "jacobi" (descent on J_r, a proximal term on each agent's features), "proximal" (the paper's fixed proximal step) or "newton" (a damped dual Newton step from the agents' L-BFGS curvature); settings in [solver.NAME]
     tol: float = 0.5  # absolute tolerance of the three stopping criteria (the paper's 0.5)
     rtol: float = 0.0  # relative tolerance: the dual residual is also allowed rtol * max_k |a_k|, each gradient criterion rtol * its first value
     max_outer: int = 200  # maximum number of dual updates
@@ -522,6 +544,7 @@ class SolverConfig:
     anderson: AndersonConfig = field(default_factory=AndersonConfig)  # settings of outer = "anderson"
     jacobi: JacobiConfig = field(default_factory=JacobiConfig)  # settings of outer = "jacobi"
     proximal: ProximalConfig = field(default_factory=ProximalConfig)  # settings of outer = "proximal"
+    newton: NewtonConfig = field(default_factory=NewtonConfig)  # settings of outer = "newton"
 
     def __post_init__(self) -> None:
         _choice("solver.primal", self.primal, ("auto", *PRIMALS))
@@ -555,7 +578,7 @@ class SolverConfig:
         return getattr(self, self.primal_name())
 
     @property
-    def outer_settings(self) -> FallbackConfig | AndersonConfig | JacobiConfig | ProximalConfig:
+    def outer_settings(self) -> FallbackConfig | AndersonConfig | JacobiConfig | ProximalConfig | NewtonConfig:
         """The table of the chosen outer loop."""
         return getattr(self, self.outer)
 

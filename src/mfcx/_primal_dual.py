@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +29,7 @@ import numpy as np
 from jax import Array
 
 from . import _validate as v
-from ._agent import AgentProblem, agent_cost_and_summands, rollout, step_anchors
+from ._agent import AgentProblem, agent_cost_and_summands, curvature_summand, rollout, step_anchors
 from ._checkpoint import Checkpointer, Snapshot, Template, states_digest
 from ._compile_clock import compile_seconds
 from ._config import AGENT_CHUNK, STALL_PASSES
@@ -37,7 +37,8 @@ from ._driver import RESULTS, Outcome, drive
 from ._dual import dual_residual
 from ._problem import Problem
 from .backends import Backend, BlockPlan, LocalBackend, Packed, combine
-from .outer import Fallback, Measures, OuterLoop
+from .outer import Fallback, Measures, NewtonDual, OuterLoop
+from .outer._newton import conjugate_gradients
 from .primal import LBFGS, PrimalSolver
 
 
@@ -352,6 +353,11 @@ class PrimalDual:
             raise ValueError(f"initial.states: expected shape (N, {problem.dynamics.state_dim}), got {x0.shape}")
         n_agents = x0.shape[0]
         outer, primal, be, tol = self.outer.settled(problem, self.tol), self.agents_primal(), self.backend, self.tol
+        loops = (outer, getattr(outer, "first", None), getattr(outer, "then", None))
+        if any(isinstance(loop, NewtonDual) for loop in loops):  # before any work: it needs the solver's curvature
+            for phase in sorted({primal.phase(1), primal.phase(10**9)}):
+                if type(primal.in_phase(phase)).inverse_hessian is PrimalSolver.inverse_hessian:
+                    primal.in_phase(phase).inverse_hessian(None, None)  # its ValueError names the setting
         if outer.needs_prices and a0 is None:
             raise ValueError(f"a: the outer loop {type(outer).__name__} (a reuse) needs the prices a")
         if resume is not None:
@@ -463,6 +469,32 @@ class PrimalDual:
         # of the time a later phase's program took to prepare, what that count does not see (a Ray worker's)
         late_compile = [0.0]
 
+        # the dual Newton step's passes (OuterLoop.curvature): M v for a direction v, with each agent's curvature
+        # model from the primal solver of the update's phase; one program per phase, compiled when first needed
+        curvature_programs: dict[int, Callable] = {}
+        feature_change = jax.jit(lambda summands: problem.expansion.feature_sum(summands, 0) / n_agents)
+        K_inv = jnp.linalg.inv(K_r)
+
+        def newton_direction(theta, memory, a, c, iterations: int, it: int) -> Array:
+            phase = primal.phase(it)
+            if phase not in curvature_programs:
+                t, cs = time.perf_counter(), compile_seconds()
+                solver = primal.in_phase(phase)
+
+                def curvature_pass(x, th, mem, v):
+                    inv = lambda g: solver.inverse_hessian(mem, g)  # noqa: E731
+                    return jnp.zeros((), th.dtype), {"dfeats": curvature_summand(problem, x, th, v, inv)}, {}
+
+                curvature_programs[phase] = prepare(("curvature", phase), curvature_pass, (xs, theta, memory), (zero,))
+                late_compile[0] += max(0.0, time.perf_counter() - t - (compile_seconds() - cs))
+            run = curvature_programs[phase]
+            h = problem.grid.h
+
+            def apply(v):  # (K_r^-1 + h M) v
+                return v @ K_inv + h * feature_change(combine(run((xs, theta, memory), (v,))[1])["dfeats"])
+
+            return conjugate_gradients(apply, c - a @ K_inv, iterations)
+
         def primal_program(args: tuple, shared_args: tuple, it: int) -> tuple[Callable, bool]:
             """The primal step of update ``it`` and whether it takes the agents' squared gradient norms (``sq``) as
             a fourth per-agent argument (:func:`hinted`)."""
@@ -567,6 +599,9 @@ class PrimalDual:
             if fault is None and rec["objective_Jr"] < best["value"]:  # theta is never donated: no copy needed
                 best.update(theta=theta, a=a, iteration=it, value=rec["objective_Jr"])
             if fault is None and not converged:
+                wants = outer.curvature(ostate)
+                if wants:
+                    m = replace(m, newton=newton_direction(theta, memory, a, m.c, wants, it))
                 before, ostate = ostate, outer_step(ostate, m)
                 if outer.restarts(before, ostate):  # back to the start controls, with a fresh primal state
                     theta, memory = start, init_memory((start,), ())[0]

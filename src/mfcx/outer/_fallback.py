@@ -26,6 +26,7 @@ from typing import ClassVar, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from .. import _validate as v
@@ -109,6 +110,10 @@ class Fallback(OuterLoop):
     @property
     def kernel_distance(self) -> bool:
         return self.first.kernel_distance or self.then.kernel_distance
+
+    def curvature(self, state: FallbackState) -> int:
+        switched = bool(np.asarray(state.switched))
+        return self.then.curvature(state.then) if switched else self.first.curvature(state.first)
 
     def stage(self, state: FallbackState) -> int:
         """1 while ``first`` runs, 2 after the switch."""

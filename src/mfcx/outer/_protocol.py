@@ -31,6 +31,8 @@ class Measures(eqx.Module):
     unconverged_agents: Array  # agents whose own gradient norm exceeds tol
     nonfinite: Array  # (len(FAULT_QUANTITIES),) agents with non-finite values, per quantity
     nonfinite_agents: Array  # agents with any non-finite per-agent quantity
+    # the dual Newton direction (n, r) where the loop asked for one (OuterLoop.curvature), else None
+    newton: Array | None = None
 
 
 class OuterLoop(eqx.Module):
@@ -59,6 +61,12 @@ class OuterLoop(eqx.Module):
     @abc.abstractmethod
     def step(self, problem: Problem, state: object, measures: Measures) -> object:
         """The next state, from the measures at the agents' new controls."""
+
+    def curvature(self, state: object) -> int:
+        """How many conjugate-gradient iterations of the dual Newton system the next :meth:`step` wants solved
+        (:class:`mfcx.outer.NewtonDual`; the direction arrives in :attr:`Measures.newton`), 0 for none (the default).
+        Read on the host, before each step."""
+        return 0
 
     def anchor_weight(self, state: object) -> Array | None:
         """None, or the weight (a scalar array, broadcast to the agents with the prices) of the term that holds each agent near its own features at the previous iterate

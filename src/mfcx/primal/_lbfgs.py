@@ -269,6 +269,16 @@ class LBFGS(PrimalSolver):
     def init(self, theta: Array) -> CurvatureMemory:
         return CurvatureMemory.empty(self.memory, theta.size, theta.dtype)
 
+    def inverse_hessian(self, state: CurvatureMemory, g: Array) -> Array:
+        """The two-loop recursion of the agent's curvature pairs (with the preconditioner, if any): the inverse
+        Hessian model its next direction would use (before any pair is stored, ``gamma I`` or ``gamma P``)."""
+        mem = state
+        P = None if self.precondition is None else _applier(self.precondition.factors(g.size), g.dtype)
+        m = mem.S.shape[0]
+        return _two_loop(g.reshape(-1), mem.S, mem.Y, mem.rho, mem.valid, (mem.k - 1) % m, mem.gamma, P).reshape(
+            g.shape
+        )
+
     def step(self, fun: Callable[[Array], Array], theta0: Array, state: object) -> tuple[Array, object]:
         """Minimise from ``theta0`` starting with the curvature pairs ``state`` of the previous dual iteration.
 

@@ -73,6 +73,15 @@ class PrimalSolver(eqx.Module):
             return self
         return dataclasses.replace(self, tol=tol)
 
+    def inverse_hessian(self, state: object, g: Array) -> Array:
+        """``H^-1 g`` for one agent, ``H`` the solver's model of the Hessian of its objective at its controls, from
+        its ``state`` (``g`` shaped like the controls): what a dual Newton step (:class:`mfcx.outer.NewtonDual`)
+        takes of every agent's curvature. A solver without such a model raises ValueError."""
+        raise ValueError(
+            f"solver.outer: the dual Newton step needs the primal solver's curvature model, which "
+            f'{type(self).__name__} does not keep: use solver.primal = "lbfgs"'
+        )
+
     @property
     def skips_stopped(self) -> bool:
         """True when :meth:`step` leaves an agent whose gradient norm is at most ``tol`` (> 0) exactly as it is,
