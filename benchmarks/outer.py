@@ -7,10 +7,13 @@ tol 0.5). Each row runs every loop of --loops from the same start in the same pr
 machine); the default loop is "fallback", the paper's is "proximal". A loop may name the stop rule's pairs after
 a colon (``solver.finish``): "fallback:mean_field" also tests the controls with the prices K_r c of their own mean
 features, "fallback" (= "fallback:iterate", the default) only the controls with the prices they answered (the
-paper's). Compile time is reported apart.
+paper's). A loop may also name the L-BFGS iterations per update after an "@" ("newton@40": the dual Newton step with
+40 iterations per update; the presets' 20 otherwise), and the fallback's first loop after a "/" ("fallback/newton@40":
+the dual Newton step until it stalls, then the descent loop); a loop the row's primal solver cannot run (the dual Newton
+step with iLQR, the double integrator's preset) is recorded as refused. Compile time is reported apart.
 
     python benchmarks/outer.py [--rows lq-10,lq-25,lq-50,quad-20,quad-50,quad-100,quad-1k,quad-5k,di-10]
-        [--loops proximal,fallback,fallback:mean_field] [--max-outer 200] [--out FILE]
+        [--loops proximal,fallback,fallback:mean_field,newton,newton@40] [--max-outer 200] [--out FILE]
 """
 
 from __future__ import annotations
@@ -110,10 +113,22 @@ def main() -> int:
             base = replace(cfg.solver, max_outer=args.max_outer)
         entry: dict = {}
         for name in args.loops.split(","):
-            loop, _, finish = name.partition(":")
-            solver = build_solver(replace(base, outer=loop, finish=finish or base.finish))
+            spec, _, iterations = name.partition("@")
+            spec, _, finish = spec.partition(":")
+            loop, _, first = spec.partition("/")
+            settings = replace(base, outer=loop, finish=finish or base.finish)
+            if first:  # "fallback/newton": the default loop starting with another loop than anderson
+                settings = replace(settings, fallback=replace(settings.fallback, first=first))
+            if iterations:
+                settings = replace(settings, lbfgs=replace(settings.lbfgs, iterations=int(iterations)))
+            solver = build_solver(settings)
             t = time.perf_counter()
-            sol = solver.solve(problem, x0)
+            try:
+                sol = solver.solve(problem, x0)
+            except ValueError as err:  # a loop this row's primal solver cannot run
+                entry[name] = {"refused": str(err)}
+                print(row, name, "refused:", err, flush=True)
+                continue
             total = time.perf_counter() - t
             final = sol.final
             res = {

@@ -12,9 +12,11 @@ L-BFGS pairs it keeps anyway) and pushes the result forward through its features
 them. The proximal step with ``K_r = I`` moves ``a`` by ``h_a / (1 + h_a) (c - a)`` in every direction; the
 Newton step divides each direction by its own ``1 + h lambda`` instead, where ``lambda`` is ``M``'s eigenvalue.
 
-Measured (docs/solver.md, "The dual Newton step"): quad-1k and quad-5k in 11 updates with 40 L-BFGS iterations
-each and half steps, against 20-26 for the default loop; at 100 agents, where the best responses jump, it stalls.
-So it is not the default; ``solver.fallback.first = "newton"`` hands a stalled Newton loop to the descent loop.
+Measured (docs/solver.md, "The dual Newton step (an option)"; the loops alone, no error target): 9-11 updates on the
+LQ problems against the default loop's 57-71; quad-100 37 against 67; quad-1k 18 (13 with 40 L-BFGS iterations per
+update) against 26, in about the same time; quad-5k 11 with 30 iterations against 22; at 20 and 50 agents, where the
+best responses jump, it does not converge. So it is not the default; ``solver.fallback.first = "newton"`` hands a
+stalled Newton loop to the descent loop.
 """
 
 from __future__ import annotations
