@@ -62,24 +62,29 @@ TABLES = (
     "solver.anderson",
     "solver.jacobi",
     "solver.proximal",
+    "solver.newton",
 )
 L_BFGS_TABLES = ("solver.lbfgs", "solver.zoom_lbfgs")  # at least one primal iteration in each
 ILQR = "solver.ilqr"  # iterations >= 1; mu_max >= mu_min
 ANDERSON = "solver.anderson"  # memory 1 to 100; restart >= 1 (1 itself allowed)
 JACOBI = "solver.jacobi"  # shrink in (0, 1]; grow, restart >= 1 (1 itself allowed)
 FALLBACK = "solver.fallback"  # first, then: a loop other than fallback; patience 1 to 10^6; progress in (0, 1]
-LOOPS = ("anderson", "jacobi", "proximal")  # the outer loops a fallback may run (not itself)
+NEWTON = "solver.newton"  # damping, min_damping in (0, 1]; grow >= 1; cg 1 to 1000
+LOOPS = ("anderson", "jacobi", "proximal", "newton")  # the outer loops a fallback may run (not itself)
 SWITCH = "solver.switch"  # first, then: a primal solver other than switch; after 0 to 10^7
 PRIMAL_PARTS = ("lbfgs", "zoom_lbfgs", "ilqr")  # the primal solvers a switch may run (not itself)
 POSITIVE = ["problem.mass", "problem.T", "problem.sharpness", "problem.cov", "kernel.sigma", "kernel.c"]
 POSITIVE += ["features.spread", "backend.cpus_per_worker"]
 POSITIVE += ["kernel.beta", "solver.tol", "solver.proximal.gamma", *(f"{t}.gd_learning_rate" for t in L_BFGS_TABLES)]
 POSITIVE += [f"{ILQR}.mu_min", f"{ILQR}.mu_max", f"{ANDERSON}.gamma", f"{ANDERSON}.regularisation"]
-POSITIVE += [f"{JACOBI}.weight", f"{JACOBI}.min_weight"]
+POSITIVE += [f"{JACOBI}.weight", f"{JACOBI}.min_weight", f"{NEWTON}.gamma"]
 ABOVE = {f"{ILQR}.mu_factor": 1}  # finite numbers > a bound other than 0
 AT_LEAST = {f"{ANDERSON}.restart": 1, f"{JACOBI}.grow": 1, f"{JACOBI}.restart": 1, "expansion.growth": 1}  # >= a bound
+AT_LEAST[f"{NEWTON}.grow"] = 1
 AT_MOST = {
     f"{JACOBI}.shrink": 1,
+    f"{NEWTON}.damping": 1,
+    f"{NEWTON}.min_damping": 1,
     f"{FALLBACK}.progress": 1,
     f"{FALLBACK}.restart_above": 1,
     "solver.quantile": 1,
@@ -110,6 +115,7 @@ INTS = {
     f"{ILQR}.iterations": (1, 1_000_000),
     f"{ILQR}.ladder": (1, 8),
     f"{ANDERSON}.memory": (1, 100),
+    f"{NEWTON}.cg": (1, 1000),
     f"{FALLBACK}.patience": (1, 1_000_000),
     f"{SWITCH}.after": (0, 10_000_000),
 }
@@ -1023,7 +1029,7 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ({"solver": {"ilqr": {"mu_factor": -2.0}}}, "solver.ilqr.mu_factor: expected a finite number > 1, got -2.0"),
         (
             {"solver": {"outer": "reuse"}},  # not by config
-            "solver.outer: expected one of fallback, anderson, jacobi, proximal, got 'reuse'",
+            "solver.outer: expected one of fallback, anderson, jacobi, proximal, newton, got 'reuse'",
         ),
         ({"solver": {"anderson": {"gamma": 0.0}}}, "solver.anderson.gamma: expected a finite number > 0, got 0.0"),
         ({"solver": {"anderson": {"memory": 0}}}, "solver.anderson.memory: expected an integer from 1 to 100, got 0"),
@@ -1065,11 +1071,11 @@ def test_generated_valid_argument_lists_are_accepted_and_round_trip(weights):
         ),
         (
             {"solver": {"fallback": {"first": "fallback"}}},  # not itself
-            "solver.fallback.first: expected one of anderson, jacobi, proximal, got 'fallback'",
+            "solver.fallback.first: expected one of anderson, jacobi, proximal, newton, got 'fallback'",
         ),
         (
             {"solver": {"fallback": {"then": "reuse"}}},
-            "solver.fallback.then: expected one of anderson, jacobi, proximal, got 'reuse'",
+            "solver.fallback.then: expected one of anderson, jacobi, proximal, newton, got 'reuse'",
         ),
         ({"solver": {"fallback": {"then": 2}}}, "solver.fallback.then: expected a string, got 2"),
         (
@@ -1109,7 +1115,11 @@ def test_schema_messages(data, fragment):
         ("jacobi", {"shrink": 2.0}, "solver.jacobi.shrink: expected a finite number > 0 and <= 1, got 2.0"),
         ("jacobi", {"grow": True}, "solver.jacobi.grow: expected a finite number >= 1, got True"),
         ("jacobi", {"weight": math.nan}, "solver.jacobi.weight: expected a finite number > 0, got nan"),
-        ("fallback", {"first": "fallback"}, "solver.fallback.first: expected one of anderson, jacobi, proximal"),
+        (
+            "fallback",
+            {"first": "fallback"},
+            "solver.fallback.first: expected one of anderson, jacobi, proximal, newton",
+        ),
         ("fallback", {"patience": True}, "solver.fallback.patience: expected an integer from 1 to 1000000, got True"),
         ("fallback", {"progress": 0.0}, "solver.fallback.progress: expected a finite number > 0 and <= 1, got 0.0"),
         ("fallback", {"restart": 1}, "solver.fallback.restart: expected true or false, got 1"),
@@ -1182,8 +1192,10 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
     anderson = ["gamma=4", "memory=7", "restart=1", "regularisation=1e-6"]  # restart = 1: the bound itself
     jacobi = ["weight=0.8", "shrink=1", "grow=1", "restart=1", "min_weight=1e-4", 'metric="kernel"']  # bounds
     fallback = ["first=proximal", "then=jacobi", "patience=3", "progress=1", "restart=false"]  # progress: the bound
+    newton = ["damping=1", "grow=1", "min_damping=0.2", "cg=9", "gamma=6"]  # damping, grow: the bounds
     outers = [
         "solver.proximal.gamma=3",
+        *(f"solver.newton.{t}" for t in newton),
         *(f"solver.anderson.{t}" for t in anderson),
         *(f"solver.jacobi.{t}" for t in jacobi),
         *(f"solver.fallback.{t}" for t in fallback),
@@ -1202,6 +1214,7 @@ def test_build_solver_builds_the_chosen_solver_from_its_table(primal, outer):
         "proximal": mfcx.ProximalDual(gamma=3.0),
         "anderson": mfcx.AndersonDual(gamma=4.0, memory=7, restart=1.0, regularisation=1e-6),
         "jacobi": mfcx.ProximalJacobi(weight=0.8, shrink=1.0, grow=1.0, restart=1.0, min_weight=1e-4, metric="kernel"),
+        "newton": mfcx.NewtonDual(damping=1.0, grow=1.0, min_damping=0.2, cg=9, gamma=6.0),
     }
     want_outer["fallback"] = mfcx.Fallback(
         first=want_outer["proximal"], then=want_outer["jacobi"], patience=3, progress=1.0, restart=False

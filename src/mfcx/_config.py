@@ -371,7 +371,7 @@ class NewtonConfig:
     KEY: ClassVar[str] = "solver.newton"
     damping: float = 0.5  # the first share of the Newton step taken
     grow: float = 1.5  # the share's factor after a step that went as its model predicted (at most 1)
-    min_damping: float = 0.1  # the smallest share (halved after a step at which the dual residual rose)
+    min_damping: float = 0.1  # the smallest share a halving leaves (or damping, if smaller): halved after a rise
     cg: int = 4  # conjugate-gradient iterations per update (each one pass over the swarm)
     gamma: float = 10.0  # the proximal step's parameter where there is no finite Newton direction
 

@@ -353,9 +353,9 @@ class PrimalDual:
             raise ValueError(f"initial.states: expected shape (N, {problem.dynamics.state_dim}), got {x0.shape}")
         n_agents = x0.shape[0]
         outer, primal, be, tol = self.outer.settled(problem, self.tol), self.agents_primal(), self.backend, self.tol
-        loops = (outer, getattr(outer, "first", None), getattr(outer, "then", None))
+        loops = (outer, getattr(outer, "first", None), getattr(outer, "then", None))  # a fallback's too
         if any(isinstance(loop, NewtonDual) for loop in loops):  # before any work: it needs the solver's curvature
-            for phase in sorted({primal.phase(1), primal.phase(10**9)}):
+            for phase in sorted({primal.phase(1), primal.phase(10**9)}):  # the first phase and the last
                 if type(primal.in_phase(phase)).inverse_hessian is PrimalSolver.inverse_hessian:
                     primal.in_phase(phase).inverse_hessian(None, None)  # its ValueError names the setting
         if outer.needs_prices and a0 is None:
@@ -473,7 +473,7 @@ class PrimalDual:
         # model from the primal solver of the update's phase; one program per phase, compiled when first needed
         curvature_programs: dict[int, Callable] = {}
         feature_change = jax.jit(lambda summands: problem.expansion.feature_sum(summands, 0) / n_agents)
-        K_inv = jnp.linalg.inv(K_r)
+        K_solve = jax.jit(lambda v: jnp.linalg.solve(K_r, v.T).T)  # v K_r^-1 (K_r symmetric)
 
         def newton_direction(theta, memory, a, c, iterations: int, it: int) -> Array:
             phase = primal.phase(it)
@@ -491,9 +491,9 @@ class PrimalDual:
             h = problem.grid.h
 
             def apply(v):  # (K_r^-1 + h M) v
-                return v @ K_inv + h * feature_change(combine(run((xs, theta, memory), (v,))[1])["dfeats"])
+                return K_solve(v) + h * feature_change(combine(run((xs, theta, memory), (v,))[1])["dfeats"])
 
-            return conjugate_gradients(apply, c - a @ K_inv, iterations)
+            return conjugate_gradients(apply, c - K_solve(a), iterations)
 
         def primal_program(args: tuple, shared_args: tuple, it: int) -> tuple[Callable, bool]:
             """The primal step of update ``it`` and whether it takes the agents' squared gradient norms (``sq``) as

@@ -48,14 +48,14 @@ class NewtonDual(OuterLoop):
     is the proximal one of ``gamma``. The share taken adapts to what the last step achieved: a Newton step whose
     model is right takes the dual residual from ``r`` to ``(1 - damping) r``; when it fell at least halfway to that
     (below ``(1 - damping / 2) r``) the next share is ``grow`` times larger (at most 1), when it rose the share is
-    halved (at least ``min_damping``), otherwise it stays.
+    halved (at least ``min_damping``, or ``damping`` if smaller), otherwise it stays.
 
     Attributes:
         damping: the first share of the Newton step (0.5: full steps from the start oscillated on quad-1k at 40
             L-BFGS iterations per update, whose best responses follow ``a`` more closely than the agents' curvature
             models predict far from the solution).
         grow: the share's factor after a step that went as predicted.
-        min_damping: the smallest share.
+        min_damping: the smallest share a halving leaves (``damping`` itself where that is smaller).
         cg: conjugate-gradient iterations per update, each one pass over the swarm.
         gamma: the proximal step's parameter, for an update without a finite direction.
     """
@@ -69,10 +69,9 @@ class NewtonDual(OuterLoop):
     def __check_init__(self) -> None:
         v.positive("outer.damping", self.damping)
         v.positive("outer.min_damping", self.min_damping)
-        if not self.min_damping <= self.damping <= 1.0:
-            raise ValueError(
-                f"outer.damping: expected a share from min_damping ({self.min_damping}) to 1, got {self.damping}"
-            )
+        for name in ("damping", "min_damping"):
+            if not getattr(self, name) <= 1.0:
+                raise ValueError(f"outer.{name}: expected a share of at most 1, got {getattr(self, name)}")
         if not self.grow >= 1.0:
             raise ValueError(f"outer.grow: expected a factor of at least 1, got {self.grow}")
         if not (isinstance(self.cg, int) and 1 <= self.cg <= 1000):
@@ -96,7 +95,7 @@ class NewtonDual(OuterLoop):
         went_well = jnp.isfinite(state.last) & (dual < (1.0 - 0.5 * share) * state.last)
         rose = dual > state.last
         share = jnp.where(went_well, jnp.minimum(1.0, self.grow * share), share)
-        share = jnp.where(rose, jnp.maximum(self.min_damping, 0.5 * share), share)
+        share = jnp.where(rose, jnp.maximum(min(self.min_damping, self.damping), 0.5 * share), share)
         if measures.newton is None:
             return NewtonState(proximal, share, dual)
         d = measures.newton.astype(dtype)
