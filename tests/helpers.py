@@ -162,3 +162,27 @@ def record_prepares(monkeypatch) -> list:
 
     monkeypatch.setattr(LocalBackend, "prepare", prepare)
     return prepared
+
+
+def synthetic_measures(problem, *, dual: float, jr: float = 0.0, c=None, newton=None):
+    """:class:`mfcx.outer.Measures` with the given dual residual and J_r (and mean features ``c``, default 0, and
+    Newton direction), the other criteria 0: what an outer loop's step rule reads, case by case."""
+    import jax.numpy as jnp
+
+    import mfcx
+
+    n, r = problem.grid.n, problem.expansion.K_r.shape[0]
+    zero = jnp.zeros((), jnp.float64)
+    return mfcx.outer.Measures(
+        c=jnp.zeros((n, r)) if c is None else c,
+        primal=zero,
+        dual=jnp.asarray(dual),
+        mfc=zero,
+        worst_agent=zero,
+        objective_Jr=jnp.asarray(jr),
+        lagrangian=zero,
+        unconverged_agents=jnp.zeros((), jnp.int32),
+        nonfinite=jnp.zeros((4,), jnp.int32),
+        nonfinite_agents=jnp.zeros((), jnp.int32),
+        newton=newton,
+    )

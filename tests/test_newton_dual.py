@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import mfcx
+from helpers import synthetic_measures
 from mfcx._agent import AgentProblem, curvature_summand, positions, rollout
 from mfcx._config import SolverConfig
 from mfcx._presets import PRESETS, build_problem, build_solver, with_agents
@@ -90,21 +91,7 @@ def test_conjugate_gradients_solve_a_positive_definite_system():
 
 
 def _measures(problem, dual: float, newton=None) -> mfcx.outer.Measures:
-    n, r = problem.n, problem.r
-    zero = jnp.zeros((), jnp.float64)
-    return mfcx.outer.Measures(
-        c=jnp.ones((n, r)),
-        primal=zero,
-        dual=jnp.asarray(dual),
-        mfc=zero,
-        worst_agent=zero,
-        objective_Jr=zero,
-        lagrangian=zero,
-        unconverged_agents=jnp.zeros((), jnp.int32),
-        nonfinite=jnp.zeros((4,), jnp.int32),
-        nonfinite_agents=jnp.zeros((), jnp.int32),
-        newton=newton,
-    )
+    return synthetic_measures(problem, dual=dual, c=jnp.ones((problem.n, problem.r)), newton=newton)
 
 
 def test_the_share_adapts_to_what_the_last_step_did():

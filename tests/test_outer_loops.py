@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import mfcx
+from helpers import synthetic_measures
 from mfcx._agent import agent_cost, rollout, step_anchors, step_features
 from mfcx._pipeline import summarise
 from mfcx._presets import PRESETS, build_problem, with_agents
@@ -234,20 +235,7 @@ def test_the_kernel_metric_needs_features_that_contract_the_kernel():
 
 def _measures(problem: mfcx.Problem, jr: float, dual: float) -> mfcx.outer.Measures:
     """Measures with the given J_r and dual residual (the weight rule reads nothing else but ``c``)."""
-    n, r = problem.grid.n, problem.expansion.K_r.shape[0]
-    zero = jnp.zeros((), jnp.float64)
-    return mfcx.outer.Measures(
-        c=jnp.zeros((n, r)),
-        primal=zero,
-        dual=jnp.asarray(dual),
-        mfc=zero,
-        worst_agent=zero,
-        objective_Jr=jnp.asarray(jr),
-        lagrangian=zero,
-        unconverged_agents=jnp.zeros((), jnp.int32),
-        nonfinite=jnp.zeros((4,), jnp.int32),
-        nonfinite_agents=jnp.zeros((), jnp.int32),
-    )
+    return synthetic_measures(problem, dual=dual, jr=jr)
 
 
 def test_a_dual_residual_that_grows_below_the_tolerance_is_not_a_failed_step():
