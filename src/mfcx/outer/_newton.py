@@ -67,15 +67,12 @@ class NewtonDual(OuterLoop):
     gamma: float = eqx.field(default=10.0, static=True)
 
     def __check_init__(self) -> None:
-        v.positive("outer.damping", self.damping)
-        v.positive("outer.min_damping", self.min_damping)
-        for name in ("damping", "min_damping"):
-            if not getattr(self, name) <= 1.0:
+        for name in ("damping", "min_damping"):  # shares of the step: in (0, 1]
+            if v.positive(f"outer.{name}", getattr(self, name)) > 1.0:
                 raise ValueError(f"outer.{name}: expected a share of at most 1, got {getattr(self, name)}")
-        if not self.grow >= 1.0:
+        if v.finite_scalar("outer.grow", self.grow) < 1.0:
             raise ValueError(f"outer.grow: expected a factor of at least 1, got {self.grow}")
-        if not (isinstance(self.cg, int) and 1 <= self.cg <= 1000):
-            raise ValueError(f"outer.cg: expected an integer from 1 to 1000, got {self.cg!r}")
+        v.positive_int("outer.cg", self.cg)
         v.positive("outer.gamma", self.gamma)
 
     def curvature(self, state: NewtonState) -> int:
